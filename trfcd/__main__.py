@@ -1,0 +1,5 @@
+import sys
+
+from trfcd.cli import main
+
+sys.exit(main())

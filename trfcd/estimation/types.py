@@ -1,0 +1,97 @@
+"""The data that crosses the boundary of the functional core: one Sample in, one Estimate out, per 10 ms cycle.
+
+Wheel order everywhere is fl, fr, rl, rr (index 0..3). Body axes are SAE as in the paper: x forward, y right,
+z down; steering angle negative for left turns.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+WHEELS: tuple[str, str, str, str] = ("fl", "fr", "rl", "rr")
+CYCLE_S = 0.01  # the pipeline's cycle: 100 Hz
+
+
+class Status(enum.IntEnum):
+    """Per-wheel status, the DBC value table TRFC_StatusTable."""
+
+    INIT = 0
+    TDNN = 1
+    NLS_FALLBACK = 2
+    HOLD_LOW_EXCITATION = 3
+    STALE_INPUT = 4
+    FAULT = 5
+
+
+class Input(enum.IntFlag):
+    """Input messages, as bits of the stale/fault mask (TRFC_Status.input_faults)."""
+
+    IMU_ACCEL = 1
+    IMU_GYRO = 2
+    GNSS_VELOCITY = 4
+    WHEEL_SPEED = 8
+    STEERING = 16
+    SUSPENSION = 32
+    TORQUE = 64
+
+
+ALL_INPUTS = Input(127)
+
+# Which inputs each wheel's estimate needs; a stale one puts the wheel in STALE_INPUT and the estimator holds.
+# Every wheel needs the body motion (IMU, velocity), its steering angle and the suspension (vertical loads).
+# Wheel speeds and torques refine Fx; the EKF degrades gracefully without them, so they do not stale the mu.
+REQUIRED_INPUTS = Input.IMU_ACCEL | Input.IMU_GYRO | Input.GNSS_VELOCITY | Input.STEERING | Input.SUSPENSION
+
+
+def _zeros4() -> np.ndarray:
+    return np.zeros(4)
+
+
+@dataclass(slots=True)
+class Sample:
+    """The bus signals of one 10 ms cycle, in physical SI units (decoded from the DBC).
+
+    accel: specific force ax, ay, az at the CG, body axes, m/s^2 (az = -g at rest).
+    gyro: p, q, r body rates, rad/s.  velocity: u, v, w of the CG in body axes, m/s.
+    omega: wheel spin rates rad/s; delta: road-wheel steer angles rad; hz: suspension deflections m (+ compression);
+    torque: wheel torques N m (drive +). Arrays of 4 are in WHEELS order.
+    stale: Input bits whose message was not received within its allowed age (the value is the last one held).
+    """
+
+    t: float
+    accel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gyro: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    omega: np.ndarray = field(default_factory=_zeros4)
+    delta: np.ndarray = field(default_factory=_zeros4)
+    hz: np.ndarray = field(default_factory=_zeros4)
+    torque: np.ndarray = field(default_factory=_zeros4)
+    stale: int = 0
+
+
+@dataclass(slots=True)
+class Estimate:
+    """The estimator's output for one cycle. Arrays of 4 are in WHEELS order.
+
+    mu: the published friction coefficient (chosen by the arbiter), status: Status per wheel, confidence: 0..1.
+    mu_tdnn / mu_nls: each method's own estimate; nls_residual: RMS residual of the NLS fit, N (nan if none).
+    fx, fy, fz: tire forces from the EKF cascade, N (tire frame for fx/fy; fy signed as the paper's eq. 3).
+    alpha: slip angles from eq. 1, rad, after the 5 Hz filter.
+    """
+
+    t: float
+    mu: np.ndarray
+    status: np.ndarray
+    confidence: np.ndarray
+    mu_tdnn: np.ndarray
+    mu_nls: np.ndarray
+    nls_residual: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    fz: np.ndarray
+    alpha: np.ndarray
+    fy_fz: np.ndarray
+    stale: int = 0

@@ -1,0 +1,185 @@
+"""Vehicle parameters (configs/vehicle.toml) as frozen dataclasses, SI units.
+
+One file describes the car: the estimator reads it as its data sheet, and the simulator builds the same car from
+it, optionally with a scenario's overrides (so the simulated car can differ from the data sheet).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from trfcd.tomlconfig import deep_update, load_dataclass, read_toml
+
+DEFAULT_VEHICLE_FILE = Path(__file__).resolve().parent.parent / "configs" / "vehicle.toml"
+
+
+def _positive(obj: Any, *names: str) -> list[tuple[str, str]]:
+    return [(n, f"must be > 0, got {getattr(obj, n)!r}") for n in names if not getattr(obj, n) > 0]
+
+
+@dataclass(frozen=True)
+class Body:
+    mass_kg: float
+    izz_kg_m2: float
+    ixx_kg_m2: float
+    iyy_kg_m2: float
+    a_m: float
+    b_m: float
+    track_m: float
+    cg_height_m: float
+    drag_area_m2: float = 0.65
+    air_density_kg_m3: float = 1.2
+    gravity_m_s2: float = 9.81
+
+    def validate(self) -> list[tuple[str, str]]:
+        return _positive(
+            self,
+            "mass_kg",
+            "izz_kg_m2",
+            "ixx_kg_m2",
+            "iyy_kg_m2",
+            "a_m",
+            "b_m",
+            "track_m",
+            "cg_height_m",
+            "gravity_m_s2",
+        )
+
+    @property
+    def wheelbase_m(self) -> float:
+        return self.a_m + self.b_m
+
+    @property
+    def half_track_m(self) -> float:
+        """c in the paper's eq. 1."""
+        return 0.5 * self.track_m
+
+
+@dataclass(frozen=True)
+class Wheel:
+    radius_m: float
+    inertia_kg_m2: float
+    unsprung_mass_front_kg: float = 35.0
+    unsprung_mass_rear_kg: float = 40.0
+    rolling_resistance: float = 0.012
+
+    def validate(self) -> list[tuple[str, str]]:
+        return _positive(self, "radius_m", "inertia_kg_m2", "unsprung_mass_front_kg", "unsprung_mass_rear_kg")
+
+
+@dataclass(frozen=True)
+class Suspension:
+    spring_front_n_m: float
+    spring_rear_n_m: float
+    damper_front_n_s_m: float
+    damper_rear_n_s_m: float
+    antiroll_front_n_m: float = 0.0
+    antiroll_rear_n_m: float = 0.0
+
+    def validate(self) -> list[tuple[str, str]]:
+        return _positive(self, "spring_front_n_m", "spring_rear_n_m", "damper_front_n_s_m", "damper_rear_n_s_m")
+
+
+@dataclass(frozen=True)
+class TireLateral:
+    C: float
+    E: float
+    stiffness_c1: float
+    stiffness_c2: float
+
+
+@dataclass(frozen=True)
+class TireLongitudinal:
+    C: float
+    E: float
+    stiffness_per_load: float
+
+
+@dataclass(frozen=True)
+class TireCombined:
+    lateral_B: float = 8.0
+    lateral_C: float = 1.0
+    longitudinal_B: float = 10.0
+    longitudinal_C: float = 1.0
+
+
+@dataclass(frozen=True)
+class Tire:
+    vertical_stiffness_n_m: float
+    vertical_damping_n_s_m: float
+    nominal_load_n: float
+    relaxation_length_lat_m: float
+    relaxation_length_lon_m: float
+    lateral: TireLateral
+    longitudinal: TireLongitudinal
+    combined: TireCombined = TireCombined()
+
+    def validate(self) -> list[tuple[str, str]]:
+        return _positive(
+            self, "vertical_stiffness_n_m", "nominal_load_n", "relaxation_length_lat_m", "relaxation_length_lon_m"
+        )
+
+
+@dataclass(frozen=True)
+class Steering:
+    ratio: float = 16.0
+    ackermann: float = 1.0
+
+
+@dataclass(frozen=True)
+class Drivetrain:
+    driven: str = "rear"
+    max_wheel_torque_n_m: float = 1200.0
+    cruise_kp_n_m_per_m_s: float = 1500.0
+    cruise_ki_n_m_per_m: float = 400.0
+    cruise_kd_n_m_s2_per_m: float = 0.0
+
+    def validate(self) -> list[tuple[str, str]]:
+        if self.driven not in ("rear", "front", "all"):
+            return [("driven", f"must be 'rear', 'front' or 'all', got {self.driven!r}")]
+        return []
+
+
+@dataclass(frozen=True)
+class EstimatorTire:
+    """Tire data the estimator's simplified models (Dugoff, Brush) use."""
+
+    cornering_stiffness_front_n_rad: float
+    cornering_stiffness_rear_n_rad: float
+    longitudinal_stiffness_n: float
+    ekf_mu: float = 0.8
+
+    def validate(self) -> list[tuple[str, str]]:
+        return _positive(
+            self,
+            "cornering_stiffness_front_n_rad",
+            "cornering_stiffness_rear_n_rad",
+            "longitudinal_stiffness_n",
+            "ekf_mu",
+        )
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    body: Body
+    wheel: Wheel
+    suspension: Suspension
+    tire: Tire
+    steering: Steering
+    drivetrain: Drivetrain
+    estimator: EstimatorTire
+
+
+def vehicle_from_dict(data: dict[str, Any], *, file: str | Path = "<vehicle>") -> VehicleParams:
+    return load_dataclass(VehicleParams, data, file=file)
+
+
+def load_vehicle(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> VehicleParams:
+    """Load vehicle parameters from TOML (default configs/vehicle.toml), with optional nested overrides."""
+    path = Path(path) if path is not None else DEFAULT_VEHICLE_FILE
+    data = read_toml(path)
+    if overrides:
+        data = deep_update(data, overrides)
+    return vehicle_from_dict(data, file=path)
