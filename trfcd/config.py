@@ -1,0 +1,164 @@
+"""The daemon's configuration (configs/trfcd.toml) as frozen dataclasses.
+
+Precedence: command line, then this file, then python-can's own configuration (its config file and the
+CAN_INTERFACE / CAN_CHANNEL environment variables), as python-can resolves them. A bad file exits 2 with one line
+that names the file and the key (trfcd.tomlconfig).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from trfcd.tomlconfig import load_dataclass, read_toml
+
+PROJECT_DIR = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG_FILE = PROJECT_DIR / "configs" / "trfcd.toml"
+DEFAULT_DBC_FILE = PROJECT_DIR / "dbc" / "trfcd.dbc"
+DEFAULT_MODEL_FILE = Path(__file__).resolve().parent / "models" / "tdnn.npz"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """[bus]: the CAN interface, in python-can's names. Empty strings mean: let python-can resolve it."""
+
+    interface: str = ""
+    channel: str = ""
+    bitrate: int = 0  # bit/s; 0 = leave the interface's own setting
+    reconnect_initial_s: float = 0.2
+    reconnect_max_s: float = 5.0
+    tx_retries: int = 3  # bounded retries for a full transmit queue before the frame is counted as dropped
+
+    def validate(self) -> list[tuple[str, str]]:
+        out = []
+        if self.bitrate < 0:
+            out.append(("bitrate", f"must be >= 0, got {self.bitrate}"))
+        if not 0 < self.reconnect_initial_s <= self.reconnect_max_s:
+            out.append(("reconnect_initial_s", "must be > 0 and <= reconnect_max_s"))
+        if self.tx_retries < 0:
+            out.append(("tx_retries", f"must be >= 0, got {self.tx_retries}"))
+        return out
+
+
+@dataclass(frozen=True)
+class SignalMap:
+    """One trfcd input signal taken from a message/signal of the car's own DBC: physical = raw_value * scale + offset."""
+
+    message: str
+    signal: str
+    scale: float = 1.0
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class InputsConfig:
+    """[inputs]: where trfcd's inputs come from and how old they may be."""
+
+    dbc: str = ""  # the car's DBC for the inputs; empty = dbc/trfcd.dbc
+    stale_periods: float = 3.0  # an input silent for more than this many DBC periods is stale
+    check_counters: bool = True
+    # trfcd signal name (ax, ay, ..., omega_fl, ..., torque_rr) -> where it comes from in the car's DBC
+    mapping: dict[str, SignalMap] = field(default_factory=dict)
+
+    def validate(self) -> list[tuple[str, str]]:
+        if not self.stale_periods >= 1.0:
+            return [("stale_periods", f"must be >= 1, got {self.stale_periods}")]
+        return []
+
+
+@dataclass(frozen=True)
+class OutputsConfig:
+    """[outputs]: the trfcd frames on the bus."""
+
+    dbc: str = ""  # DBC for the TRFC_* output frames; empty = dbc/trfcd.dbc
+    rate_hz: float = 0.0  # 0 = each frame's GenMsgCycleTime from the DBC
+    enabled: bool = True
+
+    def validate(self) -> list[tuple[str, str]]:
+        if not 0 <= self.rate_hz <= 100:
+            return [("rate_hz", f"must be within 0..100, got {self.rate_hz}")]
+        return []
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """[estimator]: the model files and the NLS checker."""
+
+    vehicle: str = ""  # vehicle parameters file; empty = configs/vehicle.toml
+    model: str = ""  # TDNN weights (.npz); empty = the shipped trfcd/models/tdnn.npz
+    nls_model: Literal["dugoff", "brush"] = "dugoff"
+    alpha_threshold_deg: float = 1.0
+    mu0: float = 0.5
+
+    def validate(self) -> list[tuple[str, str]]:
+        out = []
+        if not 0 < self.alpha_threshold_deg < 10:
+            out.append(("alpha_threshold_deg", f"must be within (0, 10), got {self.alpha_threshold_deg}"))
+        if not 0 < self.mu0 <= 2:
+            out.append(("mu0", f"must be within (0, 2], got {self.mu0}"))
+        return out
+
+
+@dataclass(frozen=True)
+class MqttConfig:
+    """[mqtt]: optional publishing. The URL may be given here or with --mqtt; secrets never on the command line."""
+
+    url: str = ""  # mqtt://[user@]host[:port][/prefix] or mqtts://...; empty = MQTT off
+    rate_hz: float = 10.0
+    queue_size: int = 100
+    password_file: str = ""  # or the TRFCD_MQTT_PASSWORD environment variable
+    ca_file: str = ""  # or TRFCD_MQTT_CA_FILE
+    cert_file: str = ""  # client certificate, or TRFCD_MQTT_CERT_FILE
+    key_file: str = ""  # client key, or TRFCD_MQTT_KEY_FILE
+    client_id: str = ""
+    keepalive_s: int = 30
+    reconnect_initial_s: float = 0.5
+    reconnect_max_s: float = 10.0
+
+    def validate(self) -> list[tuple[str, str]]:
+        out = []
+        if self.url and not self.url.startswith(("mqtt://", "mqtts://")):
+            out.append(("url", f"must start with mqtt:// or mqtts://, got {self.url!r}"))
+        if not 0 < self.rate_hz <= 100:
+            out.append(("rate_hz", f"must be within (0, 100], got {self.rate_hz}"))
+        if self.queue_size < 1:
+            out.append(("queue_size", f"must be >= 1, got {self.queue_size}"))
+        return out
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    """[logging]"""
+
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    rate_limit_s: float = 10.0  # a repeated fault of one cause is logged at most once per this interval
+
+
+@dataclass(frozen=True)
+class Config:
+    bus: BusConfig = BusConfig()
+    inputs: InputsConfig = InputsConfig()
+    outputs: OutputsConfig = OutputsConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+    mqtt: MqttConfig = MqttConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+
+def resolve_path(value: str, default: Path, base: Path | None = None) -> Path:
+    """A config path: empty means the default; a relative path is taken from the config file's folder."""
+    if not value:
+        return default
+    path = Path(value).expanduser()
+    if not path.is_absolute() and base is not None:
+        path = base / path
+    return path
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load the daemon config; None = configs/trfcd.toml if it exists, else all defaults."""
+    if path is None:
+        if not DEFAULT_CONFIG_FILE.exists():
+            return Config()
+        path = DEFAULT_CONFIG_FILE
+    return load_dataclass(Config, read_toml(path), file=path)
