@@ -103,9 +103,9 @@ def plot_mu(
         if st is not None:
             _shade_status(ax, tt, st[:, i])
             seen.update(int(v) for v in np.unique(st[:, i]))
-        if tru is not None:
-            ax.plot(tt, tru[:, i], color="k", lw=1.6, label="truth")
         ax.plot(tt, est[:, i], color="C0", lw=1.2, label="estimate")
+        if tru is not None:
+            ax.plot(tt, tru[:, i], color="k", lw=1.3, ls="--", label="truth", zorder=5)
         for j, (label, arr) in enumerate((extra or {}).items()):
             a = _as4(label, arr, n)
             ax.plot(tt, a[:, i], color=f"C{j + 1}", lw=0.9, alpha=0.85, label=label)
