@@ -105,9 +105,10 @@ class MqttConfig:
     """[mqtt]: optional publishing. The URL may be given here or with --mqtt; secrets never on the command line."""
 
     url: str = ""  # mqtt://[user@]host[:port][/prefix] or mqtts://...; empty = MQTT off
-    rate_hz: float = 10.0
+    rate_hz: float = 10.0  # <prefix>/mu publishes per second of bus time
     queue_size: int = 100
-    password_file: str = ""  # or the TRFCD_MQTT_PASSWORD environment variable
+    password: str = ""  # prefer password_file, TRFCD_MQTT_PASSWORD(_FILE) or a systemd credential
+    password_file: str = ""  # or the TRFCD_MQTT_PASSWORD / TRFCD_MQTT_PASSWORD_FILE environment variables
     ca_file: str = ""  # or TRFCD_MQTT_CA_FILE
     cert_file: str = ""  # client certificate, or TRFCD_MQTT_CERT_FILE
     key_file: str = ""  # client key, or TRFCD_MQTT_KEY_FILE
@@ -115,6 +116,7 @@ class MqttConfig:
     keepalive_s: int = 30
     reconnect_initial_s: float = 0.5
     reconnect_max_s: float = 10.0
+    health_rate_hz: float = 1.0  # <prefix>/health publishes per second (wall clock)
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -124,6 +126,12 @@ class MqttConfig:
             out.append(("rate_hz", f"must be within (0, 100], got {self.rate_hz}"))
         if self.queue_size < 1:
             out.append(("queue_size", f"must be >= 1, got {self.queue_size}"))
+        if not 5 <= self.keepalive_s <= 65535:
+            out.append(("keepalive_s", f"must be within 5..65535, got {self.keepalive_s}"))
+        if not 0 < self.reconnect_initial_s <= self.reconnect_max_s:
+            out.append(("reconnect_initial_s", "must be > 0 and <= reconnect_max_s"))
+        if not 0 < self.health_rate_hz <= 10:
+            out.append(("health_rate_hz", f"must be within (0, 10], got {self.health_rate_hz}"))
         return out
 
 
