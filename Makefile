@@ -23,7 +23,7 @@ venv: $(STAMP)
 
 # Debian packages the tests use (the MQTT broker); installed only when missing, and only as root.
 deb:
-	@if ! command -v mosquitto >/dev/null 2>&1 && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	@if ! command -v mosquitto >/dev/null 2>&1 && ! test -x /usr/sbin/mosquitto && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 		echo "installing mosquitto (MQTT tests)"; \
 		apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto >/dev/null; \
 	fi
