@@ -1,0 +1,137 @@
+"""TDNN training: scenario generator, split by scenario, windows, deterministic training, numpy == torch."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from trfcd.training import dataset as ds
+
+torch = pytest.importorskip("torch")
+from trfcd.training import train as tr  # noqa: E402
+
+
+def _feature(name: str, n: int, mu: float, alpha_amp: float, rng: np.random.Generator) -> ds.ScenarioFeatures:
+    """A synthetic chain output: a steer ramp into a Dugoff-like saturating tire at friction mu."""
+    a = np.linspace(0.0, alpha_amp, n)[:, None] * np.array([1.0, 0.8, 0.6, 0.5])
+    ca_fz = 15.0  # C_alpha / Fz, 1/rad
+    lam = mu / (2 * ca_fz * np.maximum(np.abs(np.tan(a)), 1e-9))
+    f = np.where(lam < 1, (2 - lam) * lam, 1.0)
+    fyfz = -ca_fz * np.tan(a) * f + 0.002 * rng.standard_normal(a.shape)
+    return ds.ScenarioFeatures(
+        name=name,
+        fy_fz=fyfz,
+        alpha=a,
+        mu=np.full((n, 4), mu),
+        fz=np.full((n, 4), 3000.0),
+        valid=np.ones(n, dtype=bool),
+    )
+
+
+def _tiny_dataset(n_scen: int = 20, seed: int = 0) -> ds.Dataset:
+    rng = np.random.default_rng(seed)
+    recipe = ds.DatasetRecipe(n_scenarios=n_scen, taps=10, stride=2, seed=seed)
+    feats = [
+        _feature(f"s{i}", 200, float(rng.choice(ds.MU_GRID)), float(rng.uniform(0.05, 0.15)), rng)
+        for i in range(n_scen)
+    ]
+    splits = ds.split_scenarios(n_scen, recipe.fractions, seed)
+    return ds.windows_from_features(feats, recipe, splits)
+
+
+def test_split_is_by_scenario_with_the_right_fractions():
+    s = ds.split_scenarios(200, (0.7, 0.15, 0.15), seed=3)
+    assert np.bincount(s, minlength=3).tolist() == [140, 30, 30]
+    assert np.array_equal(s, ds.split_scenarios(200, (0.7, 0.15, 0.15), seed=3))
+    data = _tiny_dataset()
+    for k in range(3):
+        scen_in_split = set(np.unique(data.scenario[data.split == k]))
+        for j in range(3):
+            if j != k:
+                assert scen_in_split.isdisjoint(set(np.unique(data.scenario[data.split == j])))
+    # every window's split is its scenario's split
+    assert np.array_equal(data.split, data.scenario_splits[data.scenario])
+
+
+def test_windows_follow_the_runtime_gate_and_mirror():
+    rng = np.random.default_rng(1)
+    f = _feature("a", 120, 0.8, 0.1, rng)
+    recipe = ds.DatasetRecipe(taps=10, stride=1, alpha_threshold_rad=math.radians(1.0))
+    k, w = ds.window_indices(f, recipe.taps, recipe.stride, recipe.alpha_threshold_rad, recipe.alpha_max_rad)
+    assert np.all(np.abs(f.alpha[k, w]) >= recipe.alpha_threshold_rad)
+    assert k.min() >= recipe.taps - 1
+    data = ds.windows_from_features([f], recipe, np.zeros(1, dtype=int))
+    half = data.y.size // 2
+    # window layout: [Fy/Fz oldest..newest, alpha oldest..newest]; the newest tap is the gated cycle
+    assert np.allclose(data.x[:half, recipe.taps - 1], f.fy_fz[k, w])
+    assert np.allclose(data.x[:half, -1], f.alpha[k, w])
+    assert np.allclose(data.x[half:], -data.x[:half]) and np.allclose(data.y[half:], data.y[:half])
+    # an observer reset inside a window drops it
+    f.valid[60] = False
+    k2, _ = ds.window_indices(f, recipe.taps, recipe.stride, recipe.alpha_threshold_rad, recipe.alpha_max_rad)
+    assert not np.any((k2 >= 60) & (k2 < 60 + recipe.taps))
+
+
+def test_generator_is_deterministic_and_never_uses_the_paper_scenarios():
+    recipe = ds.DatasetRecipe(n_scenarios=40, seed=5)
+    a = ds.generate_plans(recipe)
+    b = ds.generate_plans(recipe)
+    assert a == b
+    names = {p["name"] for p in a}
+    assert not names & set(ds.EVALUATION_SCENARIOS)
+    mus = np.array([m for p in a for sched in p["mu"] for _, m in sched])
+    assert mus.min() >= 0.3 - 1e-9 and mus.max() <= 1.2 + 1e-9
+    assert np.unique(np.round(mus, 1)).size >= 8  # the grid is covered
+    kinds = {p["kind"] for p in a}
+    assert len(kinds) >= 5
+    # both turn directions
+    signs = {np.sign(sum(d for _, d in p["steer_table"])) for p in a if p["kind"] == "constant"}
+    assert {-1.0, 1.0} <= signs
+
+
+def test_generated_scenarios_are_valid_simulator_input():
+    scenario = pytest.importorskip("sim_bridge.scenario")
+    for p in ds.generate_plans(ds.DatasetRecipe(n_scenarios=25, seed=2)):
+        s = scenario.scenario_from_dict(ds.to_sim_dict(p), name=p["name"])
+        assert s.duration_s == p["duration_s"]
+
+
+def _cfg(**kw) -> tr.TrainConfig:
+    base = {"hidden": 8, "seed": 4, "threads": 1, "adam_epochs": 3, "adam_batch": 64, "lbfgs_iters": 15}
+    base.update(kw)
+    return tr.TrainConfig(**base)
+
+
+def test_tiny_training_is_deterministic_and_learns():
+    data = _tiny_dataset()
+    w1, _, h1 = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
+    w2, _, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
+    assert np.array_equal(w1.w1, w2.w1) and np.array_equal(w1.w2, w2.w2) and w1.b2 == w2.b2
+    fit = tr.evaluate_fit(w1, data)
+    baseline = float(np.var(data.y[data.split == 2]))
+    assert fit["test"]["mse"] < 0.5 * baseline  # better than predicting the mean
+    w3, _, _ = tr.train_network(data.x, data.y, data.split, _cfg(seed=5), progress=False)
+    assert not np.array_equal(w1.w1, w3.w1)
+    assert h1["stop_reason"] in ("iterations", "validation patience", "time budget")
+
+
+def test_numpy_forward_equals_torch_and_normalisation_folds_exactly():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 20)) * np.r_[np.full(10, 0.5), np.full(10, 0.08)]
+    y = rng.uniform(0.3, 1.2, 500)
+    norm = tr.fit_normalisation(x, y)
+    w1n, b1n = rng.normal(size=(6, 20)), rng.normal(size=6)
+    w2n, b2n = rng.normal(size=6), 0.3
+    folded = tr.fold(norm, w1n, b1n, w2n, b2n)
+    xn = (x - norm.x_offset) / norm.x_scale
+    ref = (np.tanh(xn @ w1n.T + b1n) @ w2n + b2n) * norm.y_scale + norm.y_offset
+    assert np.max(np.abs(tr.predict_numpy(folded, x) - ref)) < 1e-9
+    assert np.max(np.abs(tr.torch_predict(folded, x) - tr.predict_numpy(folded, x))) < 1e-6
+
+
+def test_metrics():
+    y = np.array([0.3, 0.6, 0.9, 1.2])
+    m = tr.metrics(y, y + 0.01)
+    assert m["R"] == pytest.approx(1.0) and m["mse"] == pytest.approx(1e-4) and m["n"] == 4

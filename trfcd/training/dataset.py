@@ -1,0 +1,496 @@
+"""The TDNN data set: random scenarios -> simulator batch API -> the estimator's own chain -> windows.
+
+Recipe (issue 3, section 5): many short scenarios, each with a random manoeuvre (constant steer, ramps, sines,
+slaloms, lane changes, random steer steps with straight parts), speed, turn direction, piecewise-constant mu per
+wheel (grid values 0.3..1.2 and values between, left/right different in part of them), noise seed and scale, and a
+perturbed vehicle (mass, CG height, inertias, Magic Formula C/E/stiffness) the estimator does not know about.
+The inputs are what the run time sees: filtered Fy/Fz and alpha from the EKF cascade + eq. 1 + 5 Hz low-pass,
+computed from the bus signals (never simulator truth). The target is the true mu of the wheel at the window's last
+cycle. Windows are taken where the run time would use the TDNN (|alpha| over the threshold), every `stride` cycles,
+from all four wheels, and mirrored (left/right turn: both channels change sign, mu does not).
+The split is by scenario (70/15/15), so no window (and no overlapping neighbour) leaks between splits.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent.parent
+DEFAULT_CACHE_DIR = Path(os.environ.get("TRFCD_CACHE", str(REPO_ROOT / "out" / "cache")))
+MU_GRID = tuple(round(0.3 + 0.1 * i, 1) for i in range(10))  # 0.3 .. 1.2
+# The paper's evaluation scenarios: never trained on (their files are not even read here).
+EVALUATION_SCENARIOS = ("ramp_steer", "constant_steer_case1", "constant_steer_case2")
+G = 9.81
+
+
+@dataclass(frozen=True)
+class DatasetRecipe:
+    """Everything that determines the data set (its hash names the cache entry). Angles rad, speeds m/s, times s."""
+
+    n_scenarios: int = 110
+    duration_s: float = 20.0
+    seed: int = 0
+    taps: int = 50
+    stride: int = 3
+    alpha_threshold_rad: float = math.radians(1.0)
+    alpha_max_rad: float = 0.25  # windows with any |alpha| beyond this are dropped (spin-outs, off any tire chart)
+    mirror: bool = True
+    fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)
+    speed_range_m_s: tuple[float, float] = (7.0, 30.0)
+    max_steer_rad: float = math.radians(26.0)
+    perturb_vehicle: bool = True
+    workers: int = 1
+
+    def key(self) -> str:
+        d = asdict(self)
+        d.pop("workers")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class ScenarioFeatures:
+    """Per-cycle chain outputs of one simulated scenario, arrays (N,4) in wheel order unless noted."""
+
+    name: str
+    fy_fz: np.ndarray  # filtered Fy/Fz (estimator)
+    alpha: np.ndarray  # filtered alpha, rad (estimator)
+    mu: np.ndarray  # true mu
+    fz: np.ndarray  # estimated Fz, N
+    valid: np.ndarray  # (N,) the force observer's valid flag
+
+
+@dataclass
+class Dataset:
+    """Windows ready for training. x: (n, 2*taps) = [Fy/Fz taps oldest..newest, alpha taps oldest..newest]."""
+
+    x: np.ndarray
+    y: np.ndarray
+    split: np.ndarray  # 0 training, 1 validation, 2 test
+    scenario: np.ndarray  # index of the source scenario
+    wheel: np.ndarray  # 0..3
+    mirrored: np.ndarray  # bool
+    weight: np.ndarray
+    recipe: DatasetRecipe
+    scenario_names: list[str] = field(default_factory=list)
+    scenario_splits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    n_cycles: int = 0
+    scenario_kinds: dict[str, int] = field(default_factory=dict)
+    mu_hist: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_scenarios(self) -> int:
+        return len(self.scenario_names)
+
+    def input_ranges(self) -> dict[str, list[float]]:
+        """Training-domain box of the inputs (0.1 % and 99.9 % quantiles over the training windows)."""
+        taps = self.recipe.taps
+        tr = self.split == 0
+        fy = self.x[tr, :taps]
+        al = self.x[tr, taps:]
+        q = (0.001, 0.999)
+        return {
+            "fy_fz": [float(v) for v in np.quantile(fy, q)],
+            "alpha_rad": [float(v) for v in np.quantile(al, q)],
+            "abs_fy_fz_max": float(np.quantile(np.abs(fy), 0.999)),
+            "abs_alpha_rad_max": float(np.quantile(np.abs(al), 0.999)),
+            "mu": [float(self.y.min()), float(self.y.max())],
+        }
+
+    def card(self) -> dict[str, Any]:
+        counts = {name: int(np.sum(self.split == k)) for k, name in enumerate(("training", "validation", "test"))}
+        scen = {
+            name: int(np.sum(self.scenario_splits == k)) for k, name in enumerate(("training", "validation", "test"))
+        }
+        return {
+            "recipe": asdict(self.recipe),
+            "generator": "trfcd.training.dataset.random_scenario (sim_bridge.simulate.simulate_batch)",
+            "n_scenarios": self.n_scenarios,
+            "scenarios_per_split": scen,
+            "vehicle_time_s": self.n_cycles * 0.01,
+            "cycles": self.n_cycles,
+            "windows": int(self.y.size),
+            "windows_per_split": counts,
+            "manoeuvres": self.scenario_kinds,
+            "mu_levels_in_windows": self.mu_hist,
+            "inputs": "estimator chain (EKF forces -> Fy/Fz, eq. 1 alpha -> 5 Hz low-pass), never simulator truth",
+            "excluded_scenarios": list(EVALUATION_SCENARIOS),
+        }
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Scenario generation
+
+
+def _mu_profile(rng: np.random.Generator, duration_s: float) -> tuple[list[list[tuple[float, float]]], str]:
+    """Piecewise-constant mu per wheel: [(t_start_s, mu), ...] for fl, fr, rl, rr, and a short description."""
+
+    def level() -> float:
+        if rng.random() < 0.6:
+            return float(rng.choice(MU_GRID))
+        return float(np.round(rng.uniform(0.3, 1.2), 3))
+
+    n_seg = int(rng.choice([1, 2, 3, 4], p=[0.3, 0.35, 0.25, 0.1]))
+    cuts = np.sort(rng.uniform(0.15, 0.9, size=n_seg - 1)) * duration_s
+    starts = [0.0, *(float(np.round(c, 2)) for c in cuts)]
+    mode = rng.choice(["all", "left_right", "per_wheel", "front_rear"], p=[0.5, 0.3, 0.1, 0.1])
+    wheels: list[list[tuple[float, float]]] = [[], [], [], []]
+    for t in starts:
+        base = level()
+        if mode == "all":
+            mus = [base] * 4
+        elif mode == "left_right":
+            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.35), 0.3, 1.2))
+            mus = [base, other, base, other]
+        elif mode == "front_rear":
+            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.35), 0.3, 1.2))
+            mus = [base, base, other, other]
+        else:
+            mus = [float(np.clip(base + rng.uniform(-0.25, 0.25), 0.3, 1.2)) for _ in range(4)]
+        for w in range(4):
+            wheels[w].append((t, round(mus[w], 3)))
+    return wheels, str(mode)
+
+
+def _steer_demand(rng: np.random.Generator, mu: float, speed: float, wheelbase: float, rho: float) -> float:
+    """Road-wheel angle (rad, > 0) giving a lateral acceleration demand rho * mu * g at this speed, plus slip."""
+    kinematic = rho * mu * G * wheelbase / speed**2
+    # front slip needed near the limit grows with rho (the car understeers into saturation): 1-8 degrees
+    slip = math.radians(1.0 + 6.0 * min(rho, 1.3) * rng.uniform(0.6, 1.2))
+    return kinematic + slip
+
+
+def _steer_table(rng: np.random.Generator, kind: str, duration_s: float, amp: float) -> list[tuple[float, float]]:
+    """Mean road-wheel steer angle as a piecewise-linear table [(t_s, delta_rad)], delta > 0 here (turn sign later)."""
+    T = duration_s
+    if kind == "constant":
+        t0 = rng.uniform(0.3, 3.0)
+        t1 = t0 + rng.uniform(0.3, 2.5)
+        return [(0.0, 0.0), (t0, 0.0), (t1, amp), (T, amp)]
+    if kind == "ramp":
+        t0 = rng.uniform(0.5, 3.0)
+        t1 = rng.uniform(0.5, 1.0) * T
+        pts = [(0.0, 0.0), (t0, 0.0), (t1, amp)]
+        return [*pts, (T, amp)] if t1 < T else pts
+    if kind == "ramp_down":
+        t0 = rng.uniform(1.0, 3.0)
+        t1 = t0 + rng.uniform(0.3, 0.7) * (T - t0)
+        return [(0.0, 0.0), (t0 * 0.5, amp), (t0, amp), (t1, amp * rng.uniform(0.0, 0.4)), (T, 0.0)]
+    if kind in ("sine", "slalom"):
+        f = rng.uniform(0.1, 0.5) if kind == "sine" else rng.uniform(0.5, 1.1)
+        a = amp * (1.0 if kind == "sine" else rng.uniform(0.5, 0.9))
+        bias = rng.uniform(0.0, 0.4) * a if rng.random() < 0.4 else 0.0
+        t_on = rng.uniform(0.3, 2.0)
+        ts = np.arange(0.0, T + 1e-9, 0.05)
+        env = np.clip((ts - t_on) / 1.0, 0.0, 1.0)
+        d = env * (bias + a * np.sin(2 * np.pi * f * np.maximum(ts - t_on, 0.0)))
+        return [(float(t), float(v)) for t, v in zip(ts, d)]
+    if kind == "lane_change":
+        pts = [(0.0, 0.0)]
+        t = rng.uniform(0.5, 2.0)
+        while t < T - 1.0:
+            pts.append((t, 0.0))
+            seg = rng.uniform(0.6, 1.5)
+            sign = 1.0
+            for _ in range(int(rng.choice([2, 4]))):  # single (2 lobes) or double lane change (4 lobes)
+                pts.append((min(t + 0.5 * seg, T), sign * amp))
+                pts.append((min(t + seg, T), 0.0))
+                t += seg
+                sign = -sign
+            t += rng.uniform(1.0, 4.0)
+        pts.append((T, 0.0))
+        return _monotone(pts)
+    if kind == "steps":
+        pts = [(0.0, 0.0)]
+        t = rng.uniform(0.2, 2.0)
+        level = 0.0
+        while t < T:
+            new = 0.0 if rng.random() < 0.25 else float(rng.choice([-1, 1]) * amp * rng.uniform(0.3, 1.0))
+            ramp = rng.uniform(0.2, 2.0)
+            pts.append((t, level))
+            pts.append((min(t + ramp, T), new))
+            level = new
+            t += ramp + rng.uniform(1.0, 5.0)
+        pts.append((T, level))
+        return _monotone(pts)
+    if kind == "straight":
+        ts = np.arange(0.0, T + 1e-9, 0.5)
+        d = np.cumsum(rng.normal(0.0, math.radians(0.15), ts.size))
+        return [(float(t), float(v)) for t, v in zip(ts, np.clip(d, -0.02, 0.02))]
+    raise ValueError(f"unknown manoeuvre {kind!r}")
+
+
+def _monotone(pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    out: list[tuple[float, float]] = []
+    for t, v in pts:
+        if out and t <= out[-1][0]:
+            continue
+        out.append((float(t), float(v)))
+    return out
+
+
+MANOEUVRES = ("constant", "ramp", "ramp_down", "sine", "slalom", "lane_change", "steps", "straight")
+MANOEUVRE_P = (0.30, 0.14, 0.06, 0.13, 0.09, 0.09, 0.15, 0.04)
+
+
+def _vehicle_overrides(rng: np.random.Generator) -> dict[str, Any]:
+    """Perturb the simulated car away from the data sheet the estimator uses (nested vehicle.toml keys)."""
+
+    def f(lo: float, hi: float) -> float:
+        return float(np.round(rng.uniform(lo, hi), 4))
+
+    return {
+        "body": {
+            "mass_kg": 1100.0 * f(0.88, 1.15),
+            "cg_height_m": 0.5 * f(0.85, 1.2),
+            "izz_kg_m2": 1350.0 * f(0.85, 1.15),
+            "ixx_kg_m2": 337.5 * f(0.85, 1.15),
+            "iyy_kg_m2": 1350.0 * f(0.85, 1.15),
+        },
+        "tire": {
+            "lateral": {
+                "C": 1.30 * f(0.92, 1.08),
+                "E": f(-0.9, 0.2),
+                "stiffness_c1": 15.0 * f(0.88, 1.12),
+            }
+        },
+    }
+
+
+def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe) -> tuple[dict[str, Any], str]:
+    """One random training scenario as a plain description (converted to the simulator's format by to_sim_dict)."""
+    T = recipe.duration_s
+    kind = str(rng.choice(MANOEUVRES, p=MANOEUVRE_P))
+    mu_wheels, mu_mode = _mu_profile(rng, T)
+    mu_front = float(np.mean([m for w in mu_wheels[:2] for _, m in w]))
+    speed = float(np.round(rng.uniform(*recipe.speed_range_m_s), 2))
+    # demand ratio: mostly at or past the limit (where mu is observable), some moderate
+    rho = float(rng.choice([rng.uniform(0.85, 1.5), rng.uniform(0.4, 0.85)], p=[0.75, 0.25]))
+    if kind == "straight":
+        rho = 0.0
+    amp = min(_steer_demand(rng, mu_front, speed, 3.4, rho), recipe.max_steer_rad) if rho > 0 else 0.0
+    table = _steer_table(rng, kind, T, amp)
+    turn = -1.0 if rng.random() < 0.5 else 1.0  # negative steer = left turn
+    plan = {
+        "name": f"train_{recipe.seed}_{index:05d}_{kind}",
+        "duration_s": T,
+        "speed_m_s": speed,
+        "steer_table": [(t, turn * d) for t, d in table],
+        "mu": mu_wheels,
+        "seed": int(rng.integers(0, 2**31 - 1)),
+        "noise_scale": float(np.round(rng.uniform(0.7, 1.5), 3)),
+        "vehicle": _vehicle_overrides(rng) if recipe.perturb_vehicle else {},
+        "kind": kind,
+        "mu_mode": mu_mode,
+        "rho": rho,
+    }
+    return plan, kind
+
+
+def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
+    """The plan in the simulator's scenario format (sim_bridge.scenario.scenario_from_dict, TOML-shaped)."""
+    d: dict[str, Any] = {
+        "name": plan["name"],
+        "description": f"generated training scenario ({plan['kind']}, mu {plan['mu_mode']}, rho {plan['rho']:.2f})",
+        "duration_s": plan["duration_s"],
+        "speed_m_s": plan["speed_m_s"],
+        "seed": plan["seed"],
+        "noise_scale": plan["noise_scale"],
+        "steering": {
+            "input": "road_wheel",
+            "unit": "rad",
+            "type": "table",
+            "points": [[float(t), float(v)] for t, v in plan["steer_table"]],
+        },
+        "mu": {w: [[float(t), float(m)] for t, m in sched] for w, sched in zip(("fl", "fr", "rl", "rr"), plan["mu"])},
+    }
+    if plan["vehicle"]:
+        d["vehicle"] = plan["vehicle"]
+    return d
+
+
+def generate_plans(recipe: DatasetRecipe) -> list[dict[str, Any]]:
+    """The recipe's scenarios, deterministic for its seed."""
+    rng = np.random.default_rng(recipe.seed)
+    return [random_scenario(rng, i, recipe)[0] for i in range(recipe.n_scenarios)]
+
+
+def split_scenarios(n: int, fractions: Sequence[float], seed: int) -> np.ndarray:
+    """Assign each scenario (not window) to a split: 0 training, 1 validation, 2 test, in the given fractions."""
+    rng = np.random.default_rng(seed + 7919)
+    order = rng.permutation(n)
+    n_val = round(fractions[1] * n)
+    n_test = round(fractions[2] * n)
+    out = np.zeros(n, dtype=int)
+    out[order[:n_val]] = 1
+    out[order[n_val : n_val + n_test]] = 2
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Windows
+
+
+def window_indices(
+    feat: ScenarioFeatures, taps: int, stride: int, alpha_threshold_rad: float, alpha_max_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(cycle, wheel) pairs whose window would be used at run time: |alpha| >= threshold at the window's last
+    cycle, the observer valid over the whole window, and no |alpha| beyond alpha_max_rad in it."""
+    n = feat.alpha.shape[0]
+    if n < taps:
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    ks = np.arange(taps - 1, n, stride)
+    abs_a = np.abs(feat.alpha)
+    # windowed max via a sliding view (n, 4) -> (n - taps + 1, 4, taps)
+    view = np.lib.stride_tricks.sliding_window_view(abs_a, taps, axis=0)
+    wmax = view.max(axis=-1)  # row i covers cycles i .. i+taps-1
+    valid_all = np.lib.stride_tricks.sliding_window_view(feat.valid.astype(bool), taps).all(axis=-1)
+    rows = ks - (taps - 1)
+    ok = (abs_a[ks] >= alpha_threshold_rad) & (wmax[rows] <= alpha_max_rad) & valid_all[rows][:, None]
+    ok &= np.isfinite(feat.fy_fz[ks]) & np.isfinite(feat.alpha[ks])
+    kk, ww = np.nonzero(ok)
+    return ks[kk], ww
+
+
+def windows_from_features(
+    feats: Sequence[ScenarioFeatures], recipe: DatasetRecipe, scenario_splits: np.ndarray
+) -> Dataset:
+    taps = recipe.taps
+    xs, ys, sc, wh, mi = [], [], [], [], []
+    n_cycles = 0
+    for i, f in enumerate(feats):
+        n_cycles += f.alpha.shape[0]
+        k, w = window_indices(f, taps, recipe.stride, recipe.alpha_threshold_rad, recipe.alpha_max_rad)
+        if k.size == 0:
+            continue
+        offs = np.arange(-taps + 1, 1)
+        idx = k[:, None] + offs[None, :]
+        x = np.concatenate([f.fy_fz[idx, w[:, None]], f.alpha[idx, w[:, None]]], axis=1)
+        xs.append(x)
+        ys.append(f.mu[k, w])
+        sc.append(np.full(k.size, i))
+        wh.append(w)
+        mi.append(np.zeros(k.size, dtype=bool))
+        if recipe.mirror:  # the mirror manoeuvre: both channels change sign, mu does not
+            xs.append(-x)
+            ys.append(f.mu[k, w])
+            sc.append(np.full(k.size, i))
+            wh.append(w ^ 1)  # fl <-> fr, rl <-> rr
+            mi.append(np.ones(k.size, dtype=bool))
+    if not xs:
+        raise ValueError("no windows: no scenario excited the tires past the threshold")
+    scen = np.concatenate(sc)
+    y = np.concatenate(ys)
+    mu_hist: dict[str, int] = {}
+    for lo in np.arange(0.3, 1.2, 0.1):
+        mu_hist[f"{lo:.1f}-{lo + 0.1:.1f}"] = int(np.sum((y >= lo - 1e-9) & (y < lo + 0.1 - 1e-9)))
+    mu_hist["1.2"] = int(np.sum(y >= 1.2 - 1e-9))
+    return Dataset(
+        x=np.concatenate(xs),
+        y=y,
+        split=scenario_splits[scen],
+        scenario=scen,
+        wheel=np.concatenate(wh),
+        mirrored=np.concatenate(mi),
+        weight=np.ones(y.size),
+        recipe=recipe,
+        scenario_names=[f.name for f in feats],
+        scenario_splits=scenario_splits,
+        n_cycles=n_cycles,
+        mu_hist=mu_hist,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Simulation + estimator chain (filled in against sim_bridge / trfcd.estimation)
+
+
+def source_fingerprint() -> str:
+    """Hash of the code and data the features depend on (simulator, estimator chain, vehicle file)."""
+    h = hashlib.sha256()
+    skip = {"tdnn.py", "nls.py", "arbiter.py"}  # do not change the TDNN inputs
+    paths = sorted((REPO_ROOT / "sim_bridge").rglob("*.py")) + sorted(
+        (REPO_ROOT / "trfcd" / "estimation").rglob("*.py")
+    )
+    for p in paths:
+        if p.name in skip:
+            continue
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    h.update((REPO_ROOT / "configs" / "vehicle.toml").read_bytes())
+    h.update(Path(__file__).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def build_dataset(
+    recipe: DatasetRecipe,
+    cache_dir: Path | None = DEFAULT_CACHE_DIR,
+    progress: bool = True,
+    simulate_fn: Callable[[list[dict[str, Any]], bool], list[ScenarioFeatures]] | None = None,
+) -> Dataset:
+    """Generate (or load from the cache) the features of every scenario of the recipe and cut the windows."""
+    plans = generate_plans(recipe)
+    splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
+    feats = None
+    cache_file = None
+    if cache_dir is not None:
+        cache_file = Path(cache_dir) / f"features_{recipe.key()}_{source_fingerprint()}.npz"
+        if cache_file.exists():
+            feats = load_features(cache_file)
+            log.info("loaded %d cached scenarios from %s", len(feats), cache_file)
+    if feats is None:
+        fn = simulate_fn or simulate_features
+        feats = fn(plans, progress)
+        if cache_file is not None:
+            save_features(cache_file, feats)
+    data = windows_from_features(feats, recipe, splits)
+    kinds: dict[str, int] = {}
+    for p in plans:
+        kinds[p["kind"]] = kinds.get(p["kind"], 0) + 1
+    data.scenario_kinds = kinds
+    return data
+
+
+def save_features(path: Path, feats: Sequence[ScenarioFeatures]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lengths = np.array([f.alpha.shape[0] for f in feats])
+    arrays = {
+        "lengths": lengths,
+        "names": np.array([f.name for f in feats]),
+        "fy_fz": np.concatenate([f.fy_fz for f in feats]),
+        "alpha": np.concatenate([f.alpha for f in feats]),
+        "mu": np.concatenate([f.mu for f in feats]),
+        "fz": np.concatenate([f.fz for f in feats]),
+        "valid": np.concatenate([f.valid for f in feats]),
+    }
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
+def load_features(path: Path) -> list[ScenarioFeatures]:
+    with np.load(path, allow_pickle=False) as z:
+        lengths = z["lengths"]
+        edges = np.concatenate([[0], np.cumsum(lengths)])
+        arr = {k: z[k] for k in ("fy_fz", "alpha", "mu", "fz", "valid")}
+        names = [str(s) for s in z["names"]]
+    return [
+        ScenarioFeatures(names[i], *(arr[k][edges[i] : edges[i + 1]] for k in ("fy_fz", "alpha", "mu", "fz", "valid")))
+        for i in range(len(names))
+    ]
+
+
+def simulate_features(plans: list[dict[str, Any]], progress: bool = True) -> list[ScenarioFeatures]:
+    """Simulate the plans with the simulator's batch API and run the estimator chain on the bus signals."""
+    raise NotImplementedError("filled in once sim_bridge lands")

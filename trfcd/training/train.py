@@ -1,0 +1,341 @@
+"""``trfcd train``: generate the data set with the simulator, train the TDNN with torch, export .npz + model card.
+
+The network is the paper's (section 4): 2 inputs x 50 taps (Fy/Fz and alpha, filtered, from the estimator's own
+EKF chain), one hidden layer of 50 tanh neurons, a linear output. The paper trained with Levenberg-Marquardt in
+Matlab (1000 epochs, 7002 s). Full LM needs J^T J for 5051 weights over ~150k windows (~4e12 flop per step), far
+over the 10-minute budget on 2 cores, so this trainer uses full-batch L-BFGS in float64 (a quasi-Newton method
+that reaches the same kind of minimum), warm-started by a few epochs of Adam, with early stopping on the validation
+split (as Matlab's trainlm does). torch is imported only here (the ``.[train]`` extra); the run time uses numpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trfcd.errors import TrfcdError
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("training", "validation", "test")
+
+
+def _say(msg: str) -> None:
+    """CLI output (this is a CLI module)."""
+    sys.stdout.write(msg + "\n")
+    sys.stdout.flush()
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser settings. Times in seconds."""
+
+    hidden: int = 50
+    seed: int = 0
+    threads: int = 2
+    adam_epochs: int = 30
+    adam_batch: int = 1024
+    adam_lr: float = 3e-3
+    lbfgs_iters: int = 1500
+    patience: int = 150  # L-BFGS iterations without a better validation mse before stopping
+    weight_decay: float = 1e-6  # L2 on the weights (not biases), relative to the mse
+    time_budget_s: float = 420.0
+
+
+@dataclass
+class Normalisation:
+    """Affine input/output scaling, mapminmax-like (as Matlab's toolbox): x_n = (x - x_offset) / x_scale."""
+
+    x_offset: np.ndarray  # (n_in,)
+    x_scale: np.ndarray  # (n_in,)
+    y_offset: float
+    y_scale: float
+
+
+@dataclass
+class Weights:
+    """Plain numpy weights of the 1-hidden-layer TDNN on *raw* inputs (normalisation folded in).
+
+    h = tanh(w1 @ x + b1), y = w2 @ h + b2; x is (n_in,) = [Fy/Fz taps..., alpha taps...].
+    """
+
+    w1: np.ndarray  # (hidden, n_in)
+    b1: np.ndarray  # (hidden,)
+    w2: np.ndarray  # (hidden,)
+    b2: float
+
+
+def fit_normalisation(x: np.ndarray, y: np.ndarray, n_channels: int = 2) -> Normalisation:
+    """One scale per input channel (all taps of a channel share it, so the window shape is not distorted)."""
+    n_in = x.shape[1]
+    taps = n_in // n_channels
+    off = np.zeros(n_in)
+    sc = np.ones(n_in)
+    for c in range(n_channels):
+        block = x[:, c * taps : (c + 1) * taps]
+        off[c * taps : (c + 1) * taps] = 0.0  # symmetric channels (left/right mirror): keep zero at zero
+        sc[c * taps : (c + 1) * taps] = max(float(np.quantile(np.abs(block), 0.999)), 1e-9)
+    y_off = 0.5 * (float(y.max()) + float(y.min()))
+    y_sc = max(0.5 * (float(y.max()) - float(y.min())), 1e-9)
+    return Normalisation(off, sc, y_off, y_sc)
+
+
+def fold(norm: Normalisation, w1n: np.ndarray, b1n: np.ndarray, w2n: np.ndarray, b2n: float) -> Weights:
+    """Fold the normalisation into the weights so the run time needs only w1, b1, w2, b2 on raw inputs."""
+    w1 = w1n / norm.x_scale[None, :]
+    b1 = b1n - w1 @ norm.x_offset
+    w2 = w2n * norm.y_scale
+    b2 = float(b2n) * norm.y_scale + norm.y_offset
+    return Weights(w1, b1, w2, b2)
+
+
+def predict_numpy(weights: Weights, x: np.ndarray) -> np.ndarray:
+    """Reference numpy forward pass, (n, n_in) -> (n,)."""
+    return np.tanh(x @ weights.w1.T + weights.b1) @ weights.w2 + weights.b2
+
+
+def metrics(y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
+    """R (Pearson correlation of output and target, as Matlab's regression plot) and mse."""
+    y = np.asarray(y, dtype=float)
+    yhat = np.asarray(yhat, dtype=float)
+    degenerate = y.size < 2 or np.std(y) == 0 or np.std(yhat) == 0
+    r = float("nan") if degenerate else float(np.corrcoef(y, yhat)[0, 1])
+    return {"R": r, "mse": float(np.mean((y - yhat) ** 2)) if y.size else float("nan"), "n": int(y.size)}
+
+
+def _setup_torch(seed: int, threads: int) -> Any:
+    import torch
+
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+    torch.set_num_threads(max(1, threads))
+    with contextlib.suppress(RuntimeError):  # already set (or parallel work started) in this process
+        torch.set_num_interop_threads(1)
+    return torch
+
+
+def train_network(
+    x: np.ndarray,
+    y: np.ndarray,
+    split: np.ndarray,
+    cfg: TrainConfig,
+    sample_weight: np.ndarray | None = None,
+    progress: bool = True,
+) -> tuple[Weights, Normalisation, dict[str, Any]]:
+    """Train on rows with split == 0, early-stop on split == 1. Returns folded weights, normalisation, history.
+
+    x: (n, n_in) raw inputs; y: (n,) target mu; split: (n,) 0 training, 1 validation, 2 test.
+    Deterministic for cfg.seed and cfg.threads (torch deterministic algorithms, fixed thread count).
+    """
+    try:
+        torch = _setup_torch(cfg.seed, cfg.threads)
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise TrfcdError("trfcd train needs torch: pip install -e '.[train]'") from exc
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    tr = split == 0
+    va = split == 1
+    if not tr.any() or not va.any():
+        raise TrfcdError("training needs non-empty training and validation splits")
+    norm = fit_normalisation(x[tr], y[tr])
+    xn = (x - norm.x_offset) / norm.x_scale
+    yn = (y - norm.y_offset) / norm.y_scale
+    dt = torch.float64
+    xt = torch.from_numpy(np.ascontiguousarray(xn[tr])).to(dt)
+    yt = torch.from_numpy(np.ascontiguousarray(yn[tr])).to(dt)
+    xv = torch.from_numpy(np.ascontiguousarray(xn[va])).to(dt)
+    yv = torch.from_numpy(np.ascontiguousarray(yn[va])).to(dt)
+    sw = np.ones(int(tr.sum())) if sample_weight is None else np.asarray(sample_weight, dtype=float)[tr]
+    wt = torch.from_numpy(sw / sw.mean()).to(dt)
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    n_in = x.shape[1]
+    model = torch.nn.Sequential(
+        torch.nn.Linear(n_in, cfg.hidden, dtype=dt), torch.nn.Tanh(), torch.nn.Linear(cfg.hidden, 1, dtype=dt)
+    )
+    with torch.no_grad():  # Nguyen-Widrow-like small init, seeded
+        for layer in (model[0], model[2]):
+            bound = 1.0 / np.sqrt(layer.in_features)
+            layer.weight.copy_(torch.empty_like(layer.weight).uniform_(-bound, bound, generator=gen))
+            layer.bias.copy_(torch.empty_like(layer.bias).uniform_(-bound, bound, generator=gen))
+
+    def loss_fn(xb: Any, yb: Any, wb: Any) -> Any:
+        out = model(xb).squeeze(-1)
+        mse = torch.sum(wb * (out - yb) ** 2) / torch.sum(wb)
+        l2 = model[0].weight.pow(2).sum() + model[2].weight.pow(2).sum()
+        return mse + cfg.weight_decay * l2
+
+    def val_mse() -> float:
+        with torch.no_grad():
+            return float(torch.mean((model(xv).squeeze(-1) - yv) ** 2))
+
+    best = {"val": float("inf"), "state": None, "iter": -1}
+
+    def snapshot(it: int) -> bool:
+        v = val_mse()
+        if v < best["val"]:
+            best.update(val=v, state={k: t.detach().clone() for k, t in model.state_dict().items()}, iter=it)
+            return True
+        return False
+
+    history: dict[str, Any] = {"adam": [], "lbfgs": []}
+    n_tr = xt.shape[0]
+    total_steps = cfg.adam_epochs + cfg.lbfgs_iters
+    bar = tqdm(total=total_steps, desc="train", unit="it", disable=not progress, dynamic_ncols=True)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.adam_lr)
+    for epoch in range(cfg.adam_epochs):
+        perm = torch.randperm(n_tr, generator=gen)
+        for i0 in range(0, n_tr, cfg.adam_batch):
+            idx = perm[i0 : i0 + cfg.adam_batch]
+            opt.zero_grad()
+            loss = loss_fn(xt[idx], yt[idx], wt[idx])
+            loss.backward()
+            opt.step()
+        snapshot(epoch)
+        history["adam"].append(best["val"])
+        bar.update(1)
+        bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="adam")
+        if time.perf_counter() - t_start > 0.3 * cfg.time_budget_s:
+            bar.update(cfg.adam_epochs - epoch - 1)
+            break
+
+    if best["state"] is not None:
+        model.load_state_dict(best["state"])
+    lbfgs = torch.optim.LBFGS(
+        model.parameters(), lr=1.0, max_iter=1, history_size=50, line_search_fn="strong_wolfe", tolerance_grad=1e-12
+    )
+
+    def closure() -> Any:
+        lbfgs.zero_grad()
+        loss = loss_fn(xt, yt, wt)
+        loss.backward()
+        return loss
+
+    stale = 0
+    stop_reason = "iterations"
+    for it in range(cfg.lbfgs_iters):
+        loss = lbfgs.step(closure)
+        improved = snapshot(cfg.adam_epochs + it)
+        stale = 0 if improved else stale + 1
+        if it % 10 == 0:
+            history["lbfgs"].append([it, float(loss.detach()), best["val"]])
+        bar.update(1)
+        bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="lbfgs")
+        if stale >= cfg.patience:
+            stop_reason = "validation patience"
+            break
+        if time.perf_counter() - t_start > cfg.time_budget_s:
+            stop_reason = "time budget"
+            break
+        if not np.isfinite(float(loss.detach())):
+            stop_reason = "non-finite loss"
+            break
+    bar.close()
+    model.load_state_dict(best["state"])
+    w1n = model[0].weight.detach().numpy().copy()
+    b1n = model[0].bias.detach().numpy().copy()
+    w2n = model[2].weight.detach().numpy()[0].copy()
+    b2n = float(model[2].bias.detach().numpy()[0])
+    weights = fold(norm, w1n, b1n, w2n, b2n)
+    history.update(
+        best_iteration=int(best["iter"]),
+        stop_reason=stop_reason,
+        train_seconds=time.perf_counter() - t_start,
+        adam_epochs_run=len(history["adam"]),
+    )
+    return weights, norm, history
+
+
+def torch_predict(weights: Weights, x: np.ndarray) -> np.ndarray:
+    """Forward pass in torch (float64) on raw inputs with the folded weights: the reference for the numpy runtime."""
+    import torch
+
+    with torch.no_grad():
+        xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
+        h = torch.tanh(xt @ torch.from_numpy(weights.w1).T + torch.from_numpy(weights.b1))
+        return (h @ torch.from_numpy(weights.w2) + weights.b2).numpy()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from trfcd.training.dataset import DEFAULT_CACHE_DIR, DatasetRecipe
+
+    d = DatasetRecipe()
+    c = TrainConfig()
+    parser.add_argument("--out", type=Path, default=None, help="weights .npz (default trfcd/models/tdnn.npz)")
+    parser.add_argument("--seed", type=int, default=c.seed, help="seed of data recipe and training")
+    parser.add_argument("--scenarios", type=int, default=d.n_scenarios, help="number of generated scenarios")
+    parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
+    parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE_DIR, help="dataset cache folder")
+    parser.add_argument("--no-cache", action="store_true", help="regenerate the data set even if cached")
+    parser.add_argument("--hidden", type=int, default=c.hidden, help="hidden tanh neurons")
+    parser.add_argument("--threads", type=int, default=c.threads, help="torch threads (fixed for determinism)")
+    parser.add_argument("--workers", type=int, default=d.workers, help="processes for data generation")
+    parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
+    parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
+    parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from trfcd.training import dataset as ds
+    from trfcd.training.export import default_model_path, write_model
+
+    t0 = time.perf_counter()
+    recipe = ds.DatasetRecipe(
+        n_scenarios=args.scenarios, duration_s=args.duration, seed=args.seed, workers=args.workers
+    )
+    data = ds.build_dataset(recipe, cache_dir=None if args.no_cache else args.cache, progress=not args.no_progress)
+    t_data = time.perf_counter() - t0
+    cfg = TrainConfig(
+        hidden=args.hidden,
+        seed=args.seed,
+        threads=args.threads,
+        adam_epochs=args.adam_epochs,
+        lbfgs_iters=args.lbfgs_iters,
+        time_budget_s=args.time_budget,
+    )
+    _say(f"data set: {data.x.shape[0]} windows from {data.n_scenarios} scenarios ({t_data:.1f} s)")
+    weights, _norm, history = train_network(data.x, data.y, data.split, cfg, data.weight, progress=not args.no_progress)
+    fit = evaluate_fit(weights, data)
+    out = Path(args.out) if args.out else default_model_path()
+    card = {
+        "data": data.card(),
+        "training": {**asdict(cfg), **{k: v for k, v in history.items() if k not in ("adam", "lbfgs")}},
+        "fit": fit,
+        "data_seconds": t_data,
+        "wall_seconds": time.perf_counter() - t0,
+    }
+    write_model(out, weights, data, card)
+    _say(f"wrote {out} and {out.with_suffix('.json')}")
+    _say(f"{'split':<11} {'R':>8} {'mse':>10} {'n':>8}")
+    for split in (*SPLITS, "total"):
+        m = fit[split]
+        _say(f"{split:<11} {m['R']:8.4f} {m['mse']:10.3e} {m['n']:8d}")
+    _say(f"optimiser {history['train_seconds']:.1f} s, total {card['wall_seconds']:.1f} s ({history['stop_reason']})")
+    return 0
+
+
+def evaluate_fit(weights: Weights, data: Any) -> dict[str, dict[str, float]]:
+    """R and mse per split and in total, on raw (unweighted) windows."""
+    yhat = predict_numpy(weights, data.x)
+    fit = {name: metrics(data.y[data.split == k], yhat[data.split == k]) for k, name in enumerate(SPLITS)}
+    fit["total"] = metrics(data.y, yhat)
+    return fit
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(obj, indent=2, sort_keys=False, default=float)
