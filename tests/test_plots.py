@@ -50,6 +50,8 @@ def test_other_figures(tmp_path):
     assert _is_png(plots.plot_forces(tmp_path / "f.png", t, {"fy": fy, "fz": fz}, {"fy": fy * 0.9, "fz": fz}))
     errs = {"training": rng.normal(0, 0.03, 1000), "test": rng.normal(0, 0.04, 300)}
     assert _is_png(plots.plot_error_histogram(tmp_path / "h.png", errs))
+    binned = {"edges": np.linspace(-0.2, 0.2, 11).tolist(), "training": [0, 1, 5, 20, 50, 60, 20, 5, 1, 0]}
+    assert _is_png(plots.plot_error_histogram(tmp_path / "h2.png", errs, binned=binned))
     edges = np.linspace(0, 1, 6)
     assert _is_png(plots.plot_confidence(tmp_path / "c.png", edges, np.array([0.1, 0.08, np.nan, 0.03, 0.02]), [5] * 5))
 

@@ -173,24 +173,46 @@ def plot_forces(
 
 
 def plot_error_histogram(
-    path: str | Path, errors: Mapping[str, np.ndarray], title: str = "TDNN error histogram", bins: int = 41
+    path: str | Path,
+    errors: Mapping[str, np.ndarray],
+    title: str = "TDNN error histogram",
+    bins: int = 41,
+    binned: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Histogram of the TDNN error (target - output), one series per split, normalised, as the paper's figure."""
+    """Normalised histogram of the TDNN error (target - output), as the paper's figure.
+
+    errors: raw errors per series (e.g. per evaluation scenario); binned: pre-binned counts from the model card,
+    {"edges": [...], "training": [...], "validation": [...], "test": [...]} (drawn as filled steps).
+    """
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
-    all_err = np.concatenate([np.asarray(v, dtype=float).ravel() for v in errors.values()] or [np.zeros(1)])
-    lim = float(np.quantile(np.abs(all_err), 0.995)) if all_err.size else 0.1
-    lim = max(lim, 1e-3)
-    edges = np.linspace(-lim, lim, bins + 1)
-    for label, err in errors.items():
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    raw = [np.asarray(v, dtype=float).ravel() for v in errors.values()]
+    all_err = np.concatenate(raw) if raw else np.zeros(0)
+    if binned and "edges" in binned:
+        edges = np.asarray(binned["edges"], dtype=float)
+    else:
+        lim = float(np.quantile(np.abs(all_err), 0.995)) if all_err.size else 0.1
+        edges = np.linspace(-max(lim, 1e-3), max(lim, 1e-3), bins + 1)
+    lim = float(max(abs(edges[0]), abs(edges[-1])))
+    widths = np.diff(edges)
+    if binned:
+        for j, (label, counts) in enumerate((k, v) for k, v in binned.items() if k != "edges"):
+            c = np.asarray(counts, dtype=float)
+            if c.sum() <= 0:
+                continue
+            dens = c / (c.sum() * widths)
+            ax.stairs(dens, edges, fill=True, alpha=0.25, color=f"C{j}", label=f"{label} split (n={int(c.sum())})")
+    for j, (label, err) in enumerate(errors.items()):
         e = np.clip(np.asarray(err, dtype=float).ravel(), -lim, lim)
-        ax.hist(e, bins=edges, density=True, histtype="step", lw=1.4, label=f"{label} (n={e.size})")
+        if e.size == 0:
+            continue
+        ax.hist(e, bins=edges, density=True, histtype="step", lw=1.4, color=f"C{j + 3}", label=f"{label} (n={e.size})")
     ax.axvline(0.0, color="k", lw=0.8)
     ax.set_xlabel("error = target - output [-]")
     ax.set_ylabel("density")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
