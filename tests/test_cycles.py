@@ -1,0 +1,158 @@
+"""Cycle assembly and input gating by bus time (trfcd.io.cycles)."""
+
+from __future__ import annotations
+
+import can
+import numpy as np
+import pytest
+
+from tests.busgen import ORDER, T0, FrameGen, values_at
+from trfcd.estimation.types import Input
+from trfcd.io.codec import InputDecoder, load_dbc
+from trfcd.io.cycles import CycleAssembler
+
+
+def _asm(**kw) -> CycleAssembler:
+    return CycleAssembler(InputDecoder(load_dbc()), **kw)
+
+
+def _run(asm: CycleAssembler, frames) -> list:
+    out = []
+    for m in frames:
+        out.extend(asm.feed(m))
+    return out
+
+
+def test_one_sample_per_cycle_closed_by_its_last_frame():
+    gen, asm = FrameGen(), _asm()
+    for k in range(30):
+        frames = gen.cycle(k)
+        for m in frames[:-1]:
+            assert asm.feed(m) == []  # incomplete: stays open
+        (s,) = asm.feed(frames[-1])  # the cycle's last frame closes it at once
+        assert s.t == pytest.approx(T0 + k * 0.01, abs=1e-9)
+        assert s.stale == 0
+        v = values_at(k)
+        assert s.velocity[0] == pytest.approx(v["u"], abs=0.005)
+        assert s.delta[0] == pytest.approx(v["delta_fl"], abs=1e-4)
+        assert s.torque[3] == pytest.approx(v["torque_rr"], abs=0.1)
+    assert asm.health.cycles == 30 and sum(asm.health.bad_frames.values()) == 0
+
+
+def test_silent_sensor_goes_stale_on_third_missed_cycle_and_recovers():
+    gen, asm = FrameGen(), _asm()
+    silent = range(10, 60)  # 0.5 s without IMU_Gyro
+    out = _run(asm, gen.cycles(80, skip_at={k: ("IMU_Gyro",) for k in silent}))
+    assert len(out) == 80
+    stale = {round((s.t - T0) / 0.01): s.stale for s in out}
+    assert all(stale[k] == 0 for k in range(0, 12))
+    assert all(stale[k] == Input.IMU_GYRO for k in range(12, 60))  # 3rd missed cycle (k=12) is stale
+    assert all(stale[k] == 0 for k in range(60, 80))  # back at once, no restart
+    assert asm.health.stale_inputs == 1
+    # the held value is the last one received
+    gyro_held = [s.gyro[2] for s in out[12:60]]
+    assert np.ptp(gyro_held) == 0.0
+
+
+def test_never_seen_input_is_stale_and_does_not_hold_cycles():
+    gen, asm = FrameGen(), _asm()
+    out = _run(asm, gen.cycles(5, skip_at={k: ("Wheel_Torque",) for k in range(5)}))
+    assert all(s.stale & Input.TORQUE for s in out)
+    # once it counts as stale, the other messages complete a cycle by themselves: Suspension_Deflection closes it
+    for k in range(5, 10):
+        frames = gen.cycle(k, skip=("Wheel_Torque",))
+        assert _run(asm, frames[:-1]) == []
+        (s,) = asm.feed(frames[-1])
+        assert s.t == pytest.approx(T0 + k * 0.01) and s.stale == Input.TORQUE
+
+
+def test_whole_bus_gap_gives_filler_cycles_with_aging_stale_mask():
+    gen, asm = FrameGen(), _asm()
+    out = _run(asm, gen.cycles(10))
+    out += _run(asm, gen.cycles(10, k0=30))  # 20 cycles (0.2 s) of a silent bus
+    ks = [round((s.t - T0) / 0.01) for s in out]
+    assert ks == list(range(40))
+    assert all(s.stale == 0 for s in out[:12])
+    assert all(s.stale == 0x7F for s in out[12:30])  # everything stale from the 3rd missed cycle
+    assert all(s.stale == 0 for s in out[30:])
+
+
+def test_timer_closes_cycles_on_a_silent_bus():
+    gen, asm = FrameGen(), _asm()
+    frames = gen.cycle(0) + gen.cycle(1)[:3]  # cycle 1 never completes
+    out = _run(asm, frames)
+    assert len(out) == 1
+    assert asm.close_due(T0 + 0.012) == []  # not yet due
+    out = asm.close_due(T0 + 0.1)
+    ks = [round((s.t - T0) / 0.01) for s in out]
+    assert ks == list(range(1, 9))
+    assert out[-1].stale == 0x7F and out[0].stale == 0
+    assert asm.health.timer_cycles == 8
+    # traffic resumes on the same grid
+    after = _run(asm, gen.cycles(3, k0=12))
+    assert [round((s.t - T0) / 0.01) for s in after] == [9, 10, 11, 12, 13, 14]
+
+
+def test_sensors_with_arbitrary_phase_and_jitter():
+    gen, asm = FrameGen(), _asm()
+    rng = np.random.default_rng(1)
+    phase = {name: 0.0012 * i for i, name in enumerate(ORDER)}  # spread over 7 ms of the 10 ms cycle
+    frames = []
+    for k in range(200):
+        v = values_at(k)
+        for name in ORDER:
+            m = gen.frame(name, k, v, dt_s=phase[name] + rng.normal(0, 0.0003))
+            frames.append(m)
+    frames.sort(key=lambda m: m.timestamp)
+    out = _run(asm, frames)
+    assert len(out) in (199, 200)
+    assert [round((s.t - T0) / 0.01) for s in out] == list(range(len(out)))
+    assert all(s.stale == 0 for s in out)
+
+
+def test_counter_repeat_rejected_and_skip_counted():
+    gen, asm = FrameGen(), _asm()
+    _run(asm, gen.cycles(5))
+    frames = gen.cycle(5)
+    gen.counters["IMU_Accel"] = (gen.counters["IMU_Accel"] + 5) % 16  # frames lost: skip
+    frames += gen.cycle(6)
+    _run(asm, frames)
+    assert asm.health.bad_frames["counter"] == 1
+    # a frozen sender: the same counter for 10 cycles -> rejected, stale
+    out = []
+    for k in range(7, 17):
+        gen.counters["IMU_Gyro"] = 3
+        out += _run(asm, gen.cycle(k))
+    assert asm.health.bad_frames["counter"] == 1 + 1 + 9  # the jump to 3, then 9 repeats
+    assert out[-1].stale == Input.IMU_GYRO
+
+
+def test_timestamps_jumping_backward_and_forward_are_rebased():
+    gen, asm = FrameGen(), _asm()
+    out = _run(asm, gen.cycles(20))
+    gen.t0 = T0 - 3600.0  # clock set back by an hour
+    out += _run(asm, gen.cycles(10, k0=20))
+    gen.t0 = T0 + 86400.0  # and forward by a day
+    out += _run(asm, gen.cycles(10, k0=30))
+    assert asm.health.time_jumps["backward"] == 1 and asm.health.time_jumps["forward"] == 1
+    ks = [round((s.t - T0) / 0.01) for s in out]
+    assert ks == list(range(40))  # the cycle grid continues, nothing lost, nothing duplicated
+    assert all(s.stale == 0 for s in out)
+    # a small reordering (a frame 1 ms early) is clamped, not a jump
+    m = gen.cycle(40)
+    m[1].timestamp -= 0.001
+    _run(asm, m)
+    assert asm.health.time_jumps["backward"] == 1
+
+
+def test_error_unknown_and_remote_frames_are_counted():
+    gen, asm = FrameGen(), _asm()
+    _run(asm, gen.cycles(2))
+    asm.feed(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False, timestamp=T0 + 0.02))
+    asm.feed(can.Message(arbitration_id=0, is_error_frame=True, timestamp=T0 + 0.02))
+    asm.feed(can.Message(arbitration_id=0x100, is_remote_frame=True, is_extended_id=False, dlc=8, timestamp=T0 + 0.02))
+    asm.feed(can.Message(arbitration_id=0x100, data=bytes(3), is_extended_id=False, timestamp=T0 + 0.02))
+    h = asm.health.bad_frames
+    assert (h["unknown_id"], h["error_frame"], h["remote_frame"], h["dlc"]) == (1, 1, 1, 1)
+    out = _run(asm, gen.cycles(3, k0=2))
+    assert [round((s.t - T0) / 0.01) for s in out] == [2, 3, 4]

@@ -1,0 +1,106 @@
+"""The daemon's health counters, shared by the TRFC_Status frame, MQTT `<prefix>/health`, STATUS= and the logs.
+
+Every fault is counted by cause and logged once, then at most once per ``rate_limit_s`` with the count since.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+log = logging.getLogger("trfcd.health")
+
+
+class DaemonState(enum.IntEnum):
+    """TRFC_Status.daemon_state (the DBC's TRFC_DaemonStateTable)."""
+
+    STARTING = 0
+    RUNNING = 1
+    DEGRADED = 2
+    STOPPING = 3
+
+
+class RateLimitedLog:
+    """Logs a fault's first occurrence at WARNING, then once per `interval_s` (wall clock) with the count since."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 10.0) -> None:
+        self.logger = logger
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._since: Counter[str] = Counter()
+
+    def __call__(self, cause: str, message: str, *args: Any) -> None:
+        now = time.monotonic()
+        last = self._last.get(cause)
+        if last is None:
+            self._last[cause] = now
+            self.logger.warning("%s: " + message + " (logged once, then every %.0f s)", cause, *args, self.interval_s)
+        elif now - last >= self.interval_s:
+            n = self._since.pop(cause, 0) + 1
+            self._last[cause] = now
+            self.logger.warning("%s: " + message + " (%d since last report)", cause, *args, n)
+        else:
+            self._since[cause] += 1
+
+
+@dataclass
+class Health:
+    """Counters since start. bad_frames: by cause (unknown_id, dlc, decode, nan, range, counter, error_frame,
+    remote_frame, rx_overflow); time_jumps: by direction (backward, forward)."""
+
+    cycles: int = 0
+    timer_cycles: int = 0  # cycles closed by the wall-clock timer on a silent bus (live only)
+    stale_cycles: int = 0  # cycles with at least one required input stale
+    stale_inputs: int = 0  # transitions of an input message into stale
+    bad_frames: Counter[str] = field(default_factory=Counter)
+    time_jumps: Counter[str] = field(default_factory=Counter)
+    frames_in: int = 0
+    frames_out: int = 0
+    tx_queue_full: int = 0  # send attempts refused by a full transmit queue (retried)
+    queue_drops: int = 0  # frames given up after the bounded retries, plus rx overflow drops
+    reconnects: int = 0
+    bus_errors: int = 0
+    dropped_cycles: int = 0  # cycles whose estimate could not be produced or sent in time
+    input_faults: int = 0  # current Input mask of stale inputs
+    last_cycle_us: float = 0.0  # processing time of the last cycle, frame in to frames out
+    state: DaemonState = DaemonState.STARTING
+    model_id: int = 0
+    started_monotonic: float = field(default_factory=time.monotonic)
+
+    def count_bad(self, cause: str) -> None:
+        self.bad_frames[cause] += 1
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready snapshot (MQTT health topic)."""
+        return {
+            "state": self.state.name.lower(),
+            "uptime_s": round(time.monotonic() - self.started_monotonic, 3),
+            "cycles": self.cycles,
+            "timer_cycles": self.timer_cycles,
+            "stale_cycles": self.stale_cycles,
+            "stale_inputs": self.stale_inputs,
+            "input_faults": self.input_faults,
+            "bad_frames": sum(self.bad_frames.values()),
+            "bad_frames_by_cause": dict(self.bad_frames),
+            "time_jumps": dict(self.time_jumps),
+            "frames_in": self.frames_in,
+            "frames_out": self.frames_out,
+            "tx_queue_full": self.tx_queue_full,
+            "queue_drops": self.queue_drops,
+            "reconnects": self.reconnects,
+            "bus_errors": self.bus_errors,
+            "dropped_cycles": self.dropped_cycles,
+            "last_cycle_us": round(self.last_cycle_us, 1),
+        }
+
+    def summary(self) -> str:
+        """One line for STATUS= and the periodic log."""
+        return (
+            f"{self.state.name.lower()}: {self.cycles} cycles, stale mask 0x{self.input_faults:02x}, "
+            f"{sum(self.bad_frames.values())} bad frames, {self.queue_drops} queue drops, "
+            f"{self.reconnects} reconnects, {self.dropped_cycles} dropped cycles"
+        )

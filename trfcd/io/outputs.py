@@ -1,0 +1,195 @@
+"""Estimate sinks: TRFC_* CAN frames, the DESIGN.md CSV, and candump logs of the output frames.
+
+A sink has ``on_estimate(est, sample)`` (called once per cycle, synchronously, must not block) and ``close()``.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import IO, Any, Protocol
+
+import can
+
+from trfcd.estimation.types import CYCLE_S, WHEELS, Estimate, Sample, Status
+from trfcd.io.codec import OutputEncoder
+from trfcd.io.health import Health
+
+log = logging.getLogger("trfcd.outputs")
+
+CSV_COLUMNS: tuple[str, ...] = (
+    "t",
+    *tuple(f"{field}_{w}" for w in WHEELS for field in ("mu", "status", "mu_nls", "confidence")),
+)
+
+
+class Sink(Protocol):
+    def on_estimate(self, est: Estimate, sample: Sample) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def status_name(value: int) -> str:
+    try:
+        return Status(int(value)).name
+    except ValueError:
+        return str(int(value))
+
+
+class CanOutput:
+    """Encodes each estimate into TRFC_FL..TRFC_RR (every cycle, i.e. their 10 ms GenMsgCycleTime, or `rate_hz`)
+    and TRFC_Status every 100 ms of bus time, and hands them to `transmit` (a BusSender, a log writer...).
+
+    Frames are timestamped with the cycle's bus time; `transmit` may restamp them (a live bus does).
+    """
+
+    def __init__(
+        self,
+        encoder: OutputEncoder,
+        transmit: Callable[[list[can.Message]], Any],
+        health: Health,
+        *,
+        rate_hz: float = 0.0,
+        model_id: int = 0,
+    ) -> None:
+        self.encoder = encoder
+        self.transmit = transmit
+        self.health = health
+        self.model_id = model_id
+        period = 1.0 / rate_hz if rate_hz > 0 else encoder.wheel_period_s
+        self._wheel_every = max(1, round(period / CYCLE_S))
+        self._status_every = max(1, round(encoder.status_period_s / CYCLE_S))
+        self._n = 0
+
+    def status_frame(self, timestamp: float = 0.0, state: int | None = None) -> can.Message:
+        h = self.health
+        return self.encoder.encode_status(
+            cycle_time_ms=h.last_cycle_us / 1000.0,
+            input_faults=h.input_faults,
+            dropped_cycles=h.dropped_cycles,
+            model_id=self.model_id,
+            daemon_state=int(h.state if state is None else state),
+            timestamp=timestamp,
+        )
+
+    def frames_for(self, est: Estimate) -> list[can.Message]:
+        """The frames this cycle sends (advances the cycle count and the rolling counters)."""
+        n = self._n
+        self._n += 1
+        frames: list[can.Message] = []
+        if n % self._wheel_every == 0:
+            frames = self.encoder.encode_wheels(est, timestamp=float(est.t))
+        if n % self._status_every == 0:
+            frames.append(self.status_frame(float(est.t)))
+        return frames
+
+    def on_estimate(self, est: Estimate, sample: Sample) -> None:
+        frames = self.frames_for(est)
+        if frames:
+            self.transmit(frames)
+
+    def close(self) -> None:
+        pass
+
+
+def _fmt(x: float, digits: int = 4) -> str:
+    x = float(x)
+    return f"{x:.{digits}f}" if math.isfinite(x) else "nan"
+
+
+class CsvWriter:
+    """One row per cycle: t, then per wheel mu_w, status_w (its name), mu_nls_w, confidence_w (DESIGN.md)."""
+
+    def __init__(self, path: str | Path | IO[str]) -> None:
+        if isinstance(path, str | Path):
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            self._fh: IO[str] = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
+            self._own = True
+        else:
+            self._fh, self._own = path, False
+        self._w = csv.writer(self._fh)
+        self._w.writerow(CSV_COLUMNS)
+        self.rows = 0
+
+    def on_estimate(self, est: Estimate, sample: Sample) -> None:
+        row: list[str] = [f"{float(est.t):.6f}"]
+        for i in range(4):
+            row += [
+                _fmt(est.mu[i]),
+                status_name(int(est.status[i])),
+                _fmt(est.mu_nls[i]),
+                _fmt(est.confidence[i], 3),
+            ]
+        self._w.writerow(row)
+        self.rows += 1
+
+    def close(self) -> None:
+        if self._own:
+            self._fh.close()
+        else:
+            self._fh.flush()
+
+
+class CandumpWriter:
+    """Writes frames to a candump -L log (``.log``, ``.log.gz``...) with python-can's writers (can.Logger)."""
+
+    def __init__(self, path: str | Path, channel: str = "vcan0") -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.channel = channel
+        self._writer = can.Logger(str(path))
+        self.frames = 0
+
+    def __call__(self, frames: Iterable[can.Message]) -> None:
+        for msg in frames:
+            if msg.channel is None:
+                msg.channel = self.channel
+            self._writer.on_message_received(msg)
+            self.frames += 1
+
+    def close(self) -> None:
+        self._writer.stop()
+
+
+class FanOut:
+    """Several transmit callables as one (e.g. the bus and a --log-out writer)."""
+
+    def __init__(self, *targets: Callable[[list[can.Message]], Any]) -> None:
+        self.targets = targets
+
+    def __call__(self, frames: list[can.Message]) -> None:
+        for target in self.targets:
+            target(frames)
+
+
+class EstimateRecorder:
+    """Keeps every estimate in memory (replay plots, demo summary, tests)."""
+
+    def __init__(self) -> None:
+        self.estimates: list[Estimate] = []
+
+    def on_estimate(self, est: Estimate, sample: Sample) -> None:
+        self.estimates.append(est)
+
+    def close(self) -> None:
+        pass
+
+
+class MqttSink:
+    """Adapter for trfcd.io.mqtt.MqttPublisher: submit() never blocks and never touches estimation or CAN."""
+
+    def __init__(self, publisher: Any, health: Health) -> None:
+        self.publisher = publisher
+        self.health = health
+        self._n = 0
+
+    def on_estimate(self, est: Estimate, sample: Sample) -> None:
+        self.publisher.submit(est)
+        self._n += 1
+        if self._n % 50 == 1:  # the publisher rate-limits health itself; don't build the dict every cycle
+            self.publisher.submit_health(self.health.as_dict())
+
+    def close(self) -> None:
+        pass
