@@ -7,10 +7,13 @@ that names the file and the key (trfcd.tomlconfig).
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
+from trfcd.errors import ConfigError
 from trfcd.tomlconfig import load_dataclass, read_toml
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
@@ -50,6 +53,18 @@ class SignalMap:
     scale: float = 1.0
     offset: float = 0.0
 
+    def validate(self) -> list[tuple[str, str]]:
+        out = []
+        if not self.message:
+            out.append(("message", "must not be empty"))
+        if not self.signal:
+            out.append(("signal", "must not be empty"))
+        if self.scale == 0 or not math.isfinite(self.scale):
+            out.append(("scale", f"must be finite and non-zero, got {self.scale}"))
+        if not math.isfinite(self.offset):
+            out.append(("offset", f"must be finite, got {self.offset}"))
+        return out
+
 
 @dataclass(frozen=True)
 class InputsConfig:
@@ -62,9 +77,15 @@ class InputsConfig:
     mapping: dict[str, SignalMap] = field(default_factory=dict)
 
     def validate(self) -> list[tuple[str, str]]:
-        if not self.stale_periods >= 1.0:
-            return [("stale_periods", f"must be >= 1, got {self.stale_periods}")]
-        return []
+        out = []
+        if not 1.0 <= self.stale_periods <= 1000.0:
+            out.append(("stale_periods", f"must be within 1..1000, got {self.stale_periods}"))
+        from trfcd.io.codec import SIGNAL_NAMES  # lazy: codec imports this module
+
+        for name in self.mapping:
+            if name not in SIGNAL_NAMES:
+                out.append((f"mapping.{name}", f"unknown trfcd input signal (known: {', '.join(SIGNAL_NAMES)})"))
+        return out
 
 
 @dataclass(frozen=True)
@@ -142,6 +163,11 @@ class LoggingConfig:
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     rate_limit_s: float = 10.0  # a repeated fault of one cause is logged at most once per this interval
 
+    def validate(self) -> list[tuple[str, str]]:
+        if not 0 < self.rate_limit_s <= 3600:
+            return [("rate_limit_s", f"must be within (0, 3600], got {self.rate_limit_s}")]
+        return []
+
 
 @dataclass(frozen=True)
 class Config:
@@ -163,10 +189,46 @@ def resolve_path(value: str, default: Path, base: Path | None = None) -> Path:
     return path
 
 
+# (section, key) of every config value that names a file; load_config makes them absolute and checks they exist
+PATH_KEYS: tuple[tuple[str, str], ...] = (
+    ("inputs", "dbc"),
+    ("outputs", "dbc"),
+    ("estimator", "vehicle"),
+    ("estimator", "model"),
+    ("mqtt", "password_file"),
+    ("mqtt", "ca_file"),
+    ("mqtt", "cert_file"),
+    ("mqtt", "key_file"),
+)
+
+
+def _resolve_files(cfg: Config, file: Path) -> Config:
+    """Relative paths are taken from the config file's folder; a named file that does not exist is an error."""
+    sections: dict[str, Any] = {}
+    for section, key in PATH_KEYS:
+        value = getattr(getattr(cfg, section), key)
+        if not value:
+            continue  # empty = the built-in default
+        path = resolve_path(value, Path(), file.parent)
+        if not path.is_file():
+            what = "not a file" if path.exists() else "file not found"
+            raise ConfigError(f"{file}: {section}.{key}: {what}: {path}")
+        sections.setdefault(section, {})[key] = str(path)
+    for section, changes in sections.items():
+        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **changes)})
+    return cfg
+
+
 def load_config(path: str | Path | None = None) -> Config:
-    """Load the daemon config; None = configs/trfcd.toml if it exists, else all defaults."""
+    """Load the daemon config; None = configs/trfcd.toml if it exists, else all defaults.
+
+    File-valued keys come back as absolute paths (relative ones are taken from the config file's folder), and each
+    named file must exist; every problem raises ConfigError naming the file and the key.
+    """
     if path is None:
         if not DEFAULT_CONFIG_FILE.exists():
             return Config()
         path = DEFAULT_CONFIG_FILE
-    return load_dataclass(Config, read_toml(path), file=path)
+    path = Path(path)
+    cfg = load_dataclass(Config, read_toml(path), file=path)
+    return _resolve_files(cfg, path)
