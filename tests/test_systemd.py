@@ -152,3 +152,35 @@ def test_networkd_keys_known(path):
     unknown = [k for k in keys if k.encode() not in table]
     assert not unknown, f"{path.name}: keys networkd does not know: {unknown}"
     assert b"CAN.NoSuchKey" not in table  # the check can fail
+
+
+# ---------------------------------------------------------------- journal-friendly logging
+
+_LOG_SNIPPET = (
+    "import logging; from trfcd.logsetup import setup_logging; setup_logging(0, 'INFO'); "
+    "lg = logging.getLogger('trfcd.x'); lg.debug('hidden'); lg.info('hello'); lg.warning('careful')"
+)
+
+
+def _log_lines(tmp_path: Path, journal: bool) -> list[str]:
+    import os
+    import sys
+
+    out = tmp_path / "stderr.txt"
+    with out.open("w") as fh:
+        env = {k: v for k, v in os.environ.items() if k not in ("JOURNAL_STREAM", "INVOCATION_ID")}
+        if journal:
+            st = os.fstat(fh.fileno())
+            env["JOURNAL_STREAM"] = f"{st.st_dev}:{st.st_ino}"
+        subprocess.run([sys.executable, "-c", _LOG_SNIPPET], stderr=fh, env=env, check=True, timeout=30)
+    return out.read_text().splitlines()
+
+
+def test_journal_lines_have_priority_and_no_timestamp(tmp_path):
+    assert _log_lines(tmp_path, journal=True) == ["<6>INFO trfcd.x: hello", "<4>WARNING trfcd.x: careful"]
+
+
+def test_terminal_lines_have_timestamps(tmp_path):
+    lines = _log_lines(tmp_path, journal=False)
+    assert len(lines) == 2
+    assert re.match(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} INFO trfcd\.x: hello$", lines[0])
