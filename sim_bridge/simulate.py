@@ -1,0 +1,227 @@
+"""Run scenarios through the compiled vehicle model and the sensor models: simulate() and simulate_batch()."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_bridge import dynamics as dyn
+from sim_bridge.scenario import Scenario, road_wheel_angles_rad
+from sim_bridge.sensors import apply_sensors
+from trfcd.estimation.types import CYCLE_S
+from trfcd.params import VehicleParams
+
+log = logging.getLogger(__name__)
+
+STEP_S = 0.001  # RK4 step (s): 10 steps per 100 Hz output sample
+SUBSTEPS = round(CYCLE_S / STEP_S)
+SETTLE_STRAIGHT_S = 3.0  # hidden pre-roll when the scenario starts straight
+SETTLE_TURN_S = 10.0  # ... when it starts in a turn (steering eased in over SETTLE_RAMP_S, then held)
+SETTLE_RAMP_S = 2.0
+
+TRUTH_WHEEL_KEYS = ("mu", "fx", "fy", "fz", "alpha")
+
+
+@dataclass
+class SimResult:
+    """One simulated scenario at 100 Hz.
+
+    t: (N,) bus-clock time (s) = t0 + k * 0.01. truth: (N, 4) arrays mu, fx, fy (wheel frame, paper's eq. 3 sign),
+    fz, alpha (kinematic slip angle, paper's eq. 1), alpha_relaxed, kappa, omega, delta, hz, torque; and (N,) body
+    states u v w p q r (body axes), ax ay az (specific force, body axes), phi theta psi x y, U V yaw_rate ax_yaw
+    ay_yaw (yaw frame). signals: (N,) arrays named as the DBC input signals, after sensor noise and DBC
+    quantisation: exactly what goes on the bus.
+    """
+
+    scenario: Scenario
+    vehicle: VehicleParams
+    t: np.ndarray
+    truth: dict[str, np.ndarray]
+    signals: dict[str, np.ndarray]
+    meta: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def scenario_time_s(self) -> np.ndarray:
+        """Scenario time (s from 0) of each sample."""
+        return self.t - self.scenario.t0_s
+
+
+def pack_params(v: VehicleParams) -> np.ndarray:
+    """The vehicle as the flat float64 parameter vector the compiled model reads (layout dynamics.P_NAMES)."""
+    bd, wh, su, ti, dr = v.body, v.wheel, v.suspension, v.tire, v.drivetrain
+    g = bd.gravity_m_s2
+    m = bd.mass_kg
+    mu_f, mu_r = wh.unsprung_mass_front_kg, wh.unsprung_mass_rear_kg
+    ms = m - 2 * mu_f - 2 * mu_r
+    if ms <= 0:
+        from trfcd.errors import ConfigError
+
+        raise ConfigError("vehicle: wheel: unsprung masses exceed the total mass")
+    a, b = bd.a_m, bd.b_m
+    L = a + b
+    fz0_f = m * g * b / (2 * L)
+    fz0_r = m * g * a / (2 * L)
+    # sprung CG offset so that the total CG is at (a, b): ms xs + 2 mu_f a - 2 mu_r b = 0
+    xs = -(2 * mu_f * a - 2 * mu_r * b) / ms
+    vals = {
+        "m": m,
+        "ms": ms,
+        "izz": bd.izz_kg_m2,
+        "ixx": bd.ixx_kg_m2,
+        "iyy": bd.iyy_kg_m2,
+        "a": a,
+        "b": b,
+        "c": bd.half_track_m,
+        "h": bd.cg_height_m,
+        "cda_rho": 0.5 * bd.air_density_kg_m3 * bd.drag_area_m2,
+        "g": g,
+        "rw": wh.radius_m,
+        "iw": wh.inertia_kg_m2,
+        "mu_f": mu_f,
+        "mu_r": mu_r,
+        "f_roll": wh.rolling_resistance,
+        "ks_f": su.spring_front_n_m,
+        "ks_r": su.spring_rear_n_m,
+        "cs_f": su.damper_front_n_s_m,
+        "cs_r": su.damper_rear_n_s_m,
+        "karb_f": su.antiroll_front_n_m,
+        "karb_r": su.antiroll_rear_n_m,
+        "kt": ti.vertical_stiffness_n_m,
+        "ct": ti.vertical_damping_n_s_m,
+        "fz0n": ti.nominal_load_n,
+        "sig_y": ti.relaxation_length_lat_m,
+        "sig_x": ti.relaxation_length_lon_m,
+        "cy": ti.lateral.C,
+        "ey": ti.lateral.E,
+        "c1": ti.lateral.stiffness_c1,
+        "c2": ti.lateral.stiffness_c2,
+        "cx": ti.longitudinal.C,
+        "ex": ti.longitudinal.E,
+        "kx_per_load": ti.longitudinal.stiffness_per_load,
+        "rby": ti.combined.lateral_B,
+        "rcy": ti.combined.lateral_C,
+        "rbx": ti.combined.longitudinal_B,
+        "rcx": ti.combined.longitudinal_C,
+        "drive_mode": {"rear": 0.0, "front": 1.0, "all": 2.0}[dr.driven],
+        "t_max": dr.max_wheel_torque_n_m,
+        "kp": dr.cruise_kp_n_m_per_m_s,
+        "ki": dr.cruise_ki_n_m_per_m,
+        "kd": dr.cruise_kd_n_m_s2_per_m,
+        "xs": xs,
+        "fs0_f": fz0_f - mu_f * g,
+        "fs0_r": fz0_r - mu_r * g,
+        "fz0_f": fz0_f,
+        "fz0_r": fz0_r,
+    }
+    P = np.array([vals[name] for name in dyn.P_NAMES], dtype=np.float64)
+    return P
+
+
+def cornering_stiffness(v: VehicleParams, fz_n: float) -> float:
+    """Magic Formula cornering stiffness K_y(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))) (N/rad), independent of mu."""
+    lat = v.tire.lateral
+    fz0 = v.tire.nominal_load_n
+    return lat.stiffness_c1 * fz0 * math.sin(2 * math.atan(fz_n / (lat.stiffness_c2 * fz0)))
+
+
+def initial_state(P: np.ndarray, speed_m_s: float) -> np.ndarray:
+    """Straight-line equilibrium at speed: static loads, cruise torque for drag and rolling resistance, wheel spins
+    with the matching longitudinal slip, relaxation states at their steady values."""
+    x = np.zeros(dyn.N_STATE)
+    g = P[dyn.PI["g"]]
+    rw = P[dyn.PI["rw"]]
+    fz = np.array([P[dyn.PI["fz0_f"]]] * 2 + [P[dyn.PI["fz0_r"]]] * 2)
+    f_roll = P[dyn.PI["f_roll"]]
+    drag = P[dyn.PI["cda_rho"]] * speed_m_s**2
+    mode = P[dyn.PI["drive_mode"]]
+    driven = np.array([mode != 0.0] * 2 + [mode != 1.0] * 2, dtype=float)
+    # Undriven wheels: Fx = -f_roll Fz (rolling resistance); driven wheels share the rest.
+    fx = -f_roll * fz * (1.0 - driven)
+    fx_driven_total = drag - fx.sum()
+    fx = fx + driven * fx_driven_total / driven.sum()
+    torque = rw * fx + f_roll * fz * rw  # per wheel, 0 on undriven wheels
+    kx = P[dyn.PI["kx_per_load"]] * fz
+    kappa = fx / kx
+    x[dyn.SU] = speed_m_s
+    x[dyn.SOMEGA : dyn.SOMEGA + 4] = speed_m_s * (1.0 + kappa) / rw
+    x[dyn.SKAP : dyn.SKAP + 4] = kappa
+    x[dyn.SINT] = torque.sum() / P[dyn.PI["ki"]] if P[dyn.PI["ki"]] > 0 else 0.0
+    del g
+    return x
+
+
+def _settle_time(scenario: Scenario, delta0: np.ndarray) -> float:
+    if scenario.settle_s is not None:
+        return scenario.settle_s
+    return SETTLE_TURN_S if np.any(np.abs(delta0) > 1e-6) else SETTLE_STRAIGHT_S
+
+
+def _inputs(scenario: Scenario, vehicle: VehicleParams, settle_s: float, n_steps: int):
+    """Road-wheel angles and friction on the half-step grid, including the settling pre-roll."""
+    n_settle = round(settle_s / STEP_S)
+    j = np.arange(2 * (n_settle + n_steps) + 1)
+    t = (j * 0.5 - n_settle) * STEP_S  # scenario time of each half-step
+    delta = road_wheel_angles_rad(scenario, vehicle, np.maximum(t, 0.0))
+    mu = scenario.mu_at(np.maximum(t, 0.0))
+    if n_settle:
+        pre = t < 0.0
+        delta0 = delta[np.argmax(~pre)] if np.any(~pre) else delta[-1]
+        ramp_s = min(SETTLE_RAMP_S, 0.5 * settle_s)
+        frac = np.clip((t[pre] + settle_s) / ramp_s, 0.0, 1.0)
+        ease = frac * frac * (3.0 - 2.0 * frac)  # smoothstep
+        delta[pre] = ease[:, None] * delta0[None, :]
+    return np.ascontiguousarray(delta), np.ascontiguousarray(mu)
+
+
+def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimResult:
+    """Simulate one scenario: dynamics at 1 kHz (RK4), outputs at 100 Hz, sensors and DBC quantisation applied.
+
+    vehicle: the base car (default configs/vehicle.toml); the scenario's [vehicle] overrides apply on top.
+    """
+    v = scenario.vehicle(vehicle)
+    P = pack_params(v)
+    n_out = round(scenario.duration_s / CYCLE_S)
+    delta0 = road_wheel_angles_rad(scenario, v, np.zeros(1))[0]
+    settle_s = _settle_time(scenario, delta0)
+    n_settle_out = round(settle_s / CYCLE_S)
+    settle_s = n_settle_out * CYCLE_S
+    n_steps = n_out * SUBSTEPS
+    delta_half, mu_half = _inputs(scenario, v, settle_s, n_steps)
+    x0 = initial_state(P, scenario.speed_m_s)
+    out, _ = dyn.integrate(x0, P, delta_half, mu_half, float(scenario.speed_m_s), STEP_S, SUBSTEPS, n_settle_out, n_out)
+    if not np.all(np.isfinite(out)):
+        log.warning("scenario %s: non-finite states in the simulation output", scenario.name)
+    truth: dict[str, np.ndarray] = {}
+    for name, col in dyn.DI.items():
+        truth[name] = out[:, col].copy()
+    for name, col in dyn.DI4.items():
+        truth[name] = out[:, col : col + 4].copy()
+    t = scenario.t0_s + np.arange(n_out) * CYCLE_S
+    signals = apply_sensors(truth, scenario, v)
+    return SimResult(scenario=scenario, vehicle=v, t=t, truth=truth, signals=signals, meta={"settle_s": settle_s})
+
+
+def simulate_batch(
+    scenarios: Sequence[Scenario], vehicle: VehicleParams | None = None, progress: bool = False
+) -> list[SimResult]:
+    """Simulate many scenarios (compiled model, one after the other on this core); a tqdm bar if progress."""
+    items = list(scenarios)
+    if progress:
+        from tqdm import tqdm
+
+        total = sum(s.duration_s for s in items)
+        results = []
+        with tqdm(total=total, unit="sim-s", desc="simulate", leave=False) as bar:
+            for s in items:
+                results.append(simulate(s, vehicle))
+                bar.update(s.duration_s)
+        return results
+    return [simulate(s, vehicle) for s in items]
