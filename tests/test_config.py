@@ -119,31 +119,53 @@ def test_missing_config_file(tmp_path):
 needs_daemon = pytest.mark.skipif(importlib.util.find_spec("trfcd.daemon") is None, reason="trfcd.daemon not yet")
 
 
+def _has_estimator() -> bool:
+    try:
+        return importlib.util.find_spec("trfcd.estimation.pipeline") is not None
+    except ImportError:
+        return False
+
+
+needs_estimator = pytest.mark.skipif(not _has_estimator(), reason="trfcd.estimation.pipeline not yet")
+
+
+def cli(argv: list[str], capsys) -> tuple[int, list[str]]:
+    """trfcd.cli.main in-process: the exit code and the stderr lines."""
+    from trfcd.cli import main
+
+    code = main(argv)
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
 @needs_daemon
-@pytest.mark.parametrize("case", ["syntax", "unknown_key", "wrong_type", "range", "missing_dbc", "mapping_target"])
-def test_bad_config_cli_exit_2(case, tmp_path):
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_config_cli_exit_2(case, tmp_path, capsys):
     content, expected = BAD_CASES[case]
     f = tmp_path / "bad.toml"
     f.write_text(content)
-    res = subprocess.run([*TRFCD, "--config", str(f), "--interface", "virtual", "--channel", "x"],
-                         capture_output=True, text=True, timeout=60, cwd=tmp_path)  # fmt: skip
-    assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    code, lines = cli(["--config", str(f), "--interface", "virtual", "--channel", "x"], capsys)
+    assert code == 2, lines
+    assert len(lines) == 1, lines
     assert re.match(rf"^trfcd: {re.escape(str(f))}: .*{expected}", lines[0]), lines[0]
 
 
 @needs_daemon
-def test_missing_config_cli_exit_2(tmp_path):
+def test_bad_config_subprocess_no_traceback(tmp_path):
+    """The real process: exit status 2 and exactly one line on stderr."""
+    f = tmp_path / "bad.toml"
+    f.write_text("[bus]\nchanel = 'can0'\n")
+    res = subprocess.run([*TRFCD, "--config", str(f)], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [f"trfcd: {f}: bus.chanel: unknown key (known keys: bitrate, channel, "
+                                       "interface, reconnect_initial_s, reconnect_max_s, tx_retries)"]  # fmt: skip
     res = subprocess.run([*TRFCD, "--config", str(tmp_path / "none.toml")], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
-    assert res.stderr.strip() == f"trfcd: {tmp_path / 'none.toml'}: file not found"
+    assert res.stderr.splitlines() == [f"trfcd: {tmp_path / 'none.toml'}: file not found"]
 
 
 @needs_daemon
-def test_password_in_url_cli_exit_2(tmp_path):
-    res = subprocess.run([*TRFCD, "--mqtt", "mqtt://car:hunter2@127.0.0.1/x", "--interface", "virtual",
-                          "--channel", "x"], capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert res.returncode == 2, res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1
-    assert "must not contain a password" in res.stderr and "hunter2" not in res.stderr
+@needs_estimator
+def test_password_in_url_cli_exit_2(capsys):
+    code, lines = cli(["--mqtt", "mqtt://car:hunter2@127.0.0.1/x", "--interface", "virtual", "--channel", "x"], capsys)
+    assert code == 2, lines
+    assert len(lines) == 1 and "must not contain a password" in lines[0] and "hunter2" not in lines[0]
