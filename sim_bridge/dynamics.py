@@ -292,9 +292,11 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
     wdot = (ms * g - sum_susp) / ms
     dx[SW] = wdot
     dx[SPHI] = phid
-    dx[SPHID] = (mx_susp - h * sum_fy) / P[3]
+    # Roll and pitch about axes at ground level: the tire forces' moment h * F, and the sprung weight's moment
+    # once the rolled/pitched CG has moved sideways/back over the wheels (the "roll-over" effect, ms g h sin).
+    dx[SPHID] = (mx_susp - h * sum_fy + ms * g * h * math.sin(phi)) / P[3]
     dx[STH] = thd
-    dx[STHD] = (my_susp + h * sum_fx_long - P[43] * ms * g) / P[4]
+    dx[STHD] = (my_susp + h * sum_fx_long - P[43] * ms * g + ms * g * h * math.sin(th)) / P[4]
     if saturated and err * t_tot > 0.0:
         dx[SINT] = 0.0  # anti-windup
     else:
