@@ -178,6 +178,7 @@ class InputDecoder:
             bits[message.name] = bits.get(message.name, Input(0)) | SIGNAL_INPUT[name]
         self.frames: dict[int, SourceFrame] = {}
         self._messages: dict[int, Any] = {}
+        self._checks: dict[int, tuple[tuple[str, int, float, float, float, float], ...]] = {}
         for msg_name, targets in by_msg.items():
             message = db.get_message_by_name(msg_name)
             frame_key = message.frame_id | 2147483648 if message.is_extended_frame else message.frame_id
@@ -194,6 +195,12 @@ class InputDecoder:
                 counter_modulo=(1 << counter.length) if counter is not None else 16,
             )
             self._messages[frame_key] = message
+            checks = []
+            for sig_name, index, scale, offset, lo, hi in targets:
+                lo_c = -math.inf if lo is None else lo - 1e-9 * max(1.0, abs(lo))
+                hi_c = math.inf if hi is None else hi + 1e-9 * max(1.0, abs(hi))
+                checks.append((sig_name, index, scale, offset, lo_c, hi_c))
+            self._checks[frame_key] = tuple(checks)
 
     @staticmethod
     def key(msg: can.Message) -> int:
@@ -219,16 +226,14 @@ class InputDecoder:
         except Exception as exc:
             raise DecodeError("decode", f"{src.name}: {exc}") from None
         values: dict[int, float] = {}
-        for sig_name, index, scale, offset, lo, hi in src.targets:
-            value = float(raw[sig_name]) * scale + offset
-            if not math.isfinite(value):
-                raise DecodeError("nan", f"{src.name}.{sig_name}: non-finite value {value}")
-            # a half-LSB tolerance: the range is the physical range, quantisation may land just outside it
-            if (lo is not None and value < lo - 1e-9 * max(1.0, abs(lo))) or (
-                hi is not None and value > hi + 1e-9 * max(1.0, abs(hi))
-            ):
-                raise DecodeError("range", f"{src.name}.{sig_name}: {value:g} outside [{lo}, {hi}]")
-            values[index] = value
+        for sig_name, index, scale, offset, lo, hi in self._checks[key]:
+            value = raw[sig_name] * scale + offset
+            # lo/hi: the DBC's physical range widened by a rounding tolerance; NaN fails both comparisons
+            if not lo <= value <= hi:
+                if value != value or value in (math.inf, -math.inf):
+                    raise DecodeError("nan", f"{src.name}.{sig_name}: non-finite value {value}")
+                raise DecodeError("range", f"{src.name}.{sig_name}: {value:g} outside the DBC range")
+            values[index] = float(value)
         counter = int(raw[src.counter]) if src.counter is not None else None
         return src, values, counter
 

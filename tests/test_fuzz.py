@@ -1,0 +1,94 @@
+"""Hypothesis fuzz of the input path: random IDs, DLCs, payloads, flags and timestamps.
+
+No exception escapes, and every injected frame is accounted for by exactly the cause the DBC implies.
+"""
+
+from __future__ import annotations
+
+import math
+
+import can
+import cantools
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tests.busgen import T0, FrameGen
+from trfcd.config import DEFAULT_DBC_FILE
+from trfcd.io.codec import InputDecoder, load_dbc
+from trfcd.io.cycles import CycleAssembler
+
+DB = cantools.database.load_file(str(DEFAULT_DBC_FILE))
+INPUT_IDS = [m.frame_id for m in DB.messages if m.frame_id < 0x300]
+IDS = st.one_of(st.sampled_from(INPUT_IDS), st.integers(0, 0x7FF), st.sampled_from([0x300, 0x310]))
+
+frame = st.tuples(
+    IDS,
+    st.integers(0, 8),  # dlc
+    st.binary(min_size=8, max_size=8),
+    st.sampled_from(["data", "data", "data", "data", "error", "remote"]),
+    st.floats(-0.02, 0.05),  # timestamp step (may go backwards a little)
+)
+
+
+def _expected_cause(msg: can.Message, last_counter: dict[int, int]) -> str | None:
+    """What the DBC says about a frame, independently of trfcd's decoder (None = usable)."""
+    if msg.is_error_frame:
+        return "error_frame"
+    if msg.arbitration_id not in INPUT_IDS:
+        return "unknown_id"
+    if msg.is_remote_frame:
+        return "remote_frame"
+    m = DB.get_message_by_frame_id(msg.arbitration_id)
+    if msg.dlc != m.length:
+        return "dlc"
+    d = m.decode(bytes(msg.data), decode_choices=False)
+    for sig in m.signals:
+        v = d[sig.name]
+        if not math.isfinite(v):
+            return "nan"
+        if sig.minimum is not None and v < sig.minimum - 1e-9 * max(1, abs(sig.minimum)):
+            return "range"
+        if sig.maximum is not None and v > sig.maximum + 1e-9 * max(1, abs(sig.maximum)):
+            return "range"
+    if "counter" in d:
+        prev = last_counter.get(msg.arbitration_id)
+        last_counter[msg.arbitration_id] = d["counter"]
+        if prev is not None and d["counter"] != (prev + 1) % 16:
+            return "counter"
+    return None
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(frame, min_size=1, max_size=120))
+def test_fuzzed_frames_are_counted_by_cause_and_never_raise(frames):
+    asm = CycleAssembler(InputDecoder(load_dbc()))
+    gen = FrameGen()
+    samples = []
+    for m in gen.cycles(3):  # some good traffic first
+        samples += asm.feed(m)
+    expected: dict[str, int] = {}
+    last_counter = {0x100: 2, 0x101: 2, 0x102: 2, 0x120: 2}  # FrameGen's counters after 3 cycles
+    ts = T0 + 0.03
+    for frame_id, dlc, payload, kind, step in frames:
+        ts += step
+        if kind == "error":
+            msg = can.Message(timestamp=ts, is_error_frame=True, arbitration_id=frame_id)
+        elif kind == "remote":
+            msg = can.Message(timestamp=ts, is_remote_frame=True, arbitration_id=frame_id, dlc=dlc,
+                              is_extended_id=False)  # fmt: skip
+        else:
+            msg = can.Message(timestamp=ts, arbitration_id=frame_id, data=payload[:dlc], is_extended_id=False)
+        cause = _expected_cause(msg, last_counter)
+        if cause:
+            expected[cause] = expected.get(cause, 0) + 1
+        samples += asm.feed(msg)  # must not raise
+    samples += asm.flush()
+    got = {k: v for k, v in asm.health.bad_frames.items() if v}
+    assert got == expected
+    assert asm.health.frames_in == 21 + len(frames)
+    # every cycle is a well-formed Sample on the grid, with finite values
+    ks = [round((s.t - T0) / 0.01) for s in samples]
+    assert ks == sorted(set(ks))
+    for s in samples:
+        for arr in (s.accel, s.gyro, s.velocity, s.omega, s.delta, s.hz, s.torque):
+            assert all(math.isfinite(x) for x in arr)
