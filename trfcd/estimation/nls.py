@@ -1,0 +1,352 @@
+"""Sliding-window nonlinear least-squares friction fit, the paper's section 3 (eq. 5), vectorised over wheels.
+
+For each wheel, over the last N (alpha, Fy, Fz) samples, find
+
+    mu* = argmin_mu  J(mu) = sum_k (F(mu; alpha_k, Fz_k) - Fy_k)^2
+
+with F the Dugoff (eq. 3) or Brush (eq. 4) lateral force and C_alpha known (vehicle parameters, [estimator]).
+The decision variable is mu alone, bounded to [mu_min, mu_max].
+
+Solver (a 1-D problem per wheel, all wheels at once):
+
+1. Evaluate J on a fixed grid of mu (the same grid every call), keep the best point and its neighbours as a
+   bracket. J is piecewise polynomial in mu and C1 (the breakpoints are where a sample enters saturation), so a
+   grid finer than the width of its basins finds the global minimum in practice.
+2. Safeguarded Newton on J'(mu) = 0 inside the bracket (exact J'' including the residual term, bisection when
+   the Newton step leaves the bracket or the curvature is not positive), a few iterations to 1e-9 in mu.
+
+Why not scipy.optimize.least_squares per wheel: it costs several ms for four wheels per call; this is the same
+minimiser (tests compare them within 1e-3) at about 0.1 ms. The structure used: writing t = |tan a|, the model
+magnitudes are
+  Dugoff: |F| = mu Fz - mu^2 Fz^2 / (4 C t) while mu < 2 C t / Fz (saturated: quadratic in mu), else C t;
+  Brush:  |F| = mu Fz while mu <= C t / (3 Fz) (sliding), else C t - P / mu + Q / mu^2 with P = 3 k^2 Fz,
+          Q = k^3 Fz, k = C t / (3 Fz);
+and the residual with the observed force is (|F| - y) with y = -sign(alpha) Fy, so every quantity is a few
+vector ops on a (wheels, N) array.
+
+The fit reports, per wheel: mu, the residual RMS (N), the number of samples used, and mu_std, the standard error
+of mu from the curvature (Gauss-Newton information sum (dF/dmu)^2): large when the window has no saturated
+sample, i.e. when the data cannot tell mu (the linear region does not depend on mu).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+NlsModel = Literal["dugoff", "brush"]
+MODELS: tuple[str, ...] = ("dugoff", "brush")
+
+MU_MIN = 0.05
+MU_MAX = 2.0
+_CT_FLOOR = 1e-9  # N: floor of C|tan a| so alpha = 0 gives no division by zero (its force is 0 either way)
+_FZ_MIN = 1.0  # N: a sample with less load (lifted wheel, bad estimate) is left out of the fit
+
+
+@dataclass(frozen=True, slots=True)
+class NlsFit:
+    """The result of one fit over W wheels. Arrays are (W,)."""
+
+    mu: np.ndarray  # the minimiser, clipped to [mu_min, mu_max]
+    residual_rms: np.ndarray  # sqrt(J(mu*) / n), N (nan if n = 0)
+    n: np.ndarray  # samples used (finite, Fz > 0)
+    mu_std: np.ndarray  # standard error of mu (inf when the window does not identify mu)
+
+
+class NlsFitter:
+    """Stateless sliding-window NLS fit of mu for W wheels with a fixed cornering stiffness per wheel.
+
+    ``fit(alpha, fy, fz)`` takes (W, N) arrays: slip angles (rad), lateral forces (N, eq. 3 sign), loads (N).
+
+    Method (exact up to the polish tolerance): each sample has a breakpoint in mu where it changes regime
+    (Dugoff: saturated for mu < 2 C t / Fz; Brush: sliding for mu <= C t / (3 Fz)). Between consecutive
+    breakpoints J(mu) is one fixed polynomial in mu (Dugoff: powers 0..4; Brush: powers -4..2), whose
+    coefficients are prefix sums (samples past their breakpoint) plus suffix sums (samples before it) over the
+    samples sorted by breakpoint. J is evaluated at every breakpoint and on a fixed grid in [mu_min, mu_max];
+    the best candidate is then polished by safeguarded Newton on the polynomial pieces on either side of it.
+    Since every breakpoint is a candidate, each polish interval lies inside one piece.
+    """
+
+    def __init__(
+        self,
+        model: NlsModel,
+        c_alpha_n_rad: np.ndarray | float,
+        *,
+        mu_min: float = MU_MIN,
+        mu_max: float = MU_MAX,
+        n_grid: int = 24,
+        max_iter: int = 20,
+        tol_mu: float = 1e-10,
+    ) -> None:
+        if model not in MODELS:
+            raise ValueError(f"NLS model must be one of {MODELS}, got {model!r}")
+        if not 0 < mu_min < mu_max:
+            raise ValueError(f"need 0 < mu_min < mu_max, got {mu_min}, {mu_max}")
+        self.model = model
+        self.c_alpha = np.atleast_1d(np.asarray(c_alpha_n_rad, dtype=float))
+        self.mu_min = float(mu_min)
+        self.mu_max = float(mu_max)
+        self.grid = np.linspace(self.mu_min, self.mu_max, int(n_grid))
+        self.max_iter = int(max_iter)
+        self.tol_mu = float(tol_mu)
+        self.pows = np.arange(0.0, 5.0) if model == "dugoff" else np.arange(-4.0, 3.0)
+        self._d1f = self.pows  # d/dmu mu^p = p mu^(p-1)
+        self._d2f = self.pows * (self.pows - 1.0)
+        self._rows_cache: dict[int, np.ndarray] = {}
+        self._arange_cache: dict[int, np.ndarray] = {}
+        self._c_col = self.c_alpha[:, None]
+
+    def _arange(self, N: int) -> np.ndarray:
+        a = self._arange_cache.get(N)
+        if a is None:
+            a = self._arange_cache[N] = np.arange(N)
+        return a
+
+    def _rows(self, W: int) -> np.ndarray:
+        rows = self._rows_cache.get(W)
+        if rows is None:
+            rows = self._rows_cache[W] = np.arange(W)[:, None]
+        return rows
+
+    def _samples(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray):
+        """Per-sample weights, observed magnitudes y, model constants and breakpoints (all (W, N))."""
+        w = fz > _FZ_MIN  # False for nan too
+        if not (w.all() and np.isfinite(alpha.sum() + fy.sum())):  # slow path only with bad samples
+            w &= np.isfinite(alpha) & np.isfinite(fy) & np.isfinite(fz)
+            alpha = np.where(w, alpha, 0.0)
+            fy = np.where(w, fy, 0.0)
+            fz = np.where(w, fz, 1.0)
+        t = np.tan(alpha)
+        y = -np.sign(t) * fy  # observed force magnitude in the model's direction
+        c = self._c_col if self.c_alpha.size > 1 else self.c_alpha
+        ct = np.maximum(c * np.abs(t), _CT_FLOOR)
+        if self.model == "dugoff":
+            bp = 2.0 * ct / fz  # saturated (quadratic in mu) while mu < bp, else linear |F| = C t
+            return w, y, fz, ct, bp, fz * fz / (4.0 * ct)
+        bp = ct / (3.0 * fz)  # k: sliding (|F| = mu Fz) while mu <= k
+        return w, y, fz, ct, bp, None
+
+    def _mag_d1(self, mu: np.ndarray, y, fz, ct, bp, q):
+        """Per-sample |F| and d|F|/dmu at mu (W, 1)."""
+        if self.model == "dugoff":
+            sat = mu < bp
+            mag = np.where(sat, (fz - q * mu) * mu, ct)
+            d1 = np.where(sat, fz - 2.0 * q * mu, 0.0)
+            return mag, d1
+        slide = mu <= bp
+        inv = 1.0 / mu
+        k2fz = bp * bp * fz
+        mag = np.where(slide, mu * fz, ct - (3.0 * k2fz - k2fz * bp * inv) * inv)
+        d1 = np.where(slide, fz, (3.0 * k2fz - 2.0 * k2fz * bp * inv) * inv * inv)
+        return mag, d1
+
+    def objective(self, mu: np.ndarray, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> np.ndarray:
+        """J(mu) per wheel for mu (W,), summed sample by sample (independent of the piecewise polynomials)."""
+        w, y, fz_, ct, bp, q = self._samples(np.asarray(alpha, float), np.asarray(fy, float), np.asarray(fz, float))
+        mag, _ = self._mag_d1(np.asarray(mu, dtype=float)[:, None], y, fz_, ct, bp, q)
+        r = mag - y
+        return np.sum(w * r * r, axis=1)
+
+    def _piece_coefficients(self, w, y, fz, ct, q, bp, order, rows):
+        """Polynomial coefficients (W, N+1, P) of J on each piece, over self.pows (ascending powers).
+
+        Piece j (0..N) lies between sorted breakpoints j-1 and j: samples 0..j-1 (sorted by breakpoint) are past
+        their breakpoint, samples j..N-1 before it (Dugoff: saturated; Brush: sliding).
+        """
+        wf, y, fz, ct = (a[rows, order] for a in (w.astype(float), y, fz, ct))
+        bps = bp[rows, order]
+        W, N = y.shape
+        P = self.pows.size
+        above = np.zeros((W, N, P))
+        below = np.zeros((W, N, P))
+        if self.model == "dugoff":
+            q = q[rows, order]
+            # (Fz mu - q mu^2 - y)^2 = y^2 - 2 Fz y mu + (Fz^2 + 2 q y) mu^2 - 2 Fz q mu^3 + q^2 mu^4; a sample whose
+            # breakpoint is below mu_min never saturates in range: its quartic (huge for alpha ~ 0) is left out
+            wa = wf * (bps > self.mu_min)
+            wy = wa * y
+            wfz = wa * fz
+            above[..., 0] = wy * y
+            above[..., 1] = -2.0 * wfz * y
+            above[..., 2] = wfz * fz + 2.0 * q * wy
+            above[..., 3] = -2.0 * wfz * q
+            above[..., 4] = wa * q * q
+            c0 = ct - y
+            below[..., 0] = wf * c0 * c0
+        else:
+            # sliding: (Fz mu - y)^2; past k: (c0 - P v + Q v^2)^2 with v = 1/mu, c0 = C t - y, P = 3 k^2 Fz,
+            # Q = k^3 Fz. Column i holds power i - 4.
+            wy = wf * y
+            above[..., 4] = wy * y
+            above[..., 5] = -2.0 * wy * fz
+            above[..., 6] = wf * fz * fz
+            wb = wf * (bps < self.mu_max)  # samples sliding over the whole range need no Laurent part
+            k2fz = bps * bps * fz
+            Pc = 3.0 * k2fz
+            Qc = k2fz * bps
+            c0 = ct - y
+            wc0 = wb * c0
+            below[..., 4] = wc0 * c0
+            below[..., 3] = -2.0 * wc0 * Pc
+            below[..., 2] = wb * Pc * Pc + 2.0 * wc0 * Qc
+            below[..., 1] = -2.0 * wb * Pc * Qc
+            below[..., 0] = wb * Qc * Qc
+        pc = np.zeros((W, N + 1, P))
+        np.cumsum(below, axis=1, out=pc[:, 1:])
+        pc[:, :N] += np.cumsum(above[:, ::-1], axis=1)[:, ::-1]
+        return pc, bps
+
+    def _peval(self, coef: np.ndarray, x: np.ndarray, pmin: float) -> np.ndarray:
+        """sum_i coef[..., i] x^(pmin + i), by Horner."""
+        r = coef[..., -1]
+        for i in range(coef.shape[-1] - 2, -1, -1):
+            r = r * x + coef[..., i]
+        if pmin == 0.0:
+            return r
+        if pmin == 1.0:
+            return r * x
+        return r * x**pmin
+
+    def fit(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> NlsFit:
+        """Fit mu per wheel over (W, N) windows. Non-finite samples and Fz <= 1 N are left out; a wheel with fewer
+        than 3 usable samples gets mu = nan."""
+        alpha = np.asarray(alpha, dtype=float)
+        fy = np.asarray(fy, dtype=float)
+        fz = np.asarray(fz, dtype=float)
+        w, y, fzs, ct, bp, q = self._samples(alpha, fy, fz)
+        W, N = y.shape
+        rows = self._rows(W)
+        order = np.argsort(bp, axis=1)
+        pc, bps = self._piece_coefficients(w, y, fzs, ct, q, bp, order, rows)
+        pmin = float(self.pows[0])
+        # candidates: every breakpoint (in its own piece; J is continuous there) and the grid
+        grid = self.grid
+        G = grid.size
+        cand = np.empty((W, N + G))
+        cand[:, :N] = bps
+        cand[:, N:] = grid
+        piece = np.empty((W, N + G), dtype=np.intp)
+        piece[:, :N] = self._arange(N)
+        # grid pieces: number of breakpoints below each grid point, one searchsorted over rows offset apart
+        off = rows * 1e4
+        flat = (np.minimum(bps, 1e3) + off).ravel()
+        piece[:, N:] = np.searchsorted(flat, (grid + off).ravel()).reshape(W, G) - rows * N
+        inrange = (cand >= self.mu_min) & (cand <= self.mu_max)
+        cpos = np.where(inrange, cand, 1.0)
+        jc = self._peval(pc[rows, piece], cpos, pmin)
+        jc[~inrange] = np.inf
+        ib = jc.argmin(axis=1)[:, None]
+        cstar = cand[rows, ib]  # (W, 1)
+        jstar = jc[rows, ib]
+        left = np.where(inrange & (cand < cstar), cand, -np.inf).max(axis=1, keepdims=True)
+        right = np.where(inrange & (cand > cstar), cand, np.inf).min(axis=1, keepdims=True)
+        left = np.maximum(left, self.mu_min)
+        right = np.minimum(right, self.mu_max)
+        # polish: Newton on the two pieces [left, c*] and [c*, right], (W, 2), only where J' changes sign from
+        # - to + inside (tested just inside the ends: J' vanishes at a breakpoint, F being C1 with dF/dmu = 0)
+        lo = np.concatenate([left, cstar], axis=1)
+        hi = np.concatenate([cstar, right], axis=1)
+        mid = 0.5 * (lo + hi)
+        pidx = np.searchsorted(flat, (mid + off).ravel()).reshape(W, 2) - rows * N
+        c = pc[rows, pidx]  # (W, 2, P)
+        c1 = c * self._d1f
+        c2 = c * self._d2f
+        eps = 1e-7 * (hi - lo)
+        ends = np.stack([lo + eps, hi - eps], axis=-1)  # (W, 2, 2)
+        gends = self._peval(c1[:, :, None, :], ends, pmin - 1.0)
+        g_lo = gends[..., 0]
+        g_hi = gends[..., 1]
+        interior = (g_lo < 0) & (g_hi > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = lo - g_lo * (hi - lo) / (g_hi - g_lo)  # regula falsi start
+        x = np.where(interior, x, mid)
+        lo = np.where(interior, lo, mid)
+        hi = np.where(interior, hi, mid)
+        for _ in range(self.max_iter):
+            g1 = self._peval(c1, x, pmin - 1.0)
+            g2 = self._peval(c2, x, pmin - 2.0)
+            pos = g1 > 0
+            hi = np.where(pos, x, hi)
+            lo = np.where(pos, lo, x)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                xn = x - g1 / g2
+            ok = (g2 > 0) & (xn >= lo) & (xn <= hi)
+            xn = np.where(ok, xn, 0.5 * (lo + hi))
+            done = np.abs(xn - x).max() < self.tol_mu
+            x = xn
+            if done:
+                break
+        jx = self._peval(c, x, pmin)
+        k = jx.argmin(axis=1)[:, None]
+        # ties (to the rounding of the expanded polynomials, ~1e-10 of the scale sum y^2) keep the candidate:
+        # in a flat region that is the smallest mu consistent with the data
+        tol = 1e-10 * (y * y).sum(axis=1, keepdims=True)
+        better = jx[rows, k] < jstar - tol
+        mu = np.where(better, x[rows, k], cstar)[:, 0]
+        # residual and information at mu*, sample by sample (no cancellation)
+        mag, d1 = self._mag_d1(mu[:, None], y, fzs, ct, bp, q)
+        res = np.where(w, mag - y, 0.0)
+        j = (res * res).sum(axis=1)
+        info = np.where(w, d1 * d1, 0.0).sum(axis=1)
+        n = np.count_nonzero(w, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rms = np.sqrt(j / n)
+            sigma2 = j / np.maximum(n - 1.0, 1.0)
+            mu_std = np.where(info > 0, np.sqrt(sigma2 / info), np.inf)
+        mu = np.where(n >= 3, mu, np.nan)
+        return NlsFit(mu=mu, residual_rms=rms, n=n, mu_std=mu_std)
+
+
+class NlsEstimator:
+    """The paper's NLS estimator per wheel: mu0 until the slip angle first exceeds alpha_thres, then a fit every
+    cycle on the sliding window; while the window holds no sample above alpha_thres the last fit is held (the
+    linear region does not identify mu).
+
+    ``step(alpha_win, fy_win, fz_win, alpha_now)`` takes (W, N) windows (oldest first) and the current (W,) slip
+    angle, and returns the current NlsFit (mu held / mu0 where not fitting; residual nan there).
+    """
+
+    def __init__(self, fitter: NlsFitter, alpha_threshold_rad: float, mu0: float = 0.5, n_wheels: int = 4) -> None:
+        self.fitter = fitter
+        self.alpha_threshold_rad = float(alpha_threshold_rad)
+        self.mu0 = float(mu0)
+        self.n_wheels = int(n_wheels)
+        self.reset()
+
+    def reset(self) -> None:
+        w = self.n_wheels
+        self.active = np.zeros(w, dtype=bool)
+        self.mu = np.full(w, self.mu0)
+        self.residual_rms = np.full(w, np.nan)
+        self.mu_std = np.full(w, np.inf)
+        self.n = np.zeros(w, dtype=int)
+        self.fitted = np.zeros(w, dtype=bool)  # this cycle's value is a fresh fit
+
+    def step(
+        self,
+        alpha_win: np.ndarray,
+        fy_win: np.ndarray,
+        fz_win: np.ndarray,
+        alpha_now: np.ndarray,
+        excited: np.ndarray | None = None,
+    ) -> NlsFit:
+        """One cycle. `excited` (W,) bool: the window holds |alpha| > alpha_thres (computed if None)."""
+        thr = self.alpha_threshold_rad
+        self.active |= np.abs(alpha_now) > thr
+        if excited is None:
+            excited = np.max(np.abs(alpha_win), axis=1) > thr
+        do = self.active & excited
+        self.fitted = do
+        if do.any():
+            f = self.fitter.fit(alpha_win, fy_win, fz_win)
+            ok = do & np.isfinite(f.mu)
+            self.mu = np.where(ok, f.mu, self.mu)
+            self.residual_rms = np.where(ok, f.residual_rms, self.residual_rms)
+            self.mu_std = np.where(ok, f.mu_std, self.mu_std)
+            self.n = np.where(ok, f.n, self.n)
+            self.fitted = ok
+        return NlsFit(
+            mu=self.mu.copy(), residual_rms=self.residual_rms.copy(), n=self.n.copy(), mu_std=self.mu_std.copy()
+        )
