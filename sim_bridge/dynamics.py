@@ -120,6 +120,8 @@ D4_BASE = len(D_NAMES)
 DI4 = {name: D4_BASE + 4 * i for i, name in enumerate(D4_NAMES)}
 N_DERIVED = D4_BASE + 4 * len(D4_NAMES)
 
+V_LOW = 0.3  # m/s, low-speed guard of the slip relaxation
+
 SIGN_Y = np.array([-1.0, 1.0, -1.0, 1.0])  # left wheels at y = -c
 
 
@@ -186,7 +188,6 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
     mx_susp = 0.0
     my_susp = 0.0
     sum_susp = 0.0
-    sum_fx_long = 0.0  # sum of yaw-frame Fx for the pitch moment
 
     # suspension compressions (body corner moves down relative to the wheel -> compression +)
     s = np.empty(4)
@@ -234,7 +235,9 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
         sdl = math.sin(delta[i])
         vxw = vx * cd + vy * sdl
         vyw = -vx * sdl + vy * cd
-        avx = abs(vxw)
+        # Low-speed guard: the relaxation's damping term uses at least V_LOW, so the slip states stay bounded
+        # (a damped tire deflection) when rolling slowly; above V_LOW it is the exact first-order lag.
+        avx = max(abs(vxw), V_LOW)
         tana = x[STANA + i]
         kap = x[SKAP + i]
         alpha_r = math.atan(tana)
@@ -257,7 +260,6 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
         fy_y = fxw * sdl + fyw * cd
         sum_fx += fx_y
         sum_fy += fy_y
-        sum_fx_long += fx_y
         mz += xi * fy_y - yi * fx_y
         # body vertical: force on body is -fsusp (z down); moments about the CG
         sum_susp += fsusp
@@ -296,7 +298,7 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
     # once the rolled/pitched CG has moved sideways/back over the wheels (the "roll-over" effect, ms g h sin).
     dx[SPHID] = (mx_susp - h * sum_fy + ms * g * h * math.sin(phi)) / P[3]
     dx[STH] = thd
-    dx[STHD] = (my_susp + h * sum_fx_long - P[43] * ms * g + ms * g * h * math.sin(th)) / P[4]
+    dx[STHD] = (my_susp + h * sum_fx - P[43] * ms * g + ms * g * h * math.sin(th)) / P[4]
     if saturated and err * t_tot > 0.0:
         dx[SINT] = 0.0  # anti-windup
     else:
