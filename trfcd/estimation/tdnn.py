@@ -1,0 +1,281 @@
+"""numpy inference of the paper's time-delay neural network (section 4), all four wheels in one matmul.
+
+Network (the paper's default): inputs Fy/Fz and alpha, `taps` delays each (50 = 0.5 s at 100 Hz), one hidden
+layer of H tanh neurons (50), one linear output (mu):
+
+    x = [fyfz[0..taps-1], alpha[0..taps-1]]           (oldest first; index taps-1 is the current cycle)
+    z = (x - x_mean) / x_std
+    h = tanh(W1 z + b1)
+    mu = (W2 h + b2) * y_std + y_mean
+
+Weights file (``.npz``, loaded with ``allow_pickle=False``), ``format_version`` 1, keys:
+
+    format_version  int, 1
+    taps            int, delays per input channel (T)
+    W1 (H, 2T), b1 (H,), W2 (1, H), b2 (1,)     float64
+    x_mean (2T,), x_std (2T,)                   input normalisation (x_std > 0), same order as x above
+    y_mean (), y_std ()                         output de-normalisation (y_std > 0)
+    sign_canonical  bool: if true, each wheel's two windows are multiplied by the sign of the window's mean
+                    alpha (+1 when it is 0) before the net, so left and right turns map onto one domain
+                    (mu is even in the mirror image)
+    domain_fyfz (2,), domain_alpha (2,)         [min, max] of the training inputs, after canonicalisation;
+                                                the arbiter falls back to NLS outside them
+    domain_fz (2,)  optional [min, max] of the training loads (N)
+    activation      optional str, "tanh" (the only one supported)
+
+A JSON model card sits beside the weights (``tdnn.json`` next to ``tdnn.npz``): data recipe, seed, metrics;
+`TdnnModel.load` reads it into ``.card`` (an empty dict when absent). Any problem with the weights file raises
+ConfigError with one line naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trfcd.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+DEFAULT_MODEL_FILE = Path(__file__).resolve().parent.parent / "models" / "tdnn.npz"
+_REQUIRED = ("format_version", "taps", "W1", "b1", "W2", "b2", "x_mean", "x_std", "y_mean", "y_std")
+
+
+def card_path(path: str | Path) -> Path:
+    """The model card beside a weights file: X.npz -> X.json."""
+    return Path(path).with_suffix(".json")
+
+
+def canonical_sign(window_alpha: np.ndarray) -> np.ndarray:
+    """The sign-canonicalisation factor per window, (..., T) -> (...,): sign of the mean alpha, +1 for 0."""
+    return np.where(np.sum(window_alpha, axis=-1) >= 0.0, 1.0, -1.0)
+
+
+class TdnnModel:
+    """A loaded TDNN. ``predict(window_fyfz (W, T), window_alpha (W, T)) -> (W,) mu``; W is usually 4."""
+
+    def __init__(
+        self,
+        W1: np.ndarray,
+        b1: np.ndarray,
+        W2: np.ndarray,
+        b2: np.ndarray,
+        x_mean: np.ndarray,
+        x_std: np.ndarray,
+        y_mean: float,
+        y_std: float,
+        *,
+        taps: int,
+        sign_canonical: bool = False,
+        domain_fyfz: tuple[float, float] | np.ndarray = (-np.inf, np.inf),
+        domain_alpha: tuple[float, float] | np.ndarray = (-np.inf, np.inf),
+        domain_fz: tuple[float, float] | np.ndarray | None = None,
+        card: dict[str, Any] | None = None,
+        path: Path | None = None,
+        sha256: str = "",
+    ) -> None:
+        where = str(path) if path is not None else "<TDNN weights>"
+        self.taps = int(taps)
+        T = self.taps
+        self.W1 = _arr(W1, "W1", where, ndim=2)
+        H = self.W1.shape[0]
+        self.hidden = H
+        self.b1 = _arr(b1, "b1", where, shape=(H,))
+        self.W2 = _arr(W2, "W2", where, shape=(1, H))
+        self.b2 = _arr(b2, "b2", where, shape=(1,))
+        self.x_mean = _arr(x_mean, "x_mean", where, shape=(2 * T,))
+        self.x_std = _arr(x_std, "x_std", where, shape=(2 * T,))
+        self.y_mean = float(_arr(y_mean, "y_mean", where, shape=()))
+        self.y_std = float(_arr(y_std, "y_std", where, shape=()))
+        if T < 1:
+            raise ConfigError(f"{where}: taps must be >= 1, got {T}")
+        if self.W1.shape != (H, 2 * T):
+            raise ConfigError(f"{where}: W1 has shape {self.W1.shape}, expected ({H}, {2 * T}) for taps={T}")
+        if not (np.all(self.x_std > 0) and self.y_std > 0):
+            raise ConfigError(f"{where}: x_std and y_std must be > 0")
+        self.sign_canonical = bool(sign_canonical)
+        self.domain_fyfz = _domain(domain_fyfz, "domain_fyfz", where)
+        self.domain_alpha = _domain(domain_alpha, "domain_alpha", where)
+        self.domain_fz = None if domain_fz is None else _domain(domain_fz, "domain_fz", where)
+        self.card: dict[str, Any] = dict(card or {})
+        self.path = path
+        self.sha256 = sha256
+        # folded weights for the 100 Hz path: normalisation inside W1/b1 and W2/b2, W1 split per input channel
+        w1n = self.W1 / self.x_std
+        self._b1n = self.b1 - w1n @ self.x_mean
+        self._w1_fyfz = np.ascontiguousarray(w1n[:, :T].T)  # (T, H)
+        self._w1_alpha = np.ascontiguousarray(w1n[:, T:].T)
+        self._w2n = np.ascontiguousarray(self.W2[0] * self.y_std)  # (H,)
+        self._b2n = float(self.b2[0] * self.y_std + self.y_mean)
+        self._bufs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    @property
+    def model_id(self) -> int:
+        """A 32-bit id of the weights (first bytes of the file's SHA-256; 0 for an unsaved model)."""
+        return int(self.sha256[:8], 16) if self.sha256 else 0
+
+    # -- inference ---------------------------------------------------------------------------------------------
+    def predict(self, window_fyfz: np.ndarray, window_alpha: np.ndarray) -> np.ndarray:
+        """mu per wheel from (W, T) windows of Fy/Fz and alpha (rad), oldest first. Returns a new (W,) array."""
+        W = window_fyfz.shape[0]
+        bufs = self._bufs.get(W)
+        if bufs is None:
+            bufs = self._bufs[W] = (np.empty((W, self.hidden)), np.empty((W, self.hidden)))
+        h, h2 = bufs
+        np.matmul(window_fyfz, self._w1_fyfz, out=h)
+        np.matmul(window_alpha, self._w1_alpha, out=h2)
+        h += h2
+        if self.sign_canonical:
+            h *= canonical_sign(window_alpha)[:, None]  # (s x) W = s (x W): the sign is applied after the matmul
+        h += self._b1n
+        np.tanh(h, out=h)
+        out = h @ self._w2n
+        out += self._b2n
+        return out
+
+    def predict_batch(self, windows_fyfz: np.ndarray, windows_alpha: np.ndarray, chunk: int = 65536) -> np.ndarray:
+        """mu for many windows: (M, T), (M, T) -> (M,). Same arithmetic as `predict` (for training/evaluation)."""
+        windows_fyfz = np.asarray(windows_fyfz, dtype=float)
+        windows_alpha = np.asarray(windows_alpha, dtype=float)
+        out = np.empty(windows_fyfz.shape[0])
+        for s in range(0, out.size, chunk):
+            out[s : s + chunk] = self.predict(windows_fyfz[s : s + chunk], windows_alpha[s : s + chunk])
+        return out
+
+    def canonical(self, window_fyfz: np.ndarray, window_alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The windows as the net sees them (sign-canonicalised if the model says so), for domain checks."""
+        if not self.sign_canonical:
+            return window_fyfz, window_alpha
+        s = canonical_sign(window_alpha)[..., None]
+        return window_fyfz * s, window_alpha * s
+
+    # -- files -------------------------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> TdnnModel:
+        """Load weights (.npz, no pickle) and the JSON card beside them. Default: trfcd/models/tdnn.npz."""
+        path = Path(path) if path is not None else DEFAULT_MODEL_FILE
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: TDNN weights file not found") from None
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read TDNN weights: {exc.strerror or exc}") from None
+        try:
+            with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(f"{path}: not a valid TDNN weights file (.npz without pickles): {msg}") from None
+        missing = [k for k in _REQUIRED if k not in data]
+        if missing:
+            raise ConfigError(f"{path}: TDNN weights file lacks key(s) {', '.join(missing)}")
+        try:
+            version = int(data["format_version"])
+            taps = int(data["taps"])
+        except (TypeError, ValueError):
+            raise ConfigError(f"{path}: format_version and taps must be integers") from None
+        if version != FORMAT_VERSION:
+            raise ConfigError(f"{path}: unsupported TDNN format_version {version} (this trfcd reads {FORMAT_VERSION})")
+        activation = str(data["activation"]) if "activation" in data else "tanh"
+        if activation != "tanh":
+            raise ConfigError(f"{path}: unsupported activation {activation!r} (only 'tanh')")
+        card: dict[str, Any] = {}
+        cpath = card_path(path)
+        if cpath.exists():
+            try:
+                card = json.loads(cpath.read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise ConfigError(f"{cpath}: unreadable model card: {str(exc).splitlines()[0]}") from None
+            if not isinstance(card, dict):
+                raise ConfigError(f"{cpath}: the model card must be a JSON object")
+        else:
+            log.debug("no model card beside %s", path)
+        return cls(
+            data["W1"],
+            data["b1"],
+            data["W2"],
+            data["b2"],
+            data["x_mean"],
+            data["x_std"],
+            data["y_mean"],
+            data["y_std"],
+            taps=taps,
+            sign_canonical=bool(data["sign_canonical"]) if "sign_canonical" in data else False,
+            domain_fyfz=data.get("domain_fyfz", (-np.inf, np.inf)),
+            domain_alpha=data.get("domain_alpha", (-np.inf, np.inf)),
+            domain_fz=data.get("domain_fz"),
+            card=card,
+            path=path,
+            sha256=hashlib.sha256(raw).hexdigest(),
+        )
+
+    def save(self, path: str | Path, card: dict[str, Any] | None = None) -> Path:
+        """Write the weights (.npz) and the model card (JSON, beside it; `card` or this model's own)."""
+        path = Path(path)
+        arrays: dict[str, Any] = {
+            "format_version": np.int64(FORMAT_VERSION),
+            "taps": np.int64(self.taps),
+            "W1": self.W1,
+            "b1": self.b1,
+            "W2": self.W2,
+            "b2": self.b2,
+            "x_mean": self.x_mean,
+            "x_std": self.x_std,
+            "y_mean": np.float64(self.y_mean),
+            "y_std": np.float64(self.y_std),
+            "sign_canonical": np.bool_(self.sign_canonical),
+            "domain_fyfz": np.asarray(self.domain_fyfz, dtype=float),
+            "domain_alpha": np.asarray(self.domain_alpha, dtype=float),
+            "activation": np.str_("tanh"),
+        }
+        if self.domain_fz is not None:
+            arrays["domain_fz"] = np.asarray(self.domain_fz, dtype=float)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("wb") as fh:
+            np.savez(fh, **arrays)
+        card = dict(self.card if card is None else card)
+        card_path(path).write_text(json.dumps(card, indent=2, sort_keys=True, default=_json_default) + "\n")
+        self.path = path
+        self.sha256 = hashlib.sha256(path.read_bytes()).hexdigest()
+        self.card = card
+        return path
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _arr(value: Any, key: str, where: str, *, ndim: int | None = None, shape: tuple[int, ...] | None = None):
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: {key} is not a numeric array") from None
+    if shape is not None and a.shape != shape:
+        raise ConfigError(f"{where}: {key} has shape {a.shape}, expected {shape}")
+    if ndim is not None and a.ndim != ndim:
+        raise ConfigError(f"{where}: {key} must be {ndim}-D, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f"{where}: {key} contains non-finite values")
+    return a.copy()
+
+
+def _domain(value: Any, key: str, where: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: {key} is not numeric") from None
+    if a.shape != (2,) or np.isnan(a).any() or not a[0] <= a[1]:
+        raise ConfigError(f"{where}: {key} must be [min, max] with min <= max, got {a.tolist()}")
+    return a
