@@ -74,6 +74,7 @@ FX = slice(7, 11)
 FY = slice(11, 15)
 N_MEAS = 9  # u, v, r, omega x4, f_x, f_y
 
+C_LOAD_EXPONENT = 0.0  # cornering stiffness grows sub-linearly with load (see PlanarEKF.cornering_stiffness)
 V_MIN_M_S = 1.0  # slip kinematics use at least this speed (standstill has no slip angle)
 KAPPA_MAX = 0.9
 
@@ -84,6 +85,7 @@ SIGMA_OMEGA_RAD_S = 0.05
 SIGMA_FX_N = 40.0
 SIGMA_FX_REL = 0.05
 SIGMA_MU = 0.3
+MU_CORRELATION = 0.8  # mu errors are mostly common to the four wheels (one road)
 SIGMA_C_REL = 0.25
 SIGMA_FY_FLOOR_N = 30.0
 # Measurement noise (1 sigma).
@@ -138,6 +140,8 @@ class PlanarEKF:
         self.iw = wheel.inertia_kg_m2
         self.f_roll = wheel.rolling_resistance
         self.c_alpha = np.array([est.cornering_stiffness_front_n_rad] * 2 + [est.cornering_stiffness_rear_n_rad] * 2)
+        self.fz_nominal = vehicle.tire.nominal_load_n
+        self.c_load_exp = C_LOAD_EXPONENT
         self.c_sigma = est.longitudinal_stiffness_n
         self.mu = est.ekf_mu
         self.sigma_y = vehicle.tire.relaxation_length_lat_m
@@ -162,9 +166,17 @@ class PlanarEKF:
         self._diag_omega = np.arange(3, 7)
         self._diag_fx = np.arange(7, 11)
         self._diag_fy = np.arange(11, 15)
+        self._qdiag = np.empty(N_STATE)
+        self._qdiag[U] = self._qdiag[V] = SIGMA_UV_M_S**2
+        self._qdiag[R_] = SIGMA_R_RAD_S**2
+        self._qdiag[OMEGA] = SIGMA_OMEGA_RAD_S**2
         self.initialised = False
 
     # ---- tire / kinematics ----------------------------------------------------------------------------------
+    def cornering_stiffness(self, fz: np.ndarray) -> np.ndarray:
+        """C_alpha (N/rad) at load fz: the data-sheet value at the nominal load, scaled (Fz / Fz0)^zeta."""
+        return self.c_alpha * (np.maximum(fz, 0.05 * self.fz_nominal) / self.fz_nominal) ** self.c_load_exp
+
     def slips(self, u, v, r, omega, cd, sd, tan_d):
         """Slip angle tangents (paper eq. 1) and slip ratios; u, v, r may be (k, 1) columns for a batch."""
         vx = u - self.yw * r
@@ -190,7 +202,7 @@ class PlanarEKF:
         cd, sd = np.cos(delta), np.sin(delta)
         tan_a, kappa, _ = self.slips(x[U], x[V], x[R_], omega, cd, sd, np.tan(delta))
         x[FX] = (torque - self.f_roll * fz * self.rw * np.tanh(omega / 0.5)) / self.rw
-        x[FY] = dugoff_combined(tan_a, kappa, fz, self.mu, self.c_alpha, self.c_sigma)[0]
+        x[FY] = dugoff_combined(tan_a, kappa, fz, self.mu, self.cornering_stiffness(fz), self.c_sigma)[0]
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = True
 
@@ -229,7 +241,7 @@ class PlanarEKF:
         vv = np.array([v, v, v + eps[2], v])[:, None]
         rr = np.array([r, r, r, r + eps[3]])[:, None]
         tan_a, kappa, vxg = self.slips(uu, vv, rr, om, cd, sd, tan_d)
-        fy_d, _f, dmu, dc = dugoff_combined(tan_a, kappa, fz, self.mu, self.c_alpha, self.c_sigma)
+        fy_d, _f, dmu, dc = dugoff_combined(tan_a, kappa, fz, self.mu, self.cornering_stiffness(fz), self.c_sigma)
         fy_dug = fy_d[0]
         dfy_du = (fy_d[1] - fy_dug) / eps[1]
         dfy_dv = (fy_d[2] - fy_dug) / eps[2]
@@ -291,17 +303,17 @@ class PlanarEKF:
         # --- process noise Q (diagonal)
         Q = self.Q
         Q[:] = 0.0
-        sig_fy2 = (SIGMA_MU * dmu[0]) ** 2 + (SIGMA_C_REL * dc[0]) ** 2 + SIGMA_FY_FLOOR_N**2
-        # scale the per-step injection so the stationary spread of Fy about the prior is sig_fy
-        keep = (1.0 - beta_y) ** 2
+        # Fy: the Dugoff prior's uncertainty, from its sensitivity to mu (correlated between wheels: one road)
+        # and to C_alpha (independent per tire), scaled so the stationary spread about the prior is that size.
+        w = np.sqrt(1.0 - (1.0 - beta_y) ** 2)
+        smu = SIGMA_MU * dmu[0] * w
+        sc2 = ((SIGMA_C_REL * dc[0]) ** 2 + SIGMA_FY_FLOOR_N**2) * w * w
         sig_fx2 = (SIGMA_FX_N + SIGMA_FX_REL * np.abs(torque) / rw) ** 2
-        qdiag = np.empty(N_STATE)
-        qdiag[U] = qdiag[V] = SIGMA_UV_M_S**2
-        qdiag[R_] = SIGMA_R_RAD_S**2
-        qdiag[OMEGA] = SIGMA_OMEGA_RAD_S**2
+        qdiag = self._qdiag
         qdiag[FX] = sig_fx2 * (1.0 - (1.0 - beta_x) ** 2)
-        qdiag[FY] = sig_fy2 * (1.0 - keep)
+        qdiag[FY] = sc2 + (1.0 - MU_CORRELATION) * smu * smu
         np.fill_diagonal(Q, qdiag)
+        Q[FY, FY] += MU_CORRELATION * np.outer(smu, smu)
         P = F @ self.P @ F.T + Q
 
         # --- measurement

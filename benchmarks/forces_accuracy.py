@@ -1,0 +1,123 @@
+# ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
+"""Force-observer accuracy against simulator truth: per-wheel Fz, Fy (and Fx) RMS errors, and the step time.
+
+    .venv/bin/python benchmarks/forces_accuracy.py            # paper scenarios + generalisation set
+    .venv/bin/python benchmarks/forces_accuracy.py --json     # machine-readable
+    .venv/bin/python benchmarks/forces_accuracy.py ramp_steer slalom
+
+The observer is always configured with the data-sheet car (configs/vehicle.toml); scenarios with vehicle overrides
+simulate a different car than the one the observer knows. Only bus signals (sim_bridge.frames.samples) enter the
+observer; truth is used only to score. Fz error is in % of the simulated car's static wheel load, Fy error in %
+of the scenario's peak |Fy| on that wheel (as DESIGN.md's evaluate JSON). Targets (issue 3): front wheels
+Fz <= 3 %, Fy <= 8 % on the paper scenarios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import numpy as np
+
+from sim_bridge.frames import samples
+from sim_bridge.scenario import load_scenario
+from sim_bridge.simulate import simulate
+from trfcd.estimation.forces import ForceObserver
+from trfcd.estimation.types import CYCLE_S, WHEELS
+from trfcd.params import load_vehicle
+
+PAPER = ["ramp_steer", "constant_steer_case1", "constant_steer_case2"]
+MF_OVERRIDE = {"tire": {"lateral": {"C": 1.45, "E": -0.2, "stiffness_c1": 13.0, "stiffness_c2": 1.3}}}
+MASS_OVERRIDE = {"body": {"mass_kg": 1210.0, "izz_kg_m2": 1485.0}}
+
+
+def generalisation_set() -> list:
+    """Unseen manoeuvres, another noise seed, and cars that differ from the data sheet."""
+    out = [load_scenario(n) for n in ("sine_steer", "slalom", "double_lane_change", "constant_steer_case1_right")]
+    c2 = load_scenario("constant_steer_case2")
+    out.append(dataclasses.replace(c2, name="constant_steer_case2@seed1234", seed=1234))
+    ramp = load_scenario("ramp_steer")
+    c1 = load_scenario("constant_steer_case1")
+    for base in (ramp, c1):
+        out.append(dataclasses.replace(base, name=f"{base.name}+mass10", vehicle_overrides=MASS_OVERRIDE))
+        out.append(dataclasses.replace(base, name=f"{base.name}+mf", vehicle_overrides=MF_OVERRIDE))
+    return out
+
+
+def run_one(scenario, vehicle) -> dict:
+    """Simulate, observe, score one scenario."""
+    res = simulate(scenario)
+    obs = ForceObserver(vehicle)
+    ss = samples(res)
+    n = len(ss)
+    est = {k: np.zeros((n, 4)) for k in ("fx", "fy", "fz")}
+    valid = np.zeros(n, dtype=bool)
+    dts = np.empty(n)
+    for k, s in enumerate(ss):
+        t0 = time.perf_counter()
+        f = obs.step(s, CYCLE_S)
+        dts[k] = time.perf_counter() - t0
+        est["fx"][k], est["fy"][k], est["fz"][k] = f.fx, f.fy, f.fz
+        valid[k] = f.valid
+    tr = res.truth
+    sim_v = res.vehicle
+    L = sim_v.body.wheelbase_m
+    mg = sim_v.body.mass_kg * sim_v.body.gravity_m_s2
+    static = np.array([mg * sim_v.body.b_m / (2 * L)] * 2 + [mg * sim_v.body.a_m / (2 * L)] * 2)
+    peak_fy = np.abs(tr["fy"]).max(axis=0)
+    row = {"name": scenario.name, "valid_frac": float(valid.mean())}
+    for key in ("fx", "fy", "fz"):
+        err = est[key][valid] - tr[key][valid]
+        row[f"{key}_rms_n"] = np.sqrt(np.mean(err**2, axis=0))
+    row["fz_rms_pct"] = 100.0 * row["fz_rms_n"] / static
+    row["fy_rms_pct"] = 100.0 * row["fy_rms_n"] / np.maximum(peak_fy, 1.0)
+    row["peak_fy_n"] = peak_fy
+    row["step_us"] = dts * 1e6
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scenarios", nargs="*", help="scenario names/paths (default: paper + generalisation set)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--paper-only", action="store_true", help="only the paper's three scenarios")
+    args = ap.parse_args(argv)
+    vehicle = load_vehicle()
+    if args.scenarios:
+        scen = [load_scenario(s) for s in args.scenarios]
+    else:
+        scen = [load_scenario(s) for s in PAPER] + ([] if args.paper_only else generalisation_set())
+    rows = [run_one(s, vehicle) for s in scen]
+    steps = np.concatenate([r["step_us"] for r in rows])
+    timing = {p: float(np.percentile(steps, q)) for p, q in (("p50", 50), ("p99", 99))} | {"max": float(steps.max())}
+    if args.json:
+        out = {
+            "scenarios": {
+                r["name"]: {
+                    k: dict(zip(WHEELS, np.round(r[k], 3).tolist()))
+                    for k in ("fz_rms_n", "fz_rms_pct", "fy_rms_n", "fy_rms_pct", "fx_rms_n", "peak_fy_n")
+                }
+                for r in rows
+            },
+            "step_us": timing,
+        }
+        print(json.dumps(out, indent=1))
+        return 0
+    hdr = f"{'scenario':34s} {'':6s}" + "".join(f"{w:>15s}" for w in WHEELS)
+    print(hdr)
+    for r in rows:
+        for key, unit in (("fz", "Fz"), ("fy", "Fy")):
+            cells = "".join(f"{n:8.0f}N {p:4.1f}%" for n, p in zip(r[f"{key}_rms_n"], r[f"{key}_rms_pct"]))
+            print(f"{r['name'] if key == 'fz' else '':34s} {unit:6s}{cells}")
+    print(
+        f"step (one ForceObserver.step, all four wheels): p50 {timing['p50']:.0f} us, p99 {timing['p99']:.0f} us, "
+        f"max {timing['max']:.0f} us over {steps.size} steps"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
