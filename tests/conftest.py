@@ -133,3 +133,36 @@ def clean_mqtt_env(monkeypatch):
     for key in list(os.environ):
         if key.startswith("TRFCD_MQTT_") or key == "CREDENTIALS_DIRECTORY":
             monkeypatch.delenv(key)
+
+
+@pytest.fixture
+def ops(tmp_path):
+    """CAN server + output listener + sd_notify socket; torn down whatever happens."""
+    pytest.importorskip("can_remote", reason="python-can-remote not installed (the cross-process CAN transport)")
+    import importlib.util
+
+    if importlib.util.find_spec("trfcd.estimation.pipeline") is None:  # until the estimator lands
+        pytest.skip("trfcd.estimation.pipeline not there yet: the daemon cannot start")
+    from tests.opsharness import DaemonProcess, Listener, NotifySocket, RemoteCanServer
+
+    server = RemoteCanServer(tmp_path)
+    listener = Listener(server)
+    listener.start()
+    notify = NotifySocket()
+    made: list[DaemonProcess] = []
+
+    class Ops:
+        def __init__(self) -> None:
+            self.server, self.listener, self.notify, self.tmp = server, listener, notify, tmp_path
+
+        def daemon(self, **kw) -> DaemonProcess:
+            d = DaemonProcess(tmp_path, server, notify=notify, **kw)
+            made.append(d)
+            return d
+
+    yield Ops()
+    for d in made:
+        d.kill()
+    listener.close()
+    notify.close()
+    server.stop()

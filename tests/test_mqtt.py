@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
+import itertools
 import json
 import logging
 import os
@@ -15,13 +15,13 @@ import textwrap
 import time
 from pathlib import Path
 
-import aiomqtt
 import numpy as np
 import pytest
 
+from tests.opsharness import Feeder, Subscriber, retained
 from trfcd.config import MqttConfig
 from trfcd.errors import ConfigError
-from trfcd.estimation.types import Estimate
+from trfcd.estimation.types import Estimate, Status
 from trfcd.io.mqtt import MqttPublisher, MqttSettings, estimate_payload, parse_mqtt_url
 
 pytestmark = pytest.mark.usefixtures("clean_mqtt_env")
@@ -51,58 +51,6 @@ def settings_for(url: str, **cfg) -> MqttSettings:
     s = MqttSettings.resolve(MqttConfig(**cfg), url, environ={})
     assert s is not None
     return s
-
-
-class Subscriber:
-    """Collects (topic, payload, retain) from `<prefix>/#` in the background."""
-
-    def __init__(self, port: int, prefix: str = "trfcd", **kw) -> None:
-        self.port, self.prefix, self.kw = port, prefix, kw
-        self.messages: list[tuple[str, bytes, bool]] = []
-        self._task: asyncio.Task | None = None
-        self._ready = asyncio.Event()
-
-    async def __aenter__(self) -> Subscriber:
-        self._task = asyncio.create_task(self._run())
-        await asyncio.wait_for(self._ready.wait(), 5)
-        return self
-
-    async def __aexit__(self, *exc) -> None:
-        assert self._task is not None
-        self._task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await self._task
-
-    async def _run(self) -> None:
-        async with aiomqtt.Client("127.0.0.1", self.port, **self.kw) as c:
-            await c.subscribe(f"{self.prefix}/#", qos=1)
-            self._ready.set()
-            async for m in c.messages:
-                self.messages.append((str(m.topic), bytes(m.payload), bool(m.retain)))
-
-    def on(self, topic: str) -> list[bytes]:
-        return [p for t, p, _ in self.messages if t == f"{self.prefix}/{topic}"]
-
-    async def wait_for(self, cond, timeout_s: float = 5.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not cond():
-            if time.monotonic() > deadline:
-                raise AssertionError(f"timed out; got {self.messages[-5:]}")
-            await asyncio.sleep(0.01)
-
-
-async def retained(port: int, topic: str, timeout_s: float = 3.0, **kw) -> bytes | None:
-    """The retained payload of `topic`, as a new subscriber sees it."""
-    async with aiomqtt.Client("127.0.0.1", port, **kw) as c:
-        await c.subscribe(topic, qos=1)
-        try:
-            async with asyncio.timeout(timeout_s):
-                async for m in c.messages:
-                    if m.retain:
-                        return bytes(m.payload)
-        except TimeoutError:
-            return None
-    return None
 
 
 # ---------------------------------------------------------------- URL and credentials (no broker)
@@ -430,3 +378,108 @@ async def test_tls(make_broker, tmp_path):
     await asyncio.sleep(0.3)
     assert not pub2.connected and pub2.connect_failures >= 1
     await pub2.stop()
+
+
+# ---------------------------------------------------------------- the real daemon as an OS process
+
+READY_TIMEOUT_S = 20.0
+STATUS_NAMES = {s.name for s in Status}
+
+
+async def _until(cond, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+async def _ready(ops, d) -> None:
+    try:
+        await asyncio.to_thread(ops.notify.wait_for, "READY=1", READY_TIMEOUT_S)
+    except AssertionError:
+        raise AssertionError(f"daemon never READY; stderr:\n{d.stderr()[-3000:]}") from None
+
+
+def _check_mu_message(m: dict) -> None:
+    assert set(m) == {"time", "fl", "fr", "rl", "rr"}
+    for w in ("fl", "fr", "rl", "rr"):
+        assert set(m[w]) == {"mu", "status", "confidence", "mu_nls"}
+        assert m[w]["status"] in STATUS_NAMES
+        assert m[w]["mu"] is None or 0.0 <= m[w]["mu"] <= 2.0
+        assert m[w]["confidence"] is None or 0.0 <= m[w]["confidence"] <= 1.0
+
+
+async def test_daemon_publishes_estimates(ops, broker):
+    d = ops.daemon(mqtt_url=broker.url + "/est")
+    await _ready(ops, d)
+    async with Subscriber(broker.port, prefix="est") as sub:
+        await _until(lambda: sub.on("status") == [b"online"], 5, "retained online")
+        feeder = Feeder(ops.server, n_cycles=200)
+        feeder.start()
+        await asyncio.to_thread(feeder.join, 10)
+        await _until(lambda: sub.on("health"), 3, "a health message")
+        d.signal(signal.SIGTERM)
+        assert await asyncio.to_thread(d.wait, 5) == 0
+        await _until(lambda: sub.on("status")[-1:] == [b"offline"], 2, "offline")
+    mus = [json.loads(p) for p in sub.on("mu")]
+    t0 = feeder.gen.t0
+    fed = [m for m in mus if m["time"] < t0 + 2.0 - 1e-6]
+    assert len(fed) == 20  # 2 s of bus time at the default 10 Hz
+    assert fed[0]["time"] == pytest.approx(t0, abs=1e-3)
+    assert np.allclose(np.diff([m["time"] for m in mus]), 0.1, atol=1e-3)
+    for m in mus:
+        _check_mu_message(m)
+    health = json.loads(sub.on("health")[-1])
+    for key in ("cycles", "stale_inputs", "bad_frames", "queue_drops", "reconnects", "mqtt_queue_drops",
+                "mqtt_reconnects"):  # fmt: skip
+        assert isinstance(health[key], int), key
+    assert health["cycles"] >= 200 and health["bad_frames"] == 0 and health["mqtt_queue_drops"] == 0
+
+
+@pytest.mark.slow
+async def test_daemon_survives_broker_outage(ops, broker):
+    """Broker down 10 s mid-run: no CAN cycle lost, the loop never stalls (watchdog), MQTT resumes."""
+    cfg = "[mqtt]\nqueue_size = 20\nreconnect_initial_s = 0.2\nreconnect_max_s = 1.0\n"
+    d = ops.daemon(mqtt_url=broker.url + "/out", config_text=cfg)
+    await _ready(ops, d)
+    n = 1500  # 15 s at 100 Hz
+    feeder = Feeder(ops.server, n_cycles=n)
+    async with Subscriber(broker.port, prefix="out") as sub:
+        feeder.start()
+        await asyncio.sleep(2.0)
+        assert len(sub.on("mu")) >= 15
+    await asyncio.to_thread(broker.stop)
+    t_down = time.monotonic()
+    await asyncio.sleep(10.0)
+    await asyncio.to_thread(broker.start)
+    t_up = time.monotonic()
+    async with Subscriber(broker.port, prefix="out") as sub:
+        await _until(lambda: sub.on("status")[-1:] == [b"online"], 5, "online again")
+        t_resumed = time.monotonic()
+        await _until(lambda: len(sub.on("mu")) >= 5, 3, "mu after the outage")
+        await asyncio.to_thread(feeder.join, 20)
+        assert feeder.error is None and feeder.cycles_sent == n
+        await asyncio.sleep(0.1)
+        d.signal(signal.SIGTERM)
+        assert await asyncio.to_thread(d.wait, 5) == 0
+        await _until(lambda: sub.on("status")[-1:] == [b"offline"], 2, "offline")
+    print(f"outage {t_up - t_down:.1f} s; MQTT online again {t_resumed - t_up:.2f} s after the broker restarted")
+    assert t_resumed - t_up < 3.0  # backoff capped at 1 s
+    health = json.loads(sub.on("health")[-1])
+    assert health["cycles"] - health["timer_cycles"] == n  # every fed cycle assembled and estimated
+    assert health["dropped_cycles"] == 0 and health["queue_drops"] == 0
+    assert health["mqtt_reconnects"] >= 1
+    assert health["mqtt_queue_drops"] >= 50  # ~100 mu messages did not fit the 20-slot queue
+    for arb in (0x300, 0x301, 0x302, 0x303):  # CAN output was never interrupted
+        assert len(ops.listener.of(arb)) == health["cycles"]
+    watchdogs = [t for t, lines in ops.notify.messages if "WATCHDOG=1" in lines]
+    during = [t for t in watchdogs if t_down <= t <= t_up]
+    assert len(during) >= 40  # 0.2 s interval over 10 s
+    assert max(b - a for a, b in itertools.pairwise(watchdogs)) < 0.4
+    mus = [json.loads(p) for p in sub.on("mu")]
+    for m in mus:
+        _check_mu_message(m)
+    stderr = d.stderr()
+    assert stderr.count("MQTT connection to") == 1 and "lost" in stderr  # logged once, not per retry
+    assert stderr.count("MQTT reconnected") == 1

@@ -1,0 +1,119 @@
+"""The real daemon as an OS process: sd_notify sequence, SIGTERM/SIGINT clean exit within 1 s, SIGKILL -> last will.
+
+Transport and observers: tests/opsharness.py (python-can-remote on 127.0.0.1, a mosquitto broker from conftest).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import signal
+import time
+
+import cantools
+import pytest
+
+from tests.opsharness import (
+    TRFC_IDS,
+    TRFC_STATUS_ID,
+    Feeder,
+    Subscriber,
+    retained,
+)
+from trfcd.config import DEFAULT_DBC_FILE
+
+READY_TIMEOUT_S = 20.0  # imports + model load on a loaded 2-core machine
+
+
+_DB = cantools.database.load_file(str(DEFAULT_DBC_FILE))
+
+
+def _decode(arb_id: int, data: bytes) -> dict:
+    return _DB.get_message_by_frame_id(arb_id).decode(data, decode_choices=False)
+
+
+def _decode_status(data: bytes) -> dict:
+    return _decode(TRFC_STATUS_ID, data)
+
+
+async def _wait(cond, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+async def test_sdnotify_sequence_and_clean_exit(ops, broker, sig):
+    d = ops.daemon(mqtt_url=broker.url + "/ops")
+    try:
+        t_ready = await asyncio.to_thread(ops.notify.wait_for, "READY=1", READY_TIMEOUT_S)
+    except AssertionError:
+        raise AssertionError(f"daemon never READY; stderr:\n{d.stderr()[-3000:]}") from None
+    async with Subscriber(broker.port, prefix="ops") as sub:
+        await _wait(lambda: sub.on("status")[-1:] == [b"online"], 5, "retained online")
+        feeder = Feeder(ops.server, n_cycles=250)  # 2.5 s of bus traffic
+        feeder.start()
+        await asyncio.to_thread(feeder.join, 10)
+        assert feeder.error is None and feeder.cycles_sent == 250
+        await _wait(lambda: len(ops.listener.of(TRFC_IDS[0])) >= 250, 3, "all TRFC_FL frames")
+        await asyncio.sleep(0.1)
+        n_before_stop = len(ops.listener.frames)
+        t_sig = time.monotonic()
+        d.signal(sig)
+        rc = await asyncio.to_thread(d.wait, 5)
+        exit_s = time.monotonic() - t_sig
+        await _wait(lambda: sub.on("status")[-1:] == [b"offline"], 2, "offline on MQTT")
+        health_msgs = sub.on("health")
+
+    assert rc == 0, d.stderr()[-2000:]
+    print(f"{sig.name}: exit {exit_s * 1e3:.0f} ms after the signal")
+    assert exit_s < 1.0, f"exit took {exit_s:.3f} s"
+    assert "Traceback" not in d.stderr()
+
+    # sd_notify: READY=1 first, then WATCHDOG=1 (every WATCHDOG_USEC/2 = 0.2 s), STATUS= lines, STOPPING=1 last
+    fields = ops.notify.fields()
+    assert fields.index("READY=1") == 0
+    watchdogs = [t for t, lines in ops.notify.messages if "WATCHDOG=1" in lines]
+    assert len(watchdogs) >= 8 and watchdogs[0] > t_ready
+    gaps = [b - a for a, b in itertools.pairwise(watchdogs)]
+    assert max(gaps) < 0.4  # never missed the 0.4 s watchdog
+    status_lines = [f for f in fields if f.startswith("STATUS=")]
+    assert any("cycles" in f for f in status_lines), status_lines  # a periodic summary, not only READY's
+    t_stopping = ops.notify.wait_for("STOPPING=1", 0.1)
+    assert t_sig <= t_stopping <= t_sig + 1.0
+    assert all(t <= t_stopping for t, lines in ops.notify.messages if "WATCHDOG=1" in lines)
+
+    # the health published at shutdown: every fed cycle assembled, none dropped; after the feed stopped, the
+    # wall-clock timer closed the silent cycles. Every cycle sent its four TRFC frames, counters unbroken.
+    health = json.loads(health_msgs[-1])
+    assert health["state"] == "stopping"
+    assert health["cycles"] - health["timer_cycles"] == 250
+    assert health["dropped_cycles"] == 0 and health["queue_drops"] == 0 and health["bad_frames"] == 0
+    for arb in TRFC_IDS:
+        frames = [_decode(arb, data) for data in ops.listener.of(arb)]
+        assert len(frames) == health["cycles"], arb
+        assert all((b["counter"] - a["counter"]) % 16 == 1 for a, b in itertools.pairwise(frames))
+    tail = [data for arb, data, _ in ops.listener.frames[n_before_stop:] if arb == TRFC_STATUS_ID]
+    assert tail, "no TRFC_Status after the signal"
+    assert _decode_status(tail[-1])["daemon_state"] == 3  # STOPPING
+
+    assert await retained(broker.port, "ops/status") == b"offline"
+
+
+async def test_sigkill_publishes_last_will(ops, broker):
+    d = ops.daemon(mqtt_url=broker.url + "/kill", config_text="[mqtt]\nkeepalive_s = 5\n")
+    await asyncio.to_thread(ops.notify.wait_for, "READY=1", READY_TIMEOUT_S)
+    await _wait(lambda: True, 0, "")
+    deadline = time.monotonic() + 5
+    while await retained(broker.port, "kill/status", timeout_s=0.3) != b"online":
+        assert time.monotonic() < deadline, "never online"
+    d.signal(signal.SIGKILL)
+    await asyncio.to_thread(d.wait, 5)
+    t_kill = time.monotonic()
+    # no clean stop: the broker notices the closed TCP connection and publishes the will (retained)
+    while await retained(broker.port, "kill/status", timeout_s=0.3) != b"offline":
+        assert time.monotonic() - t_kill < 5, "no last will after SIGKILL"
+    assert "STOPPING=1" not in ops.notify.fields()
