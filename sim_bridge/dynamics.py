@@ -88,6 +88,10 @@ P_NAMES = (
     "fs0_r",
     "fz0_f",  # static tire load per front corner (N)
     "fz0_r",
+    "brake_front_share",
+    "t_brake_max",
+    "kappa_sc1",
+    "kappa_sc2",
 )
 PI = {name: i for i, name in enumerate(P_NAMES)}
 N_PARAM = len(P_NAMES)
@@ -200,17 +204,8 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
     arb_f = P[20] * (s[0] - s[1])
     arb_r = P[21] * (s[2] - s[3])
 
-    # cruise controller: total drive torque
-    err = u_set - U
-    t_tot = P[40] * err + P[41] * x[SINT]
-    t_lim = P[39] * (2.0 if P[38] != 2.0 else 4.0)
-    saturated = False
-    if t_tot > t_lim:
-        t_tot = t_lim
-        saturated = True
-    elif t_tot < -t_lim:
-        t_tot = -t_lim
-        saturated = True
+    fx_w = np.empty(4)
+    m_roll = np.empty(4)
 
     for i in range(4):
         front = i < 2
@@ -245,16 +240,8 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
         # relaxation (first order in distance travelled)
         dx[STANA + i] = (vyw - avx * tana) / P[25]
         dx[SKAP + i] = ((rw * x[SOMEGA + i] - vxw) - avx * kap) / P[26]
-        # wheel torque
-        if P[38] == 0.0:
-            tq = 0.5 * t_tot if not front else 0.0
-        elif P[38] == 1.0:
-            tq = 0.5 * t_tot if front else 0.0
-        else:
-            tq = 0.25 * t_tot
-        om = x[SOMEGA + i]
-        m_roll = P[15] * fz * rw * math.tanh(om / 0.5)
-        dx[SOMEGA + i] = (tq - rw * fxw - m_roll) / P[12]
+        fx_w[i] = fxw
+        m_roll[i] = P[15] * fz * rw * math.tanh(x[SOMEGA + i] / 0.5)  # rolling resistance moment
         # forces to the yaw frame
         fx_y = fxw * cd - fyw * sdl
         fy_y = fxw * sdl + fyw * cd
@@ -279,11 +266,45 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
             aux[16 + i] = alpha_r
             aux[20 + i] = kap
             aux[24 + i] = s[i]
-            aux[28 + i] = tq
 
     drag = P[9] * U * abs(U)
     ax_y = (sum_fx - drag) / m
     ay_y = sum_fy / m
+
+    # PID cruise controller on the speed, derivative on the measurement; output: total drive torque (N m),
+    # split equally over the driven wheels (independent motors).
+    err = u_set - U
+    t_tot = P[40] * err + P[41] * x[SINT] - P[42] * (ax_y + r * V)
+    # Drive (+) goes to the driven wheels' motors; braking (-) to all four friction brakes (front share
+    # P[48]), which only oppose the wheel's rotation. An ABS/TCS fades each wheel's torque out between
+    # |kappa| = P[50] and P[51] when the torque pushes the slip further that way.
+    n_driven = 2.0 if P[38] != 2.0 else 4.0
+    t_lim = P[39] * n_driven if t_tot >= 0.0 else 2.0 * P[49] / max(P[48], 1.0 - P[48], 0.5)
+    saturated = False
+    if t_tot > t_lim:
+        t_tot = t_lim
+        saturated = True
+    elif t_tot < -t_lim:
+        t_tot = -t_lim
+        saturated = True
+    for i in range(4):
+        front = i < 2
+        om = x[SOMEGA + i]
+        if t_tot >= 0.0:
+            driven = P[38] == 2.0 or (P[38] == 0.0 and not front) or (P[38] == 1.0 and front)
+            tq = t_tot / n_driven if driven else 0.0
+        else:
+            share = P[48] if front else 1.0 - P[48]
+            tq = 0.5 * share * t_tot * math.tanh(om / 0.5)
+        kap = x[SKAP + i]
+        if tq * kap > 0.0:
+            ak = abs(kap)
+            if ak > P[50]:
+                tq *= max(0.0, (P[51] - ak) / (P[51] - P[50]))
+                saturated = True  # slip-limited: hold the integrator too
+        dx[SOMEGA + i] = (tq - rw * fx_w[i] - m_roll[i]) / P[12]
+        if aux.shape[0] > 0:
+            aux[28 + i] = tq
     dx[SX] = U * math.cos(x[SPSI]) - V * math.sin(x[SPSI])
     dx[SY] = U * math.sin(x[SPSI]) + V * math.cos(x[SPSI])
     dx[SPSI] = r
@@ -367,8 +388,9 @@ def _derived(x, P, delta, mu, u_set, out, dx, aux):  # pragma: no cover - compil
 
 
 @njit(cache=True)
-def integrate(x0, P, delta_half, mu_half, u_set, dt, substeps, n_skip, n_out):  # pragma: no cover - compiled
-    """Fixed-step RK4 from x0; inputs on the half-step grid (row 2k = step k's start, 2k+1 its midpoint).
+def integrate(x0, P, delta_half, mu_half, u_half, dt, substeps, n_skip, n_out):  # pragma: no cover - compiled
+    """Fixed-step RK4 from x0; inputs (steer, mu, set speed) on the half-step grid (row 2k = step k's start, 2k+1
+    its midpoint).
 
     Runs n_skip + n_out output intervals of `substeps` steps each; returns (n_out, N_DERIVED) derived rows taken
     at the start of each of the last n_out intervals (the first n_skip are the hidden settling pre-roll) and the
@@ -388,23 +410,26 @@ def integrate(x0, P, delta_half, mu_half, u_set, dt, substeps, n_skip, n_out):  
     step = 0
     for j in range(n_skip + n_out):
         if j >= n_skip:
-            _derived(x, P, delta_half[2 * step], mu_half[2 * step], u_set, out[j - n_skip], dx, aux)
+            _derived(x, P, delta_half[2 * step], mu_half[2 * step], u_half[2 * step], out[j - n_skip], dx, aux)
         for _ in range(substeps):
             d0 = delta_half[2 * step]
             d1 = delta_half[2 * step + 1]
             d2 = delta_half[2 * step + 2]
             m0 = mu_half[2 * step]
             m1 = mu_half[2 * step + 1]
-            rhs(x, P, d0, m0, u_set, k1, noaux)
+            u0 = u_half[2 * step]
+            u1 = u_half[2 * step + 1]
+            u2 = u_half[2 * step + 2]
+            rhs(x, P, d0, m0, u0, k1, noaux)
             for i in range(n):
                 xt[i] = x[i] + 0.5 * dt * k1[i]
-            rhs(xt, P, d1, m1, u_set, k2, noaux)
+            rhs(xt, P, d1, m1, u1, k2, noaux)
             for i in range(n):
                 xt[i] = x[i] + 0.5 * dt * k2[i]
-            rhs(xt, P, d1, m1, u_set, k3, noaux)
+            rhs(xt, P, d1, m1, u1, k3, noaux)
             for i in range(n):
                 xt[i] = x[i] + dt * k3[i]
-            rhs(xt, P, d2, m1, u_set, k4, noaux)
+            rhs(xt, P, d2, m1, u2, k4, noaux)
             for i in range(n):
                 x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
             step += 1

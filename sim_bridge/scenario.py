@@ -134,10 +134,15 @@ class SensorParams:
     gyro_noise_density_rad_s_rthz: float = math.radians(0.01)  # MTi-100: 0.01 deg/s/sqrt(Hz)
     gyro_bias_sigma_rad_s: float = math.radians(20.0 / 3600.0)  # in-run bias stability 10 deg/h, x2 margin
     gyro_bias_tau_s: float = 120.0
-    gnss_velocity_sigma_m_s: float = 0.07  # per horizontal axis (~0.1 m/s horizontal), Gauss-Markov
-    gnss_velocity_vertical_sigma_m_s: float = 0.1
+    # GNSS/INS velocity resolved in body axes: the navigation velocity error (MTi-G class 0.05 m/s per axis,
+    # Gauss-Markov) plus the speed projected through the heading/pitch error (0.2 deg class): at 30 m/s the
+    # lateral error is sqrt(0.05^2 + (30 * 0.0035)^2) = 0.12 m/s, DESIGN's "0.1 m/s (1 sigma at 30 m/s)".
+    gnss_velocity_sigma_m_s: float = 0.05  # per horizontal axis
+    gnss_velocity_vertical_sigma_m_s: float = 0.08
     gnss_velocity_tau_s: float = 1.0  # GNSS/INS velocity error correlation time
     gnss_velocity_white_m_s: float = 0.01  # uncorrelated part per 10 ms sample
+    attitude_error_sigma_rad: float = math.radians(0.2)  # heading / pitch error of the INS (Gauss-Markov)
+    attitude_error_tau_s: float = 20.0
     encoder_counts_per_rev: float = 2048.0  # wheel encoder / motor resolver counts per wheel revolution
     steering_sigma_rad: float = 1e-4  # road-wheel angle sensor noise (0.1 deg steering-wheel sensor / ratio)
     suspension_sigma_m: float = 1e-4  # suspension potentiometer noise
@@ -145,7 +150,8 @@ class SensorParams:
     torque_rel_sigma: float = 0.01  # plus 1 % of the torque (motor model error, white)
 
     def validate(self) -> list[tuple[str, str]]:
-        bad = [n for n in ("accel_bias_tau_s", "gyro_bias_tau_s", "gnss_velocity_tau_s", "encoder_counts_per_rev")]
+        bad = ["accel_bias_tau_s", "gyro_bias_tau_s", "gnss_velocity_tau_s", "attitude_error_tau_s"]
+        bad.append("encoder_counts_per_rev")
         return [(n, f"must be > 0, got {getattr(self, n)!r}") for n in bad if not getattr(self, n) > 0]
 
 
@@ -166,6 +172,7 @@ class Scenario:
     vehicle_overrides: dict[str, Any] = field(default_factory=dict)
     sensors: SensorParams = SensorParams()
     settle_s: float | None = None  # hidden pre-roll before t = 0 (None: automatic)
+    speed_profile: Profile | None = None  # cruise set speed over time (m/s); None: constant speed_m_s
     t0_s: float = DEFAULT_T0_S
     description: str = ""
     source: str = "<dict>"
@@ -180,6 +187,13 @@ class Scenario:
             idx = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(vals) - 1)
             out[:, w] = vals[idx]
         return out
+
+    def set_speed_at(self, t_s: np.ndarray) -> np.ndarray:
+        """Cruise set speed (m/s) at scenario times t_s."""
+        t = np.asarray(t_s, dtype=float)
+        if self.speed_profile is None:
+            return np.full(t.shape, self.speed_m_s)
+        return self.speed_profile.evaluate(t)
 
     def vehicle(self, base: VehicleParams | None = None) -> VehicleParams:
         """The simulated car: `base` (default configs/vehicle.toml) with this scenario's [vehicle] overrides."""
@@ -204,6 +218,7 @@ _TOP_KEYS = {
     "mu",
     "vehicle",
     "sensors",
+    "speed_profile",
 }
 
 
@@ -286,6 +301,16 @@ def scenario_from_dict(data: dict[str, Any], *, name: str = "scenario", source: 
             raise ConfigError(f"{file}: settle_s: must be >= 0, got {settle}")
     t0 = _num(data, "t0_s", file, "", DEFAULT_T0_S)
 
+    speed_profile = None
+    if "speed_profile" in data:
+        speed_profile = _profile(data["speed_profile"], file, "speed_profile")
+        v0 = float(speed_profile.evaluate(np.zeros(1))[0])
+        if abs(v0 - speed) > 1e-9:
+            raise ConfigError(f"{file}: speed_profile: starts at {v0} m/s, but speed_m_s is {speed}")
+        probe = speed_profile.evaluate(np.linspace(0.0, duration, 2001))
+        if probe.min() < 0.5 or probe.max() > 70.0:
+            raise ConfigError(f"{file}: speed_profile: set speed must stay in [0.5, 70] m/s")
+
     # steering
     st = data.get("steering", {"input": "road_wheel", "type": "constant", "value": 0.0})
     if not isinstance(st, dict):
@@ -357,6 +382,7 @@ def scenario_from_dict(data: dict[str, Any], *, name: str = "scenario", source: 
         vehicle_overrides=overrides,
         sensors=sensors,
         settle_s=settle,
+        speed_profile=speed_profile,
         t0_s=t0,
         description=description,
         source=file,

@@ -3,8 +3,8 @@
 - IMU (Xsens MTi 100-series class): specific force and body rates with white noise (the data sheet's noise
   density sampled at 100 Hz: sigma = density * sqrt(fs / 2)) plus a slowly wandering bias (first-order
   Gauss-Markov, stationary sigma and correlation time).
-- GNSS/INS velocity in body axes: time-correlated Gauss-Markov error (~0.1 m/s horizontal, tau ~1 s) plus a
-  small white part.
+- GNSS/INS velocity in body axes: time-correlated Gauss-Markov error (0.05 m/s per axis, tau 1 s), a small white
+  part, and the speed projected through a slowly wandering heading/pitch error (0.2 deg): ~0.1 m/s at 30 m/s.
 - Wheel encoders: the count difference over each 10 ms window (quantisation of the wheel angle, so the error
   does not accumulate), from a random initial phase.
 - Steering, suspension and torque sensors: white noise.
@@ -86,6 +86,10 @@ def apply_sensors(truth: dict[str, np.ndarray], scenario: Scenario, vehicle: Veh
         )
         vel += gauss_markov(rng, n, 3, k, sp.gnss_velocity_tau_s, CYCLE_S) * gm_sigma[None, :]
         vel += k * sp.gnss_velocity_white_m_s * rng.standard_normal((n, 3))
+        att = gauss_markov(rng, n, 2, k * sp.attitude_error_sigma_rad, sp.attitude_error_tau_s, CYCLE_S)
+        speed = truth["u"]
+        vel[:, 1] += speed * att[:, 0]  # heading error rotates the velocity into the lateral axis
+        vel[:, 2] -= speed * att[:, 1]  # pitch error into the vertical axis
         omega = encoder_speed(omega, sp.encoder_counts_per_rev / k, rng)
         delta += k * sp.steering_sigma_rad * rng.standard_normal((n, 4))
         hz += k * sp.suspension_sigma_m * rng.standard_normal((n, 4))

@@ -120,6 +120,10 @@ def pack_params(v: VehicleParams) -> np.ndarray:
         "fs0_r": fz0_r - mu_r * g,
         "fz0_f": fz0_f,
         "fz0_r": fz0_r,
+        "brake_front_share": dr.brake_front_share,
+        "t_brake_max": dr.max_brake_torque_n_m,
+        "kappa_sc1": dr.slip_control_kappa,
+        "kappa_sc2": dr.slip_control_kappa_max,
     }
     P = np.array([vals[name] for name in dyn.P_NAMES], dtype=np.float64)
     return P
@@ -165,12 +169,13 @@ def _settle_time(scenario: Scenario, delta0: np.ndarray) -> float:
 
 
 def _inputs(scenario: Scenario, vehicle: VehicleParams, settle_s: float, n_steps: int):
-    """Road-wheel angles and friction on the half-step grid, including the settling pre-roll."""
+    """Road-wheel angles, friction and set speed on the half-step grid, including the settling pre-roll."""
     n_settle = round(settle_s / STEP_S)
     j = np.arange(2 * (n_settle + n_steps) + 1)
     t = (j * 0.5 - n_settle) * STEP_S  # scenario time of each half-step
     delta = road_wheel_angles_rad(scenario, vehicle, np.maximum(t, 0.0))
     mu = scenario.mu_at(np.maximum(t, 0.0))
+    u_set = scenario.set_speed_at(np.maximum(t, 0.0))
     if n_settle:
         pre = t < 0.0
         delta0 = delta[np.argmax(~pre)] if np.any(~pre) else delta[-1]
@@ -178,7 +183,7 @@ def _inputs(scenario: Scenario, vehicle: VehicleParams, settle_s: float, n_steps
         frac = np.clip((t[pre] + settle_s) / ramp_s, 0.0, 1.0)
         ease = frac * frac * (3.0 - 2.0 * frac)  # smoothstep
         delta[pre] = ease[:, None] * delta0[None, :]
-    return np.ascontiguousarray(delta), np.ascontiguousarray(mu)
+    return np.ascontiguousarray(delta), np.ascontiguousarray(mu), np.ascontiguousarray(u_set)
 
 
 def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimResult:
@@ -194,9 +199,9 @@ def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimRes
     n_settle_out = round(settle_s / CYCLE_S)
     settle_s = n_settle_out * CYCLE_S
     n_steps = n_out * SUBSTEPS
-    delta_half, mu_half = _inputs(scenario, v, settle_s, n_steps)
+    delta_half, mu_half, u_half = _inputs(scenario, v, settle_s, n_steps)
     x0 = initial_state(P, scenario.speed_m_s)
-    out, _ = dyn.integrate(x0, P, delta_half, mu_half, float(scenario.speed_m_s), STEP_S, SUBSTEPS, n_settle_out, n_out)
+    out, _ = dyn.integrate(x0, P, delta_half, mu_half, u_half, STEP_S, SUBSTEPS, n_settle_out, n_out)
     if not np.all(np.isfinite(out)):
         log.warning("scenario %s: non-finite states in the simulation output", scenario.name)
     truth: dict[str, np.ndarray] = {}

@@ -171,3 +171,31 @@ def test_sensor_noise_levels_match_the_data_sheet():
     assert np.corrcoef(ev[:-10], ev[10:])[0, 1] > 0.8  # correlated over 0.1 s
     load = load_vehicle()
     assert load.body.mass_kg > 0
+
+
+def test_speed_profile_drive_and_brake_without_locking():
+    """Accelerate then brake hard on a slippery road: the cruise PID tracks, torque signs follow the contract
+    (drive +, brake -), and the ABS/TCS keeps the wheels rolling (|kappa| bounded, omega > 0)."""
+    r = run(
+        {
+            "duration_s": 12.0,
+            "speed_m_s": 12.0,
+            "speed_profile": {
+                "type": "table",
+                "points": [[0.0, 12.0], [1.0, 12.0], [4.0, 18.0], [6.0, 18.0], [7.0, 6.0]],
+            },
+            "mu": 0.3,
+        }
+    )
+    tr = r.truth
+    t = r.scenario_time_s
+    assert np.all(tr["torque"][(t > 1.5) & (t < 3.5)][:, 2:] > 50.0)  # rear motors drive
+    assert np.all(tr["torque"][(t > 1.5) & (t < 3.5)][:, :2] == 0.0)  # fronts are not driven
+    braking = (t > 6.2) & (t < 7.5)
+    assert np.all(tr["torque"][braking] < 0.0)  # all four brakes
+    assert np.all(tr["omega"] > 0.0)
+    assert np.max(np.abs(tr["kappa"])) < 0.25
+    g = r.vehicle.body.gravity_m_s2
+    assert np.min(tr["ax_yaw"]) > -0.3 * g * 1.05  # cannot brake harder than mu g
+    assert np.min(tr["ax_yaw"]) < -0.2 * g  # but uses most of it
+    assert tr["U"][-1] == pytest.approx(6.0, abs=0.5)

@@ -135,10 +135,18 @@ class Drivetrain:
     cruise_kp_n_m_per_m_s: float = 1500.0
     cruise_ki_n_m_per_m: float = 400.0
     cruise_kd_n_m_s2_per_m: float = 0.0
+    brake_front_share: float = 0.6  # share of a braking demand on the front friction brakes (simulator)
+    max_brake_torque_n_m: float = 1500.0  # per wheel (simulator)
+    slip_control_kappa: float = 0.10  # ABS/TCS: wheel torque fades out from this |kappa| ... (simulator)
+    slip_control_kappa_max: float = 0.20  # ... to zero at this |kappa|
 
     def validate(self) -> list[tuple[str, str]]:
         if self.driven not in ("rear", "front", "all"):
             return [("driven", f"must be 'rear', 'front' or 'all', got {self.driven!r}")]
+        if not 0.0 <= self.brake_front_share <= 1.0:
+            return [("brake_front_share", f"must be in [0, 1], got {self.brake_front_share!r}")]
+        if not 0.0 < self.slip_control_kappa < self.slip_control_kappa_max:
+            return [("slip_control_kappa", "must satisfy 0 < slip_control_kappa < slip_control_kappa_max")]
         return []
 
 
