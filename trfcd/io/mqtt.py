@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 DEFAULT_PREFIX = "trfcd"
 DEFAULT_PORTS = {"mqtt": 1883, "mqtts": 8883}
 CREDENTIAL_NAME = "mqtt-password"  # systemd LoadCredential= name
+CONNECT_TIMEOUT_S = 2.0  # TCP connect timeout to the broker
 
 
 @dataclass(frozen=True)
@@ -351,7 +352,7 @@ class MqttPublisher:
 
     def _client(self) -> aiomqtt.Client:
         s = self.settings
-        return aiomqtt.Client(
+        client = aiomqtt.Client(
             s.url.host,
             s.url.port,
             username=s.url.username,
@@ -363,6 +364,12 @@ class MqttPublisher:
             timeout=5.0,
             logger=logging.getLogger("trfcd.io.mqtt.paho"),
         )
+        # aiomqtt runs paho's blocking TCP connect in the loop's default executor; asyncio.run() joins that thread
+        # at exit, so a broker host that drops SYNs would hold a shutdown for paho's 5 s default. 2 s bounds it.
+        paho = getattr(client, "_client", None)
+        if paho is not None and hasattr(paho, "connect_timeout"):
+            paho.connect_timeout = CONNECT_TIMEOUT_S
+        return client
 
     async def _run(self) -> None:
         s = self.settings
