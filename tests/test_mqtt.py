@@ -483,3 +483,4 @@ async def test_daemon_survives_broker_outage(ops, broker):
     stderr = d.stderr()
     assert stderr.count("MQTT connection to") == 1 and "lost" in stderr  # logged once, not per retry
     assert stderr.count("MQTT reconnected") == 1
+    assert "unreachable" not in stderr  # the failed attempts while down are not logged one by one

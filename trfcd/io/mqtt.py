@@ -411,6 +411,7 @@ class MqttPublisher:
                     return
                 if was_connected:
                     lost_at = time.monotonic()
+                    failures_logged = True  # the failed attempts that follow are part of this one state change
                     log.warning(
                         "MQTT connection to %s lost (%s); reconnecting with backoff up to %.1f s",
                         s.broker,
