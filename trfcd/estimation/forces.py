@@ -21,6 +21,7 @@ run of consecutive failures). The first cycle after a reset initialises from the
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,35 +86,22 @@ class ForceObserver:
         """Advance both filters by one cycle of dt_s seconds with the bus signals of `sample`."""
         acc, gyro, vel = sample.accel, sample.gyro, sample.velocity
         omega, delta, hz, torque = sample.omega, sample.delta, sample.hz, sample.torque
-        if not (
-            np.isfinite(acc).all()
-            and np.isfinite(gyro).all()
-            and np.isfinite(vel).all()
-            and np.isfinite(omega).all()
-            and np.isfinite(delta).all()
-            and np.isfinite(hz).all()
-            and np.isfinite(torque).all()
-            and np.isfinite(dt_s)
-            and dt_s > 0.0
-        ):
+        # one finiteness test over all inputs (a NaN/inf anywhere makes the sum non-finite)
+        if not (math.isfinite(float(np.concatenate((acc, gyro, vel, omega, delta, hz, torque)).sum())) and dt_s > 0.0):
             return self._invalid("non-finite input")
-        first = not (self.vertical.initialised and self.planar.initialised)
-        vf = self.vertical
-        vf.step(hz, acc, gyro, dt_s)
+        vf, pf = self.vertical, self.planar
+        first = not (vf.initialised and pf.initialised)
+        vf.step(hz, acc, gyro, dt_s, float(vel[0]))
         fz = vf.fz()
-        pf = self.planar
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s)
-        if not (
-            np.isfinite(vf.x).all() and np.isfinite(vf.P).all() and np.isfinite(pf.x).all() and np.isfinite(pf.P).all()
-        ):
+        if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")
         self._failing = False
-        fy_var = np.diagonal(pf.P)[FY]
         return Forces(
             fx=pf.x[FX].copy(),
             fy=pf.x[FY].copy(),
             fz=fz,
             valid=not first,
             fz_std=vf.fz_std(),
-            fy_std=np.sqrt(np.maximum(fy_var, 0.0)),
+            fy_std=np.sqrt(np.maximum(pf.P.diagonal()[FY], 0.0)),
         )

@@ -64,6 +64,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 
 from trfcd.params import VehicleParams
 
@@ -74,7 +75,6 @@ FX = slice(7, 11)
 FY = slice(11, 15)
 N_MEAS = 9  # u, v, r, omega x4, f_x, f_y
 
-C_LOAD_EXPONENT = 0.0  # cornering stiffness grows sub-linearly with load (see PlanarEKF.cornering_stiffness)
 V_MIN_M_S = 1.0  # slip kinematics use at least this speed (standstill has no slip angle)
 KAPPA_MAX = 0.9
 
@@ -105,19 +105,16 @@ def dugoff_combined(
     lambda = mu Fz (1 - |kappa|) / (2 sqrt((C_s kappa)^2 + (C_a tan a)^2)), f = (2 - lambda) lambda if lambda < 1
     else 1; Fy = -C_a tan(a) f / (1 - |kappa|). Returns (Fy, f, dFy/dmu, C_a dFy/dC_a) (N), broadcasting over
     any shape. The sensitivities are those of the pure-lateral model (kappa enters only through 1 - |kappa|).
+    With l = min(lambda, 1) the two branches are one expression: f = (2 - l) l, dFy/dmu = Fy_lin (2 - 2 l) l / mu,
+    C dFy/dC = Fy_lin l^2.
     """
-    ak = np.abs(kappa)
-    one_m = 1.0 - ak
+    one_m = 1.0 - np.abs(kappa)
     cat = c_alpha * tan_alpha
     s = np.sqrt((c_sigma * kappa) ** 2 + cat * cat)
-    lam = mu * np.maximum(fz, 0.0) * one_m / (2.0 * np.maximum(s, 1e-9))
-    sat = lam < 1.0
-    f = np.where(sat, (2.0 - lam) * lam, 1.0)
+    lam = np.minimum(mu * np.maximum(fz, 0.0) * one_m / (2.0 * np.maximum(s, 1e-9)), 1.0)
+    f = (2.0 - lam) * lam
     lin = -cat / one_m  # the linear (unsaturated) force
-    fy = lin * f
-    dmu = np.where(sat, lin * (2.0 - 2.0 * lam) * lam / mu, 0.0)
-    dc = np.where(sat, lin * lam * lam, lin)
-    return fy, f, dmu, dc
+    return lin * f, f, lin * (2.0 - 2.0 * lam) * lam / mu, lin * lam * lam
 
 
 class PlanarEKF:
@@ -129,7 +126,9 @@ class PlanarEKF:
 
     def __init__(self, vehicle: VehicleParams) -> None:
         body, wheel, est = vehicle.body, vehicle.wheel, vehicle.estimator
-        self.m = body.mass_kg
+        self.m_nominal = body.mass_kg
+        self.izz_nominal = body.izz_kg_m2
+        self.m = body.mass_kg  # the mass in use (set_mass_scale), kg
         self.izz = body.izz_kg_m2
         self.g = body.gravity_m_s2
         self.cda = 0.5 * body.air_density_kg_m3 * body.drag_area_m2
@@ -140,8 +139,6 @@ class PlanarEKF:
         self.iw = wheel.inertia_kg_m2
         self.f_roll = wheel.rolling_resistance
         self.c_alpha = np.array([est.cornering_stiffness_front_n_rad] * 2 + [est.cornering_stiffness_rear_n_rad] * 2)
-        self.fz_nominal = vehicle.tire.nominal_load_n
-        self.c_load_exp = C_LOAD_EXPONENT
         self.c_sigma = est.longitudinal_stiffness_n
         self.mu = est.ekf_mu
         self.sigma_y = vehicle.tire.relaxation_length_lat_m
@@ -159,34 +156,71 @@ class PlanarEKF:
         self.R = np.diag(
             [SIGMA_GNSS_M_S**2] * 2 + [SIGMA_GYRO_RAD_S**2] + [SIGMA_WHEEL_RAD_S**2] * 4 + [SIGMA_ACCEL_M_S2**2] * 2
         )
+        self.K = np.zeros((N_STATE, N_MEAS))
         self.z = np.zeros(N_MEAS)
         self.hx = np.zeros(N_MEAS)
-        # perturbation batch for the numerical Jacobian of the Dugoff prior w.r.t. (u, v, r)
-        self._eps = np.array([0.0, 1e-3, 1e-3, 1e-5])
-        self._diag_omega = np.arange(3, 7)
+        # perturbation batch (rows: nominal, +du, +dv, +dr) for the Jacobian of the Dugoff prior w.r.t. u, v, r
+        self._eps = np.array([1e-3, 1e-3, 1e-5])[:, None]
+        self._du = np.array([0.0, 1e-3, 0.0, 0.0])[:, None]
+        self._dv = np.array([0.0, 0.0, 1e-3, 0.0])[:, None]
+        self._dr = np.array([0.0, 0.0, 0.0, 1e-5])[:, None]
+        self._diag_all = np.arange(N_STATE)
         self._diag_fx = np.arange(7, 11)
         self._diag_fy = np.arange(11, 15)
         self._qdiag = np.empty(N_STATE)
         self._qdiag[U] = self._qdiag[V] = SIGMA_UV_M_S**2
         self._qdiag[R_] = SIGMA_R_RAD_S**2
         self._qdiag[OMEGA] = SIGMA_OMEGA_RAD_S**2
+        self._dt = -1.0
+        self._xw_l = self.xw.tolist()
+        self._yw_l = self.yw.tolist()
+        self._ca_l = self.c_alpha.tolist()
+        # flat indices of the variable entries of F, in the order step() fills self._fvals
+        idx = []
+        for i in range(4):
+            fx, fy = 7 + i, 11 + i
+            idx += [
+                (U, fx),
+                (U, fy),
+                (V, fx),
+                (V, fy),
+                (R_, fx),
+                (R_, fy),
+                (fx, fx),
+                (fy, fy),
+                (fy, U),
+                (fy, V),
+                (fy, R_),
+            ]
+        idx += [(U, U), (U, V), (U, R_), (V, U), (V, V), (V, R_)]
+        self._f_idx = np.array([a * N_STATE + b for a, b in idx])
+        self._fvals = [0.0] * len(idx)
+        hidx = []
+        for i in range(4):
+            hidx += [(7, 7 + i), (7, 11 + i), (8, 7 + i), (8, 11 + i)]
+        hidx += [(7, U), (8, U)]
+        self._h_idx = np.array([a * N_STATE + b for a, b in hidx])
+        self._hvals = [0.0] * len(hidx)
+        self._q_diag_flat = np.arange(N_STATE) * (N_STATE + 1)
         self.initialised = False
 
-    # ---- tire / kinematics ----------------------------------------------------------------------------------
-    def cornering_stiffness(self, fz: np.ndarray) -> np.ndarray:
-        """C_alpha (N/rad) at load fz: the data-sheet value at the nominal load, scaled (Fz / Fz0)^zeta."""
-        return self.c_alpha * (np.maximum(fz, 0.05 * self.fz_nominal) / self.fz_nominal) ** self.c_load_exp
+    def set_mass_scale(self, scale: float) -> None:
+        """Use mass and yaw inertia = data sheet x scale (a payload spread like the car's own mass)."""
+        self.m = self.m_nominal * scale
+        self.izz = self.izz_nominal * scale
 
+    # ---- tire / kinematics ----------------------------------------------------------------------------------
     def slips(self, u, v, r, omega, cd, sd, tan_d):
-        """Slip angle tangents (paper eq. 1) and slip ratios; u, v, r may be (k, 1) columns for a batch."""
+        """Slip angle tangents (paper eq. 1), slip ratios and |vx| (guarded) per wheel; u, v, r may be (k, 1)."""
         vx = u - self.yw * r
         vy = v + self.xw * r
         vxg = np.maximum(np.abs(vx), V_MIN_M_S)
         ratio = vy / vxg
-        # tan(atan(vy/vx) - delta)
-        tan_a = (ratio - tan_d) / (1.0 + ratio * tan_d)
+        tan_a = (ratio - tan_d) / (1.0 + ratio * tan_d)  # tan(atan(vy / vx) - delta)
         vxw = vx * cd + vy * sd
-        kappa = np.clip((self.rw * omega - vxw) / np.maximum(np.abs(vxw), V_MIN_M_S), -KAPPA_MAX, KAPPA_MAX)
+        kappa = np.minimum(
+            np.maximum((self.rw * omega - vxw) / np.maximum(np.abs(vxw), V_MIN_M_S), -KAPPA_MAX), KAPPA_MAX
+        )
         return tan_a, kappa, vxg
 
     def reset(self) -> None:
@@ -202,9 +236,17 @@ class PlanarEKF:
         cd, sd = np.cos(delta), np.sin(delta)
         tan_a, kappa, _ = self.slips(x[U], x[V], x[R_], omega, cd, sd, np.tan(delta))
         x[FX] = (torque - self.f_roll * fz * self.rw * np.tanh(omega / 0.5)) / self.rw
-        x[FY] = dugoff_combined(tan_a, kappa, fz, self.mu, self.cornering_stiffness(fz), self.c_sigma)[0]
+        x[FY] = dugoff_combined(tan_a, kappa, fz, self.mu, self.c_alpha, self.c_sigma)[0]
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = True
+
+    def _set_dt(self, dt: float) -> None:
+        """The entries of F that depend only on dt."""
+        self._dt = dt
+        F = self.F
+        F[:] = 0.0
+        F[np.arange(7), np.arange(7)] = 1.0  # u, v, r, omega (variable entries are overwritten each step)
+        F[np.arange(3, 7), self._diag_fx] = -dt * self.rw / self.iw  # I_w domega/dt = -R Fx + ...
 
     # ---- filter ---------------------------------------------------------------------------------------------
     def step(
@@ -220,139 +262,188 @@ class PlanarEKF:
         theta: float,
         dt: float,
     ) -> None:
-        """One predict + correct cycle (SI units; arrays of 4 in wheel order fl fr rl rr)."""
+        """One predict + correct cycle (SI units; arrays of 4 in wheel order fl fr rl rr).
+
+        The per-wheel model (slip kinematics, Dugoff prior and its analytic Jacobian, body forces) is written in
+        scalar Python on purpose: a numpy call on a 4-element array costs ~1 us of overhead, ~20x the arithmetic,
+        and numpy is kept for the 15 x 15 covariance algebra (benchmarks/forces_accuracy.py prints the step time).
+        """
         if not self.initialised:
             self.initialise(vel, gyro, omega, delta, torque, fz)
             return
+        if dt != self._dt:
+            self._set_dt(dt)
         x = self.x
-        m, izz, rw, iw = self.m, self.izz, self.rw, self.iw
-        u, v, r = x[U], x[V], x[R_]
-        om = x[OMEGA]
-        fxs = x[FX]
-        fys = x[FY]
-        cd = np.cos(delta)
-        sd = np.sin(delta)
-        tan_d = sd / cd
-        xw, yw = self.xw, self.yw
-
-        # --- tire prior (batch: nominal, +du, +dv, +dr) for the Jacobian w.r.t. u, v, r
-        eps = self._eps
-        uu = np.array([u, u + eps[1], u, u])[:, None]
-        vv = np.array([v, v, v + eps[2], v])[:, None]
-        rr = np.array([r, r, r, r + eps[3]])[:, None]
-        tan_a, kappa, vxg = self.slips(uu, vv, rr, om, cd, sd, tan_d)
-        fy_d, _f, dmu, dc = dugoff_combined(tan_a, kappa, fz, self.mu, self.cornering_stiffness(fz), self.c_sigma)
-        fy_dug = fy_d[0]
-        dfy_du = (fy_d[1] - fy_dug) / eps[1]
-        dfy_dv = (fy_d[2] - fy_dug) / eps[2]
-        dfy_dr = (fy_d[3] - fy_dug) / eps[3]
-        vref = vxg[0]
-        beta_y = 1.0 - np.exp(-dt * vref / self.sigma_y)
-        tau_x = iw * vref / (rw * rw * self.c_sigma) + self.sigma_x / vref
-        beta_x = 1.0 - np.exp(-dt / tau_x)
-
-        # --- quasi-static wheel balance (the Fx prior)
-        m_roll = self.f_roll * fz * rw * np.tanh(om / 0.5)
-        ax_meas = float(accel[0]) - self.g * math.sin(theta)
-        fx_qs = (torque - m_roll - iw * ax_meas / rw) / rw
-
-        # --- body dynamics
-        fxb = fxs * cd - fys * sd
-        fyb = fxs * sd + fys * cd
-        drag = self.cda * u * abs(u)
-        sfx = float(fxb.sum()) - drag
-        sfy = float(fyb.sum())
-        mz = float(xw @ fyb - yw @ fxb)
-        du = v * r + sfx / m
-        dv = -u * r + sfy / m
-        dr = mz / izz
-        dom = (torque - rw * fxs - m_roll) / iw
-
-        # --- Jacobian F (before overwriting x)
+        m, izz, rw, iw, g = self.m, self.izz, self.rw, self.iw, self.g
+        mu, c_sig, sig_y, sig_x = self.mu, self.c_sigma, self.sigma_y, self.sigma_x
+        xs = x.tolist()
+        u, v, r = xs[0], xs[1], xs[2]
+        oms, fxs, fys = xs[3:7], xs[7:11], xs[11:15]
+        d_l, t_l, fz_l = delta.tolist(), torque.tolist(), fz.tolist()
+        xw_l, yw_l, ca_l = self._xw_l, self._yw_l, self._ca_l
+        ax_corr = float(accel[0]) - g * math.sin(theta)  # yaw-frame a_x (gravity removed)
+        dtm = dt / m
+        dti = dt / izz
+        cda = self.cda
+        f_roll_rw = self.f_roll * rw
+        cosd = [0.0] * 4
+        sind = [0.0] * 4
+        fy_new = [0.0] * 4
+        fx_new = [0.0] * 4
+        om_new = [0.0] * 4
+        smu = [0.0] * 4
+        qfy = [0.0] * 4
+        qfx = [0.0] * 4
+        fvals = self._fvals
+        sfx = -cda * u * abs(u)
+        sfy = 0.0
+        mz = 0.0
+        for i in range(4):
+            xi, yi, ca = xw_l[i], yw_l[i], ca_l[i]
+            cdi = math.cos(d_l[i])
+            sdi = math.sin(d_l[i])
+            cosd[i] = cdi
+            sind[i] = sdi
+            td = sdi / cdi
+            # slip angle, paper eq. 1: alpha = atan(vy / vx) - delta, and its derivatives w.r.t. u, v, r
+            vx = u - yi * r
+            vy = v + xi * r
+            avx = abs(vx)
+            if avx > V_MIN_M_S:
+                vxg = avx
+                sg = 1.0 if vx > 0.0 else -1.0
+            else:
+                vxg = V_MIN_M_S
+                sg = 0.0
+            rho = vy / vxg
+            den = 1.0 + rho * td
+            ta = (rho - td) / den
+            dta = (1.0 + td * td) / (den * den)
+            drho_du = -rho * sg / vxg
+            drho_dv = 1.0 / vxg
+            drho_dr = (xi + rho * yi * sg) / vxg
+            # slip ratio from the wheel spin (treated as an input of the Fy prior)
+            vxw = vx * cdi + vy * sdi
+            kap = (rw * oms[i] - vxw) / max(abs(vxw), V_MIN_M_S)
+            kap = min(max(kap, -KAPPA_MAX), KAPPA_MAX)
+            om1 = 1.0 - abs(kap)
+            # combined-slip Dugoff at the fixed mu (see dugoff_combined)
+            cat = ca * ta
+            s2 = (c_sig * kap) ** 2 + cat * cat
+            lam = mu * max(fz_l[i], 0.0) * om1 / (2.0 * max(math.sqrt(s2), 1e-9))
+            lin = -cat / om1
+            if lam < 1.0:
+                fdug = (2.0 - lam) * lam
+                dlam_dta = -lam * ca * cat / max(s2, 1e-18)
+                dfy_dta = (-ca / om1) * fdug + lin * (2.0 - 2.0 * lam) * dlam_dta
+                dfy_dmu = lin * (2.0 - 2.0 * lam) * lam / mu
+                dfy_dc = lin * lam * lam
+            else:
+                fdug = 1.0
+                dfy_dta = -ca / om1
+                dfy_dmu = 0.0
+                dfy_dc = lin
+            fy_dug = lin * fdug
+            # relaxation (first-order lag in distance) of Fy and of Fx
+            beta_y = 1.0 - math.exp(-dt * vxg / sig_y)
+            beta_x = 1.0 - math.exp(-dt / (iw * vxg / (rw * rw * c_sig) + sig_x / vxg))
+            # wheel balance: I_w domega/dt = T - R Fx - M_roll; quasi-static Fx prior
+            m_roll = f_roll_rw * fz_l[i] * math.tanh(2.0 * oms[i])
+            fx_qs = (t_l[i] - m_roll - (iw / rw) * ax_corr) / rw
+            # body forces (yaw frame) and yaw moment
+            fxi, fyi = fxs[i], fys[i]
+            fxb = fxi * cdi - fyi * sdi
+            fyb = fxi * sdi + fyi * cdi
+            sfx += fxb
+            sfy += fyb
+            mz += xi * fyb - yi * fxb
+            # new states
+            om_new[i] = oms[i] + (dt / iw) * (t_l[i] - rw * fxi - m_roll)
+            fx_new[i] = fxi + beta_x * (fx_qs - fxi)
+            fy_new[i] = fyi + beta_y * (fy_dug - fyi)
+            # F entries, in the order of self._f_idx
+            k = 11 * i
+            fvals[k] = dtm * cdi
+            fvals[k + 1] = -dtm * sdi
+            fvals[k + 2] = dtm * sdi
+            fvals[k + 3] = dtm * cdi
+            fvals[k + 4] = dti * (xi * sdi - yi * cdi)
+            fvals[k + 5] = dti * (xi * cdi + yi * sdi)
+            fvals[k + 6] = 1.0 - beta_x
+            fvals[k + 7] = 1.0 - beta_y
+            bd = beta_y * dfy_dta
+            fvals[k + 8] = bd * drho_du * dta
+            fvals[k + 9] = bd * drho_dv * dta
+            fvals[k + 10] = bd * drho_dr * dta
+            # process noise: Dugoff-prior uncertainty (mu part correlated across wheels), stationary scaling
+            w2 = 1.0 - (1.0 - beta_y) ** 2
+            smu[i] = SIGMA_MU * math.sqrt(w2) * dfy_dmu
+            qfy[i] = ((SIGMA_C_REL * dfy_dc) ** 2 + SIGMA_FY_FLOOR_N**2) * w2 + smu[i] * smu[i]
+            qfx[i] = (SIGMA_FX_N + (SIGMA_FX_REL / rw) * abs(t_l[i])) ** 2 * (1.0 - (1.0 - beta_x) ** 2)
+        fvals[44:50] = (1.0 - dtm * 2.0 * cda * abs(u), dt * r, dt * v, -dt * r, 1.0, -dt * u)
         F = self.F
-        F[:] = 0.0
-        F[U, U] = 1.0 - dt * 2.0 * self.cda * abs(u) / m
-        F[U, V] = dt * r
-        F[U, R_] = dt * v
-        F[U, FX] = dt * cd / m
-        F[U, FY] = -dt * sd / m
-        F[V, U] = -dt * r
-        F[V, V] = 1.0
-        F[V, R_] = -dt * u
-        F[V, FX] = dt * sd / m
-        F[V, FY] = dt * cd / m
-        F[R_, R_] = 1.0
-        F[R_, FX] = dt * (xw * sd - yw * cd) / izz
-        F[R_, FY] = dt * (xw * cd + yw * sd) / izz
-        F[self._diag_omega, self._diag_omega] = 1.0
-        F[self._diag_omega, self._diag_fx] = -dt * rw / iw
-        F[self._diag_fx, self._diag_fx] = 1.0 - beta_x
-        F[self._diag_fy, self._diag_fy] = 1.0 - beta_y
-        F[FY, U] = beta_y * dfy_du
-        F[FY, V] = beta_y * dfy_dv
-        F[FY, R_] = beta_y * dfy_dr
-
-        # --- state prediction
-        x[U] = u + dt * du
-        x[V] = v + dt * dv
-        x[R_] = r + dt * dr
-        x[OMEGA] = om + dt * dom
-        x[FX] = fxs + beta_x * (fx_qs - fxs)
-        x[FY] = fys + beta_y * (fy_dug - fys)
-
-        # --- process noise Q (diagonal)
+        F.flat[self._f_idx] = fvals
+        # state prediction x = f(x)
+        x[:] = [
+            u + dt * (v * r + sfx / m),
+            v + dt * (-u * r + sfy / m),
+            r + dt * mz / izz,
+            *om_new,
+            *fx_new,
+            *fy_new,
+        ]
         Q = self.Q
-        Q[:] = 0.0
-        # Fy: the Dugoff prior's uncertainty, from its sensitivity to mu (correlated between wheels: one road)
-        # and to C_alpha (independent per tire), scaled so the stationary spread about the prior is that size.
-        w = np.sqrt(1.0 - (1.0 - beta_y) ** 2)
-        smu = SIGMA_MU * dmu[0] * w
-        sc2 = ((SIGMA_C_REL * dc[0]) ** 2 + SIGMA_FY_FLOOR_N**2) * w * w
-        sig_fx2 = (SIGMA_FX_N + SIGMA_FX_REL * np.abs(torque) / rw) ** 2
-        qdiag = self._qdiag
-        qdiag[FX] = sig_fx2 * (1.0 - (1.0 - beta_x) ** 2)
-        qdiag[FY] = sc2 + (1.0 - MU_CORRELATION) * smu * smu
-        np.fill_diagonal(Q, qdiag)
-        Q[FY, FY] += MU_CORRELATION * np.outer(smu, smu)
+        smu_a = np.array(smu)
+        Q[FY, FY] = MU_CORRELATION * np.outer(smu_a, smu_a)
+        qd = self._qdiag
+        qd[7:15] = qfx + qfy
+        Q.flat[self._q_diag_flat] = qd  # the Fy diagonal: independent part + the full mu part
         P = F @ self.P @ F.T + Q
 
-        # --- measurement
-        u, v, r = x[U], x[V], x[R_]
-        fxs = x[FX]
-        fys = x[FY]
-        fxb = fxs * cd - fys * sd
-        fyb = fxs * sd + fys * cd
-        drag = self.cda * u * abs(u)
-        sfx = (float(fxb.sum()) - drag) / m
-        sfy = float(fyb.sum()) / m
+        # measurement model h(x) and its Jacobian H (rows 0..6 are constant selections)
+        u = x[0]
         cph, sph, cth, sth = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+        spst = sph * sth
+        sfx = -cda * u * abs(u)
+        sfy = 0.0
+        hvals = self._hvals
+        for i in range(4):
+            cdi, sdi = cosd[i], sind[i]
+            fxi, fyi = fx_new[i], fy_new[i]
+            sfx += fxi * cdi - fyi * sdi
+            sfy += fxi * sdi + fyi * cdi
+            k = 4 * i
+            hvals[k] = cth * cdi / m
+            hvals[k + 1] = -cth * sdi / m
+            hvals[k + 2] = (cph * sdi + spst * cdi) / m
+            hvals[k + 3] = (cph * cdi - spst * sdi) / m
+        sfx /= m
+        sfy /= m
+        ddrag = 2.0 * cda * abs(u) / m
+        hvals[16] = -cth * ddrag
+        hvals[17] = -spst * ddrag
+        H = self.H
+        H.flat[self._h_idx] = hvals
         z = self.z
-        z[0] = vel[0]
-        z[1] = vel[1]
+        z[0:2] = vel[0:2]
         z[2] = gyro[2]
         z[3:7] = omega
-        z[7] = accel[0]
-        z[8] = accel[1]
+        z[7:9] = accel[0:2]
         hx = self.hx
-        hx[0] = u
-        hx[1] = v
-        hx[2] = r
-        hx[3:7] = x[OMEGA]
-        g = self.g
-        # specific force in body axes from the yaw-frame acceleration (gravity through roll and pitch)
+        hx[0:7] = x[0:7]
+        # specific force in body axes from the yaw-frame acceleration: gravity enters through roll and pitch
         hx[7] = cth * sfx + g * sth
-        hx[8] = cph * sfy + sph * sth * sfx - g * sph * cth
-        H = self.H
-        ddrag = 2.0 * self.cda * abs(u) / m
-        H[7, U] = -cth * ddrag
-        H[7, FX] = cth * cd / m
-        H[7, FY] = -cth * sd / m
-        H[8, U] = -sph * sth * ddrag
-        H[8, FX] = (cph * sd + sph * sth * cd) / m
-        H[8, FY] = (cph * cd - sph * sth * sd) / m
+        hx[8] = cph * sfy + spst * sfx - g * sph * cth
+
+        # correction: S = H P H^T + R, K = P H^T S^-1 (S is SPD: Cholesky solve)
         PHt = P @ H.T
         S = H @ PHt + self.R
-        K = np.linalg.solve(S, PHt.T).T
+        _c, X, info = dposv(S, PHt.T)
+        if info != 0:  # not positive definite: the covariance is broken, let the observer reset
+            self.P = np.full((N_STATE, N_STATE), np.nan)
+            return
+        K = X.T
+        self.K = K
         x += K @ (z - hx)
-        P = P - K @ PHt.T
+        P -= K @ PHt.T
         self.P = 0.5 * (P + P.T)

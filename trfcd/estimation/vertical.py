@@ -44,6 +44,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 
 from trfcd.params import VehicleParams
 
@@ -131,6 +132,14 @@ class VerticalEKF:
         self._r_diag_fixed = np.array(
             [SIGMA_HZ_M**2] * 4 + [SIGMA_GYRO_RAD_S**2] * 2 + [SIGMA_KINEMATIC_RAD**2] * 2 + [0.0, 0.0]
         )
+        np.fill_diagonal(self.R, self._r_diag_fixed)
+        self.K = np.zeros((N_STATE, N_MEAS))
+        # the operating-point entries of H, in the order step() writes them
+        hidx = [(4, THETA), (5, DTHETA), (5, PHI), (5, THETA), (8, PHI), (9, THETA)]
+        self._h_idx = np.array([a * N_STATE + b for a, b in hidx])
+        # unsprung mass: its weight does not roll/pitch with the body (the sprung weight's moment does)
+        self.cda = 0.5 * body.air_density_kg_m3 * body.drag_area_m2
+        self.m_unsprung = 2.0 * (vehicle.wheel.unsprung_mass_front_kg + vehicle.wheel.unsprung_mass_rear_kg)
         self.x = np.zeros(N_STATE)
         self.P = np.diag(P0_SIGMA**2)
         self.F = np.eye(N_STATE)
@@ -139,7 +148,7 @@ class VerticalEKF:
         self.z = np.zeros(N_MEAS)
         self.hx = np.zeros(N_MEAS)
         self._I = np.eye(N_STATE)
-        self._prev_gyro: np.ndarray | None = None
+        self._prev_gyro: list[float] = [0.0, 0.0, 0.0]
         self.initialised = False
 
     # ---- model --------------------------------------------------------------------------------------------
@@ -170,78 +179,73 @@ class VerticalEKF:
     def fz_std(self) -> np.ndarray:
         """1-sigma of the wheel loads (4,) N, from A P A^T."""
         AP = self.A @ self.P
-        return np.sqrt(np.maximum(np.einsum("ij,ij->i", AP, self.A), 0.0))
+        return np.sqrt(np.maximum((AP * self.A).sum(axis=1), 0.0))
 
     def reset(self) -> None:
-        self.x[:] = 0.0
+        self.x = np.zeros(N_STATE)
         self.P = np.diag(P0_SIGMA**2)
-        self._prev_gyro = None
         self.initialised = False
 
     def initialise(self, hz: np.ndarray) -> None:
         """Start from the measured deflections, at rest in roll/pitch rate, attitude from the kinematics."""
-        self.x[:] = 0.0
+        self.x = np.zeros(N_STATE)
         self.x[HZ] = hz
         self.x[PHI] = -(self._H0[6] @ self.x)  # H[6] = e_phi - row_phi -> phi = row_phi @ x
         self.x[THETA] = -(self._H0[7] @ self.x)
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = True
 
-    def step(self, hz: np.ndarray, accel: np.ndarray, gyro: np.ndarray, dt: float) -> None:
-        """One predict + correct cycle. hz (4,) m, accel (3,) specific force m/s^2, gyro (3,) p q r rad/s."""
+    def step(self, hz: np.ndarray, accel: np.ndarray, gyro: np.ndarray, dt: float, u: float = 0.0) -> None:
+        """One predict + correct cycle. hz (4,) m, accel (3,) specific force m/s^2, gyro (3,) p q r rad/s, u m/s
+        (forward speed, for the aerodynamic drag in the pitch balance)."""
         if not self.initialised:
             self.initialise(hz)
-            self._prev_gyro = gyro.copy()
+            self._prev_gyro = gyro.tolist()
             return
-        self._set_dt(dt)
-        x, P = self.x, self.P
-        # predict (linear)
-        x[:] = self.F @ x
-        P = self.F @ P @ self.F.T + self.Q
-        # measurement vector
-        p, q, r = float(gyro[0]), float(gyro[1]), float(gyro[2])
+        if dt != self._dt:
+            self._set_dt(dt)
+        F = self.F
+        # predict (linear constant-velocity model)
+        x = F @ self.x
+        P = F @ self.P @ F.T + self.Q
+        # measurement vector z and model h(x), H
+        p, q, r = gyro.tolist()
         pg = self._prev_gyro
-        dp = (p - pg[0]) / dt if pg is not None else 0.0
-        dq = (q - pg[1]) / dt if pg is not None else 0.0
-        self._prev_gyro = gyro.copy()
-        phi, th = x[PHI], x[THETA]
+        dp = (p - pg[0]) / dt
+        dq = (q - pg[1]) / dt
+        self._prev_gyro = [p, q, r]
+        phi, th, dth = float(x[PHI]), float(x[THETA]), float(x[DTHETA])
         sphi, cphi, sth, cth = math.sin(phi), math.cos(phi), math.sin(th), math.cos(th)
-        fx, fy = float(accel[0]), float(accel[1])
         mh = self.m * self.h
+        mug = self.m_unsprung * self.h * self.g
         z = self.z
         z[0:4] = hz
         z[4] = p
         z[5] = q
-        z[6] = 0.0
-        z[7] = 0.0
-        z[8] = mh * fy + self.ixx * dp
-        z[9] = -mh * fx + self.iyy * dq
+        z[8] = mh * float(accel[1]) + self.ixx * dp
+        z[9] = -mh * float(accel[0]) + self.iyy * dq - self.h * self.cda * u * abs(u)
         H = self.H
-        H[:] = self._H0
+        H.flat[self._h_idx] = (-r * cth, cphi, -dth * sphi + r * cphi * cth, -r * sphi * sth, -mug * cphi, -mug * cth)
+        hx = self._H0 @ x
         # Euler rates: p = dphi - r sin(theta), q = dtheta cos(phi) + r sin(phi) cos(theta)
-        H[4, THETA] = -r * cth
-        H[5, DTHETA] = cphi
-        H[5, PHI] = -x[DTHETA] * sphi + r * cphi * cth
-        H[5, THETA] = -r * sphi * sth
-        # Moment balances move the gravity part of the specific force (a_y = f_y + g sin(phi)) to h(x).
-        H[8, PHI] = -mh * self.g * cphi
-        H[9, THETA] = -mh * self.g * cth
-        hx = self.hx
-        hx[0:4] = x[HZ]
         hx[4] = x[DPHI] - r * sth
-        hx[5] = x[DTHETA] * cphi + r * sphi * cth
-        hx[6] = self._H0[6] @ x
-        hx[7] = self._H0[7] @ x
-        hx[8] = self._H0[8] @ x - mh * self.g * sphi
-        hx[9] = self._H0[9] @ x - mh * self.g * sth
+        hx[5] = dth * cphi + r * sphi * cth
+        # moment balances: the unsprung masses' weight shifts with the body's roll/pitch no more than the wheels
+        hx[8] -= mug * sphi
+        hx[9] -= mug * sth
         R = self.R
-        R[np.diag_indices(N_MEAS)] = self._r_diag_fixed
         R[8, 8] = (MOMENT_REL * abs(z[8]) + MOMENT_ABS_N_M) ** 2
         R[9, 9] = (MOMENT_REL * abs(z[9]) + MOMENT_ABS_N_M) ** 2
-        # correct
+        # correct: S = H P H^T + R, K = P H^T S^-1 (Cholesky solve; S is SPD)
         PHt = P @ H.T
         S = H @ PHt + R
-        K = np.linalg.solve(S, PHt.T).T
+        _c, X, info = dposv(S, PHt.T)
+        if info != 0:
+            self.P = np.full((N_STATE, N_STATE), np.nan)
+            return
+        K = X.T
+        self.K = K
         x += K @ (z - hx)
-        P = P - K @ PHt.T
+        P -= K @ PHt.T
+        self.x = x
         self.P = 0.5 * (P + P.T)
