@@ -22,6 +22,7 @@ SUBSTEPS = round(CYCLE_S / STEP_S)
 SETTLE_STRAIGHT_S = 3.0  # hidden pre-roll when the scenario starts straight
 SETTLE_TURN_S = 10.0  # ... when it starts in a turn (steering eased in over SETTLE_RAMP_S, then held)
 SETTLE_RAMP_S = 2.0
+SPIN_BETA_RAD = 0.35  # body slip angle (20 deg) beyond which a car counts as spun out
 
 TRUTH_WHEEL_KEYS = ("mu", "fx", "fy", "fz", "alpha")
 
@@ -42,7 +43,7 @@ class SimResult:
     t: np.ndarray
     truth: dict[str, np.ndarray]
     signals: dict[str, np.ndarray]
-    meta: dict[str, float] = field(default_factory=dict)
+    meta: dict[str, float | None] = field(default_factory=dict)  # settle_s; spin_s (see spin_time), None = no spin
 
     @property
     def n(self) -> int:
@@ -211,7 +212,18 @@ def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimRes
         truth[name] = out[:, col : col + 4].copy()
     t = scenario.t0_s + np.arange(n_out) * CYCLE_S
     signals = apply_sensors(truth, scenario, v)
-    return SimResult(scenario=scenario, vehicle=v, t=t, truth=truth, signals=signals, meta={"settle_s": settle_s})
+    meta: dict[str, float | None] = {"settle_s": settle_s, "spin_s": spin_time(truth)}
+    if meta["spin_s"] is not None:
+        log.info("scenario %s: the car spins out at t = %.2f s", scenario.name, meta["spin_s"])
+    return SimResult(scenario=scenario, vehicle=v, t=t, truth=truth, signals=signals, meta=meta)
+
+
+def spin_time(truth: dict[str, np.ndarray], beta_max_rad: float = SPIN_BETA_RAD) -> float | None:
+    """Scenario time (s) at which the car first spins out (body slip angle |atan(V/U)| > beta_max_rad, or it rolls
+    backwards), 0.0 if it had already spun in the settling pre-roll, None if it never does."""
+    beta = np.arctan2(np.abs(truth["V"]), truth["U"])
+    hit = np.nonzero(np.abs(beta) > beta_max_rad)[0]
+    return float(hit[0] * CYCLE_S) if hit.size else None
 
 
 def simulate_batch(

@@ -199,3 +199,17 @@ def test_speed_profile_drive_and_brake_without_locking():
     assert np.min(tr["ax_yaw"]) > -0.3 * g * 1.05  # cannot brake harder than mu g
     assert np.min(tr["ax_yaw"]) < -0.2 * g  # but uses most of it
     assert tr["U"][-1] == pytest.approx(6.0, abs=0.5)
+
+
+def test_spin_is_flagged():
+    calm = run({"duration_s": 2.0, "speed_m_s": 10.0, "steering": {"type": "constant", "value": -5.0}})
+    assert calm.meta["spin_s"] is None
+    wild = run(
+        {
+            "duration_s": 8.0,
+            "speed_m_s": 25.0,
+            "steering": {"type": "ramp", "from": 0.0, "to": -9.0, "start_s": 0.5, "end_s": 2.5},
+            "mu": 0.8,
+        }
+    )
+    assert wild.meta["spin_s"] is not None and 0.5 < wild.meta["spin_s"] < 8.0
