@@ -146,3 +146,31 @@ def test_status_values_match_dbc_table():
     db = load_dbc()
     choices = db.get_message_by_name("TRFC_FL").get_signal_by_name("status").choices
     assert {int(k): str(v) for k, v in choices.items()} == {s.value: s.name for s in Status}
+
+
+def test_fast_output_packing_equals_cantools():
+    """The hand-written packer gives cantools' bytes for random in-range values (then the CRC byte)."""
+    db = load_dbc()
+    enc = OutputEncoder(db)
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        est = _estimate(mu=rng.uniform(0, 2, 4), status=rng.integers(0, 6, 4))
+        est.mu_nls[:] = rng.uniform(0, 2, 4)
+        est.confidence[:] = rng.uniform(0, 1, 4)
+        counters = list(enc._counters[:4])
+        for i, f in enumerate(enc.encode_wheels(est)):
+            ref = db.get_message_by_frame_id(f.arbitration_id).encode(
+                {"mu": est.mu[i], "mu_nls": est.mu_nls[i], "confidence": est.confidence[i],
+                 "status": int(est.status[i]), "counter": counters[i], "crc": 0}, strict=False,
+            )  # fmt: skip
+            assert bytes(f.data[:7]) == ref[:7]
+        h = dict(cycle_time_ms=float(rng.uniform(0, 600)), input_faults=int(rng.integers(0, 128)),
+                 dropped_cycles=int(rng.integers(0, 65536)), model_id=int(rng.integers(0, 256)),
+                 daemon_state=int(rng.integers(0, 4)))  # fmt: skip
+        c = enc._counters[4]
+        f = enc.encode_status(**h)
+        ref = db.get_message_by_name("TRFC_Status").encode(
+            {"cycle_time": h["cycle_time_ms"], "input_faults": h["input_faults"], "dropped_cycles": h["dropped_cycles"],
+             "model_id": h["model_id"], "counter": c, "daemon_state": h["daemon_state"], "crc": 0}, strict=False,
+        )  # fmt: skip
+        assert bytes(f.data[:7]) == ref[:7]

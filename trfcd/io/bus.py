@@ -28,7 +28,13 @@ def _hint(interface: str, channel: str, exc: BaseException) -> str:
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
     iface = interface or "(python-can default)"
     chan = channel or "(python-can default)"
-    if interface in ("socketcan", "") and channel.startswith("vcan"):
+    if isinstance(exc, OSError) and exc.errno == errno.EAFNOSUPPORT and interface in ("socketcan", ""):
+        todo = (
+            "this kernel has no SocketCAN (AF_CAN): sudo modprobe can can_raw vcan; then e.g. "
+            f"sudo ip link add dev {channel or 'vcan0'} type vcan; sudo ip link set up {channel or 'vcan0'} "
+            "(or for a real bus: sudo ip link set can0 up type can bitrate 500000)"
+        )
+    elif interface in ("socketcan", "") and channel.startswith("vcan"):
         todo = f"create it: sudo modprobe vcan; sudo ip link add dev {channel} type vcan; sudo ip link set up {channel}"
     elif interface in ("socketcan", "") and channel:
         todo = f"bring it up: sudo ip link set {channel} up type can bitrate 500000 (and check the cable/adapter)"

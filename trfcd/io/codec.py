@@ -267,6 +267,36 @@ def _clip(value: float, lo: float, hi: float) -> float:
     return hi if value > hi else value
 
 
+class _Packer:
+    """Packs one DBC message's signals (Intel byte order) into 8 bytes with integer shifts.
+
+    Hand-written because cantools' encode costs ~35 us per frame here (benchmarks/daemon_latency.py), a fifth of
+    the whole cycle budget for the four TRFC frames; this is ~3 us and is checked bit-for-bit against cantools
+    in tests/test_codec.py. Values must already be clamped to the DBC range (OutputEncoder does it).
+    """
+
+    def __init__(self, message: Any) -> None:
+        for sig in message.signals:
+            if sig.byte_order != "little_endian" or getattr(sig, "is_float", False) or sig.is_multiplexer:
+                raise ConfigError(f"output DBC: {message.name}.{sig.name}: only Intel integer signals are supported")
+        self.length = message.length
+        self.fields = {
+            sig.name: (sig.start, sig.length, float(sig.scale), float(sig.offset), bool(sig.is_signed))
+            for sig in message.signals
+        }
+
+    def pack(self, values: dict[str, float]) -> bytearray:
+        word = 0
+        for name, value in values.items():
+            start, length, scale, offset, signed = self.fields[name]
+            raw = round((value - offset) / scale)
+            mask = (1 << length) - 1
+            if not signed:
+                raw = min(max(raw, 0), mask)
+            word |= (raw & mask) << start
+        return bytearray(word.to_bytes(self.length, "little"))
+
+
 class OutputEncoder:
     """Encodes Estimates into TRFC_FL..TRFC_RR and the health into TRFC_Status, with rolling counters and CRC.
 
@@ -283,6 +313,9 @@ class OutputEncoder:
             raise ConfigError(f"outputs DBC: missing message {exc}") from None
         self.wheel_period_s = cycle_time_s(self.wheel_messages[0])
         self.status_period_s = cycle_time_s(self.status_message)
+        self._wheel_packers = [_Packer(m) for m in self.wheel_messages]
+        self._status_packer = _Packer(self.status_message)
+        self._wheel_ids = [m.frame_id for m in self.wheel_messages]
         self._counters = [0] * (len(self.wheel_messages) + 1)
 
     @staticmethod
@@ -293,32 +326,29 @@ class OutputEncoder:
     def encode_wheels(self, est: Estimate, timestamp: float = 0.0) -> list[can.Message]:
         """The four TRFC_<wheel> frames of one estimate (counter +1 per frame of each id)."""
         out = []
-        for i, message in enumerate(self.wheel_messages):
+        mu, mu_nls, conf, status_arr = est.mu, est.mu_nls, est.confidence, est.status
+        for i, packer in enumerate(self._wheel_packers):
             counter = self._counters[i]
             self._counters[i] = (counter + 1) & 0x0F
-            status = int(est.status[i])
+            status = int(status_arr[i])
             if not 0 <= status <= 15:
                 status = int(Status.FAULT)
-            data = bytearray(
-                message.encode(
-                    {
-                        "mu": _clip(float(est.mu[i]), 0.0, 2.0),
-                        "mu_nls": _clip(float(est.mu_nls[i]), 0.0, 2.0),
-                        "confidence": _clip(float(est.confidence[i]), 0.0, 1.0),
-                        "status": status,
-                        "counter": counter,
-                        "crc": 0,
-                    },
-                    scaling=True,
-                    strict=False,
-                )
+            data = packer.pack(
+                {
+                    "mu": _clip(float(mu[i]), 0.0, 2.0),
+                    "mu_nls": _clip(float(mu_nls[i]), 0.0, 2.0),
+                    "confidence": _clip(float(conf[i]), 0.0, 1.0),
+                    "status": status,
+                    "counter": counter,
+                }
             )
             out.append(
                 can.Message(
                     timestamp=timestamp,
-                    arbitration_id=message.frame_id,
+                    arbitration_id=self._wheel_ids[i],
                     is_extended_id=False,
                     data=self._finish(data),
+                    check=False,
                 )
             )
         return out
@@ -336,20 +366,15 @@ class OutputEncoder:
         """The TRFC_Status frame: daemon health (cycle time ms, input fault bits, dropped cycles, model id, state)."""
         counter = self._counters[-1]
         self._counters[-1] = (counter + 1) & 0x0F
-        data = bytearray(
-            self.status_message.encode(
-                {
-                    "cycle_time": _clip(float(cycle_time_ms), 0.0, 655.35),
-                    "input_faults": int(input_faults) & 0xFF,
-                    "dropped_cycles": int(dropped_cycles) % 65536,
-                    "model_id": int(model_id) & 0xFF,
-                    "counter": counter,
-                    "daemon_state": int(daemon_state) & 0x0F,
-                    "crc": 0,
-                },
-                scaling=True,
-                strict=False,
-            )
+        data = self._status_packer.pack(
+            {
+                "cycle_time": _clip(float(cycle_time_ms), 0.0, 655.35),
+                "input_faults": int(input_faults) & 0xFF,
+                "dropped_cycles": int(dropped_cycles) % 65536,
+                "model_id": int(model_id) & 0xFF,
+                "counter": counter,
+                "daemon_state": int(daemon_state) & 0x0F,
+            }
         )
         return can.Message(
             timestamp=timestamp,

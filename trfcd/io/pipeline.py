@@ -142,11 +142,11 @@ class Components:
         )
 
 
-def make_estimator(cfg: Config) -> Any:
+def make_estimator(cfg: Config, config_file: str | Path | None = None) -> Any:
     """``Estimator.from_config(cfg)`` (loads the vehicle parameters and the TDNN model)."""
     from trfcd.estimation.pipeline import Estimator
 
-    return Estimator.from_config(cfg)
+    return Estimator.from_config(cfg, config_file)
 
 
 def model_id_of(estimator: Any) -> int:
@@ -182,7 +182,7 @@ def build_components(
     encoder = OutputEncoder(in_db if out_path == in_path else load_dbc(out_path))
     if estimator is None:
         try:
-            estimator = make_estimator(cfg)
+            estimator = make_estimator(cfg, config_file)
         except TrfcdError:
             raise
         except FileNotFoundError as exc:
