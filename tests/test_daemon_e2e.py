@@ -3,6 +3,7 @@ decodes the TRFC frames with cantools: mu against truth, counters, CRC, cycle ti
 
 from __future__ import annotations
 
+import itertools
 import subprocess
 import sys
 
@@ -37,7 +38,7 @@ async def test_virtual_bus_end_to_end(drive):
         assert len(msgs) >= (n if fid != STATUS_ID else n // 10)
         assert all(m.dlc == 8 and check_crc(m.data) for m in msgs)
         counters = [DB.decode_message(fid, m.data)["counter"] for m in msgs]
-        assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:]))
+        assert all((b - a) % 16 == 1 for a, b in itertools.pairwise(counters))
         # during the drive (before it, the status frames of a silent bus carry the wall clock)
         ts = np.array([m.timestamp for m in msgs])
         ts = ts[(ts >= drive.t[0]) & (ts <= drive.t[-1])]
