@@ -112,14 +112,16 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise TrfcdError(f"--speed: must be > 0, got {args.speed}")
         speed = args.speed
     result = simulate(sc, vehicle)
-    kwargs = {"preserve_timestamps": True} if args.interface == "virtual" else {}
+    kwargs: dict = {"preserve_timestamps": True} if args.interface == "virtual" else {}
+    if args.bitrate is not None:
+        kwargs["bitrate"] = args.bitrate
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise InterfaceError(f"cannot open {args.interface} channel {args.channel!r}: {exc}") from None
     try:
         t0 = time.perf_counter()
-        sent = publish_blocking(result, bus, speed)
+        sent = publish_blocking(result, bus, speed, progress=sys.stderr.isatty())
         wall = time.perf_counter() - t0
     finally:
         bus.shutdown()
@@ -159,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.add_argument("--interface", default="virtual", help="python-can interface (virtual, slcan, socketcan, ...)")
     p.add_argument("--channel", default="vcan0", help="python-can channel")
+    p.add_argument("--bitrate", type=int, default=None, help="bus bitrate, for interfaces that need one (slcan)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--realtime", action="store_true", help="pace at real time (default)")
     g.add_argument("--speed", type=float, default=None, help="pace at K times real time")

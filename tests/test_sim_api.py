@@ -174,3 +174,12 @@ def test_scenario_from_dict_roundtrip():
     mu = sc.mu_at(np.array([0.0, 0.99, 1.0, 1.5]))
     assert mu[:, 0].tolist() == [0.6, 0.6, 0.4, 0.4]
     assert mu[:, 1].tolist() == [0.6] * 4
+
+
+def test_record_gz_log(tmp_path):
+    from sim_bridge.cli import record
+
+    sc = short("constant_steer_case2", 0.2)
+    record(sc, None, tmp_path / "x.log.gz", None, progress=False)
+    msgs = list(can.LogReader(str(tmp_path / "x.log.gz")))
+    assert [bytes(m.data) for m in msgs] == [bytes(m.data) for m in iter_frames(simulate(sc))]
