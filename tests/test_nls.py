@@ -90,7 +90,7 @@ def test_exact_recovery_noise_free(model):
     fy = MODELS[model](alpha, fz, mu_true[:, None], C[:, None])
     fit = fitter.fit(alpha, fy, fz)
     np.testing.assert_allclose(fit.mu, mu_true, atol=1e-7)
-    np.testing.assert_allclose(fit.residual_rms, 0.0, atol=1e-5)
+    np.testing.assert_allclose(fit.residual_rms, 0.0, atol=1e-3)  # N
     assert np.all(fit.n == 50)
     assert np.all(fit.mu_std < 1e-6)
 

@@ -77,7 +77,7 @@ class NlsFitter:
         mu_min: float = MU_MIN,
         mu_max: float = MU_MAX,
         n_grid: int = 24,
-        max_iter: int = 20,
+        max_iter: int = 30,
         tol_mu: float = 1e-10,
     ) -> None:
         if model not in MODELS:
@@ -92,8 +92,12 @@ class NlsFitter:
         self.max_iter = int(max_iter)
         self.tol_mu = float(tol_mu)
         self.pows = np.arange(0.0, 5.0) if model == "dugoff" else np.arange(-4.0, 3.0)
-        self._d1f = self.pows  # d/dmu mu^p = p mu^(p-1)
-        self._d2f = self.pows * (self.pows - 1.0)
+        # J' and J'' coefficients: (first column kept, factor per kept column, lowest power)
+        if model == "dugoff":
+            self._dcoef = ((1, np.array([1.0, 2.0, 3.0, 4.0]), 0.0), (2, np.array([2.0, 6.0, 12.0]), 0.0))
+        else:
+            p = self.pows
+            self._dcoef = ((0, p, p[0] - 1.0), (0, p * (p - 1.0), p[0] - 2.0))
         self._rows_cache: dict[int, np.ndarray] = {}
         self._arange_cache: dict[int, np.ndarray] = {}
         self._c_col = self.c_alpha[:, None]
@@ -200,9 +204,10 @@ class NlsFitter:
 
     def _peval(self, coef: np.ndarray, x: np.ndarray, pmin: float) -> np.ndarray:
         """sum_i coef[..., i] x^(pmin + i), by Horner."""
-        r = coef[..., -1]
-        for i in range(coef.shape[-1] - 2, -1, -1):
-            r = r * x + coef[..., i]
+        r = coef[..., -1] * x + coef[..., -2]
+        for i in range(coef.shape[-1] - 3, -1, -1):
+            r *= x
+            r += coef[..., i]
         if pmin == 0.0:
             return r
         if pmin == 1.0:
@@ -251,33 +256,34 @@ class NlsFitter:
         mid = 0.5 * (lo + hi)
         pidx = np.searchsorted(flat, (mid + off).ravel()).reshape(W, 2) - rows * N
         c = pc[rows, pidx]  # (W, 2, P)
-        c1 = c * self._d1f
-        c2 = c * self._d2f
+        (s1, f1, p1), (s2, f2, p2) = self._dcoef
+        c1 = c[..., s1:] * f1  # J' and J'' as polynomials (zero terms dropped)
+        c2 = c[..., s2:] * f2
         eps = 1e-7 * (hi - lo)
         ends = np.stack([lo + eps, hi - eps], axis=-1)  # (W, 2, 2)
-        gends = self._peval(c1[:, :, None, :], ends, pmin - 1.0)
+        gends = self._peval(c1[:, :, None, :], ends, p1)
         g_lo = gends[..., 0]
         g_hi = gends[..., 1]
         interior = (g_lo < 0) & (g_hi > 0)
         with np.errstate(divide="ignore", invalid="ignore"):
             x = lo - g_lo * (hi - lo) / (g_hi - g_lo)  # regula falsi start
-        x = np.where(interior, x, mid)
-        lo = np.where(interior, lo, mid)
-        hi = np.where(interior, hi, mid)
-        for _ in range(self.max_iter):
-            g1 = self._peval(c1, x, pmin - 1.0)
-            g2 = self._peval(c2, x, pmin - 2.0)
-            pos = g1 > 0
-            hi = np.where(pos, x, hi)
-            lo = np.where(pos, lo, x)
-            with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.where(interior, x, mid)
+            lo = np.where(interior, lo, mid)
+            hi = np.where(interior, hi, mid)
+            # Newton, safeguarded by the bracket (bisection where J'' <= 0 or the step leaves it); typically 2-4
+            # iterations from the regula-falsi start to 1e-10 in mu
+            for _ in range(self.max_iter):
+                g1 = self._peval(c1, x, p1)
+                g2 = self._peval(c2, x, p2)
                 xn = x - g1 / g2
-            ok = (g2 > 0) & (xn >= lo) & (xn <= hi)
-            xn = np.where(ok, xn, 0.5 * (lo + hi))
-            done = np.abs(xn - x).max() < self.tol_mu
-            x = xn
-            if done:
-                break
+                up = g1 > 0
+                hi = np.where(up, x, hi)
+                lo = np.where(up, lo, x)
+                xn = np.where((g2 > 0) & (xn > lo) & (xn < hi), xn, 0.5 * (lo + hi))
+                done = np.abs(xn - x).max() < self.tol_mu
+                x = xn
+                if done:
+                    break
         jx = self._peval(c, x, pmin)
         k = jx.argmin(axis=1)[:, None]
         # ties (to the rounding of the expanded polynomials, ~1e-10 of the scale sum y^2) keep the candidate:
