@@ -9,6 +9,7 @@ A TrfcdError (bad config, bad argument, unusable interface) becomes one line on 
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import logging
 import sys
@@ -66,7 +67,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         from trfcd.logsetup import setup_logging
 
         setup_logging(args.verbose)
-        return int(module_run(command, args) or 0)
+        code = int(module_run(command, args) or 0)
+        # Interpreter teardown collects every object scipy & co. created (0.3-0.9 s measured on a loaded 2-core
+        # machine); frozen objects are skipped, so SIGTERM -> exit stays well within 1 s (issue 5).
+        gc.freeze()
+        return code
     except TrfcdError as exc:
         print(f"trfcd: {exc}", file=sys.stderr)
         return exc.exit_code
