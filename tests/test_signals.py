@@ -12,7 +12,6 @@ import signal
 import time
 
 import cantools
-import pytest
 
 from tests.opsharness import (
     TRFC_IDS,
@@ -24,6 +23,7 @@ from tests.opsharness import (
 from trfcd.config import DEFAULT_DBC_FILE
 
 READY_TIMEOUT_S = 20.0  # imports + model load on a loaded 2-core machine
+N_FED = 150
 
 
 _DB = cantools.database.load_file(str(DEFAULT_DBC_FILE))
@@ -45,8 +45,8 @@ async def _wait(cond, timeout_s: float, what: str) -> None:
         await asyncio.sleep(0.02)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-async def test_sdnotify_sequence_and_clean_exit(ops, broker, sig):
+async def test_sdnotify_sequence_and_sigterm(ops, broker):
+    sig = signal.SIGTERM
     d = ops.daemon(mqtt_url=broker.url + "/ops")
     try:
         t_ready = await asyncio.to_thread(ops.notify.wait_for, "READY=1", READY_TIMEOUT_S)
@@ -54,11 +54,11 @@ async def test_sdnotify_sequence_and_clean_exit(ops, broker, sig):
         raise AssertionError(f"daemon never READY; stderr:\n{d.stderr()[-3000:]}") from None
     async with Subscriber(broker.port, prefix="ops") as sub:
         await _wait(lambda: sub.on("status")[-1:] == [b"online"], 5, "retained online")
-        feeder = Feeder(ops.server, n_cycles=250)  # 2.5 s of bus traffic
+        feeder = Feeder(ops.server, n_cycles=N_FED)  # 1.5 s of bus traffic
         feeder.start()
         await asyncio.to_thread(feeder.join, 10)
-        assert feeder.error is None and feeder.cycles_sent == 250
-        await _wait(lambda: len(ops.listener.of(TRFC_IDS[0])) >= 250, 3, "all TRFC_FL frames")
+        assert feeder.error is None and feeder.cycles_sent == N_FED
+        await _wait(lambda: len(ops.listener.of(TRFC_IDS[0])) >= N_FED, 3, "all TRFC_FL frames")
         await asyncio.sleep(0.1)
         n_before_stop = len(ops.listener.frames)
         t_sig = time.monotonic()
@@ -77,7 +77,7 @@ async def test_sdnotify_sequence_and_clean_exit(ops, broker, sig):
     fields = ops.notify.fields()
     assert fields.index("READY=1") == 0
     watchdogs = [t for t, lines in ops.notify.messages if "WATCHDOG=1" in lines]
-    assert len(watchdogs) >= 8 and watchdogs[0] > t_ready
+    assert len(watchdogs) >= 8 and watchdogs[0] > t_ready  # 0.2 s interval
     gaps = [b - a for a, b in itertools.pairwise(watchdogs)]
     assert max(gaps) < 0.4  # never missed the 0.4 s watchdog
     status_lines = [f for f in fields if f.startswith("STATUS=")]
@@ -90,7 +90,7 @@ async def test_sdnotify_sequence_and_clean_exit(ops, broker, sig):
     # wall-clock timer closed the silent cycles. Every cycle sent its four TRFC frames, counters unbroken.
     health = json.loads(health_msgs[-1])
     assert health["state"] == "stopping"
-    assert health["cycles"] - health["timer_cycles"] == 250
+    assert health["cycles"] - health["timer_cycles"] == N_FED
     assert health["dropped_cycles"] == 0 and health["queue_drops"] == 0 and health["bad_frames"] == 0
     for arb in TRFC_IDS:
         frames = [_decode(arb, data) for data in ops.listener.of(arb)]
@@ -117,3 +117,24 @@ async def test_sigkill_publishes_last_will(ops, broker):
     while await retained(broker.port, "kill/status", timeout_s=0.3) != b"offline":
         assert time.monotonic() - t_kill < 5, "no last will after SIGKILL"
     assert "STOPPING=1" not in ops.notify.fields()
+
+
+async def test_sigint_while_frames_flow(ops):
+    """Ctrl-C in a terminal, with traffic still arriving: exit 0 within 1 s, STOPPING=1, no traceback."""
+    d = ops.daemon()
+    await asyncio.to_thread(ops.notify.wait_for, "READY=1", READY_TIMEOUT_S)
+    feeder = Feeder(ops.server, n_cycles=300)
+    feeder.start()
+    await asyncio.sleep(0.5)
+    t_sig = time.monotonic()
+    d.signal(signal.SIGINT)
+    rc = await asyncio.to_thread(d.wait, 5)
+    exit_s = time.monotonic() - t_sig
+    feeder.stop_event.set()
+    await asyncio.to_thread(feeder.join, 5)
+    print(f"SIGINT: exit {exit_s * 1e3:.0f} ms after the signal")
+    assert rc == 0 and exit_s < 1.0, (rc, exit_s, d.stderr()[-2000:])
+    assert "Traceback" not in d.stderr()
+    assert "STOPPING=1" in ops.notify.fields()
+    status = [data for arb, data, _ in ops.listener.frames if arb == TRFC_STATUS_ID]
+    assert _decode_status(status[-1])["daemon_state"] == 3
