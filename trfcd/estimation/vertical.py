@@ -23,8 +23,8 @@ x[11]   dtheta                               | rad/s | pitch-angle rate
 
 Process noise Q (white acceleration, per step)  | value         | reason
 ------------------------------------------------|---------------|---------------------------------------------------
-deflection acceleration d2hz                     | 3 m/s^2       | a 1 Hz, 40 mm suspension stroke peaks near 1.6 m/s^2;
-                                                 |               | x2 margin for steering steps
+deflection acceleration d2hz                     | 1 m/s^2       | handling inputs: a 25 mm stroke at 1 Hz peaks at
+                                                 |               | 1 m/s^2 (larger lets hz noise into the damper term)
 roll / pitch angular acceleration                | 3 rad/s^2     | a 0.05 rad roll at 1.5 Hz peaks near 4 rad/s^2
 
 Measurement noise R                           | sigma              | reason
@@ -32,11 +32,13 @@ Measurement noise R                           | sigma              | reason
 hz_i (potentiometer)                          | 2e-4 m             | 1e-4 m sensor noise (sim/data sheet) x2
 p, q gyro (through the Euler rates)           | 3e-3 rad/s         | 1.2e-3 rad/s white at 100 Hz + bias wander
 roll / pitch kinematics (pseudo-measurement)  | 1.5e-3 rad         | tire-deflection and unsprung-mass lag residual
-roll moment  c sum(Fz_l - Fz_r) = h m a_y     | 20 % + 150 N m     | CG height and mass known to ~10-20 %; Ixx dp/dt
-pitch moment a Fz_f - b Fz_r = -h m a_x + Iyy dq | 20 % + 150 N m  | as above
+roll moment  c sum(Fz_l - Fz_r) = h m a_y     | 20 % + 400 N m     | CG height and mass known to ~10-20 %; a payload
+                                              |                    | (100 kg, 0.4 m off the CG) moves the static balance
+pitch moment a Fz_f - b Fz_r = -h m a_x + Iyy dq | 20 % + 400 N m  | as above
 
-The moment balances are deliberately weak (the suspension is the precise load cell); they correct the damper term
-in fast transients and keep the loads consistent when a deflection sensor is biased.
+The moment balances are deliberately weak: the suspension is the precise load cell, and a payload off the CG biases
+a balance written about the data-sheet CG. Measured on the simulator, stronger balances make Fz slightly worse
+(benchmarks/forces_accuracy.py); they stay as a consistency check for fast transients.
 """
 
 from __future__ import annotations
@@ -54,14 +56,14 @@ DHZ = slice(4, 8)
 PHI, THETA, DPHI, DTHETA = 8, 9, 10, 11
 
 # Process noise (white acceleration densities, see the module docstring table).
-SIGMA_DDHZ_M_S2 = 3.0
+SIGMA_DDHZ_M_S2 = 1.0
 SIGMA_DDPHI_RAD_S2 = 3.0
 # Measurement noise (1 sigma).
 SIGMA_HZ_M = 2e-4
 SIGMA_GYRO_RAD_S = 3e-3
 SIGMA_KINEMATIC_RAD = 1.5e-3
 MOMENT_REL = 0.20
-MOMENT_ABS_N_M = 150.0
+MOMENT_ABS_N_M = 400.0
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([5e-4] * 4 + [0.02] * 4 + [0.01, 0.01, 0.02, 0.02])
 

@@ -1,0 +1,235 @@
+"""Force observer (EKF cascade): static loads, a hand-computed steady turn, simulator accuracy, resets, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+import numpy as np
+import pytest
+
+from trfcd.estimation.forces import ForceObserver, Forces
+from trfcd.estimation.planar import dugoff_combined
+from trfcd.estimation.tires import dugoff_dfy_dmu, dugoff_fy
+from trfcd.estimation.types import CYCLE_S, Sample
+from trfcd.params import load_vehicle
+
+VEH = load_vehicle()
+G = VEH.body.gravity_m_s2
+M = VEH.body.mass_kg
+A, B = VEH.body.a_m, VEH.body.b_m
+L = A + B
+C = VEH.body.half_track_m
+STATIC = np.array([M * G * B / (2 * L)] * 2 + [M * G * A / (2 * L)] * 2)
+
+
+def run(obs: ForceObserver, samples: list[Sample]) -> list[Forces]:
+    return [obs.step(s, CYCLE_S) for s in samples]
+
+
+def at_rest(hz: np.ndarray | None = None) -> Sample:
+    return Sample(t=0.0, accel=np.array([0.0, 0.0, -G]), hz=np.zeros(4) if hz is None else hz)
+
+
+# ---- static ---------------------------------------------------------------------------------------------------
+def test_static_car_gives_static_loads_and_no_horizontal_force():
+    out = run(ForceObserver(VEH), [at_rest()] * 200)
+    assert not out[0].valid  # the initialising cycle
+    f = out[-1]
+    assert f.valid
+    np.testing.assert_allclose(f.fz, STATIC, rtol=2e-3)  # m g b / 2L front, m g a / 2L rear
+    np.testing.assert_allclose(f.fy, 0.0, atol=5.0)
+    np.testing.assert_allclose(f.fx, 0.0, atol=5.0)
+    assert np.all(f.fz_std > 0) and np.all(f.fz_std < 0.05 * STATIC)
+    assert np.all(f.fy_std > 0)
+
+
+def test_uniform_compression_adds_spring_force():
+    """A payload compressing every corner by 10 mm adds k * 10 mm per wheel (the anti-roll bars do not act)."""
+    f = run(ForceObserver(VEH), [at_rest(np.full(4, 0.01))] * 200)[-1]
+    k = np.array([VEH.suspension.spring_front_n_m] * 2 + [VEH.suspension.spring_rear_n_m] * 2)
+    np.testing.assert_allclose(f.fz, STATIC + 0.01 * k, rtol=3e-3)
+
+
+# ---- a steady left turn computed by hand (linear tires, bicycle equilibrium) -----------------------------------
+def steady_turn(ay: float = -4.0, u: float = 20.0) -> tuple[Sample, dict[str, np.ndarray]]:
+    """Bus signals and hand-computed forces of a steady left turn in the linear tire range (parallel steer).
+
+    Yaw and lateral equilibrium: Fy_front = m ay b / L, Fy_rear = m ay a / L (per axle). Linear tires give the slip
+    angles, hence v and delta. Roll: the spring/anti-roll moment carries h m a_y (less the unsprung weight's
+    shift), split front/rear by roll stiffness; the body roll adds the tire deflections.
+    """
+    sus, tire, est = VEH.suspension, VEH.tire, VEH.estimator
+    h = VEH.body.cg_height_m
+    r = ay / u
+    ca = est.cornering_stiffness_front_n_rad
+    fy_f, fy_r = M * ay * B / L, M * ay * A / L  # per axle
+    alpha_r = -fy_r / (2 * ca)
+    v = u * alpha_r + B * r  # alpha_r = (v - b r) / u
+    alpha_f = -fy_f / (2 * ca)
+    delta = (v + A * r) / u - alpha_f  # alpha_f = (v + a r) / u - delta
+    # roll: hz_l = -c phi_s, hz_r = +c phi_s; per-axle load difference Fz_r - Fz_l = 2 c phi_s (k + 2 k_arb)
+    kf = sus.spring_front_n_m + 2 * sus.antiroll_front_n_m
+    kr = sus.spring_rear_n_m + 2 * sus.antiroll_rear_n_m
+    m_u = 2 * (VEH.wheel.unsprung_mass_front_kg + VEH.wheel.unsprung_mass_rear_kg)
+    # c * sum(Fz_l - Fz_r) = h m ay_road - ms g h sin(phi)  (the sprung weight rides over with the roll)
+    # solve for phi_s with phi = phi_s + (dFz_f + dFz_r) / (2 kt track) (a small fixed-point iteration)
+    phi_s = 0.0
+    for _ in range(50):
+        dfz_f, dfz_r = 2 * C * phi_s * kf, 2 * C * phi_s * kr
+        phi = phi_s + (dfz_f + dfz_r) / (2 * tire.vertical_stiffness_n_m * 2 * C)
+        moment = h * M * ay - (M - m_u) * G * h * math.sin(phi)  # = c sum(Fz_l - Fz_r) = -c (dfz_f + dfz_r)
+        phi_s = -moment / (C * 2 * C * (kf + kr))
+    dfz_f, dfz_r = 2 * C * phi_s * kf, 2 * C * phi_s * kr
+    phi = phi_s + (dfz_f + dfz_r) / (2 * tire.vertical_stiffness_n_m * 2 * C)
+    fz = STATIC + np.array([-dfz_f, dfz_f, -dfz_r, dfz_r]) / 2
+    fy = np.array([fy_f, fy_f, fy_r, fy_r]) / 2
+    # longitudinal: sum Fx_body - drag = m (-v r); fronts roll (Fx = -f_r Fz), rears drive
+    drag = 0.5 * VEH.body.air_density_kg_m3 * VEH.body.drag_area_m2 * u * u
+    f_r, rw = VEH.wheel.rolling_resistance, VEH.wheel.radius_m
+    fx_f = -f_r * fz[:2]
+    front_x = float(np.sum(fx_f * math.cos(delta) - fy[:2] * math.sin(delta)))
+    fx_rear_each = (M * (-v * r) + drag - front_x) / 2
+    fx = np.array([fx_f[0], fx_f[1], fx_rear_each, fx_rear_each])
+    torque = np.array([0.0, 0.0, *(rw * (fx[2:] + f_r * fz[2:]))])
+    yw = np.array([-C, C, -C, C])
+    xw = np.array([A, A, -B, -B])
+    dl = np.array([delta, delta, 0.0, 0.0])
+    vx, vy = u - yw * r, v + xw * r
+    vxw = vx * np.cos(dl) + vy * np.sin(dl)
+    omega = vxw * (1 + fx / (VEH.estimator.longitudinal_stiffness_n)) / rw
+    sample = Sample(
+        t=0.0,
+        accel=np.array([-v * r, ay * math.cos(phi) - G * math.sin(phi), -G * math.cos(phi) - ay * math.sin(phi)]),
+        gyro=np.array([0.0, r * math.sin(phi), r * math.cos(phi)]),
+        velocity=np.array([u, v, 0.0]),
+        omega=omega,
+        delta=dl,
+        hz=np.array([-C * phi_s, C * phi_s, -C * phi_s, C * phi_s]),
+        torque=torque,
+    )
+    return sample, {"fy": fy, "fz": fz, "fx": fx, "phi": np.array([phi])}
+
+
+def test_steady_turn_matches_hand_computed_forces():
+    sample, truth = steady_turn()
+    obs = ForceObserver(VEH)
+    f = run(obs, [sample] * 300)[-1]
+    assert f.valid
+    assert truth["fz"][1] > truth["fz"][0]  # left turn loads the right (outer) wheels
+    assert np.all(truth["fy"] < 0)  # and pushes the car left: Fy < 0 (paper eq. 3 sign)
+    np.testing.assert_allclose(f.fz, truth["fz"], rtol=0.01)
+    np.testing.assert_allclose(obs.vertical.x[8], truth["phi"][0], rtol=0.05)  # roll for the gravity correction
+    # axle sums: the lateral and yaw balances pin them (2 %); single wheels follow the prior's split (6 %)
+    np.testing.assert_allclose(f.fy[:2].sum(), truth["fy"][:2].sum(), rtol=0.02)
+    np.testing.assert_allclose(f.fy[2:].sum(), truth["fy"][2:].sum(), rtol=0.02)
+    np.testing.assert_allclose(f.fy, truth["fy"], rtol=0.06)
+    np.testing.assert_allclose(f.fx, truth["fx"], atol=25.0)
+
+
+def test_mirrored_turn_gives_mirrored_forces():
+    """A right turn (all lateral signals negated, left and right swapped) mirrors Fy and swaps the wheels."""
+    sample, _ = steady_turn()
+    sw = [1, 0, 3, 2]
+    mirror = Sample(
+        t=0.0,
+        accel=sample.accel * np.array([1, -1, 1]),
+        gyro=sample.gyro * np.array([-1, 1, -1]),
+        velocity=sample.velocity * np.array([1, -1, 1]),
+        omega=sample.omega[sw],
+        delta=-sample.delta[sw],
+        hz=sample.hz[sw],
+        torque=sample.torque[sw],
+    )
+    a = run(ForceObserver(VEH), [sample] * 100)[-1]
+    b = run(ForceObserver(VEH), [mirror] * 100)[-1]
+    np.testing.assert_allclose(b.fy, -a.fy[sw], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(b.fz, a.fz[sw], rtol=1e-9)
+    np.testing.assert_allclose(b.fx, a.fx[sw], rtol=1e-6, atol=1e-6)
+
+
+# ---- the tire model inside the filter ------------------------------------------------------------------------
+def test_dugoff_combined_reduces_to_paper_eq3_and_its_sensitivities():
+    alpha = np.linspace(-0.15, 0.15, 31)
+    fz, mu, ca = 3000.0, 0.8, 45000.0
+    fy, _f, dmu, dc = dugoff_combined(np.tan(alpha), np.zeros_like(alpha), fz, mu, ca, 54000.0)
+    np.testing.assert_allclose(fy, dugoff_fy(alpha, fz, mu, ca), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(dmu, dugoff_dfy_dmu(alpha, fz, mu, ca), rtol=1e-9, atol=1e-6)
+    e = 1e-3 * ca
+    num = ca * (dugoff_fy(alpha, fz, mu, ca + e) - dugoff_fy(alpha, fz, mu, ca - e)) / (2 * e)
+    np.testing.assert_allclose(dc, num, rtol=1e-4, atol=1e-3)
+
+
+# ---- simulator accuracy ---------------------------------------------------------------------------------------
+def _sim_scores(name: str, duration_s: float, noise_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    sim = pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+
+    sc = dataclasses.replace(load_scenario(name), duration_s=duration_s, noise_scale=noise_scale)
+    res = sim.simulate(sc)
+    out = run(ForceObserver(VEH), samples(res))
+    valid = np.array([f.valid for f in out])
+    assert valid[1:].all()
+    fz = np.array([f.fz for f in out])[valid]
+    fy = np.array([f.fy for f in out])[valid]
+    tr = res.truth
+    fz_pct = 100 * np.sqrt(np.mean((fz - tr["fz"][valid]) ** 2, axis=0)) / STATIC
+    fy_pct = 100 * np.sqrt(np.mean((fy - tr["fy"][valid]) ** 2, axis=0)) / np.abs(tr["fy"]).max(axis=0)
+    return fz_pct, fy_pct
+
+
+@pytest.mark.parametrize("noise_scale", [0.0, 1.0])
+def test_steady_cornering_on_the_simulator_meets_the_targets(noise_scale):
+    """Case 2 (mu_fl != mu_fr, front tires near their limit), first 12 s (covers the mu step at 10 s).
+
+    Targets (issue 3): front Fz RMS <= 3 % of the static load, front Fy RMS <= 8 % of the peak |Fy|. Measured
+    (benchmarks/forces_accuracy.py) about 1 % and 3-5 %; the rear wheels are held to the same bounds.
+    """
+    fz_pct, fy_pct = _sim_scores("constant_steer_case2", 12.0, noise_scale)
+    assert np.all(fz_pct[:2] <= 3.0), fz_pct
+    assert np.all(fy_pct[:2] <= 8.0), fy_pct
+    assert np.all(fz_pct[2:] <= 3.0), fz_pct
+    assert np.all(fy_pct[2:] <= 8.0), fy_pct
+
+
+# ---- robustness -----------------------------------------------------------------------------------------------
+def test_non_finite_input_resets_and_recovers(caplog):
+    sample, _ = steady_turn()
+    obs = ForceObserver(VEH)
+    run(obs, [sample] * 50)
+    bad = dataclasses.replace(sample, accel=np.array([np.nan, 0.0, -G]))
+    with caplog.at_level(logging.WARNING, logger="trfcd.estimation.forces"):
+        out = run(obs, [bad, bad, bad])
+    assert [f.valid for f in out] == [False] * 3
+    assert all(np.isfinite(f.fz).all() and np.isfinite(f.fy).all() for f in out)
+    assert len([r for r in caplog.records if "reset" in r.getMessage()]) == 1  # logged once per failure run
+    after = run(obs, [sample] * 100)
+    assert not after[0].valid and after[-1].valid  # re-initialises, then valid again
+    good = run(ForceObserver(VEH), [sample] * 100)[-1]
+    np.testing.assert_allclose(after[-1].fy, good.fy, rtol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered")
+def test_non_finite_state_resets():
+    sample, _ = steady_turn()
+    obs = ForceObserver(VEH)
+    run(obs, [sample] * 20)
+    obs.planar.P[3, 3] = np.inf  # a broken covariance (e.g. a numerical blow-up)
+    f = obs.step(sample, CYCLE_S)
+    assert not f.valid and obs.resets == 1
+    assert np.isfinite(obs.planar.P).all() and np.isfinite(obs.vertical.P).all()
+    assert run(obs, [sample] * 5)[-1].valid
+
+
+def test_deterministic():
+    sample, _ = steady_turn()
+    seq = [dataclasses.replace(sample, accel=sample.accel + 0.01 * np.sin(k)) for k in range(100)]
+    a = run(ForceObserver(VEH), seq)
+    obs = ForceObserver(VEH)
+    run(obs, seq[:30])
+    obs.reset()
+    b = run(obs, seq)
+    for fa, fb in zip(a, b):
+        assert np.array_equal(fa.fy, fb.fy) and np.array_equal(fa.fz, fb.fz) and np.array_equal(fa.fx, fb.fx)
