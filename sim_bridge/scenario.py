@@ -169,7 +169,7 @@ class Scenario:
     mu: tuple[MuSchedule, MuSchedule, MuSchedule, MuSchedule]  # per wheel: ((t_start_s, mu), ...)
     seed: int = 0
     noise_scale: float = 1.0
-    vehicle_overrides: dict[str, Any] = field(default_factory=dict)
+    vehicle_overrides: dict[str, Any] = field(default_factory=dict, hash=False)
     sensors: SensorParams = SensorParams()
     settle_s: float | None = None  # hidden pre-roll before t = 0 (None: automatic)
     speed_profile: Profile | None = None  # cruise set speed over time (m/s); None: constant speed_m_s
