@@ -168,4 +168,7 @@ def test_bad_config_subprocess_no_traceback(tmp_path):
 def test_password_in_url_cli_exit_2(capsys):
     code, lines = cli(["--mqtt", "mqtt://car:hunter2@127.0.0.1/x", "--interface", "virtual", "--channel", "x"], capsys)
     assert code == 2, lines
-    assert len(lines) == 1 and "must not contain a password" in lines[0] and "hunter2" not in lines[0]
+    # the daemon may log start-up warnings (e.g. no TDNN model shipped yet) before it resolves the MQTT settings
+    errors = [ln for ln in lines if ln.startswith("trfcd: ")]
+    assert len(errors) == 1 and "must not contain a password" in errors[0], lines
+    assert not any("hunter2" in ln or "Traceback" in ln for ln in lines)
