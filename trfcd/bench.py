@@ -1,0 +1,1192 @@
+"""``trfcd bench [--json] [--plots DIR] [--quick]``: latency, throughput and load of trfcd, measured side by side.
+
+Every figure is measured in one run on this machine over simulator data (scenarios recorded with sim_bridge, never
+random arrays), so the ratios between methods hold even when the absolute times drift on a shared machine:
+
+1. per-iteration latency for all four wheels per call: the TDNN in numpy (``TdnnModel.predict``), the same weights
+   in torch (if torch imports), trfcd's NLS fit (``NlsFitter.fit``), the same cost minimised by
+   ``scipy.optimize.least_squares`` on the same windows, and the whole ``Estimator.step``;
+2. the daemon's cycle latency on python-can's ``virtual`` bus, from the cycle-closing input frame put on the bus to
+   the last mu frame (TRFC_RR) of that cycle taken off the bus by a second receiver (the real ``Daemon`` as an
+   asyncio task, in-process);
+3. replay throughput (``trfcd.replay.replay``) over a 10-minute candump log, as a multiple of real time, and
+   frames per second;
+4. the daemon under a saturated virtual bus (4,000 frames/s, half of them IDs trfcd does not use);
+5. training: wall time and samples per second, from the shipped model card (and a short timed torch run).
+
+Timing: ``time.perf_counter_ns`` around each call, a warm-up first, the garbage collector off in the timed loop.
+Percentiles (p50, p99, max) are in microseconds. The measurement functions are independent (``measure_*``), so a
+part can be run alone (benchmarks/ has scripts) and a part whose code is missing reports an error, not a figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import gc
+import hashlib
+import json
+import logging
+import math
+import os
+import platform
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trfcd.errors import TrfcdError
+from trfcd.estimation.types import CYCLE_S
+
+log = logging.getLogger("trfcd.bench")
+
+# Scenarios the latency figures run over (shipped manoeuvres: steady cornering, sine, slalom, ramp, lane change).
+SCENARIOS: tuple[str, ...] = (
+    "constant_steer_case1",
+    "sine_steer",
+    "slalom",
+    "ramp_steer",
+    "double_lane_change",
+    "constant_steer_case2",
+    "constant_steer_case1_right",
+)
+QUICK_SCENARIOS: tuple[str, ...] = ("double_lane_change",)
+WINDOW = 50  # taps: the TDNN and NLS window (paper: N = 50, 0.5 s)
+MIN_CYCLES = 10_000  # the issue's minimum sample count per figure
+TRFC_RR_ID = 0x303
+CYCLE_CLOSING_ID = 0x140  # Wheel_Torque: the last of the 7 input frames of a simulated cycle
+DEFAULT_CACHE = Path("out") / "bench"
+
+# Targets of issue 6, as (key, percentile, limit in us, description)
+TARGETS: dict[str, tuple[str, float, str]] = {
+    "tdnn_us": ("p50", 20.0, "<= 20 us"),
+    "nls_us": ("p50", 200.0, "<= 200 us"),
+    "step_us": ("p99", 1000.0, "p99 <= 1 ms"),
+    "cycle_us": ("p99", 2000.0, "p99 <= 2 ms"),
+}
+
+
+def _say(text: str = "") -> None:
+    """CLI output (this module is a command)."""
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# statistics and timing
+
+
+def percentiles_us(ns: np.ndarray) -> dict[str, float]:
+    """{"p50", "p99", "max"} in microseconds of an array of durations in nanoseconds."""
+    a = np.asarray(ns, dtype=float)
+    if a.size == 0:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    p50, p99 = np.percentile(a, [50.0, 99.0])
+    return {"p50": round(float(p50) / 1e3, 2), "p99": round(float(p99) / 1e3, 2), "max": round(float(a.max()) / 1e3, 2)}
+
+
+@contextlib.contextmanager
+def gc_off() -> Iterator[None]:
+    """Garbage collector collected, then disabled for the timed block."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def time_calls(n: int, make_args: Callable[[int], tuple], fn: Callable[..., Any], warmup: int = 200) -> np.ndarray:
+    """Durations (ns) of ``fn(*make_args(i))`` for i in range(n); the argument set-up is not timed.
+
+    The first `warmup` calls (on the first arguments) are run untimed; the GC is off in the timed loop.
+    """
+    for i in range(min(warmup, n)):
+        fn(*make_args(i))
+    out = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
+    with gc_off():
+        for i in range(n):
+            args = make_args(i)
+            t0 = clock()
+            fn(*args)
+            out[i] = clock() - t0
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# machine
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model (from /proc/cpuinfo), cores, load average, and the versions that matter for the timings."""
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count() or 0
+    info: dict[str, Any] = {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "cores_usable": usable,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+    }
+    with contextlib.suppress(OSError, AttributeError):
+        info["load_avg_start"] = [round(x, 2) for x in os.getloadavg()]
+    with contextlib.suppress(ImportError):
+        import scipy
+
+        info["scipy"] = scipy.__version__
+    return info
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# data: simulator scenarios through the run-time chain
+
+
+@dataclass
+class BenchData:
+    """Simulated scenarios: their Samples, and every full window of the run-time chain (exactly as
+    ``Estimator.step`` sees them: ``trfcd.estimation.pipeline.feature_windows``), (M, 4, taps) arrays per channel."""
+
+    names: list[str]
+    samples: list[list[Any]]  # per scenario
+    fy_fz: np.ndarray  # filtered Fy/Fz (TDNN input)
+    alpha: np.ndarray  # filtered slip angle, rad (TDNN and NLS input)
+    fy: np.ndarray  # filtered lateral force, N (NLS input)
+    fz: np.ndarray  # filtered normal load, N (NLS input)
+    mu_true: np.ndarray  # (M, 4) simulator truth mu at each window's last cycle (training targets only)
+    vehicle: Any
+    sim_s: float = 0.0
+
+    @property
+    def cycles(self) -> int:
+        return sum(len(s) for s in self.samples)
+
+    @property
+    def n_windows(self) -> int:
+        return int(self.fy_fz.shape[0])
+
+    def excited_all(self, threshold_rad: float) -> np.ndarray:
+        """Indices of windows in which every wheel has |alpha| > threshold somewhere (the estimator then fits all
+        four wheels; the linear region alone does not identify mu and the estimator holds there)."""
+        ok = np.isfinite(self.alpha).all(axis=(1, 2)) & np.isfinite(self.fy).all(axis=(1, 2))
+        ok &= np.isfinite(self.fz).all(axis=(1, 2))
+        exc = (np.abs(self.alpha) > threshold_rad).any(axis=2).all(axis=1)
+        return np.flatnonzero(ok & exc)
+
+
+def load_data(names: Sequence[str], vehicle: Any = None) -> BenchData:
+    """Simulate `names` (shipped scenarios) and take the chain's windows of their bus signals
+    (``Estimator.features`` + ``feature_windows``: observer, eq. 1, 5 Hz filter, ring, as at run time)."""
+    from sim_bridge.frames import samples as sim_samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+    from trfcd.estimation.pipeline import Estimator, feature_windows
+    from trfcd.params import load_vehicle
+
+    vehicle = vehicle or load_vehicle()
+    t0 = time.perf_counter()
+    all_samples = []
+    chans: list[list[np.ndarray]] = [[], [], [], [], []]
+    for name in names:
+        result = simulate(load_scenario(name))
+        smp = sim_samples(result)
+        all_samples.append(smp)
+        est = Estimator(vehicle, model=None)
+        feats = est.features(smp)
+        wins, ends = feature_windows(feats, est.taps, ("fy_fz", "alpha", "fy", "fz"))
+        for c, w in zip(chans, [*wins, np.asarray(result.truth["mu"], dtype=float)[ends]]):
+            c.append(w)
+    fy_fz, alpha, fy, fz, mu = (np.concatenate(c, axis=0) for c in chans)
+    return BenchData(list(names), all_samples, fy_fz, alpha, fy, fz, mu, vehicle, time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 1. per-iteration latency
+
+
+def load_model(path: str | Path | None = None) -> Any:
+    """The shipped TDNN (trfcd/models/tdnn.npz) or `path`."""
+    from trfcd.estimation.tdnn import TdnnModel
+
+    return TdnnModel.load(path)
+
+
+def _idx(n: int, n_max: int | None) -> np.ndarray:
+    return np.arange(n if n_max is None else min(n, n_max))
+
+
+def measure_tdnn(data: BenchData, model: Any, n_max: int | None = None) -> tuple[dict[str, float], np.ndarray]:
+    """``model.predict(fy_fz window (4,50), alpha window (4,50))`` over every full window."""
+    idx = _idx(data.n_windows, n_max)
+    fyfz, alpha = data.fy_fz, data.alpha
+    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), model.predict)
+    return percentiles_us(ns), ns
+
+
+def torch_tdnn(model: Any) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], dict[str, Any]] | None:
+    """The TdnnModel's forward pass in torch with the same weights (float64, one thread), or None without torch.
+
+    Same arithmetic as ``TdnnModel.predict``: normalisation folded into the first layer, sign canonicalisation
+    of each wheel's windows when the model asks for it. Returns (predict(fy_fz (4,T), alpha (4,T)) -> (4,), info).
+    """
+    try:
+        import torch
+    except ImportError:
+        return None
+    torch.set_num_threads(1)  # 4 x 100 inputs: threads only add overhead (and the daemon has 2 cores)
+    T = int(model.taps)
+    w1n = np.asarray(model.W1, dtype=float) / np.asarray(model.x_std, dtype=float)
+    b1n = np.asarray(model.b1, dtype=float) - w1n @ np.asarray(model.x_mean, dtype=float)
+    w2n = np.asarray(model.W2, dtype=float)[0] * float(model.y_std)
+    b2n = float(np.asarray(model.b2, dtype=float)[0] * model.y_std + model.y_mean)
+    tw1 = torch.from_numpy(np.ascontiguousarray(w1n.T))  # (2T, H)
+    tb1 = torch.from_numpy(b1n)
+    tw2 = torch.from_numpy(w2n)
+    canon = bool(getattr(model, "sign_canonical", False))
+
+    def predict(fy_fz: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            a = torch.from_numpy(alpha)
+            x = torch.cat((torch.from_numpy(fy_fz), a), dim=1)  # (4, 2T)
+            if canon:
+                x = x * torch.where(a.sum(dim=1, keepdim=True) >= 0.0, 1.0, -1.0)
+            return (torch.tanh(x @ tw1 + tb1) @ tw2 + b2n).numpy()
+
+    return predict, {"torch": torch.__version__, "threads": torch.get_num_threads(), "dtype": "float64", "taps": T}
+
+
+def measure_tdnn_torch(data: BenchData, model: Any, n_max: int | None = None) -> tuple[dict[str, Any], Any] | None:
+    """The torch forward pass over the same windows (None without torch); checks it equals the numpy output."""
+    made = torch_tdnn(model)
+    if made is None:
+        return None
+    predict, info = made
+    idx = _idx(data.n_windows, n_max)
+    fyfz, alpha = data.fy_fz, data.alpha
+    diff = 0.0
+    for i in idx[:: max(1, idx.size // 200)]:
+        diff = max(diff, float(np.max(np.abs(predict(fyfz[i], alpha[i]) - model.predict(fyfz[i], alpha[i])))))
+    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), predict)
+    info["max_abs_diff_vs_numpy"] = diff
+    return percentiles_us(ns), (ns, info)
+
+
+def measure_nls(data: BenchData, fitter: Any, idx: np.ndarray) -> tuple[dict[str, float], np.ndarray]:
+    """``fitter.fit(alpha, fy, fz)`` on (4, 50) windows: trfcd's NLS, all four wheels per call."""
+    a, fy, fz = data.alpha, data.fy, data.fz
+    ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), fitter.fit)
+    return percentiles_us(ns), ns
+
+
+class ScipyNls:
+    """The same NLS as trfcd's (eq. 5: min over mu of sum (F(mu; alpha, Fz) - Fy)^2, mu in [mu_min, mu_max], same
+    model and cornering stiffness, same sample mask) through ``scipy.optimize.least_squares``, one call per wheel.
+
+    It gets its best case: the analytic Jacobian (dF/dmu, trfcd.estimation.tires) and a warm start from its own
+    previous fit of the same wheel (as an online estimator would run it).
+    """
+
+    def __init__(self, fitter: Any) -> None:
+        from scipy.optimize import least_squares
+
+        from trfcd.estimation import tires
+
+        self._ls = least_squares
+        self.model = getattr(fitter, "model", "dugoff")
+        self._f = tires.dugoff_fy if self.model == "dugoff" else tires.brush_fy
+        self._df = tires.dugoff_dfy_dmu if self.model == "dugoff" else tires.brush_dfy_dmu
+        c = np.atleast_1d(np.asarray(fitter.c_alpha, dtype=float))
+        self.c = np.broadcast_to(c, (4,)).copy()
+        self.bounds = (float(fitter.mu_min), float(fitter.mu_max))
+        self.mu = np.full(4, 0.5)
+        self.cost = np.zeros(4)
+
+    def fit(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> np.ndarray:
+        f, df, ls = self._f, self._df, self._ls
+        lo, hi = self.bounds
+        for w in range(4):
+            m = np.isfinite(alpha[w]) & np.isfinite(fy[w]) & np.isfinite(fz[w]) & (fz[w] > 1.0)
+            a, y, z, c = alpha[w][m], fy[w][m], fz[w][m], self.c[w]
+            if a.size < 3:
+                continue
+            x0 = min(max(self.mu[w], lo + 1e-6), hi - 1e-6)
+            r = ls(
+                lambda mu, a=a, y=y, z=z, c=c: f(a, z, mu[0], c) - y,
+                [x0],
+                jac=lambda mu, a=a, z=z, c=c: df(a, z, mu[0], c)[:, None],
+                bounds=self.bounds,
+            )
+            self.mu[w] = r.x[0]
+            self.cost[w] = 2.0 * r.cost
+        return self.mu
+
+
+def measure_nls_scipy(
+    data: BenchData, fitter: Any, idx: np.ndarray
+) -> tuple[dict[str, float], np.ndarray, dict[str, Any]]:
+    """scipy's least_squares on the same windows, timed per call of four wheels; and how its fits compare."""
+    a, fy, fz = data.alpha, data.fy, data.fz
+    ref = ScipyNls(fitter)
+    ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), ref.fit, warmup=20)
+    # agreement on a subset, same windows in the same order (warm starts as in the timed loop)
+    n_cmp = close = not_worse = 0
+    ref2 = ScipyNls(fitter)
+    step = max(1, idx.size // 400)
+    for j in range(idx.size):
+        i = idx[j]
+        mu_s = ref2.fit(a[i], fy[i], fz[i])
+        if j % step:
+            continue
+        fit = fitter.fit(a[i], fy[i], fz[i])
+        j_trfcd = fitter.objective(fit.mu, a[i], fy[i], fz[i])
+        for w in range(4):
+            if np.isfinite(fit.mu[w]):
+                n_cmp += 1
+                close += abs(fit.mu[w] - mu_s[w]) < 1e-3
+                not_worse += j_trfcd[w] <= ref2.cost[w] * (1 + 1e-7) + 1e-9
+    agree = {
+        "wheel_fits_compared": n_cmp,
+        "within_1e-3": close / n_cmp if n_cmp else None,
+        "trfcd_cost_not_worse": not_worse / n_cmp if n_cmp else None,
+        "scipy_options": "least_squares per wheel (trf, bounds), analytic jacobian, warm start, default tolerances",
+    }
+    return percentiles_us(ns), ns, agree
+
+
+def measure_step(data: BenchData, model: Any, n_max: int | None = None) -> tuple[dict[str, float], np.ndarray]:
+    """``Estimator.step(sample)`` over every cycle of every scenario (a fresh estimator per scenario, as a drive).
+
+    Warm-up: the first 300 cycles of the first scenario on a throw-away estimator.
+    """
+    from trfcd.estimation.pipeline import Estimator
+
+    warm = Estimator(data.vehicle, model=model)
+    for s in data.samples[0][:300]:
+        warm.step(s)
+    chunks = []
+    left = n_max if n_max is not None else data.cycles
+    for smp in data.samples:
+        if left <= 0:
+            break
+        est = Estimator(data.vehicle, model=model)
+        smp = smp[:left]
+        left -= len(smp)
+        chunks.append(time_calls(len(smp), lambda i, smp=smp: (smp[i],), est.step, warmup=0))
+    ns = np.concatenate(chunks) if chunks else np.zeros(0, dtype=np.int64)
+    return percentiles_us(ns), ns
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# logs: a 10-minute drive recorded with the simulator (cached)
+
+
+def drive_scenario_dict(duration_s: float = 600.0, seed: int = 600) -> dict[str, Any]:
+    """A long mixed drive: 60 s blocks of sine steering, steady left/right turns, a slalom and straight running,
+    at 15 m/s, on a surface whose mu changes every 40 s (0.5..1.0). Steering-wheel angles in degrees."""
+    rng = np.random.default_rng(seed)
+    pts: list[list[float]] = []
+    t = 0.0
+    block = 60.0
+    kinds = ("sine", "left", "slalom", "right", "straight", "sine_fast")
+    i = 0
+    while t < duration_s:
+        kind = kinds[i % len(kinds)]
+        tt = np.arange(0.0, block, 0.1)
+        if kind == "sine":
+            v = 60.0 * np.sin(2 * np.pi * 0.3 * tt)
+        elif kind == "sine_fast":
+            v = 45.0 * np.sin(2 * np.pi * 0.6 * tt)
+        elif kind == "slalom":
+            v = 90.0 * np.sin(2 * np.pi * 0.4 * tt)
+        elif kind in ("left", "right"):
+            target = (-1.0 if kind == "left" else 1.0) * float(rng.uniform(60.0, 110.0))
+            v = target * np.clip(np.minimum(tt, block - tt) / 3.0, 0.0, 1.0)
+        else:
+            v = np.zeros_like(tt)
+        pts += [[round(t + a, 3), round(float(b), 3)] for a, b in zip(tt, v)]
+        t += block
+        i += 1
+    levels = [0.9, 0.6, 1.0, 0.5, 0.8, 0.7, 0.95, 0.55, 0.85, 0.65, 0.75, 1.0, 0.6, 0.9, 0.7]
+    mu = [[40.0 * j, levels[j % len(levels)]] for j in range(math.ceil(duration_s / 40.0))]
+    return {
+        "description": f"trfcd bench: {duration_s:.0f} s mixed drive (sine, turns, slalom, straight), mu steps every 40 s",
+        "duration_s": float(duration_s),
+        "speed_m_s": 15.0,
+        "seed": seed,
+        "steering": {"input": "steering_wheel", "unit": "deg", "type": "table", "points": pts},
+        "mu": {"all": mu},
+    }
+
+
+def drive_log(cache_dir: Path, duration_s: float) -> tuple[Path, float]:
+    """The candump log of `drive_scenario_dict(duration_s)`, recorded once with sim-bridge's recorder and cached
+    (keyed by the scenario); returns (path, seconds spent recording now, 0 if cached)."""
+    from sim_bridge.cli import record
+    from sim_bridge.scenario import scenario_from_dict
+
+    d = drive_scenario_dict(duration_s)
+    key = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+    path = Path(cache_dir) / f"drive_{duration_s:.0f}s_{key}.log"
+    if path.is_file() and path.stat().st_size > 0:
+        return path, 0.0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".part.log")
+    t0 = time.perf_counter()
+    record(scenario_from_dict(d, name=f"bench_drive_{duration_s:.0f}s"), None, tmp, None, progress=False)
+    tmp.replace(path)
+    return path, time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 3. replay throughput
+
+
+def _components() -> Any:
+    from trfcd.config import DEFAULT_CONFIG_FILE, load_config
+    from trfcd.io.pipeline import build_components
+
+    cfg = load_config(None)
+    cfile = DEFAULT_CONFIG_FILE if DEFAULT_CONFIG_FILE.exists() else None
+    return cfg, build_components(cfg, config_file=cfile)
+
+
+def measure_replay(log_path: Path) -> dict[str, Any]:
+    """``trfcd.replay.replay`` over the log (no sinks kept): bus seconds per wall second, frames per second; plus
+    the log reader alone and the DBC decoder alone, to say where the time goes."""
+    from trfcd.replay import iter_log, replay
+
+    _, comp = _components()
+    t0 = time.perf_counter()
+    frames = list(iter_log(log_path))
+    read_s = time.perf_counter() - t0
+    dec = comp.decoder
+    t0 = time.perf_counter()
+    for msg in frames:
+        with contextlib.suppress(Exception):
+            dec.decode(msg)
+    decode_s = time.perf_counter() - t0
+    del frames
+    _, comp = _components()  # a fresh estimator
+    res = replay(log_path, comp, keep=False)
+    return {
+        "log": str(log_path),
+        "log_s": round(res.bus_s, 2),
+        "frames": res.stats.frames,
+        "cycles": res.health.cycles,
+        "wall_s": round(res.wall_s, 3),
+        "x_realtime": round(res.x_realtime, 2),
+        "frames_per_s": round(res.stats.frames / res.wall_s, 1) if res.wall_s > 0 else None,
+        "read_only_frames_per_s": round(res.stats.frames / read_s, 1) if read_s > 0 else None,
+        "decode_only_frames_per_s": round(res.stats.frames / decode_s, 1) if decode_s > 0 else None,
+        "bad_frames": dict(res.health.bad_frames),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 2 and 4. the daemon on the virtual bus
+
+
+class _NoNotify:
+    """sd_notify stand-in: the daemon under test is not a systemd service."""
+
+    watchdog_interval_s = None
+
+    def ready(self, status: str | None = None) -> bool:
+        return False
+
+    def watchdog(self) -> bool:
+        return False
+
+    def status(self, text: str) -> bool:
+        return False
+
+    def stopping(self, status: str | None = None) -> bool:
+        return False
+
+
+@dataclass
+class Schedule:
+    """Frames to inject: due times (s from the start, wall clock), messages, and the cycle index each frame closes
+    (-1 if it closes none)."""
+
+    due_s: list[float]
+    msgs: list[Any]
+    closes: list[int]
+    t0: float  # bus time of cycle 0
+    n_cycles: int
+    input_frames: int = 0
+    foreign_frames: int = 0
+    duration_s: float = 0.0
+
+
+def _input_cycles(log_path: Path, n_cycles: int) -> tuple[list[list[Any]], float]:
+    """The first n_cycles cycles of a recorded drive: lists of its 7 input frames, and cycle 0's bus time."""
+    from trfcd.replay import iter_log
+
+    cycles: list[list[Any]] = []
+    t0 = None
+    for msg in iter_log(log_path):
+        if t0 is None:
+            t0 = msg.timestamp
+        k = round((msg.timestamp - t0) / CYCLE_S - 0.01)
+        if k >= n_cycles:
+            break
+        while len(cycles) <= k:
+            cycles.append([])
+        cycles[k].append(msg)
+    return cycles, float(t0 or 0.0)
+
+
+def make_schedule(
+    log_path: Path, n_cycles: int, speed: float = 1.0, foreign_fps: float = 0.0, seed: int = 6
+) -> Schedule:
+    """Cycles of the recorded drive at `speed` x real time (each cycle's 7 frames as one burst, as the simulator's
+    bus), merged with `foreign_fps` frames/s of IDs that trfcd does not use (random payloads, evenly spaced)."""
+    import can
+
+    cycles, t0 = _input_cycles(log_path, n_cycles)
+    n_cycles = len(cycles)
+    period = CYCLE_S / speed
+    events: list[tuple[float, int, Any, int]] = []
+    n_in = 0
+    for k, frames in enumerate(cycles):
+        for j, msg in enumerate(frames):
+            closes = k if msg.arbitration_id == CYCLE_CLOSING_ID else -1
+            events.append((k * period, j, msg, closes))
+            n_in += 1
+    duration = n_cycles * period
+    n_foreign = int(foreign_fps * duration)
+    if n_foreign:
+        rng = np.random.default_rng(seed)
+        # IDs outside the DBC (inputs 0x100-0x140, outputs 0x300-0x310)
+        pool = np.array([i for i in range(0x080, 0x7F0) if not (0x0F0 <= i <= 0x150 or 0x2F0 <= i <= 0x320)])
+        ids = rng.choice(pool, size=n_foreign)
+        payload = rng.integers(0, 256, size=(n_foreign, 8), dtype=np.uint8)
+        for j in range(n_foreign):
+            due = (j + 0.5) / foreign_fps
+            bus_t = t0 + due * speed
+            m = can.Message(
+                timestamp=bus_t, arbitration_id=int(ids[j]), is_extended_id=False, data=payload[j].tobytes()
+            )
+            events.append((due, 100, m, -1))
+    events.sort(key=lambda e: (e[0], e[1]))
+    return Schedule(
+        due_s=[e[0] for e in events],
+        msgs=[e[2] for e in events],
+        closes=[e[3] for e in events],
+        t0=t0,
+        n_cycles=n_cycles,
+        input_frames=n_in,
+        foreign_frames=n_foreign,
+        duration_s=duration,
+    )
+
+
+@dataclass
+class BusRun:
+    """What one daemon run on the virtual bus measured."""
+
+    sent_ns: np.ndarray  # per cycle: perf_counter_ns just before its cycle-closing frame went on the bus (0: none)
+    out_ns: np.ndarray  # per cycle: perf_counter_ns when a receiver took its TRFC_RR frame off the bus (0: none)
+    wall_s: float
+    frames_sent: int
+    health: dict[str, Any]
+    internal_us: np.ndarray  # the daemon's own frame-dequeued-to-frames-sent latencies
+    late_sends: int  # frames the injector sent more than 5 ms after their due time
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def latency_ns(self) -> np.ndarray:
+        ok = (self.sent_ns > 0) & (self.out_ns > 0)
+        return (self.out_ns[ok] - self.sent_ns[ok]).astype(np.int64)
+
+    def lost_cycles(self) -> int:
+        return int(np.count_nonzero((self.sent_ns > 0) & (self.out_ns == 0)))
+
+
+def _inject(bus: Any, sched: Schedule, sent_ns: np.ndarray, stop: threading.Event, stats: dict[str, int]) -> None:
+    """Send the schedule's frames at their due times (wall clock from now), recording the cycle-closing sends."""
+    clock = time.perf_counter
+    clock_ns = time.perf_counter_ns
+    start = clock()
+    late = 0
+    sent = 0
+    due_s, msgs, closes = sched.due_s, sched.msgs, sched.closes
+    for i in range(len(msgs)):
+        if stop.is_set():
+            break
+        due = start + due_s[i]
+        now = clock()
+        if due - now > 0.0002:
+            time.sleep(due - now)
+        elif now - due > 0.005:
+            late += 1
+        k = closes[i]
+        if k >= 0:
+            sent_ns[k] = clock_ns()
+        bus.send(msgs[i])
+        sent += 1
+    stats["sent"] = sent
+    stats["late"] = late
+
+
+def _observe(bus: Any, t0: float, out_ns: np.ndarray, stop: threading.Event) -> None:
+    """Take TRFC_RR frames off the bus and stamp them (this receiver's clock: perf_counter_ns at reception)."""
+    clock_ns = time.perf_counter_ns
+    n = out_ns.size
+    while not stop.is_set():
+        msg = bus.recv(timeout=0.05)
+        if msg is None:
+            continue
+        if msg.arbitration_id != TRFC_RR_ID:
+            continue
+        t = clock_ns()
+        k = round((msg.timestamp - t0) / CYCLE_S)
+        if 0 <= k < n and out_ns[k] == 0:
+            out_ns[k] = t
+
+
+async def run_daemon_on_bus(sched: Schedule, drain_s: float = 0.5) -> BusRun:
+    """Start the real Daemon (default config, virtual interface) as an asyncio task, play `sched` onto its bus from
+    a thread, receive its mu frames on a second bus from another thread, then stop it."""
+    import can
+
+    from trfcd.daemon import Daemon
+
+    cfg, comp = _components()
+    channel = f"trfcd-bench-{os.getpid()}-{time.monotonic_ns()}"
+    daemon = Daemon(
+        cfg, interface="virtual", channel=channel, components=comp, notifier=_NoNotify(), record_latency=True
+    )
+    task = asyncio.get_running_loop().create_task(daemon.run(), name="bench-daemon")
+    ready = asyncio.get_running_loop().create_task(daemon.ready.wait())
+    done, _ = await asyncio.wait({task, ready}, timeout=10.0, return_when=asyncio.FIRST_COMPLETED)
+    if task in done:
+        task.result()  # raises the daemon's start-up error
+        raise TrfcdError("the daemon stopped before it was ready")
+    if ready not in done:
+        ready.cancel()
+        daemon.stop()
+        raise TrfcdError("the daemon did not become ready within 10 s")
+    # one peer bus for the injector (send) and the receiver (recv, TRFC_RR only) threads: every frame is copied
+    # to exactly one other queue, as on a two-node bus; receive_own_messages=False, so it never reads its own
+    peer = can.Bus(
+        interface="virtual",
+        channel=channel,
+        preserve_timestamps=True,
+        can_filters=[{"can_id": TRFC_RR_ID, "can_mask": 0x7FF}],
+    )
+    sent_ns = np.zeros(sched.n_cycles, dtype=np.int64)
+    out_ns = np.zeros(sched.n_cycles, dtype=np.int64)
+    stop_obs = threading.Event()
+    stop_inj = threading.Event()
+    stats: dict[str, int] = {}
+    obs_thread = threading.Thread(target=_observe, args=(peer, sched.t0, out_ns, stop_obs), daemon=True)
+    obs_thread.start()
+    t_start = time.perf_counter()
+    try:
+        await asyncio.to_thread(_inject, peer, sched, sent_ns, stop_inj, stats)
+        wall = time.perf_counter() - t_start
+        # wait for the last cycle's mu frame (or give up after drain_s), then snapshot the counters before the
+        # silent-bus timer starts closing (stale) cycles of its own
+        t_end = time.perf_counter() + drain_s
+        last = int(np.flatnonzero(sent_ns)[-1]) if sent_ns.any() else 0
+        while out_ns[last] == 0 and time.perf_counter() < t_end:
+            await asyncio.sleep(0.002)
+        health = daemon.health.as_dict()
+        internal = np.asarray(list(daemon.latencies_us or ()), dtype=float)
+    finally:
+        stop_inj.set()
+        daemon.stop()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(task, 10.0)
+        stop_obs.set()
+        obs_thread.join(2.0)
+        peer.shutdown()
+    return BusRun(sent_ns, out_ns, wall, stats.get("sent", 0), health, internal, stats.get("late", 0))
+
+
+def measure_cycle(log_path: Path, n_cycles: int) -> tuple[dict[str, Any], BusRun]:
+    """2. The daemon's cycle latency at real time (100 cycles/s, 7 frames each) on an otherwise idle virtual bus."""
+    sched = make_schedule(log_path, n_cycles, speed=1.0)
+    run = asyncio.run(run_daemon_on_bus(sched))
+    lat = run.latency_ns()
+    out = percentiles_us(lat)
+    extra = {
+        "cycles": sched.n_cycles,
+        "measured": int(lat.size),
+        "lost_cycles": run.lost_cycles(),
+        "internal_us": percentiles_us(run.internal_us * 1e3),
+        "dropped_cycles": run.health.get("dropped_cycles"),
+        "wall_s": round(run.wall_s, 2),
+    }
+    return {**out, **{"_extra": extra}}, run
+
+
+def measure_load(log_path: Path, duration_s: float, total_fps: float = 4000.0, foreign_share: float = 0.5):
+    """4. The daemon under a saturated bus: `total_fps` frames/s for `duration_s`, `foreign_share` of them IDs
+    trfcd does not use (dropped by its filters); the rest are trfcd's own inputs, i.e. the recorded drive played
+    at (1 - share) * total / 700 times real time so that trfcd's IDs also carry their half of the load."""
+    input_fps = (1.0 - foreign_share) * total_fps
+    speed = input_fps / (7.0 / CYCLE_S)
+    n_cycles = int(duration_s * speed / CYCLE_S)
+    sched = make_schedule(log_path, n_cycles, speed=speed, foreign_fps=foreign_share * total_fps)
+    run = asyncio.run(run_daemon_on_bus(sched, drain_s=2.0))
+    lat = run.latency_ns()
+    h = run.health
+    rx_over = int((h.get("bad_frames_by_cause") or {}).get("rx_overflow", 0))
+    achieved = run.frames_sent / run.wall_s if run.wall_s > 0 else 0.0
+    out = {
+        "frames_per_s": round(achieved, 1),
+        "lost_cycles": run.lost_cycles() + int(h.get("dropped_cycles") or 0),  # never sent, or sent as FAULT
+        "queue_overflows": rx_over + int(h.get("tx_queue_full") or 0),
+        "cycle_p99_us": percentiles_us(lat)["p99"],
+    }
+    extra = {
+        "duration_s": round(run.wall_s, 2),
+        "target_frames_per_s": total_fps,
+        "input_frames": sched.input_frames,
+        "foreign_frames": sched.foreign_frames,
+        "input_speed_x_realtime": round(speed, 3),
+        "cycles": sched.n_cycles,
+        "cycles_estimated": h.get("cycles"),
+        "cycle_us": percentiles_us(lat),
+        "internal_us": percentiles_us(run.internal_us * 1e3),
+        "rx_overflow": rx_over,
+        "tx_queue_full": h.get("tx_queue_full"),
+        "queue_drops": h.get("queue_drops"),
+        "stale_cycles": h.get("stale_cycles"),
+        "bad_frames": h.get("bad_frames_by_cause"),
+        "injector_late_frames": run.late_sends,
+        "cycles_later_than_100ms": int(np.count_nonzero(lat > 100_000_000)),
+    }
+    return {**out, "_extra": extra}, run
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 5. training
+
+
+def model_card(model_path: Path | None = None) -> dict[str, Any] | None:
+    """The shipped model card (trfcd/models/tdnn.json), or None."""
+    path = model_path or Path(__file__).resolve().parent / "models" / "tdnn.json"
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def training_from_card(card: dict[str, Any]) -> dict[str, Any]:
+    """Wall time and throughput of the training run that produced the shipped model, as its card records them."""
+    tr = card.get("training", {}) or {}
+    fit = card.get("fit", {}) or {}
+    data = card.get("data", {}) or {}
+    out: dict[str, Any] = {"source": "model card trfcd/models/tdnn.json"}
+    out["wall_s"] = card.get("wall_seconds")
+    out["optimiser_s"] = tr.get("train_seconds")
+    out["data_s"] = card.get("data_seconds")
+    out["test_R"] = (fit.get("test") or {}).get("R")
+    n_train = (fit.get("training") or {}).get("n")
+    out["training_windows"] = n_train
+    out["stop_reason"] = tr.get("stop_reason")
+    out["best_iteration"] = tr.get("best_iteration")
+    out["data_windows"] = sum(int((fit.get(k) or {}).get("n") or 0) for k in ("training", "validation", "test")) or (
+        data.get("windows")
+    )
+    return out
+
+
+def measure_training_run(data: BenchData, iters: int = 10) -> dict[str, Any] | None:
+    """A short timed torch run of the trainer (trfcd.training.train.train_network) on the bench's own windows
+    (simulated scenarios through the run-time chain, truth mu as the target): windows processed per second."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return None
+    from trfcd.training.train import TrainConfig, train_network
+
+    # one row per wheel window: [Fy/Fz taps, alpha taps] -> truth mu, as the trainer's data set is laid out
+    x = np.concatenate([data.fy_fz, data.alpha], axis=2).reshape(-1, 2 * data.fy_fz.shape[2])
+    y = data.mu_true.reshape(-1)
+    ok = np.isfinite(x).all(axis=1) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if x.shape[0] < 100:
+        return None
+    rng = np.random.default_rng(0)
+    split = np.where(rng.random(x.shape[0]) < 0.85, 0, 1)
+    n_tr = int((split == 0).sum())
+    cfg = TrainConfig(adam_epochs=2, lbfgs_iters=iters, patience=iters + 1, time_budget_s=120.0)
+    t0 = time.perf_counter()
+    _, _, hist = train_network(x, y, split, cfg, progress=False)
+    wall = time.perf_counter() - t0
+    passes = hist.get("adam_epochs_run", 2) + iters  # at least one full pass per L-BFGS iteration
+    return {
+        "source": "timed run of trfcd.training.train.train_network (2 Adam epochs + L-BFGS iterations)",
+        "windows": n_tr,
+        "wall_s": round(wall, 2),
+        "lbfgs_iters": iters,
+        "samples_per_s_lower_bound": round(n_tr * passes / wall, 1),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# histogram
+
+
+def plot_latency_histogram(path: str | Path, series: dict[str, np.ndarray], title: str) -> Path:
+    """Normalised histogram of per-iteration times (us, log axis), one series per method, like the paper's
+    computation-time figure. Style as trfcd.plots (Agg backend, grid, small legend, 100 dpi)."""
+    from trfcd.plots import _pyplot
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    us = {k: np.asarray(v, dtype=float) / 1e3 for k, v in series.items() if v is not None and len(v)}
+    lo = min(float(np.percentile(v, 0.1)) for v in us.values())
+    hi = max(float(np.percentile(v, 99.9)) for v in us.values())
+    edges = np.geomspace(max(lo * 0.8, 0.1), hi * 1.25, 120)
+    for j, (label, v) in enumerate(us.items()):
+        v = np.clip(v, edges[0], edges[-1])
+        w = np.full(v.size, 1.0 / v.size)  # normalised: each series sums to 1
+        ax.hist(v, bins=edges, weights=w, histtype="stepfilled", alpha=0.35, color=f"C{j}")
+        ax.hist(
+            v,
+            bins=edges,
+            weights=w,
+            histtype="step",
+            lw=1.4,
+            color=f"C{j}",
+            label=f"{label}: median {np.median(v):.1f} us (n={v.size})",
+        )
+    ax.set_xscale("log")
+    ax.set_xlabel("computation time per iteration, 4 wheels [us]")
+    ax.set_ylabel("fraction of iterations")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the whole bench
+
+
+@dataclass
+class Plan:
+    """Sizes of one bench run."""
+
+    scenarios: tuple[str, ...]
+    tdnn_n: int | None
+    nls_n: int | None
+    scipy_n: int | None
+    step_n: int | None
+    cycle_n: int
+    replay_s: float
+    load_s: float
+    train_iters: int
+    quick: bool
+
+
+FULL = Plan(SCENARIOS, None, None, None, None, 10_000, 600.0, 60.0, 10, False)
+QUICK = Plan(QUICK_SCENARIOS, 1000, 500, 100, None, 300, 20.0, 3.0, 0, True)
+
+
+def _try(report: dict[str, Any], errors: dict[str, str], name: str, fn: Callable[[], Any]) -> Any:
+    """Run one measurement; a part whose code is missing or fails is reported in `errors`, not as a figure."""
+    t0 = time.perf_counter()
+    try:
+        value = fn()
+    except Exception as exc:  # a bench part must not hide the others
+        log.debug("bench part %s failed", name, exc_info=True)
+        errors[name] = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+        return None
+    report.setdefault("bench_s", {})[name] = round(time.perf_counter() - t0, 2)
+    return value
+
+
+def run_bench(plan: Plan, cache_dir: Path, plots: Path | None = None, model_path: Path | None = None) -> dict[str, Any]:
+    """Measure everything in `plan`; returns the DESIGN.md report (plus extra keys)."""
+    report: dict[str, Any] = {key: None for key in ("tdnn_us", "tdnn_torch_us", "nls_us", "nls_scipy_us", "step_us")}
+    report.update(cycle_us=None, replay_x_realtime=None, frames_per_s=None, load=None, training_s=None)
+    errors: dict[str, str] = {}
+    report["machine"] = machine_info()
+    report["quick"] = plan.quick
+    detail: dict[str, Any] = {}
+    raw: dict[str, np.ndarray] = {}
+
+    data = _try(report, errors, "data", lambda: load_data(plan.scenarios))
+    model = _try(report, errors, "model", lambda: load_model(model_path))
+    if data is not None:
+        detail["data"] = {"scenarios": data.names, "cycles": data.cycles, "windows": data.n_windows}
+    if data is not None and model is not None:
+        r = _try(report, errors, "tdnn", lambda: measure_tdnn(data, model, plan.tdnn_n))
+        if r:
+            report["tdnn_us"], raw["tdnn"] = r
+            detail["tdnn"] = {"n": int(r[1].size)}
+        r = _try(report, errors, "tdnn_torch", lambda: measure_tdnn_torch(data, model, plan.tdnn_n))
+        if r:
+            report["tdnn_torch_us"] = r[0]
+            raw["tdnn_torch"] = r[1][0]
+            detail["tdnn_torch"] = {"n": int(r[1][0].size), **r[1][1]}
+    if data is not None:
+        from trfcd.estimation.pipeline import Estimator
+
+        est = Estimator(data.vehicle, model=model)  # its own NLS fitter and threshold
+        fitter = est.nls.fitter
+        idx = data.excited_all(est.alpha_threshold_rad)
+        detail["nls"] = {"windows_all_wheels_excited": int(idx.size), "model": fitter.model}
+        n_idx = idx[: plan.nls_n] if plan.nls_n else idx
+        r = _try(report, errors, "nls", lambda: measure_nls(data, fitter, n_idx))
+        if r:
+            report["nls_us"], raw["nls"] = r
+            detail["nls"]["n"] = int(r[1].size)
+        s_idx = idx[: plan.scipy_n] if plan.scipy_n else idx
+        r = _try(report, errors, "nls_scipy", lambda: measure_nls_scipy(data, fitter, s_idx))
+        if r:
+            report["nls_scipy_us"], raw["nls_scipy"], agree = r
+            detail["nls_scipy"] = {"n": int(r[1].size), **agree}
+        r = _try(report, errors, "step", lambda: measure_step(data, model, plan.step_n))
+        if r:
+            report["step_us"], raw["step"] = r
+            detail["step"] = {"n": int(r[1].size), "tdnn_model": model is not None}
+
+    log_path = _try(report, errors, "drive_log", lambda: drive_log(cache_dir, plan.replay_s))
+    if log_path is not None:
+        log_path, rec_s = log_path
+        detail["drive_log"] = {"path": str(log_path), "recorded_now_s": round(rec_s, 1)}
+        r = _try(report, errors, "cycle", lambda: measure_cycle(log_path, plan.cycle_n))
+        if r:
+            stats, run = r
+            detail["cycle"] = stats.pop("_extra")
+            report["cycle_us"] = stats
+            raw["cycle"] = run.latency_ns()
+        r = _try(report, errors, "replay", lambda: measure_replay(log_path))
+        if r:
+            report["replay_x_realtime"] = r["x_realtime"]
+            report["frames_per_s"] = r["frames_per_s"]
+            detail["replay"] = r
+        r = _try(report, errors, "load", lambda: measure_load(log_path, plan.load_s))
+        if r:
+            stats, _run = r
+            detail["load"] = stats.pop("_extra")
+            report["load"] = stats
+
+    card = model_card()
+    training: dict[str, Any] = {}
+    if card is not None:
+        training["card"] = training_from_card(card)
+        report["training_s"] = training["card"].get("wall_s")
+    else:
+        errors["training_card"] = "no model card trfcd/models/tdnn.json"
+    if plan.train_iters and data is not None:
+        r = _try(report, errors, "training_run", lambda: measure_training_run(data, plan.train_iters))
+        if r:
+            training["timed_run"] = r
+    detail["training"] = training
+
+    report["ratios"] = ratios(report)
+    report["targets"] = targets(report)
+    report["detail"] = detail
+    with contextlib.suppress(OSError, AttributeError):
+        report["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
+    if errors:
+        report["errors"] = errors
+    if plots is not None:
+        hist = {k: raw[k] for k in ("tdnn", "tdnn_torch", "nls", "nls_scipy") if k in raw}
+        names = {"tdnn": "TDNN numpy", "tdnn_torch": "TDNN torch", "nls": "NLS trfcd", "nls_scipy": "NLS scipy"}
+        if hist:
+            p = plot_latency_histogram(
+                Path(plots) / "bench_latency_hist.png",
+                {names[k]: v for k, v in hist.items()},
+                "Computation time per iteration: TDNN vs NLS (normalised)",
+            )
+            report["plots"] = [str(p)]
+    return report
+
+
+def _p(report: dict[str, Any], key: str, pct: str = "p50") -> float | None:
+    v = report.get(key)
+    return None if not isinstance(v, dict) else v.get(pct)
+
+
+def ratios(report: dict[str, Any]) -> dict[str, float | None]:
+    """Ratios of medians (p50), all measured in this run."""
+
+    def r(a: str, b: str) -> float | None:
+        x, y = _p(report, a), _p(report, b)
+        return round(x / y, 2) if x and y else None
+
+    return {
+        "nls_over_tdnn": r("nls_us", "tdnn_us"),
+        "scipy_over_trfcd_nls": r("nls_scipy_us", "nls_us"),
+        "torch_over_numpy_tdnn": r("tdnn_torch_us", "tdnn_us"),
+        "step_over_tdnn": r("step_us", "tdnn_us"),
+        "paper_nls_over_tdnn": round(3.379 / 0.594, 2),
+    }
+
+
+def targets(report: dict[str, Any]) -> dict[str, bool | None]:
+    """Issue 6's targets: True met, False missed, None not measured."""
+    out: dict[str, bool | None] = {}
+    for key, (pct, limit, _) in TARGETS.items():
+        v = _p(report, key, pct)
+        out[key] = None if v is None else bool(v <= limit)
+    rat = report.get("ratios") or ratios(report)
+    s = rat.get("scipy_over_trfcd_nls")
+    out["nls_10x_faster_than_scipy"] = None if s is None else bool(s >= 10.0)
+    x = report.get("replay_x_realtime")
+    out["replay_x_realtime"] = None if x is None else bool(x >= 20.0)
+    load = report.get("load")
+    out["load_no_lost_cycles"] = None if not load else bool(load.get("lost_cycles") == 0)
+    return out
+
+
+def _mark(ok: bool | None) -> str:
+    return "" if ok is None else ("ok" if ok else "MISSED")
+
+
+def format_table(report: dict[str, Any]) -> str:
+    m = report.get("machine", {})
+    la = m.get("load_avg_start")
+    lines = [
+        f"trfcd bench{' --quick' if report.get('quick') else ''} on {m.get('cpu')}, {m.get('cores')} cores "
+        f"({m.get('cores_usable')} usable); load average at start {la}, at end {m.get('load_avg_end')}",
+        f"python {m.get('python')}, numpy {m.get('numpy')}, scipy {m.get('scipy')}",
+        "",
+        f"{'per call, 4 wheels':<34} {'n':>7} {'p50 us':>10} {'p99 us':>10} {'max us':>10}  target",
+    ]
+    det = report.get("detail", {})
+    tg = report.get("targets", {})
+    rows = [
+        ("tdnn_us", "TDNN numpy", "tdnn"),
+        ("tdnn_torch_us", "TDNN torch (same weights)", "tdnn_torch"),
+        ("nls_us", "NLS trfcd (NlsFitter.fit)", "nls"),
+        ("nls_scipy_us", "NLS scipy least_squares", "nls_scipy"),
+        ("step_us", "Estimator.step", "step"),
+        ("cycle_us", "daemon cycle, virtual bus", "cycle"),
+    ]
+    for key, label, dkey in rows:
+        v = report.get(key)
+        n = (det.get(dkey) or {}).get("n", (det.get(dkey) or {}).get("measured", ""))
+        target = TARGETS.get(key, ("", 0, ""))[2]
+        if key == "nls_scipy_us":
+            target, mark = ">= 10x trfcd NLS", _mark(tg.get("nls_10x_faster_than_scipy"))
+        else:
+            mark = _mark(tg.get(key))
+        if v is None:
+            lines.append(f"{label:<34} {'':>7} {'n/a':>10} {'':>10} {'':>10}  {target} {mark}".rstrip())
+            continue
+        lines.append(
+            f"{label:<34} {n!s:>7} {v['p50']:>10.1f} {v['p99']:>10.1f} {v['max']:>10.1f}  {target} {mark}".rstrip()
+        )
+    rat = report.get("ratios", {})
+    lines.append("")
+    lines.append(
+        f"ratios (p50, same run): NLS/TDNN {rat.get('nls_over_tdnn')}x (paper {rat.get('paper_nls_over_tdnn')}x); "
+        f"scipy/trfcd NLS {rat.get('scipy_over_trfcd_nls')}x; torch/numpy TDNN {rat.get('torch_over_numpy_tdnn')}x"
+    )
+    ns = det.get("nls_scipy") or {}
+    if ns:
+        lines.append(
+            f"NLS agreement on {ns.get('wheel_fits_compared')} wheel fits: |mu trfcd - mu scipy| < 1e-3 in "
+            f"{_pct(ns.get('within_1e-3'))}, trfcd cost <= scipy's in {_pct(ns.get('trfcd_cost_not_worse'))}"
+        )
+    cyc = det.get("cycle") or {}
+    if cyc:
+        lines.append(
+            f"daemon: {cyc.get('measured')} of {cyc.get('cycles')} cycles at real time, lost {cyc.get('lost_cycles')}; "
+            f"in-daemon (frame dequeued -> frames sent) p50 {cyc['internal_us']['p50']} us, "
+            f"p99 {cyc['internal_us']['p99']} us"
+        )
+    rp = det.get("replay")
+    if rp:
+        lines.append(
+            f"replay: {rp['log_s']:.0f} s log, {rp['frames']} frames in {rp['wall_s']:.1f} s = "
+            f"{rp['x_realtime']:.1f}x real time ({_mark(tg.get('replay_x_realtime'))} >= 20x), "
+            f"{rp['frames_per_s']:.0f} frames/s (log reader alone {rp['read_only_frames_per_s']:.0f}/s, "
+            f"decoder alone {rp['decode_only_frames_per_s']:.0f}/s)"
+        )
+    ld = report.get("load")
+    if ld:
+        e = det.get("load", {})
+        lines.append(
+            f"load: {ld['frames_per_s']:.0f} frames/s for {e.get('duration_s')} s (half foreign IDs; trfcd inputs at "
+            f"{e.get('input_speed_x_realtime')}x real time): lost cycles {ld['lost_cycles']} "
+            f"({_mark(tg.get('load_no_lost_cycles'))}), queue overflows {ld['queue_overflows']}, "
+            f"cycle p99 {ld['cycle_p99_us']} us"
+        )
+    tr = det.get("training") or {}
+    if tr.get("card"):
+        c = tr["card"]
+        lines.append(
+            f"training (model card): {c.get('wall_s')} s wall ({c.get('optimiser_s')} s optimiser) to test R "
+            f"{c.get('test_R')}, {c.get('training_windows')} training windows"
+        )
+    if tr.get("timed_run"):
+        t = tr["timed_run"]
+        lines.append(
+            f"training (timed run here): {t['windows']} windows, {t['wall_s']} s, >= {t['samples_per_s_lower_bound']} "
+            "samples/s"
+        )
+    if report.get("plots"):
+        lines.append(f"plots: {', '.join(report['plots'])}")
+    for k, v in (report.get("errors") or {}).items():
+        lines.append(f"not measured: {k}: {v}")
+    return "\n".join(lines)
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def clean_json(o: Any) -> Any:
+    """NaN/inf -> null, numpy scalars -> python."""
+    if isinstance(o, dict):
+        return {str(k): clean_json(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [clean_json(v) for v in o]
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object (DESIGN.md keys) instead of a table")
+    parser.add_argument("--plots", type=Path, default=None, help="write the TDNN vs NLS time histogram PNG here")
+    parser.add_argument("--quick", action="store_true", help="small sample counts, a few seconds of load (< 60 s)")
+    parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="folder for the recorded drive log")
+    parser.add_argument("--model", type=Path, default=None, help="TDNN weights .npz (default trfcd/models/tdnn.npz)")
+
+
+def run(args: argparse.Namespace) -> int:
+    plan = QUICK if args.quick else FULL
+    if getattr(args, "verbose", 0) == 0:
+        # the daemon under test logs its start/stop lines at INFO: keep them out of the table
+        logging.getLogger("trfcd.daemon").setLevel(logging.WARNING)
+    report = run_bench(plan, args.cache, args.plots, model_path=args.model)
+    if args.json:
+        _say(json.dumps(clean_json(report)))
+    else:
+        _say(format_table(clean_json(report)))
+    return 0
