@@ -5,7 +5,8 @@ Two stages run every 10 ms cycle, in cascade:
 1. `trfcd.estimation.vertical.VerticalEKF` (12 states): suspension deflections and rates, roll and pitch. The
    wheel loads are the corner force balance (static load + spring + damper + anti-roll bar) fused with the roll and
    pitch moment balances of the body accelerations and with the gyro. Outputs Fz (4) and the attitude (phi, theta)
-   that the planar stage needs to take gravity out of the IMU's specific force.
+   that the planar stage needs to take gravity out of the IMU's specific force. The loads also weigh the car:
+   the mass both stages use is sum(Fz) / g (a payload compresses the springs from their design position).
 2. `trfcd.estimation.planar.PlanarEKF` (15 states): u, v, r, the four wheel spins and the per-wheel Fx and Fy.
    Prediction: planar rigid body + wheel spin dynamics + the Dugoff tire at the fixed mu = 0.8 (paper);
    correction: IMU specific force (gravity removed through roll/pitch), yaw rate, GNSS velocity, wheel speeds.
@@ -34,6 +35,9 @@ from trfcd.params import VehicleParams
 log = logging.getLogger(__name__)
 
 __all__ = ["ForceObserver", "Forces"]
+
+MASS_TAU_S = 2.0  # low-pass of the mass estimate: slower than body heave/pitch (1.4 Hz), faster than loading
+MASS_RANGE = (0.7, 1.6)  # plausible mass / data-sheet mass (empty car with a light driver .. full payload)
 
 
 def _nan4() -> np.ndarray:
@@ -67,11 +71,31 @@ class ForceObserver:
         self.planar = PlanarEKF(vehicle)
         self._failing = False
         self.resets = 0
+        self.mass_kg = vehicle.body.mass_kg  # estimated from the static loads (_update_mass)
 
     def reset(self) -> None:
         """Forget the state; the next step initialises from its measurements."""
         self.vertical.reset()
         self.planar.reset()
+        self.mass_kg = self.vertical.m_nominal
+        self.planar.set_mass_scale(1.0)
+        self.vertical.m = self.mass_kg
+
+    def _update_mass(self, sum_fz_n: float, dt_s: float, first: bool) -> None:
+        """The car's mass from its static weight on the springs: m = sum(Fz) / g, low-passed (MASS_TAU_S).
+
+        hz is measured from the data-sheet design position (BRIEF), so a payload shows as compression and the
+        loads include it; the planar balances (sum Fy = m a_y) and the moment balances then use the same mass.
+        On a flat road sum(Fz) = m g up to the body's heave acceleration, which the low-pass averages out.
+        """
+        m_nom = self.vertical.m_nominal
+        m_now = min(max(sum_fz_n / self.vertical.g, MASS_RANGE[0] * m_nom), MASS_RANGE[1] * m_nom)
+        if first:
+            self.mass_kg = m_now
+        else:
+            self.mass_kg += (dt_s / MASS_TAU_S) * (m_now - self.mass_kg)
+        self.vertical.m = self.mass_kg
+        self.planar.set_mass_scale(self.mass_kg / m_nom)
 
     def _invalid(self, why: str) -> Forces:
         self.reset()
@@ -93,6 +117,7 @@ class ForceObserver:
         first = not (vf.initialised and pf.initialised)
         vf.step(hz, acc, gyro, dt_s, float(vel[0]))
         fz = vf.fz()
+        self._update_mass(float(fz.sum()), dt_s, first)
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")

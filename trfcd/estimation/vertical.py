@@ -81,7 +81,8 @@ class VerticalEKF:
         body, sus = vehicle.body, vehicle.suspension
         g = body.gravity_m_s2
         L = body.wheelbase_m
-        self.m = body.mass_kg
+        self.m_nominal = body.mass_kg
+        self.m = body.mass_kg  # mass in the moment balances (the observer updates it from the static loads)
         self.h = body.cg_height_m
         self.a = body.a_m
         self.b = body.b_m
