@@ -20,7 +20,8 @@ log = logging.getLogger(__name__)
 STEP_S = 0.001  # RK4 step (s): 10 steps per 100 Hz output sample
 SUBSTEPS = round(CYCLE_S / STEP_S)
 SETTLE_STRAIGHT_S = 3.0  # hidden pre-roll when the scenario starts straight
-SETTLE_TURN_S = 10.0  # ... when it starts in a turn (steering eased in over SETTLE_RAMP_S, then held)
+SETTLE_TURN_S = 5.0  # ... when it starts in a turn (steering eased in over SETTLE_RAMP_S, then held)
+SETTLE_KI_BOOST = 10.0  # cruise integral gain multiplier during the pre-roll
 SETTLE_RAMP_S = 2.0
 SPIN_BETA_RAD = 0.35  # body slip angle (20 deg) beyond which a car counts as spun out
 
@@ -187,6 +188,36 @@ def _inputs(scenario: Scenario, vehicle: VehicleParams, settle_s: float, n_steps
     return np.ascontiguousarray(delta), np.ascontiguousarray(mu), np.ascontiguousarray(u_set)
 
 
+def _run(x0, P, delta_half, mu_half, u_half, n_settle_out: int, n_out: int) -> np.ndarray:
+    """Pre-roll with a boosted cruise integral gain (the PID's slow pole would otherwise need ~10 s to settle),
+    then the scenario with the car's own gains; the integral state is rescaled at the switch so the drive torque
+    is continuous."""
+    if n_settle_out == 0:
+        out, _ = dyn.integrate(x0, P, delta_half, mu_half, u_half, STEP_S, SUBSTEPS, 0, n_out)
+        return out
+    ki = dyn.PI["ki"]
+    P_pre = P.copy()
+    P_pre[ki] = P[ki] * SETTLE_KI_BOOST
+    x_pre = x0.copy()
+    x_pre[dyn.SINT] /= SETTLE_KI_BOOST
+    n_half = 2 * n_settle_out * SUBSTEPS
+    _, x1 = dyn.integrate(
+        x_pre,
+        P_pre,
+        delta_half[: n_half + 1],
+        mu_half[: n_half + 1],
+        u_half[: n_half + 1],
+        STEP_S,
+        SUBSTEPS,
+        n_settle_out,
+        0,
+    )
+    if P[ki] > 0:
+        x1[dyn.SINT] *= SETTLE_KI_BOOST
+    out, _ = dyn.integrate(x1, P, delta_half[n_half:], mu_half[n_half:], u_half[n_half:], STEP_S, SUBSTEPS, 0, n_out)
+    return out
+
+
 def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimResult:
     """Simulate one scenario: dynamics at 1 kHz (RK4), outputs at 100 Hz, sensors and DBC quantisation applied.
 
@@ -202,7 +233,7 @@ def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimRes
     n_steps = n_out * SUBSTEPS
     delta_half, mu_half, u_half = _inputs(scenario, v, settle_s, n_steps)
     x0 = initial_state(P, scenario.speed_m_s)
-    out, _ = dyn.integrate(x0, P, delta_half, mu_half, u_half, STEP_S, SUBSTEPS, n_settle_out, n_out)
+    out = _run(x0, P, delta_half, mu_half, u_half, n_settle_out, n_out)
     if not np.all(np.isfinite(out)):
         log.warning("scenario %s: non-finite states in the simulation output", scenario.name)
     truth: dict[str, np.ndarray] = {}
