@@ -1,0 +1,242 @@
+"""Estimator: the whole chain per cycle, its batch helpers, robustness (non-finite, stale, gaps) and a simulated run."""
+
+import numpy as np
+import pytest
+
+from trfcd.config import Config, EstimatorConfig
+from trfcd.errors import ConfigError
+from trfcd.estimation.forces import Forces
+from trfcd.estimation.lowpass import LowPass
+from trfcd.estimation.pipeline import Estimator, feature_windows
+from trfcd.estimation.slip import slip_angles
+from trfcd.estimation.tdnn import TdnnModel
+from trfcd.estimation.tires import dugoff_fy
+from trfcd.estimation.types import CYCLE_S, Input, Sample, Status
+from trfcd.params import load_vehicle
+
+VEHICLE = load_vehicle()
+B = VEHICLE.body
+C_ALPHA = np.array([45000.0, 45000.0, 45000.0, 45000.0])
+THR = np.deg2rad(1.0)
+
+
+class TireObserver:
+    """A perfect force observer for the tests: Dugoff forces at the slip angles of the sample's own signals."""
+
+    def __init__(self, mu=0.8, fz=(2600.0, 3400.0, 2300.0, 3000.0)):
+        self.mu = np.broadcast_to(np.asarray(mu, float), (4,))
+        self.fz = np.asarray(fz, float)
+        self.calls = 0
+
+    def reset(self):
+        pass
+
+    def step(self, sample, dt_s):
+        self.calls += 1
+        u, v, r = sample.velocity[0], sample.velocity[1], sample.gyro[2]
+        with np.errstate(invalid="ignore"):
+            alpha = slip_angles(u, v, r, sample.delta, B.a_m, B.b_m, B.half_track_m)
+            fy = dugoff_fy(alpha, self.fz, self.mu, C_ALPHA)
+        finite = bool(np.isfinite(fy).all())
+        return Forces(fx=np.zeros(4), fy=fy, fz=self.fz.copy(), valid=finite)
+
+
+def _samples(n, steer_rad, u=15.0, v=0.0, r=0.0, t0=1700000000.0, seed=0):
+    """Samples of a car at speed u with front steer steer_rad[k] (rad, per cycle), small noise."""
+    rng = np.random.default_rng(seed)
+    steer = np.broadcast_to(np.asarray(steer_rad, float), (n,))
+    out = []
+    for k in range(n):
+        d = steer[k] + rng.normal(0, 1e-4)
+        out.append(
+            Sample(
+                t=t0 + k * CYCLE_S,
+                accel=np.array([0.0, 0.0, -9.81]),
+                gyro=np.array([0.0, 0.0, r]),
+                velocity=np.array([u, v, 0.0]),
+                delta=np.array([d, d, 0.0, 0.0]),
+            )
+        )
+    return out
+
+
+def _model(rng, taps=50, domain_alpha=(-0.2, 0.2), sign_canonical=False):
+    return TdnnModel(
+        rng.normal(0, 0.2, (8, 2 * taps)),
+        rng.normal(0, 0.2, 8),
+        rng.normal(0, 0.2, (1, 8)),
+        np.zeros(1),
+        np.zeros(2 * taps),
+        np.r_[np.full(taps, 0.5), np.full(taps, 0.05)],
+        0.8,
+        0.2,
+        taps=taps,
+        sign_canonical=sign_canonical,
+        domain_fyfz=(-1.2, 1.2),
+        domain_alpha=domain_alpha,
+    )
+
+
+def _est(model=None, **kw):
+    return Estimator(VEHICLE, model=model, observer=kw.pop("observer", TireObserver()), **kw)
+
+
+def test_holds_mu0_then_estimates_after_alpha_thres():
+    # steer ramps from 0 to -6 deg (left turn: alpha > 0) over 4 s
+    steer = np.linspace(0.0, -np.deg2rad(6.0), 400)
+    est = _est(_model(np.random.default_rng(0)))
+    out = est.run(_samples(400, steer))
+    alpha = out["alpha"]
+    assert np.all(out["status"][:49] == Status.INIT)  # the 0.5 s windows fill first
+    crossed = np.argmax(np.abs(alpha[:, 0]) > THR)
+    assert 49 < crossed < 399
+    before = slice(50, crossed)
+    assert np.all(out["status"][before, 0] == Status.HOLD_LOW_EXCITATION)
+    assert np.all(out["mu"][before, 0] == 0.5) and np.all(out["mu_nls"][before, 0] == 0.5)
+    assert np.all(out["mu_tdnn"][before, 0] == 0.5)
+    assert np.all(np.isin(out["status"][crossed:, 0], [Status.TDNN, Status.NLS_FALLBACK]))
+    # the filtered slip angle is eq. 1 through the 5 Hz filter, and left turn -> alpha > 0, Fy < 0
+    assert alpha[-1, 0] > 0 and out["fy"][-1, 0] < 0 and out["fy_fz"][-1, 0] < 0
+
+
+def test_nls_recovers_mu_through_the_chain():
+    # steady cornering on a Dugoff tire, slow steer sweep so the window spans a range of slip angles
+    steer = -np.deg2rad(5.0) - np.deg2rad(2.0) * np.sin(np.linspace(0, 6 * np.pi, 600))
+    est = _est(observer=TireObserver(mu=[0.4, 0.6, 0.8, 1.0]))
+    out = est.run(_samples(600, steer))
+    assert out["mu_nls"][-1, :2] == pytest.approx([0.4, 0.6], abs=0.01)  # front wheels saturate
+    assert np.all(out["status"][-1, :2] == Status.NLS_FALLBACK)  # no TDNN model given
+
+
+def test_step_windows_equal_feature_windows_and_tdnn_inputs():
+    rng = np.random.default_rng(1)
+    m = _model(rng)
+    steer = -np.deg2rad(4.0) * np.sin(np.linspace(0, 3, 300))
+    samples = _samples(300, steer, seed=2)
+    est = _est(m)
+    ring_windows, mu_tdnn = [], []
+    for s in samples:
+        e = est.step(s)
+        if est.fill == est.taps:
+            ring_windows.append(est.windows()[:2].copy())
+            mu_tdnn.append(e.mu_tdnn)
+    feats = _est(m).features(samples)
+    (wfz, wa), idx = feature_windows(feats, taps=50)
+    assert len(idx) == len(ring_windows) == 251
+    np.testing.assert_array_equal(wfz, np.array([w[0] for w in ring_windows]))
+    np.testing.assert_array_equal(wa, np.array([w[1] for w in ring_windows]))
+    raw = m.predict_batch(wfz.reshape(-1, 50), wa.reshape(-1, 50)).reshape(-1, 4)
+    active = np.array(mu_tdnn) != 0.5
+    np.testing.assert_allclose(np.array(mu_tdnn)[active], raw[active], atol=1e-12)
+    # the filtered features are the 5 Hz filter of eq. 1's slip angles
+    u = np.array([s.velocity[0] for s in samples])
+    d = np.array([s.delta for s in samples])
+    a_raw = slip_angles(u, 0 * u, 0 * u, d, B.a_m, B.b_m, B.half_track_m)
+    np.testing.assert_allclose(feats["alpha"], LowPass(4).filter_batch(a_raw), atol=1e-15)
+
+
+def test_deterministic():
+    steer = -np.deg2rad(5.0) * np.ones(200)
+    a = _est(_model(np.random.default_rng(3))).run(_samples(200, steer, seed=4))
+    b = _est(_model(np.random.default_rng(3))).run(_samples(200, steer, seed=4))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_non_finite_input_is_a_fault_cycle_and_never_raises():
+    steer = -np.deg2rad(5.0) * np.ones(300)
+    samples = _samples(300, steer)
+    for k in (150, 151, 152):
+        samples[k].velocity[1] = np.nan
+    samples[200].delta[0] = np.inf
+    samples[210].t = np.nan
+    est = _est(_model(np.random.default_rng(5)))
+    out = est.run(samples)
+    assert np.all(out["status"][[150, 151, 152, 200]] == Status.FAULT)
+    assert np.all(out["confidence"][[150, 151, 152, 200]] == 0)
+    np.testing.assert_array_equal(out["mu"][150], out["mu"][149])  # held
+    assert np.all(np.isfinite(est.lowpass.state)) and np.all(np.isfinite(est.windows()))
+    assert np.all(np.isin(out["status"][220:, :2], [Status.TDNN, Status.NLS_FALLBACK]))  # recovered by itself
+    assert np.all(out["status"][220:, 2:] == Status.HOLD_LOW_EXCITATION)  # rear: no slip in this drive
+
+
+def test_stale_required_input_holds_and_resumes():
+    steer = -np.deg2rad(5.0) * np.ones(400)
+    samples = _samples(400, steer)
+    for k in range(200, 240):  # 0.4 s without the steering message
+        samples[k].stale = int(Input.STEERING)
+    samples[300].stale = int(Input.WHEEL_SPEED)  # not a required input: estimation goes on
+    obs = TireObserver()
+    est = _est(_model(np.random.default_rng(6)), observer=obs)
+    out = est.run(samples)
+    assert np.all(out["status"][200:240] == Status.STALE_INPUT)
+    np.testing.assert_array_equal(out["mu"][239], out["mu"][199])
+    assert np.all(np.diff(out["confidence"][200:240], axis=0) <= 0)  # decaying
+    assert obs.calls == 400 - 40  # the chain did not step while stale
+    assert np.all(np.isin(out["status"][240:, :2], [Status.TDNN, Status.NLS_FALLBACK]))  # short gap: no restart
+    assert out["status"][300, 0] != Status.STALE_INPUT
+
+
+def test_long_gap_restarts_chain_and_refills():
+    steer = -np.deg2rad(5.0) * np.ones(150)
+    samples = _samples(150, steer) + _samples(150, steer, t0=1700000000.0 + 10.0)  # 8.5 s of silence
+    est = _est(_model(np.random.default_rng(7)))
+    out = est.run(samples)
+    assert est.segment == 1
+    assert np.all(out["status"][150:199] == Status.INIT)
+    np.testing.assert_array_equal(out["mu"][150], out["mu"][149])  # the held value survives the restart
+    assert np.all(np.isin(out["status"][199:, :2], [Status.TDNN, Status.NLS_FALLBACK]))
+    feats = _est(_model(np.random.default_rng(7))).features(samples)
+    _, idx = feature_windows(feats)
+    assert len(idx) == 2 * (150 - 49)  # no window spans the restart
+
+
+def test_out_of_training_domain_falls_back():
+    steer = -np.deg2rad(8.0) * np.ones(200)  # alpha ~ 0.14 rad, outside a 0.05 rad training range
+    out = _est(_model(np.random.default_rng(8), domain_alpha=(-0.05, 0.05))).run(_samples(200, steer))
+    assert np.all(out["status"][60:, :2] == Status.NLS_FALLBACK)
+    out = _est(_model(np.random.default_rng(8), domain_alpha=(-0.2, 0.2))).run(_samples(200, steer))
+    assert np.all(out["status"][60:, :2] == Status.TDNN)
+
+
+def test_from_config_and_model_errors(tmp_path):
+    rng = np.random.default_rng(9)
+    path = _model(rng).save(tmp_path / "tdnn.npz", card={"seed": 1})
+    est = Estimator.from_config(Config(estimator=EstimatorConfig(model=str(path), nls_model="brush", mu0=0.4)))
+    assert est.model is not None and est.model_id == est.model.model_id != 0
+    assert est.nls.fitter.model == "brush" and est.mu0 == 0.4
+    assert est.alpha_threshold_rad == pytest.approx(THR)
+    with pytest.raises(ConfigError, match=r"missing\.npz"):
+        Estimator.from_config(Config(estimator=EstimatorConfig(model=str(tmp_path / "missing.npz"))))
+    rel = Estimator.from_config(Config(estimator=EstimatorConfig(model="tdnn.npz")), config_file=tmp_path / "x.toml")
+    assert rel.model is not None and rel.model.path == path
+
+
+def test_simulated_scenario_through_the_real_observer():
+    sim = pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples as sim_samples
+    from sim_bridge.scenario import scenario_from_dict
+
+    scenario = scenario_from_dict(
+        {
+            "duration_s": 6.0,
+            "speed_m_s": 10.0,
+            "seed": 3,
+            "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -12.0},
+            "mu": {"all": 0.6},
+        },
+        name="short_left_turn",
+    )
+    res = sim.simulate(scenario)
+    est = Estimator(VEHICLE, model=_model(np.random.default_rng(10), domain_alpha=(-0.3, 0.3)))
+    out = est.run(sim_samples(res))
+    st = out["status"]
+    assert np.all(st[60:] != Status.FAULT)
+    assert np.all(np.isin(st[-100:, :2], [Status.TDNN, Status.NLS_FALLBACK]))
+    tr = res.truth
+    # the chain sees the physics: left turn -> alpha > 0, Fy < 0 on the front wheels; filtered alpha near truth
+    assert np.all(out["alpha"][-100:, :2] > 0) and np.all(out["fy"][-100:, :2] < 0)
+    assert np.abs(out["alpha"][-100:, :2] - tr["alpha"][-100:, :2]).mean() < 0.02
+    # the front tires are near saturation at mu 0.6: the NLS (Dugoff, model-mismatched) lands near the truth
+    assert np.abs(out["mu_nls"][-100:, :2] - 0.6).mean() < 0.2
+    assert np.all((out["confidence"] >= 0) & (out["confidence"] <= 1))

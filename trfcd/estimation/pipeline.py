@@ -1,0 +1,376 @@
+"""The estimator: one `Estimator.step(sample) -> Estimate` per 10 ms cycle, the paper's whole chain.
+
+    Sample -> ForceObserver (EKF cascade: Fx, Fy, Fz)       trfcd.estimation.forces
+           -> slip angles (eq. 1, measured u, v, r, delta)  trfcd.estimation.slip
+           -> 5 Hz low-pass on Fy, Fz and alpha             trfcd.estimation.lowpass   (Fy/Fz = Fy_f / Fz_f)
+           -> 50-tap windows (ring buffer)                  (Fy/Fz, alpha, Fy, Fz) per wheel
+           -> TDNN (numpy)                                  trfcd.estimation.tdnn
+           -> NLS (Dugoff | Brush) + its residual           trfcd.estimation.nls
+           -> arbiter: published mu, status, confidence     trfcd.estimation.arbiter
+
+Pure: no I/O (beyond loading the weights once), no clock, no asyncio; the state (observer, filter, ring,
+counters, arbiter) is explicit and `reset()` clears it. `step` never raises on bad input values: a non-finite
+sample or an invalid observer cycle is a FAULT cycle (nothing enters the filter or the windows), a stale required
+input is a STALE_INPUT cycle (the chain does not step and resumes by itself), and a gap in bus time longer than
+`max_gap_s` restarts the signal chain (observer, filter, windows; the arbiter keeps its held values).
+
+Batch helpers for training and evaluation run exactly this chain: `Estimator.run(samples)` (every output, per
+cycle) and `Estimator.features(samples)` + `feature_windows(...)` (the TDNN inputs, through the same observer,
+slip, filter and ring code path as `step`, with the TDNN and NLS skipped).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trfcd.errors import ConfigError
+from trfcd.estimation.arbiter import Arbiter, ArbiterParams
+from trfcd.estimation.lowpass import LowPass
+from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
+from trfcd.estimation.slip import SlipAngles
+from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, TdnnModel, canonical_sign
+from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, Estimate, Sample, Status
+from trfcd.params import VehicleParams
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TAPS = 50
+FZ_MIN_N = 100.0  # Fy/Fz uses at least this load (a lifted wheel must not blow the ratio up)
+MAX_GAP_S = 0.5  # a longer gap in bus time restarts the observer, the filter and the windows
+
+# ring channels
+_FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
+
+
+def resolve_model(model: TdnnModel | str | Path | None) -> TdnnModel | None:
+    """A TdnnModel from a model, a path, or None (the shipped trfcd/models/tdnn.npz).
+
+    An explicit path that is missing or bad raises ConfigError. If the *default* file does not exist (no model
+    shipped yet), a warning is logged and None is returned: the estimator then runs NLS-only (NLS_FALLBACK).
+    """
+    if isinstance(model, TdnnModel):
+        return model
+    if model is None or str(model) == "":
+        if not DEFAULT_MODEL_FILE.exists():
+            log.warning("no TDNN model at %s: running NLS-only (status NLS_FALLBACK)", DEFAULT_MODEL_FILE)
+            return None
+        return TdnnModel.load(DEFAULT_MODEL_FILE)
+    return TdnnModel.load(model)
+
+
+class Estimator:
+    """The per-cycle friction estimator for one vehicle (see the module doc)."""
+
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        model: TdnnModel | str | Path | None = None,
+        nls_model: NlsModel = "dugoff",
+        alpha_threshold_rad: float = float(np.deg2rad(1.0)),
+        mu0: float = 0.5,
+        *,
+        arbiter_params: ArbiterParams | None = None,
+        observer: Any = None,
+        extra_nls: Sequence[NlsModel] = (),
+        taps: int | None = None,
+        max_gap_s: float = MAX_GAP_S,
+    ) -> None:
+        if observer is None:
+            from trfcd.estimation.forces import ForceObserver
+
+            observer = ForceObserver(vehicle)
+        self.vehicle = vehicle
+        self.model = resolve_model(model)
+        if self.model is not None and taps is not None and taps != self.model.taps:
+            raise ConfigError(f"{self.model.path}: model has {self.model.taps} taps, estimator asked for {taps}")
+        self.taps = self.model.taps if self.model is not None else int(taps or DEFAULT_TAPS)
+        self.observer = observer
+        self.alpha_threshold_rad = float(alpha_threshold_rad)
+        self.mu0 = float(mu0)
+        self.max_gap_s = float(max_gap_s)
+        body = vehicle.body
+        est = vehicle.estimator
+        cf, cr = est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad
+        self.c_alpha = np.array([cf, cf, cr, cr])
+        self.slip = SlipAngles(body.a_m, body.b_m, body.half_track_m)
+        self.lowpass = LowPass(12)
+        self.nls_model = nls_model
+        self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
+        self.extra_nls = {
+            m: NlsEstimator(NlsFitter(m, self.c_alpha), self.alpha_threshold_rad, self.mu0) for m in extra_nls
+        }
+        self.arbiter = Arbiter(self.c_alpha, self.alpha_threshold_rad, self.mu0, arbiter_params)
+        T = self.taps
+        self._ring = np.zeros((4, 4, 2 * T))  # (channel, wheel, 2T): each sample written twice -> views
+        self._x12 = np.empty(12)
+        m = self.model
+        if m is not None:
+            margin = (arbiter_params or ArbiterParams()).domain_margin
+            self._dom_fyfz = _widen(m.domain_fyfz, margin)
+            self._dom_alpha = _widen(m.domain_alpha, margin)
+            self._dom_fz = None if m.domain_fz is None else _widen(m.domain_fz, margin)
+        self.features_only = False  # True: skip TDNN/NLS/arbiter (the training feature path)
+        self.reset()
+
+    @property
+    def model_id(self) -> int:
+        """The TDNN weights' 32-bit id (0 when running NLS-only)."""
+        return self.model.model_id if self.model is not None else 0
+
+    @classmethod
+    def from_config(cls, cfg: Any, config_file: str | Path | None = None) -> Estimator:
+        """Build from trfcd.config.Config ([estimator]: vehicle, model, nls_model, alpha_threshold_deg, mu0).
+
+        Relative paths are taken from the config file's folder when `config_file` is given.
+        """
+        from trfcd.config import resolve_path
+        from trfcd.params import DEFAULT_VEHICLE_FILE, load_vehicle
+
+        e = cfg.estimator
+        base = Path(config_file).resolve().parent if config_file else None
+        vehicle = load_vehicle(resolve_path(e.vehicle, DEFAULT_VEHICLE_FILE, base))
+        model: Path | None = resolve_path(e.model, DEFAULT_MODEL_FILE, base) if e.model else None
+        return cls(vehicle, model, e.nls_model, float(np.deg2rad(e.alpha_threshold_deg)), e.mu0)
+
+    # -- state -------------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget everything: observer, filter, windows, NLS latches and held values, arbiter."""
+        self._reset_chain()
+        self._t_last: float | None = None
+        self.nls.reset()
+        for e in self.extra_nls.values():
+            e.reset()
+        self.arbiter.reset()
+        self.mu_tdnn = np.full(4, self.mu0)
+        self.tdnn_active = np.zeros(4, dtype=bool)
+        self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
+        self.cycles = 0
+        self.pushed = False  # this cycle's values entered the windows
+
+    def _reset_chain(self) -> None:
+        """Restart the signal chain (observer, filter, windows) but keep what was estimated."""
+        self.observer.reset()
+        self.lowpass.reset()
+        self._ring[...] = 0.0
+        self._pos = 0
+        self.fill = 0  # samples in the windows since the chain (re)started, up to taps
+        self.segment = getattr(self, "segment", -1) + 1  # chain restarts so far (feature_windows splits on them)
+        T = self.taps
+        self._exc_age = np.full(4, T, dtype=np.int64)  # cycles since |alpha| > alpha_thres
+        self._ood_age = np.full(4, T, dtype=np.int64)  # cycles since an input left the training domain
+        self._filtered = np.full(12, np.nan)
+
+    def windows(self) -> np.ndarray:
+        """The current windows (channel, wheel, taps) as a view, oldest first: Fy/Fz, alpha, Fy, Fz."""
+        return self._ring[:, :, self._pos : self._pos + self.taps]
+
+    # -- the cycle ---------------------------------------------------------------------------------------------
+    def step(self, sample: Sample) -> Estimate:
+        """One 10 ms cycle. Never raises on bad values (see the module doc)."""
+        self.cycles += 1
+        self.pushed = False
+        arb = self.arbiter
+        t = float(sample.t)
+        if sample.stale & REQUIRED_INPUTS:
+            arb.stale()
+            return self._estimate(t, sample.stale, *self._last_forces)
+        dt = CYCLE_S if self._t_last is None else t - self._t_last
+        if not (dt > 0.0 and np.isfinite(dt)):
+            dt = CYCLE_S
+        elif dt > self.max_gap_s:
+            log.info("gap of %.3f s in bus time: restarting the signal chain", dt)
+            self._reset_chain()
+            dt = CYCLE_S
+        self._t_last = t if np.isfinite(t) else self._t_last
+        forces = self.observer.step(sample, dt)
+        fx, fy, fz = forces.fx, forces.fy, forces.fz
+        vel = sample.velocity
+        alpha = self.slip.step(float(vel[0]), float(vel[1]), float(sample.gyro[2]), sample.delta)
+        x = self._x12
+        x[0:4] = fy
+        x[4:8] = fz
+        x[8:12] = alpha
+        if not (forces.valid and np.isfinite(x.sum())):
+            arb.fault()
+            self._last_forces = (fx, fy, fz)
+            return self._estimate(t, sample.stale, fx, fy, fz)
+        self._last_forces = (fx, fy, fz)
+        y = self.lowpass.step(x)
+        self._filtered[:] = y
+        fyf = y[0:4]
+        fzf = y[4:8]
+        af = y[8:12]
+        fyfz = fyf / np.maximum(fzf, FZ_MIN_N)
+        # ring: write at pos and pos + T, so ring[..., pos+1 : pos+1+T] is the window, oldest first
+        T = self.taps
+        p = self._pos
+        ring = self._ring
+        ring[_FYFZ, :, p] = fyfz
+        ring[_ALPHA, :, p] = af
+        ring[_FY, :, p] = fyf
+        ring[_FZ, :, p] = fzf
+        ring[:, :, p + T] = ring[:, :, p]
+        self._pos = p = (p + 1) % T
+        self.pushed = True
+        self.fill = min(self.fill + 1, T)
+        thr = self.alpha_threshold_rad
+        self._exc_age = np.where(np.abs(af) > thr, 0, self._exc_age + 1)
+        if self.features_only:
+            return self._estimate(t, sample.stale, fx, fy, fz)
+        if self.fill < T:
+            arb.init()
+            return self._estimate(t, sample.stale, fx, fy, fz)
+        win = ring[:, :, p : p + T]
+        wfz, wa = win[_FYFZ], win[_ALPHA]
+        excited = self._exc_age < T
+        self.tdnn_active |= np.abs(af) > thr
+        m = self.model
+        if m is not None:
+            s = canonical_sign(wa) if m.sign_canonical else 1.0
+            ood = _outside(s * fyfz, self._dom_fyfz) | _outside(s * af, self._dom_alpha)
+            if self._dom_fz is not None:
+                ood |= _outside(fzf, self._dom_fz)
+            self._ood_age = np.where(ood, 0, self._ood_age + 1)
+            in_domain = self._ood_age >= T
+            raw = m.predict(wfz, wa)
+            self.mu_tdnn = np.where(self.tdnn_active, raw, self.mu0)
+        else:
+            in_domain = np.zeros(4, dtype=bool)
+            self.mu_tdnn = np.full(4, np.nan)
+        wy, wz = win[_FY], win[_FZ]
+        nfit = self.nls.step(wa, wy, wz, af, excited)
+        for e in self.extra_nls.values():
+            e.step(wa, wy, wz, af, excited)
+        arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nfit.mu, self.nls.fitted, nfit.mu_std)
+        return self._estimate(t, sample.stale, fx, fy, fz)
+
+    def _estimate(self, t: float, stale: int, fx: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> Estimate:
+        arb = self.arbiter
+        y = self._filtered
+        fzf = y[4:8]
+        return Estimate(
+            t=t,
+            mu=arb.mu.copy(),
+            status=arb.status.copy(),
+            confidence=arb.confidence.copy(),
+            mu_tdnn=np.array(self.mu_tdnn, dtype=float),
+            mu_nls=self.nls.mu.copy(),
+            nls_residual=self.nls.residual_rms.copy(),
+            fx=np.array(fx, dtype=float),
+            fy=np.array(fy, dtype=float),
+            fz=np.array(fz, dtype=float),
+            alpha=y[8:12].copy(),
+            fy_fz=y[0:4] / np.maximum(fzf, FZ_MIN_N),
+            stale=int(stale),
+        )
+
+    # -- batch helpers -----------------------------------------------------------------------------------------
+    def run(self, samples: Iterable[Sample], progress: bool = False) -> dict[str, np.ndarray]:
+        """Step through `samples` (from the current state) and stack every output.
+
+        Returns (N,) `t` and (N, 4) arrays `mu`, `status`, `confidence`, `mu_tdnn`, `mu_nls`, `nls_residual`,
+        `fx`, `fy`, `fz`, `alpha`, `fy_fz`, plus `mu_nls_<model>` for each of `extra_nls`.
+        """
+        samples = list(samples)
+        keys = ("mu", "status", "confidence", "mu_tdnn", "mu_nls", "nls_residual", "fx", "fy", "fz", "alpha", "fy_fz")
+        n = len(samples)
+        out: dict[str, np.ndarray] = {k: np.empty((n, 4)) for k in keys}
+        out["status"] = np.empty((n, 4), dtype=np.int64)
+        extra = {f"mu_nls_{m}": np.empty((n, 4)) for m in self.extra_nls}
+        t = np.empty(n)
+        it: Iterable[Any] = enumerate(samples)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=n, unit="cycle", desc="estimator")
+        for i, s in it:
+            e = self.step(s)
+            t[i] = e.t
+            for k in keys:
+                out[k][i] = getattr(e, k)
+            for m, est in self.extra_nls.items():
+                extra[f"mu_nls_{m}"][i] = est.mu
+        out.update(extra)
+        out["t"] = t
+        return out
+
+    def features(self, samples: Iterable[Sample], progress: bool = False) -> dict[str, np.ndarray]:
+        """The TDNN inputs through the run-time chain (observer, slip, filter, ring), TDNN/NLS skipped.
+
+        Returns (N,) `t`, `pushed` (the cycle entered the windows), `segment` (chain restarts: windows never
+        span two segments), and (N, 4) filtered `fy_fz`, `alpha`, `fy`, `fz` (nan where not pushed) and raw EKF
+        `fx_raw`, `fy_raw`, `fz_raw`. Continue with `feature_windows`.
+        """
+        samples = list(samples)
+        n = len(samples)
+        res = {k: np.full((n, 4), np.nan) for k in ("fy_fz", "alpha", "fy", "fz", "fx_raw", "fy_raw", "fz_raw")}
+        pushed = np.zeros(n, dtype=bool)
+        segment = np.zeros(n, dtype=np.int64)
+        t = np.empty(n)
+        it: Iterable[Any] = enumerate(samples)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=n, unit="cycle", desc="features")
+        self.features_only = True
+        try:
+            for i, s in it:
+                e = self.step(s)
+                t[i] = e.t
+                res["fx_raw"][i], res["fy_raw"][i], res["fz_raw"][i] = e.fx, e.fy, e.fz
+                segment[i] = self.segment
+                if self.pushed:
+                    pushed[i] = True
+                    y = self._filtered
+                    res["fy_fz"][i] = e.fy_fz
+                    res["alpha"][i] = y[8:12]
+                    res["fy"][i] = y[0:4]
+                    res["fz"][i] = y[4:8]
+        finally:
+            self.features_only = False
+        res.update(t=t, pushed=pushed, segment=segment)
+        return res
+
+
+def feature_windows(
+    features: dict[str, np.ndarray], taps: int = DEFAULT_TAPS, channels: Sequence[str] = ("fy_fz", "alpha")
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """The TDNN input windows exactly as `Estimator.step` sees them, from `Estimator.features(...)`.
+
+    Returns ([one (M, 4, taps) array per channel, oldest first], idx (M,)): window m ends at cycle idx[m] and
+    holds the last `taps` pushed cycles of the same segment. A full window exists from the taps-th pushed cycle on.
+    """
+    pushed = np.flatnonzero(features["pushed"])
+    seg = features["segment"][pushed]
+    arrays = [features[c][pushed] for c in channels]  # (P, 4)
+    n_pushed = pushed.size
+    if n_pushed < taps:
+        return [np.empty((0, 4, taps)) for _ in channels], np.empty(0, dtype=np.int64)
+    ends = np.arange(taps - 1, n_pushed)
+    ok = seg[ends] == seg[ends - taps + 1]
+    ends = ends[ok]
+    out = []
+    for a in arrays:
+        v = np.lib.stride_tricks.sliding_window_view(a, taps, axis=0)  # (P - taps + 1, 4, taps)
+        out.append(np.ascontiguousarray(v[ends - taps + 1]))
+    return out, pushed[ends]
+
+
+def _widen(dom: np.ndarray, margin: float) -> np.ndarray:
+    lo, hi = float(dom[0]), float(dom[1])
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return np.array([lo, hi])
+    w = (hi - lo) * margin
+    return np.array([lo - w, hi + w])
+
+
+def _outside(x: np.ndarray, dom: np.ndarray) -> np.ndarray:
+    return (x < dom[0]) | (x > dom[1])
+
+
+__all__ = ["Estimator", "Status", "feature_windows", "resolve_model"]
