@@ -484,3 +484,45 @@ async def test_daemon_survives_broker_outage(ops, broker):
     assert stderr.count("MQTT connection to") == 1 and "lost" in stderr  # logged once, not per retry
     assert stderr.count("MQTT reconnected") == 1
     assert "unreachable" not in stderr  # the failed attempts while down are not logged one by one
+
+
+async def test_stalled_broker_never_blocks_the_caller():
+    """A broker that accepts the connection, says CONNACK and then never answers (never PUBACKs, stops reading):
+    submit() stays non-blocking, the queue stays bounded and counts its drops, the event loop keeps its 10 ms tick."""
+    connected = asyncio.Event()
+    release = asyncio.Event()
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.read(1024)  # CONNECT
+        writer.write(b"\x20\x02\x00\x00")  # CONNACK, session present 0, accepted
+        await writer.drain()
+        connected.set()
+        await release.wait()  # then silence: no PUBACK, no reads
+        writer.close()
+
+    server = await asyncio.start_server(handle, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    pub = MqttPublisher(settings_for(f"mqtt://127.0.0.1:{port}", queue_size=10, rate_hz=100))
+    pub.start()
+    try:
+        await asyncio.wait_for(connected.wait(), 5)
+        gaps: list[float] = []
+        last = time.monotonic()
+        t = 1700000000.0
+        for _ in range(100):  # 1 s of the 100 Hz loop
+            assert pub.submit(make_estimate(t))
+            t += 0.01
+            await asyncio.sleep(0.01)
+            now = time.monotonic()
+            gaps.append(now - last)
+            last = now
+        assert len(pub._queue) == 10 and pub.drops == 90
+        assert pub.published == 0  # stuck behind the unacknowledged `online`
+        assert max(gaps) < 0.1  # the loop never waited for the broker
+        t0 = time.monotonic()
+        await pub.stop(timeout_s=0.5)
+        assert time.monotonic() - t0 < 0.7  # stop is bounded even against a broker that never answers
+    finally:
+        release.set()
+        server.close()
+        await server.wait_closed()
