@@ -161,12 +161,12 @@ def magic_formula(alpha, kappa, fz, mu, P):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
+def rhs(x, P, delta, mu, u_set, dx, aux, wk):  # pragma: no cover - compiled
     """State derivative dx of state x (see the layout above) for road-wheel angles delta (4,) and friction mu (4,).
 
     aux (at least 4 * 8 + 4 values) receives the per-wheel quantities of this evaluation: fx, fy (wheel frame),
     fz, alpha (kinematic, eq. 1), alpha relaxed, kappa relaxed, suspension compression, wheel torque; then
-    U_dot - r V, V_dot + r U (yaw-frame CG acceleration), W_dot, total drive torque.
+    U_dot - r V, V_dot + r U (yaw-frame CG acceleration), W_dot, total drive torque. wk: scratch space (16,).
     """
     m = P[0]
     ms = P[1]
@@ -194,8 +194,8 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
     sum_susp = 0.0
 
     # suspension compressions (body corner moves down relative to the wheel -> compression +)
-    s = np.empty(4)
-    sd = np.empty(4)
+    s = wk[0:4]
+    sd = wk[4:8]
     for i in range(4):
         xi = a if i < 2 else -b
         yi = -c if (i % 2) == 0 else c
@@ -204,8 +204,8 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
     arb_f = P[20] * (s[0] - s[1])
     arb_r = P[21] * (s[2] - s[3])
 
-    fx_w = np.empty(4)
-    m_roll = np.empty(4)
+    fx_w = wk[8:12]
+    m_roll = wk[12:16]
 
     for i in range(4):
         front = i < 2
@@ -332,9 +332,9 @@ def rhs(x, P, delta, mu, u_set, dx, aux):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _derived(x, P, delta, mu, u_set, out, dx, aux):  # pragma: no cover - compiled
+def _derived(x, P, delta, mu, u_set, out, dx, aux, wk):  # pragma: no cover - compiled
     """Fill one row of derived outputs (see D_NAMES / D4_NAMES) for state x."""
-    rhs(x, P, delta, mu, u_set, dx, aux)
+    rhs(x, P, delta, mu, u_set, dx, aux, wk)
     phi = x[SPHI]
     th = x[STH]
     psi_d = x[SR]
@@ -406,11 +406,12 @@ def integrate(x0, P, delta_half, mu_half, u_half, dt, substeps, n_skip, n_out): 
     dx = np.empty(n)
     aux = np.zeros(36)
     noaux = np.zeros(0)
+    wk = np.zeros(16)
     out = np.empty((n_out, N_DERIVED))
     step = 0
     for j in range(n_skip + n_out):
         if j >= n_skip:
-            _derived(x, P, delta_half[2 * step], mu_half[2 * step], u_half[2 * step], out[j - n_skip], dx, aux)
+            _derived(x, P, delta_half[2 * step], mu_half[2 * step], u_half[2 * step], out[j - n_skip], dx, aux, wk)
         for _ in range(substeps):
             d0 = delta_half[2 * step]
             d1 = delta_half[2 * step + 1]
@@ -420,16 +421,16 @@ def integrate(x0, P, delta_half, mu_half, u_half, dt, substeps, n_skip, n_out): 
             u0 = u_half[2 * step]
             u1 = u_half[2 * step + 1]
             u2 = u_half[2 * step + 2]
-            rhs(x, P, d0, m0, u0, k1, noaux)
+            rhs(x, P, d0, m0, u0, k1, noaux, wk)
             for i in range(n):
                 xt[i] = x[i] + 0.5 * dt * k1[i]
-            rhs(xt, P, d1, m1, u1, k2, noaux)
+            rhs(xt, P, d1, m1, u1, k2, noaux, wk)
             for i in range(n):
                 xt[i] = x[i] + 0.5 * dt * k2[i]
-            rhs(xt, P, d1, m1, u1, k3, noaux)
+            rhs(xt, P, d1, m1, u1, k3, noaux, wk)
             for i in range(n):
                 xt[i] = x[i] + dt * k3[i]
-            rhs(xt, P, d2, m1, u2, k4, noaux)
+            rhs(xt, P, d2, m1, u2, k4, noaux, wk)
             for i in range(n):
                 x[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
             step += 1
