@@ -22,6 +22,7 @@ import contextlib
 import logging
 import math
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -40,6 +41,22 @@ log = logging.getLogger("trfcd.daemon")
 STATUS_EVERY_S = 15.0  # STATUS= and the INFO summary line
 SILENT_TIMEOUT_S = 0.05  # wall time without any frame before the timer closes cycles on bus-time estimates
 TIMER_PERIOD_S = 0.01
+
+
+def _quiet_notifier_thread_errors() -> None:
+    """python-can's Notifier thread re-raises a bus error after reporting it to the listener (the daemon then
+    reconnects); log that as one line instead of a thread traceback on stderr/the journal."""
+    previous = threading.excepthook
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        name = args.thread.name if args.thread is not None else ""
+        if name.startswith("Notifier for bus") and isinstance(args.exc_value, can.CanError | OSError):
+            log.debug("notifier thread ended: %s", args.exc_value)
+            return
+        previous(args)
+
+    if getattr(threading.excepthook, "__name__", "") != "hook":
+        threading.excepthook = hook
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -163,6 +180,7 @@ class Daemon:
 
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
+        _quiet_notifier_thread_errors()
         if self.notifier is None:
             from trfcd.io.sdnotify import SdNotifier
 

@@ -18,7 +18,8 @@ simulator's t0, so the times match its truth CSV).
 Gating like a production ECU: an input silent for more than ``stale_periods`` of its DBC periods (it missed that
 many frames: with 3 and 10 ms, the third missed cycle is stale) sets its Input bit in the Sample's stale mask; its
 last value is held. A frame whose value is NaN or out of the DBC range, with a wrong DLC, or whose rolling counter
-repeats (a frozen sender) is rejected: counted by cause, logged once then rate-limited, and not taken as fresh. A
+repeats (a frozen sender) is rejected: counted by cause, logged once then rate-limited, and otherwise ignored (it
+neither refreshes the input nor opens or closes a cycle, so junk between good frames changes nothing). A
 counter that skips (lost frames) is counted but the value is used. Unknown IDs, error and remote frames are
 counted. Bus timestamps that jump backwards (more than half a cycle) or forwards (more than ``max_gap_s``) are
 counted and re-based, so the cycle grid continues; smaller reorderings are clamped.
@@ -124,6 +125,23 @@ class CycleAssembler:
         if not math.isfinite(raw_ts):
             self._bad("timestamp", "non-finite timestamp on %s", self._names[i])
             return []
+        # an unusable frame is counted and then ignored: it neither opens nor closes a cycle, nor moves the clock
+        try:
+            _, values, counter = self.decoder.decode(msg)
+        except DecodeError as exc:
+            self._bad(exc.cause, "%s", exc)
+            return []
+        if counter is not None and self.check_counters:
+            prev = self._last_counter[i]
+            self._last_counter[i] = counter
+            if prev is not None:
+                mod = self.decoder.frames[key].counter_modulo
+                if counter == prev:
+                    self._bad("counter", "%s: rolling counter repeated (%d): frame not fresh", self._names[i], counter)
+                    return []
+                if counter != (prev + 1) % mod:
+                    self._bad("counter", "%s: rolling counter skipped %d -> %d", self._names[i], prev, counter)
+
         out: list[Sample] = []
         ts = raw_ts - self._offset
         if self._last_ts is not None:
@@ -145,25 +163,6 @@ class CycleAssembler:
         if self._anchor is None:
             self._anchor = ts
 
-        accepted = True
-        values: dict[int, float] = {}
-        try:
-            _, values, counter = self.decoder.decode(msg)
-        except DecodeError as exc:
-            self._bad(exc.cause, "%s", exc)
-            accepted = False
-            counter = None
-        if accepted and counter is not None and self.check_counters:
-            prev = self._last_counter[i]
-            self._last_counter[i] = counter
-            if prev is not None:
-                mod = self.decoder.frames[key].counter_modulo
-                if counter == prev:
-                    self._bad("counter", "%s: rolling counter repeated (%d): frame not fresh", self._names[i], counter)
-                    accepted = False
-                elif counter != (prev + 1) % mod:
-                    self._bad("counter", "%s: rolling counter skipped %d -> %d", self._names[i], prev, counter)
-
         # which cycle does the frame belong to?
         k_frame = self._predict(i, ts)
         if self._open_k is not None and k_frame > self._open_k:
@@ -178,12 +177,11 @@ class CycleAssembler:
         self._got |= bit
         self._pred_k[i] = self._open_k
         self._pred_t[i] = ts
-        if accepted:
-            vals = self._values
-            for index, value in values.items():
-                vals[index] = value
-            self._last_k[i] = self._open_k
-            self._exp_k[i] = self._open_k
+        vals = self._values
+        for index, value in values.items():
+            vals[index] = value
+        self._last_k[i] = self._open_k
+        self._exp_k[i] = self._open_k
         if self._got & self._expected == self._expected and self._expected:
             out.append(self._close())
         return out

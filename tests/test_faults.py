@@ -1,0 +1,141 @@
+"""Faults on a live daemon: a silent sensor, the bus closed under it, malformed frames, a full transmit queue."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from sim_bridge.frames import iter_frames
+from tests.daemon_helpers import components, run_live, short_drive
+from trfcd.config import DEFAULT_DBC_FILE
+from trfcd.estimation.types import Input, Status
+from trfcd.io.bus import BusSender
+from trfcd.io.health import Health
+from trfcd.io.pipeline import Pipeline
+
+DB = cantools.database.load_file(str(DEFAULT_DBC_FILE))
+GYRO = 0x101
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return short_drive(seconds=4.0, mu=0.8, seed=21)
+
+
+def _k(t: float, t0: float) -> int:
+    return round((t - t0) / 0.01)
+
+
+async def test_silent_sensor_goes_stale_within_3_cycles_then_recovers(drive):
+    t0 = drive.t[0]
+    silent = range(150, 200)  # IMU_Gyro silent for 0.5 s
+    frames = [m for m in iter_frames(drive) if not (m.arbitration_id == GYRO and _k(m.timestamp, t0) in silent)]
+    run = await run_live(frames, speed=10.0, silent_timeout_s=2.0)
+    status = {}
+    for m in run.by_id(0x300):
+        status[_k(m.timestamp, t0)] = DB.decode_message(0x300, m.data, decode_choices=False)["status"]
+    stale = [k for k in sorted(status) if status[k] == Status.STALE_INPUT and k < drive.n]
+    assert stale[0] <= silent[0] + 2  # the 3rd missed cycle at the latest
+    assert stale == list(range(stale[0], silent[-1] + 1))  # held all the way through the outage
+    assert all(status[k] != Status.STALE_INPUT for k in range(silent[-1] + 1, drive.n))  # resumes, no restart
+    assert status[silent[-1] + 10] in (Status.TDNN, Status.NLS_FALLBACK, Status.HOLD_LOW_EXCITATION)
+    # all four wheels, and the status frame names the input
+    for e in run.estimates[silent[0] + 2 : silent[-1]]:
+        assert list(e.status) == [Status.STALE_INPUT] * 4
+    faults = [
+        DB.decode_message(0x310, m.data)["input_faults"] for m in run.by_id(0x310) if _k(m.timestamp, t0) in silent
+    ]
+    assert Input.IMU_GYRO in faults[1:] and set(faults) <= {0, int(Input.IMU_GYRO)}
+    assert run.daemon.health.stale_inputs == 1
+
+
+async def test_bus_closed_mid_run_reconnects(drive):
+    t0 = drive.t[0]
+
+    async def close_bus(daemon):
+        await asyncio.sleep(0.25)  # about cycle 100 at 4x
+        daemon.link.bus.shutdown()  # the interface goes away under the daemon
+
+    # reconnect backoff 0.2 s: the drive (1 s at 4x) goes on well after the bus is back
+    run = await run_live(list(iter_frames(drive)), speed=4.0, during=close_bus, tail_s=0.3)
+    h = run.daemon.health
+    assert h.reconnects == 1
+    ks = [_k(e.t, t0) for e in run.estimates]
+    assert ks == list(range(len(ks)))  # no cycle lost or duplicated across the outage
+    after = [m for m in run.by_id(0x300) if _k(m.timestamp, t0) > 250 and _k(m.timestamp, t0) < drive.n]
+    assert len(after) > 100  # mu frames again after the reconnect
+    assert DB.decode_message(0x300, after[-1].data)["status"] != Status.STALE_INPUT
+    assert any(_k(m.timestamp, t0) > 250 for m in run.by_id(0x310))  # and the status frame
+
+
+async def test_malformed_frames_are_counted_and_change_nothing(drive):
+    clean = list(iter_frames(drive))
+    rng = np.random.default_rng(3)
+    junk_frames: list[can.Message] = []
+    expected = {"dlc": 0, "unknown_id": 0, "error_frame": 0, "range": 0, "remote_frame": 0}
+    mixed = []
+    for i, m in enumerate(clean):
+        mixed.append(m)
+        if i % 37 == 5:
+            kind = list(expected)[(i // 37) % len(expected)]
+            ts = m.timestamp + 1e-6
+            if kind == "dlc":
+                j = can.Message(timestamp=ts, arbitration_id=0x101, data=bytes(5), is_extended_id=False)
+            elif kind == "unknown_id":
+                j = can.Message(timestamp=ts, arbitration_id=int(rng.integers(0x400, 0x7FF)), data=bytes(8),
+                                is_extended_id=False)  # fmt: skip
+            elif kind == "error_frame":
+                j = can.Message(timestamp=ts, is_error_frame=True)
+            elif kind == "remote_frame":
+                j = can.Message(timestamp=ts, arbitration_id=0x110, is_remote_frame=True, dlc=8, is_extended_id=False)
+            else:  # ax = 60 m/s^2, beyond the DBC's +-40
+                data = bytearray(8)
+                data[0:2] = (30000).to_bytes(2, "little", signed=True)
+                j = can.Message(timestamp=ts, arbitration_id=0x100, data=data, is_extended_id=False)
+            expected[kind] += 1
+            mixed.append(j)
+            junk_frames.append(j)
+    run = await run_live(mixed, speed=10.0, silent_timeout_s=2.0)
+    got = dict(run.daemon.health.bad_frames)
+    # unknown IDs and error frames never reach the daemon: it opens the bus with filters for its input IDs
+    # (kernel filters on SocketCAN; python-can applies them itself on the virtual bus). The pipeline's own
+    # counting of those is covered by test_fuzz.
+    assert got == {k: v for k, v in expected.items() if k not in ("unknown_id", "error_frame")}
+    assert run.daemon.health.frames_in == len(clean) + expected["dlc"] + expected["range"] + expected["remote_frame"]
+    # the estimates are those of the clean traffic, cycle for cycle
+    comps = components()
+    ref = []
+    pipe = Pipeline(comps.assembler(Health()), comps.estimator, [])
+    pipe.on_cycle = lambda est, sample: ref.append(est)
+    for m in clean:
+        pipe.feed(m)
+    live = run.estimates[: len(ref)]
+    np.testing.assert_array_equal([e.mu for e in live], [e.mu for e in ref])
+    np.testing.assert_array_equal([e.status for e in live], [e.status for e in ref])
+
+
+def test_full_transmit_queue_is_counted_retried_and_never_blocks():
+    tx = can.Bus(interface="virtual", channel="txq")
+    slow = can.Bus(interface="virtual", channel="txq", rx_queue_size=3)  # a receiver that does not read
+    health = Health()
+    sender = BusSender(tx, health, retries=2, pending_max=4)
+    frames = [can.Message(arbitration_id=0x300 + i % 4, data=bytes(8), is_extended_id=False) for i in range(20)]
+    t = time.perf_counter()
+    for i in range(0, 20, 4):
+        sender.send(frames[i : i + 4])
+    assert time.perf_counter() - t < 0.1  # never waits for the queue
+    assert health.frames_out == 3 and health.tx_queue_full > 0
+    assert health.queue_drops + sender.pending == 20 - 3
+    assert sender.pending <= 4
+    for _ in range(3):  # the receiver catches up: the pending frames go out on the next sends
+        while slow.recv(0) is not None:
+            pass
+        sender.send([])
+    assert sender.pending == 0 and health.frames_out == 3 + 4
+    tx.shutdown()
+    slow.shutdown()

@@ -1,0 +1,147 @@
+"""Replay: the same frames give exactly the live estimates; broken lines are skipped and counted; the CLI writes
+the DESIGN.md CSV, a candump log of the output frames, the RMS against truth and a plot; --realtime pacing."""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import gzip
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from sim_bridge.frames import iter_frames, write_truth_csv
+from tests.daemon_helpers import components, run_live, short_drive
+from trfcd.cli import main as trfcd_main
+from trfcd.config import DEFAULT_DBC_FILE
+from trfcd.io.codec import check_crc
+from trfcd.io.outputs import CSV_COLUMNS
+from trfcd.replay import iter_log, play_realtime, replay
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("replay")
+    result = short_drive(seconds=4.0, mu=0.7, speed_m_s=12.0, seed=9)
+    log = d / "drive.log"
+    writer = can.Logger(str(log))
+    for m in iter_frames(result):
+        m.channel = "vcan0"
+        writer.on_message_received(m)
+    writer.stop()
+    truth = d / "truth.csv"
+    write_truth_csv(result, truth)
+    return result, log, truth
+
+
+def _arrays(estimates):
+    return {
+        k: np.array([getattr(e, k) for e in estimates], dtype=float)
+        for k in ("t", "mu", "status", "confidence", "mu_nls", "mu_tdnn", "fy", "fz", "alpha")
+    }
+
+
+async def test_replay_equals_live_on_the_same_frames(recorded):
+    result, log, _ = recorded
+    frames = list(iter_log(log))  # exactly the logged frames, as a live bus would deliver them
+    # the wall-clock timer only matters on a silent bus; a long timeout keeps a loaded CI machine's pauses from
+    # closing a cycle early in this comparison (the timer path is tested in test_faults)
+    live = await run_live(frames, speed=10.0, silent_timeout_s=2.0)
+    off = replay(log, components())
+    a, b = _arrays(live.estimates), _arrays(off.estimates)
+    assert len(live.estimates) == len(off.estimates) == result.n
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert off.health.cycles == live.daemon.health.cycles
+
+
+def test_broken_lines_are_skipped_counted_and_lose_no_cycle(recorded, tmp_path):
+    _, log, _ = recorded
+    lines = log.read_text().splitlines()
+    junk = ["garbage", "(1700000000.5) vcan0 12G#00", "(17000.0) vcan0 100#0011223", "(x) vcan0 100#00", ""]
+    bad_lines = []
+    out = []
+    for i, line in enumerate(lines):
+        out.append(line)
+        if i % 500 == 250:
+            out.append(junk[(i // 500) % len(junk)])
+            if junk[(i // 500) % len(junk)]:
+                bad_lines.append(len(out))
+    broken = tmp_path / "broken.log.gz"
+    with gzip.open(broken, "wt") as fh:
+        fh.write("\n".join(out) + "\n")
+    clean = replay(log, components())
+    res = replay(broken, components())
+    assert res.stats.broken == len(bad_lines) > 3
+    assert [n for n, _ in res.stats.broken_examples] == bad_lines[:5]
+    assert len(res.estimates) == len(clean.estimates)
+    for key, arr in _arrays(res.estimates).items():
+        np.testing.assert_array_equal(arr, _arrays(clean.estimates)[key], err_msg=key)
+
+
+def test_replay_cli_outputs(recorded, tmp_path, capsys):
+    result, log, truth = recorded
+    est, out_log, fig = tmp_path / "est.csv", tmp_path / "out.log", tmp_path / "fig.png"
+    code = trfcd_main(["replay", str(log), "--out", str(est), "--log-out", str(out_log), "--truth", str(truth),
+                       "--plot", str(fig)])  # fmt: skip
+    text = capsys.readouterr().out
+    assert code == 0
+    assert "RMS mu error" in text and "x real time" in text
+    with est.open() as fh:
+        rows = list(csv.reader(fh))
+    assert tuple(rows[0]) == CSV_COLUMNS
+    assert len(rows) - 1 == result.n
+    assert float(rows[1][0]) == pytest.approx(result.t[0], abs=1e-6)
+    assert {r[2] for r in rows[1:]} <= {"INIT", "TDNN", "NLS_FALLBACK", "HOLD_LOW_EXCITATION", "STALE_INPUT", "FAULT"}
+    # the output log: python-can reads it, every frame has a good CRC, cantools decodes it
+    frames = list(can.LogReader(str(out_log)))
+    assert sum(f.arbitration_id == 0x300 for f in frames) == result.n
+    assert sum(f.arbitration_id == 0x310 for f in frames) == result.n // 10
+    assert all(check_crc(f.data) for f in frames)
+    dec = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", str(DEFAULT_DBC_FILE)],
+        input="\n".join(out_log.read_text().splitlines()[:10]),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert dec.returncode == 0 and "TRFC_FL(" in dec.stdout and "mu:" in dec.stdout
+    assert fig.stat().st_size > 10_000
+
+
+def test_missing_log_is_one_line_error(tmp_path, capsys):
+    assert trfcd_main(["replay", str(tmp_path / "nope.log")]) == 2
+    assert "log file not found" in capsys.readouterr().err
+
+
+async def test_realtime_playback_is_paced_and_does_not_block_the_loop(recorded, tmp_path):
+    _, log, _ = recorded
+    short = tmp_path / "short.log"
+    short.write_text("\n".join(log.read_text().splitlines()[:210]) + "\n")  # 30 cycles = 0.3 s
+    rx = can.Bus(interface="virtual", channel="replay-rt")
+    tx = can.Bus(interface="virtual", channel="replay-rt")
+    ticks = 0
+
+    async def ticker():
+        nonlocal ticks
+        while True:
+            await asyncio.sleep(0.01)
+            ticks += 1
+
+    t = asyncio.create_task(ticker())
+    t0 = time.perf_counter()
+    sent, stats = await play_realtime(str(short), tx)
+    wall = time.perf_counter() - t0
+    t.cancel()
+    got = []
+    while (m := rx.recv(0)) is not None:
+        got.append(m)
+    rx.shutdown()
+    tx.shutdown()
+    assert sent == len(got) == 210 and stats.broken == 0
+    assert 0.27 <= wall < 2.0  # paced by the log's 0.29 s of timestamps
+    assert ticks >= 10  # the event loop kept running meanwhile
