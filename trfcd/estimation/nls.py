@@ -78,7 +78,7 @@ class NlsFitter:
         mu_max: float = MU_MAX,
         n_grid: int = 24,
         max_iter: int = 30,
-        tol_mu: float = 1e-10,
+        tol_mu: float = 1e-8,
     ) -> None:
         if model not in MODELS:
             raise ValueError(f"NLS model must be one of {MODELS}, got {model!r}")
@@ -271,7 +271,7 @@ class NlsFitter:
             lo = np.where(interior, lo, mid)
             hi = np.where(interior, hi, mid)
             # Newton, safeguarded by the bracket (bisection where J'' <= 0 or the step leaves it); typically 2-4
-            # iterations from the regula-falsi start to 1e-10 in mu
+            # iterations from the regula-falsi start to 1e-8 in mu
             for _ in range(self.max_iter):
                 g1 = self._peval(c1, x, p1)
                 g2 = self._peval(c2, x, p2)
@@ -279,7 +279,7 @@ class NlsFitter:
                 up = g1 > 0
                 hi = np.where(up, x, hi)
                 lo = np.where(up, lo, x)
-                xn = np.where((g2 > 0) & (xn > lo) & (xn < hi), xn, 0.5 * (lo + hi))
+                xn = np.where((g2 > 0) & (xn >= lo) & (xn <= hi), xn, 0.5 * (lo + hi))
                 done = np.abs(xn - x).max() < self.tol_mu
                 x = xn
                 if done:
