@@ -12,7 +12,7 @@ import pytest
 from trfcd.estimation.forces import ForceObserver, Forces
 from trfcd.estimation.planar import dugoff_combined
 from trfcd.estimation.tires import dugoff_dfy_dmu, dugoff_fy
-from trfcd.estimation.types import CYCLE_S, Sample
+from trfcd.estimation.types import CYCLE_S, Input, Sample
 from trfcd.params import load_vehicle
 
 VEH = load_vehicle()
@@ -233,3 +233,20 @@ def test_deterministic():
     b = run(obs, seq)
     for fa, fb in zip(a, b):
         assert np.array_equal(fa.fy, fb.fy) and np.array_equal(fa.fz, fb.fz) and np.array_equal(fa.fx, fb.fx)
+
+
+def test_held_wheel_speed_is_not_used():
+    """A stale (held) wheel-speed message must not drag Fx: the observer drops it as a measurement."""
+    sample, truth = steady_turn()
+    obs = ForceObserver(VEH)
+    run(obs, [sample] * 200)
+    held = dataclasses.replace(sample, omega=sample.omega * 0.9, stale=int(Input.WHEEL_SPEED))
+    out = run(obs, [held] * 50)
+    assert all(f.valid for f in out)
+    dev = max(np.max(np.abs(f.fx - truth["fx"])) for f in out)
+    assert dev < 30.0
+    # the same wrong speeds taken as fresh: a 10 % drop in wheel speed reads as a braking transient (can fail)
+    obs2 = ForceObserver(VEH)
+    run(obs2, [sample] * 200)
+    out2 = run(obs2, [dataclasses.replace(held, stale=0)] * 50)
+    assert max(np.max(np.abs(f.fx - truth["fx"])) for f in out2) > 10 * dev

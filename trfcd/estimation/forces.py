@@ -118,7 +118,7 @@ class ForceObserver:
         vf.step(hz, acc, gyro, dt_s, float(vel[0]))
         fz = vf.fz()
         self._update_mass(float(fz.sum()), dt_s, first)
-        pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s)
+        pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")
         self._failing = False

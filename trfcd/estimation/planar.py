@@ -66,6 +66,7 @@ import math
 import numpy as np
 from scipy.linalg.lapack import dposv
 
+from trfcd.estimation.types import Input
 from trfcd.params import VehicleParams
 
 N_STATE = 15
@@ -75,6 +76,7 @@ FX = slice(7, 11)
 FY = slice(11, 15)
 N_MEAS = 9  # u, v, r, omega x4, f_x, f_y
 
+DT_TOL_S = 1e-6  # dt changes smaller than this reuse the cached F entries
 V_MIN_M_S = 1.0  # slip kinematics use at least this speed (standstill has no slip angle)
 KAPPA_MAX = 0.9
 
@@ -84,6 +86,7 @@ SIGMA_R_RAD_S = 1e-3
 SIGMA_OMEGA_RAD_S = 0.05
 SIGMA_FX_N = 40.0
 SIGMA_FX_REL = 0.05
+SIGMA_FX_STALE_N = 100.0  # Fx random walk per step while the torque signal is held
 SIGMA_MU = 0.3
 MU_CORRELATION = 0.8  # mu errors are mostly common to the four wheels (one road)
 SIGMA_C_REL = 0.25
@@ -166,6 +169,7 @@ class PlanarEKF:
         self._dr = np.array([0.0, 0.0, 0.0, 1e-5])[:, None]
         self._diag_all = np.arange(N_STATE)
         self._diag_fx = np.arange(7, 11)
+        self._diag_omega = np.arange(3, 7)
         self._diag_fy = np.arange(11, 15)
         self._qdiag = np.empty(N_STATE)
         self._qdiag[U] = self._qdiag[V] = SIGMA_UV_M_S**2
@@ -261,8 +265,12 @@ class PlanarEKF:
         phi: float,
         theta: float,
         dt: float,
+        stale: int = 0,
     ) -> None:
         """One predict + correct cycle (SI units; arrays of 4 in wheel order fl fr rl rr).
+
+        stale: `Input` bits of held (not fresh) inputs. A held wheel speed is not used as a measurement; with a
+        held torque the Fx prior (the wheel balance) is switched off and Fx is a free random walk.
 
         The per-wheel model (slip kinematics, Dugoff prior and its analytic Jacobian, body forces) is written in
         scalar Python on purpose: a numpy call on a 4-element array costs ~1 us of overhead, ~20x the arithmetic,
@@ -271,7 +279,7 @@ class PlanarEKF:
         if not self.initialised:
             self.initialise(vel, gyro, omega, delta, torque, fz)
             return
-        if dt != self._dt:
+        if abs(dt - self._dt) > DT_TOL_S:  # bus-time differences jitter in the last bits
             self._set_dt(dt)
         x = self.x
         m, izz, rw, iw, g = self.m, self.izz, self.rw, self.iw, self.g
@@ -282,6 +290,7 @@ class PlanarEKF:
         d_l, t_l, fz_l = delta.tolist(), torque.tolist(), fz.tolist()
         xw_l, yw_l, ca_l = self._xw_l, self._yw_l, self._ca_l
         ax_corr = float(accel[0]) - g * math.sin(theta)  # yaw-frame a_x (gravity removed)
+        torque_stale = bool(stale & Input.TORQUE)
         dtm = dt / m
         dti = dt / izz
         cda = self.cda
@@ -347,6 +356,8 @@ class PlanarEKF:
             # relaxation (first-order lag in distance) of Fy and of Fx
             beta_y = 1.0 - math.exp(-dt * vxg / sig_y)
             beta_x = 1.0 - math.exp(-dt / (iw * vxg / (rw * rw * c_sig) + sig_x / vxg))
+            if torque_stale:
+                beta_x = 0.0
             # wheel balance: I_w domega/dt = T - R Fx - M_roll; quasi-static Fx prior
             m_roll = f_roll_rw * fz_l[i] * math.tanh(2.0 * oms[i])
             fx_qs = (t_l[i] - m_roll - (iw / rw) * ax_corr) / rw
@@ -379,7 +390,10 @@ class PlanarEKF:
             w2 = 1.0 - (1.0 - beta_y) ** 2
             smu[i] = SIGMA_MU * math.sqrt(w2) * dfy_dmu
             qfy[i] = ((SIGMA_C_REL * dfy_dc) ** 2 + SIGMA_FY_FLOOR_N**2) * w2 + smu[i] * smu[i]
-            qfx[i] = (SIGMA_FX_N + (SIGMA_FX_REL / rw) * abs(t_l[i])) ** 2 * (1.0 - (1.0 - beta_x) ** 2)
+            if torque_stale:
+                qfx[i] = SIGMA_FX_STALE_N**2
+            else:
+                qfx[i] = (SIGMA_FX_N + (SIGMA_FX_REL / rw) * abs(t_l[i])) ** 2 * (1.0 - (1.0 - beta_x) ** 2)
         fvals[44:50] = (1.0 - dtm * 2.0 * cda * abs(u), dt * r, dt * v, -dt * r, 1.0, -dt * u)
         F = self.F
         F.flat[self._f_idx] = fvals
@@ -436,8 +450,12 @@ class PlanarEKF:
         hx[8] = cph * sfy + spst * sfx - g * sph * cth
 
         # correction: S = H P H^T + R, K = P H^T S^-1 (S is SPD: Cholesky solve)
+        R = self.R
+        if stale & Input.WHEEL_SPEED:
+            R = R.copy()
+            R[self._diag_omega, self._diag_omega] = 1e6  # a held wheel speed carries no information
         PHt = P @ H.T
-        S = H @ PHt + self.R
+        S = H @ PHt + R
         _c, X, info = dposv(S, PHt.T)
         if info != 0:  # not positive definite: the covariance is broken, let the observer reset
             self.P = np.full((N_STATE, N_STATE), np.nan)

@@ -67,6 +67,7 @@ MOMENT_ABS_N_M = 400.0
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([5e-4] * 4 + [0.02] * 4 + [0.01, 0.01, 0.02, 0.02])
 
+DT_TOL_S = 1e-6  # dt changes smaller than this reuse F and Q
 N_MEAS = 10  # hz x4, p, q, roll kinematics, pitch kinematics, roll moment, pitch moment
 
 
@@ -157,7 +158,7 @@ class VerticalEKF:
     # ---- model --------------------------------------------------------------------------------------------
     def _set_dt(self, dt: float) -> None:
         """Constant-velocity transition F and white-acceleration process noise Q for step dt (s)."""
-        if dt == self._dt:
+        if abs(dt - self._dt) <= DT_TOL_S:  # bus-time differences jitter in the last bits
             return
         self._dt = dt
         F = np.eye(N_STATE)
@@ -205,8 +206,7 @@ class VerticalEKF:
             self.initialise(hz)
             self._prev_gyro = gyro.tolist()
             return
-        if dt != self._dt:
-            self._set_dt(dt)
+        self._set_dt(dt)
         F = self.F
         # predict (linear constant-velocity model)
         x = F @ self.x
