@@ -120,6 +120,8 @@ async def _demo(args: argparse.Namespace) -> int:
         mqtt_url=args.mqtt,
         extra_sinks=[recorder, table],
     )
+    if getattr(daemon.components.estimator, "model", True) is None:
+        _out("no TDNN model shipped (trfcd/models/tdnn.npz): the NLS cross-check publishes (NLS_FALLBACK)")
     daemon_task = asyncio.create_task(daemon.run(), name="trfcd-daemon")
     await asyncio.wait({daemon_task, asyncio.create_task(daemon.ready.wait())}, return_when=asyncio.FIRST_COMPLETED)
     if daemon_task.done():
@@ -138,7 +140,7 @@ async def _demo(args: argparse.Namespace) -> int:
         sent = await publish(result, bridge_bus, speed=speed)
         # let the daemon drain what is queued (bounded wait)
         deadline = time.monotonic() + 2.0
-        while daemon.health.cycles < result.n - 1 and time.monotonic() < deadline:
+        while daemon.health.cycles < result.n and time.monotonic() < deadline:
             await asyncio.sleep(0.02)
     finally:
         stop_table.set()
@@ -151,7 +153,8 @@ async def _demo(args: argparse.Namespace) -> int:
     _out(f"\n{sent} frames sent, {daemon.health.cycles} cycles estimated; {daemon.health.summary()}")
     from trfcd.replay import arrays, rms_per_wheel
 
-    t, mu, status, nls = arrays(recorder.estimates)
+    # the drive's cycles (after it, the bus is silent and the daemon rightly reports STALE_INPUT)
+    t, mu, status, nls = arrays([e for e in recorder.estimates if e.t <= t_truth[-1] + 1e-6])
     rms = rms_per_wheel(t, mu, status, t_truth, mu_truth)
     rms_nls = rms_per_wheel(t, nls, np.where(np.isfinite(nls), int(Status.NLS_FALLBACK), 0), t_truth, mu_truth)
     _out("RMS mu error from each wheel's first active cycle:")
@@ -172,4 +175,7 @@ async def _demo(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.verbose:
+        # the table is the output; the daemon's INFO lines (and the end-of-drive stale input) would scroll it away
+        logging.getLogger("trfcd").setLevel(logging.ERROR)
     return asyncio.run(_demo(args))
