@@ -59,8 +59,14 @@ def encoder_speed(
     return np.diff(counts, axis=0) * quantum / dt_s
 
 
-def apply_sensors(truth: dict[str, np.ndarray], scenario: Scenario, vehicle: VehicleParams) -> dict[str, np.ndarray]:
-    """The DBC input signals (name -> (N,) array), noisy and quantised, from the truth of one scenario."""
+def apply_sensors(
+    truth: dict[str, np.ndarray], scenario: Scenario, vehicle: VehicleParams, hz_offset_m: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """The DBC input signals (name -> (N,) array), noisy and quantised, from the truth of one scenario.
+
+    hz_offset_m: (4,) static compression the suspension sensors read beyond their zero (a car that differs from
+    the data sheet the sensors were zeroed on); None = the car is the data-sheet car.
+    """
     sp = scenario.sensors
     k = scenario.noise_scale
     n = truth["u"].shape[0]
@@ -74,6 +80,8 @@ def apply_sensors(truth: dict[str, np.ndarray], scenario: Scenario, vehicle: Veh
     omega = truth["omega"].copy()
     delta = truth["delta"].copy()
     hz = truth["hz"].copy()
+    if hz_offset_m is not None:
+        hz += hz_offset_m
     torque = truth["torque"].copy()
     if k > 0:
         # Draw order is part of the reproducibility contract: do not reorder.

@@ -13,7 +13,7 @@ from sim_bridge import dynamics as dyn
 from sim_bridge.scenario import Scenario, road_wheel_angles_rad
 from sim_bridge.sensors import apply_sensors
 from trfcd.estimation.types import CYCLE_S
-from trfcd.params import VehicleParams
+from trfcd.params import VehicleParams, load_vehicle
 
 log = logging.getLogger(__name__)
 
@@ -218,6 +218,14 @@ def _run(x0, P, delta_half, mu_half, u_half, n_settle_out: int, n_out: int) -> n
     return out
 
 
+def static_compression_m(v: VehicleParams) -> np.ndarray:
+    """Static spring compression per corner (m, fl fr rl rr) of a car at rest: its sprung corner load / spring rate."""
+    P = pack_params(v)
+    fs = np.array([P[dyn.P_NAMES.index("fs0_f")]] * 2 + [P[dyn.P_NAMES.index("fs0_r")]] * 2)
+    k = np.array([v.suspension.spring_front_n_m] * 2 + [v.suspension.spring_rear_n_m] * 2)
+    return fs / k
+
+
 def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimResult:
     """Simulate one scenario: dynamics at 1 kHz (RK4), outputs at 100 Hz, sensors and DBC quantisation applied.
 
@@ -242,7 +250,11 @@ def simulate(scenario: Scenario, vehicle: VehicleParams | None = None) -> SimRes
     for name, col in dyn.DI4.items():
         truth[name] = out[:, col : col + 4].copy()
     t = scenario.t0_s + np.arange(n_out) * CYCLE_S
-    signals = apply_sensors(truth, scenario, v)
+    # The suspension sensors are zeroed at the data-sheet car's static position (as a real car's are at the
+    # factory), so a scenario whose car is heavier or sprung differently reads its extra static compression.
+    base = vehicle if vehicle is not None else load_vehicle()
+    hz_zero_m = static_compression_m(v) - static_compression_m(base) if scenario.vehicle_overrides else None
+    signals = apply_sensors(truth, scenario, v, hz_offset_m=hz_zero_m)
     meta: dict[str, float | None] = {"settle_s": settle_s, "spin_s": spin_time(truth)}
     if meta["spin_s"] is not None:
         log.info("scenario %s: the car spins out at t = %.2f s", scenario.name, meta["spin_s"])
