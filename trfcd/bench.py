@@ -104,21 +104,34 @@ def gc_off() -> Iterator[None]:
             gc.enable()
 
 
-def time_calls(n: int, make_args: Callable[[int], tuple], fn: Callable[..., Any], warmup: int = 200) -> np.ndarray:
+def time_calls(
+    n: int,
+    make_args: Callable[[int], tuple],
+    fn: Callable[..., Any],
+    warmup: int = 200,
+    info: dict[str, Any] | None = None,
+) -> np.ndarray:
     """Durations (ns) of ``fn(*make_args(i))`` for i in range(n); the argument set-up is not timed.
 
-    The first `warmup` calls (on the first arguments) are run untimed; the GC is off in the timed loop.
+    The first `warmup` calls (on the first arguments) are run untimed; the GC is off in the timed loop. `info`
+    (if given) gets the mean wall time per call and this thread's mean CPU time per loop iteration (us): on a
+    shared machine a wall mean well above the CPU mean means the process was waiting for a core.
     """
     for i in range(min(warmup, n)):
         fn(*make_args(i))
     out = np.empty(n, dtype=np.int64)
     clock = time.perf_counter_ns
     with gc_off():
+        cpu0 = time.thread_time_ns()
         for i in range(n):
             args = make_args(i)
             t0 = clock()
             fn(*args)
             out[i] = clock() - t0
+        cpu = time.thread_time_ns() - cpu0
+    if info is not None and n:
+        info["wall_mean_us"] = round(float(out.mean()) / 1e3, 2)
+        info["cpu_mean_us"] = round(cpu / n / 1e3, 2)  # includes the (untimed) argument set-up
     return out
 
 
@@ -231,11 +244,13 @@ def _idx(n: int, n_max: int | None) -> np.ndarray:
     return np.arange(n if n_max is None else min(n, n_max))
 
 
-def measure_tdnn(data: BenchData, model: Any, n_max: int | None = None) -> tuple[dict[str, float], np.ndarray]:
+def measure_tdnn(
+    data: BenchData, model: Any, n_max: int | None = None, info: dict[str, Any] | None = None
+) -> tuple[dict[str, float], np.ndarray]:
     """``model.predict(fy_fz window (4,50), alpha window (4,50))`` over every full window."""
     idx = _idx(data.n_windows, n_max)
     fyfz, alpha = data.fy_fz, data.alpha
-    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), model.predict)
+    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), model.predict, info=info)
     return percentiles_us(ns), ns
 
 
@@ -271,26 +286,31 @@ def torch_tdnn(model: Any) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarra
     return predict, {"torch": torch.__version__, "threads": torch.get_num_threads(), "dtype": "float64", "taps": T}
 
 
-def measure_tdnn_torch(data: BenchData, model: Any, n_max: int | None = None) -> tuple[dict[str, Any], Any] | None:
+def measure_tdnn_torch(
+    data: BenchData, model: Any, n_max: int | None = None, info: dict[str, Any] | None = None
+) -> tuple[dict[str, Any], np.ndarray] | None:
     """The torch forward pass over the same windows (None without torch); checks it equals the numpy output."""
     made = torch_tdnn(model)
     if made is None:
         return None
-    predict, info = made
+    predict, about = made
     idx = _idx(data.n_windows, n_max)
     fyfz, alpha = data.fy_fz, data.alpha
     diff = 0.0
     for i in idx[:: max(1, idx.size // 200)]:
         diff = max(diff, float(np.max(np.abs(predict(fyfz[i], alpha[i]) - model.predict(fyfz[i], alpha[i])))))
-    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), predict)
-    info["max_abs_diff_vs_numpy"] = diff
-    return percentiles_us(ns), (ns, info)
+    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), predict, info=info)
+    if info is not None:
+        info.update(about, max_abs_diff_vs_numpy=diff)
+    return percentiles_us(ns), ns
 
 
-def measure_nls(data: BenchData, fitter: Any, idx: np.ndarray) -> tuple[dict[str, float], np.ndarray]:
+def measure_nls(
+    data: BenchData, fitter: Any, idx: np.ndarray, info: dict[str, Any] | None = None
+) -> tuple[dict[str, float], np.ndarray]:
     """``fitter.fit(alpha, fy, fz)`` on (4, 50) windows: trfcd's NLS, all four wheels per call."""
     a, fy, fz = data.alpha, data.fy, data.fz
-    ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), fitter.fit)
+    ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), fitter.fit, info=info)
     return percentiles_us(ns), ns
 
 
@@ -338,28 +358,34 @@ class ScipyNls:
 
 
 def measure_nls_scipy(
-    data: BenchData, fitter: Any, idx: np.ndarray
+    data: BenchData, fitter: Any, idx: np.ndarray, info: dict[str, Any] | None = None
 ) -> tuple[dict[str, float], np.ndarray, dict[str, Any]]:
-    """scipy's least_squares on the same windows, timed per call of four wheels; and how its fits compare."""
+    """scipy's least_squares on the same windows, timed per call of four wheels; and how its fits compare with
+    trfcd's on a subset (the scipy results of the timed loop itself, so the warm starts are the timed ones)."""
     a, fy, fz = data.alpha, data.fy, data.fz
+    warm = ScipyNls(fitter)
+    for i in idx[:20]:
+        warm.fit(a[i], fy[i], fz[i])
     ref = ScipyNls(fitter)
-    ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), ref.fit, warmup=20)
-    # agreement on a subset, same windows in the same order (warm starts as in the timed loop)
+    mu_hist = np.empty((idx.size, 4))
+    cost_hist = np.empty((idx.size, 4))
+
+    def call(i: int, ai: np.ndarray, fyi: np.ndarray, fzi: np.ndarray) -> None:
+        ref.fit(ai, fyi, fzi)
+        mu_hist[i] = ref.mu  # 2 small copies (< 1 us) next to a fit of several ms
+        cost_hist[i] = ref.cost
+
+    ns = time_calls(idx.size, lambda i: (i, a[idx[i]], fy[idx[i]], fz[idx[i]]), call, warmup=0, info=info)
     n_cmp = close = not_worse = 0
-    ref2 = ScipyNls(fitter)
-    step = max(1, idx.size // 400)
-    for j in range(idx.size):
+    for j in range(0, idx.size, max(1, idx.size // 500)):
         i = idx[j]
-        mu_s = ref2.fit(a[i], fy[i], fz[i])
-        if j % step:
-            continue
         fit = fitter.fit(a[i], fy[i], fz[i])
         j_trfcd = fitter.objective(fit.mu, a[i], fy[i], fz[i])
         for w in range(4):
             if np.isfinite(fit.mu[w]):
                 n_cmp += 1
-                close += abs(fit.mu[w] - mu_s[w]) < 1e-3
-                not_worse += j_trfcd[w] <= ref2.cost[w] * (1 + 1e-7) + 1e-9
+                close += abs(fit.mu[w] - mu_hist[j, w]) < 1e-3
+                not_worse += j_trfcd[w] <= cost_hist[j, w] * (1 + 1e-7) + 1e-9
     agree = {
         "wheel_fits_compared": n_cmp,
         "within_1e-3": close / n_cmp if n_cmp else None,
@@ -369,7 +395,9 @@ def measure_nls_scipy(
     return percentiles_us(ns), ns, agree
 
 
-def measure_step(data: BenchData, model: Any, n_max: int | None = None) -> tuple[dict[str, float], np.ndarray]:
+def measure_step(
+    data: BenchData, model: Any, n_max: int | None = None, info: dict[str, Any] | None = None
+) -> tuple[dict[str, float], np.ndarray]:
     """``Estimator.step(sample)`` over every cycle of every scenario (a fresh estimator per scenario, as a drive).
 
     Warm-up: the first 300 cycles of the first scenario on a throw-away estimator.
@@ -380,6 +408,7 @@ def measure_step(data: BenchData, model: Any, n_max: int | None = None) -> tuple
     for s in data.samples[0][:300]:
         warm.step(s)
     chunks = []
+    cpu_us = 0.0
     left = n_max if n_max is not None else data.cycles
     for smp in data.samples:
         if left <= 0:
@@ -387,8 +416,13 @@ def measure_step(data: BenchData, model: Any, n_max: int | None = None) -> tuple
         est = Estimator(data.vehicle, model=model)
         smp = smp[:left]
         left -= len(smp)
-        chunks.append(time_calls(len(smp), lambda i, smp=smp: (smp[i],), est.step, warmup=0))
+        part: dict[str, Any] = {}
+        chunks.append(time_calls(len(smp), lambda i, smp=smp: (smp[i],), est.step, warmup=0, info=part))
+        cpu_us += part.get("cpu_mean_us", 0.0) * len(smp)
     ns = np.concatenate(chunks) if chunks else np.zeros(0, dtype=np.int64)
+    if info is not None and ns.size:
+        info["wall_mean_us"] = round(float(ns.mean()) / 1e3, 2)
+        info["cpu_mean_us"] = round(cpu_us / ns.size, 2)
     return percentiles_us(ns), ns
 
 
@@ -906,7 +940,7 @@ class Plan:
     quick: bool
 
 
-FULL = Plan(SCENARIOS, None, None, None, None, 10_000, 600.0, 60.0, 10, False)
+FULL = Plan(SCENARIOS, None, None, MIN_CYCLES, None, MIN_CYCLES, 600.0, 60.0, 10, False)
 QUICK = Plan(QUICK_SCENARIOS, 1000, 500, 100, None, 300, 20.0, 3.0, 0, True)
 
 
@@ -923,8 +957,25 @@ def _try(report: dict[str, Any], errors: dict[str, str], name: str, fn: Callable
     return value
 
 
-def run_bench(plan: Plan, cache_dir: Path, plots: Path | None = None, model_path: Path | None = None) -> dict[str, Any]:
-    """Measure everything in `plan`; returns the DESIGN.md report (plus extra keys)."""
+PARTS: tuple[str, ...] = ("tdnn", "tdnn_torch", "nls", "nls_scipy", "step", "cycle", "replay", "load", "training")
+
+
+def _spread(idx: np.ndarray, n: int | None) -> np.ndarray:
+    """`n` of the indices, evenly spread over all of them (so every scenario is represented), in order."""
+    if n is None or idx.size <= n:
+        return idx
+    return idx[np.unique(np.linspace(0, idx.size - 1, n).astype(np.int64))]
+
+
+def run_bench(
+    plan: Plan,
+    cache_dir: Path,
+    plots: Path | None = None,
+    model_path: Path | None = None,
+    parts: Sequence[str] = PARTS,
+) -> dict[str, Any]:
+    """Measure the `parts` of `plan`; returns the DESIGN.md report (plus extra keys: machine, ratios, targets,
+    detail, errors)."""
     report: dict[str, Any] = {key: None for key in ("tdnn_us", "tdnn_torch_us", "nls_us", "nls_scipy_us", "step_us")}
     report.update(cycle_us=None, replay_x_realtime=None, frames_per_s=None, load=None, training_s=None)
     errors: dict[str, str] = {}
@@ -932,21 +983,26 @@ def run_bench(plan: Plan, cache_dir: Path, plots: Path | None = None, model_path
     report["quick"] = plan.quick
     detail: dict[str, Any] = {}
     raw: dict[str, np.ndarray] = {}
+    want = set(parts)
 
-    data = _try(report, errors, "data", lambda: load_data(plan.scenarios))
-    model = _try(report, errors, "model", lambda: load_model(model_path))
+    micro = want & {"tdnn", "tdnn_torch", "nls", "nls_scipy", "step", "training"}
+    data = _try(report, errors, "data", lambda: load_data(plan.scenarios)) if micro else None
+    model = _try(report, errors, "model", lambda: load_model(model_path)) if micro else None
     if data is not None:
         detail["data"] = {"scenarios": data.names, "cycles": data.cycles, "windows": data.n_windows}
     if data is not None and model is not None:
-        r = _try(report, errors, "tdnn", lambda: measure_tdnn(data, model, plan.tdnn_n))
-        if r:
-            report["tdnn_us"], raw["tdnn"] = r
-            detail["tdnn"] = {"n": int(r[1].size)}
-        r = _try(report, errors, "tdnn_torch", lambda: measure_tdnn_torch(data, model, plan.tdnn_n))
-        if r:
-            report["tdnn_torch_us"] = r[0]
-            raw["tdnn_torch"] = r[1][0]
-            detail["tdnn_torch"] = {"n": int(r[1][0].size), **r[1][1]}
+        if "tdnn" in want:
+            info: dict[str, Any] = {}
+            r = _try(report, errors, "tdnn", lambda: measure_tdnn(data, model, plan.tdnn_n, info))
+            if r:
+                report["tdnn_us"], raw["tdnn"] = r
+                detail["tdnn"] = {"n": int(r[1].size), **info}
+        if "tdnn_torch" in want:
+            info = {}
+            r = _try(report, errors, "tdnn_torch", lambda: measure_tdnn_torch(data, model, plan.tdnn_n, info))
+            if r:
+                report["tdnn_torch_us"], raw["tdnn_torch"] = r
+                detail["tdnn_torch"] = {"n": int(r[1].size), **info}
     if data is not None:
         from trfcd.estimation.pipeline import Estimator
 
@@ -954,50 +1010,63 @@ def run_bench(plan: Plan, cache_dir: Path, plots: Path | None = None, model_path
         fitter = est.nls.fitter
         idx = data.excited_all(est.alpha_threshold_rad)
         detail["nls"] = {"windows_all_wheels_excited": int(idx.size), "model": fitter.model}
-        n_idx = idx[: plan.nls_n] if plan.nls_n else idx
-        r = _try(report, errors, "nls", lambda: measure_nls(data, fitter, n_idx))
-        if r:
-            report["nls_us"], raw["nls"] = r
-            detail["nls"]["n"] = int(r[1].size)
-        s_idx = idx[: plan.scipy_n] if plan.scipy_n else idx
-        r = _try(report, errors, "nls_scipy", lambda: measure_nls_scipy(data, fitter, s_idx))
-        if r:
-            report["nls_scipy_us"], raw["nls_scipy"], agree = r
-            detail["nls_scipy"] = {"n": int(r[1].size), **agree}
-        r = _try(report, errors, "step", lambda: measure_step(data, model, plan.step_n))
-        if r:
-            report["step_us"], raw["step"] = r
-            detail["step"] = {"n": int(r[1].size), "tdnn_model": model is not None}
+        if "nls" in want:
+            info = {}
+            r = _try(report, errors, "nls", lambda: measure_nls(data, fitter, _spread(idx, plan.nls_n), info))
+            if r:
+                report["nls_us"], raw["nls"] = r
+                detail["nls"].update(n=int(r[1].size), **info)
+        if "nls_scipy" in want:
+            info = {}
+            r = _try(
+                report, errors, "nls_scipy", lambda: measure_nls_scipy(data, fitter, _spread(idx, plan.scipy_n), info)
+            )
+            if r:
+                report["nls_scipy_us"], raw["nls_scipy"], agree = r
+                detail["nls_scipy"] = {"n": int(r[1].size), **info, **agree}
+        if "step" in want:
+            info = {}
+            r = _try(report, errors, "step", lambda: measure_step(data, model, plan.step_n, info))
+            if r:
+                report["step_us"], raw["step"] = r
+                detail["step"] = {"n": int(r[1].size), "tdnn_model": model is not None, **info}
 
-    log_path = _try(report, errors, "drive_log", lambda: drive_log(cache_dir, plan.replay_s))
+    log_path = None
+    if want & {"cycle", "replay", "load"}:
+        log_path = _try(report, errors, "drive_log", lambda: drive_log(cache_dir, plan.replay_s))
     if log_path is not None:
         log_path, rec_s = log_path
         detail["drive_log"] = {"path": str(log_path), "recorded_now_s": round(rec_s, 1)}
-        r = _try(report, errors, "cycle", lambda: measure_cycle(log_path, plan.cycle_n))
-        if r:
-            stats, run = r
-            detail["cycle"] = stats.pop("_extra")
-            report["cycle_us"] = stats
-            raw["cycle"] = run.latency_ns()
-        r = _try(report, errors, "replay", lambda: measure_replay(log_path))
-        if r:
-            report["replay_x_realtime"] = r["x_realtime"]
-            report["frames_per_s"] = r["frames_per_s"]
-            detail["replay"] = r
-        r = _try(report, errors, "load", lambda: measure_load(log_path, plan.load_s))
-        if r:
-            stats, _run = r
-            detail["load"] = stats.pop("_extra")
-            report["load"] = stats
+        if "cycle" in want:
+            r = _try(report, errors, "cycle", lambda: measure_cycle(log_path, plan.cycle_n))
+            if r:
+                stats, run = r
+                detail["cycle"] = stats.pop("_extra")
+                report["cycle_us"] = stats
+                raw["cycle"] = run.latency_ns()
+        if "replay" in want:
+            r = _try(report, errors, "replay", lambda: measure_replay(log_path))
+            if r:
+                report["replay_x_realtime"] = r["x_realtime"]
+                report["frames_per_s"] = r["frames_per_s"]
+                detail["replay"] = r
+        if "load" in want:
+            r = _try(report, errors, "load", lambda: measure_load(log_path, plan.load_s))
+            if r:
+                stats, _run = r
+                detail["load"] = stats.pop("_extra")
+                report["load"] = stats
 
-    card = model_card()
+    card = model_card() if "training" in want else None
     training: dict[str, Any] = {}
-    if card is not None:
+    if "training" not in want:
+        pass
+    elif card is not None:
         training["card"] = training_from_card(card)
         report["training_s"] = training["card"].get("wall_s")
     else:
         errors["training_card"] = "no model card trfcd/models/tdnn.json"
-    if plan.train_iters and data is not None:
+    if "training" in want and plan.train_iters and data is not None:
         r = _try(report, errors, "training_run", lambda: measure_training_run(data, plan.train_iters))
         if r:
             training["timed_run"] = r
@@ -1072,7 +1141,7 @@ def format_table(report: dict[str, Any]) -> str:
         f"({m.get('cores_usable')} usable); load average at start {la}, at end {m.get('load_avg_end')}",
         f"python {m.get('python')}, numpy {m.get('numpy')}, scipy {m.get('scipy')}",
         "",
-        f"{'per call, 4 wheels':<34} {'n':>7} {'p50 us':>10} {'p99 us':>10} {'max us':>10}  target",
+        f"{'per call, 4 wheels':<30} {'n':>6} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'mean/cpu us':>13}  target",
     ]
     det = report.get("detail", {})
     tg = report.get("targets", {})
@@ -1093,10 +1162,12 @@ def format_table(report: dict[str, Any]) -> str:
         else:
             mark = _mark(tg.get(key))
         if v is None:
-            lines.append(f"{label:<34} {'':>7} {'n/a':>10} {'':>10} {'':>10}  {target} {mark}".rstrip())
+            lines.append(f"{label:<30} {'':>6} {'n/a':>9} {'':>9} {'':>9} {'':>13}  {target} {mark}".rstrip())
             continue
+        d = det.get(dkey) or {}
+        mc = f"{d['wall_mean_us']:.0f}/{d['cpu_mean_us']:.0f}" if "cpu_mean_us" in d else ""
         lines.append(
-            f"{label:<34} {n!s:>7} {v['p50']:>10.1f} {v['p99']:>10.1f} {v['max']:>10.1f}  {target} {mark}".rstrip()
+            f"{label:<30} {n!s:>6} {v['p50']:>9.1f} {v['p99']:>9.1f} {v['max']:>9.1f} {mc:>13}  {target} {mark}".rstrip()
         )
     rat = report.get("ratios", {})
     lines.append("")
@@ -1176,6 +1247,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plots", type=Path, default=None, help="write the TDNN vs NLS time histogram PNG here")
     parser.add_argument("--quick", action="store_true", help="small sample counts, a few seconds of load (< 60 s)")
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="folder for the recorded drive log")
+    parser.add_argument("--only", default=None, help=f"comma-separated parts to run (default all): {','.join(PARTS)}")
     parser.add_argument("--model", type=Path, default=None, help="TDNN weights .npz (default trfcd/models/tdnn.npz)")
 
 
@@ -1184,7 +1256,13 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "verbose", 0) == 0:
         # the daemon under test logs its start/stop lines at INFO: keep them out of the table
         logging.getLogger("trfcd.daemon").setLevel(logging.WARNING)
-    report = run_bench(plan, args.cache, args.plots, model_path=args.model)
+    parts = PARTS
+    if args.only:
+        parts = tuple(p.strip() for p in args.only.split(",") if p.strip())
+        unknown = [p for p in parts if p not in PARTS]
+        if unknown:
+            raise TrfcdError(f"--only: unknown part(s) {', '.join(unknown)} (parts: {', '.join(PARTS)})")
+    report = run_bench(plan, args.cache, args.plots, model_path=args.model, parts=parts)
     if args.json:
         _say(json.dumps(clean_json(report)))
     else:
