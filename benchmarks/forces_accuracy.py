@@ -56,10 +56,13 @@ def run_one(scenario, vehicle) -> dict:
     est = {k: np.zeros((n, 4)) for k in ("fx", "fy", "fz")}
     valid = np.zeros(n, dtype=bool)
     dts = np.empty(n)
+    cpu = np.empty(n)
     for k, s in enumerate(ss):
-        t0 = time.perf_counter()
+        c0 = time.thread_time_ns()
+        t0 = time.perf_counter_ns()
         f = obs.step(s, CYCLE_S)
-        dts[k] = time.perf_counter() - t0
+        dts[k] = time.perf_counter_ns() - t0
+        cpu[k] = time.thread_time_ns() - c0
         est["fx"][k], est["fy"][k], est["fz"][k] = f.fx, f.fy, f.fz
         valid[k] = f.valid
     tr = res.truth
@@ -75,7 +78,8 @@ def run_one(scenario, vehicle) -> dict:
     row["fz_rms_pct"] = 100.0 * row["fz_rms_n"] / static
     row["fy_rms_pct"] = 100.0 * row["fy_rms_n"] / np.maximum(peak_fy, 1.0)
     row["peak_fy_n"] = peak_fy
-    row["step_us"] = dts * 1e6
+    row["step_us"] = dts * 1e-3
+    row["cpu_us"] = cpu * 1e-3
     return row
 
 
@@ -92,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         scen = [load_scenario(s) for s in PAPER] + ([] if args.paper_only else generalisation_set())
     rows = [run_one(s, vehicle) for s in scen]
     steps = np.concatenate([r["step_us"] for r in rows])
+    cpu = np.concatenate([r["cpu_us"] for r in rows])
     timing = {p: float(np.percentile(steps, q)) for p, q in (("p50", 50), ("p99", 99))} | {"max": float(steps.max())}
+    cpu_timing = {p: float(np.percentile(cpu, q)) for p, q in (("p50", 50), ("p99", 99))} | {"max": float(cpu.max())}
     if args.json:
         out = {
             "scenarios": {
@@ -103,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                 for r in rows
             },
             "step_us": timing,
+            "step_cpu_us": cpu_timing,
         }
         print(json.dumps(out, indent=1))
         return 0
@@ -114,7 +121,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{r['name'] if key == 'fz' else '':34s} {unit:6s}{cells}")
     print(
         f"step (one ForceObserver.step, all four wheels): p50 {timing['p50']:.0f} us, p99 {timing['p99']:.0f} us, "
-        f"max {timing['max']:.0f} us over {steps.size} steps"
+        f"max {timing['max']:.0f} us over {steps.size} steps (wall clock)"
+    )
+    print(
+        f"                                      thread CPU time: p50 {cpu_timing['p50']:.0f} us, "
+        f"p99 {cpu_timing['p99']:.0f} us (excludes time the process was preempted on this shared machine)"
     )
     return 0
 
