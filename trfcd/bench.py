@@ -426,6 +426,85 @@ def measure_step(
     return percentiles_us(ns), ns
 
 
+class _Timed:
+    """Stands in for one stage object of the Estimator: its `method` is timed (ns summed), the rest passes through."""
+
+    def __init__(self, obj: Any, method: str) -> None:
+        object.__setattr__(self, "_obj", obj)
+        object.__setattr__(self, "_fn", getattr(obj, method))
+        object.__setattr__(self, "_method", method)
+        object.__setattr__(self, "ns", 0)
+        object.__setattr__(self, "calls", 0)
+
+    def __getattr__(self, name: str) -> Any:
+        if name == object.__getattribute__(self, "_method"):
+            return self._timed
+        return getattr(object.__getattribute__(self, "_obj"), name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(object.__getattribute__(self, "_obj"), name, value)
+
+    def _timed(self, *args: Any, **kwargs: Any) -> Any:
+        t0 = time.thread_time_ns()
+        try:
+            return object.__getattribute__(self, "_fn")(*args, **kwargs)
+        finally:
+            object.__setattr__(self, "ns", object.__getattribute__(self, "ns") + time.thread_time_ns() - t0)
+            object.__setattr__(self, "calls", object.__getattribute__(self, "calls") + 1)
+
+
+STAGES: tuple[tuple[str, str], ...] = (
+    ("observer", "step"),  # EKF cascade (vertical + planar)
+    ("slip", "step"),  # eq. 1
+    ("lowpass", "step"),  # 5 Hz filter
+    ("model", "predict"),  # TDNN
+    ("nls", "step"),  # NLS checker (fit when excited)
+    ("arbiter", "step"),
+)
+
+
+def step_breakdown(data: BenchData, model: Any, n_max: int = 5000) -> dict[str, Any]:
+    """Where one ``Estimator.step`` spends its time: mean CPU us per cycle (this thread's CPU clock, so other
+    processes on the machine do not count) in each stage (the Estimator's own stage objects, wrapped in timers),
+    the rest of ``step`` (ring, windows, Estimate) as ``other``; and how often the NLS fit ran. Each wrapper costs
+    about 1 us (two clock reads), which lands in the stage it wraps."""
+    from trfcd.estimation.pipeline import Estimator
+
+    totals = dict.fromkeys([name for name, _ in STAGES], 0)
+    step_ns = 0
+    cycles = 0
+    fits = 0
+    left = n_max
+    with gc_off():
+        for smp in data.samples:
+            if left <= 0:
+                break
+            est = Estimator(data.vehicle, model=model)
+            timers = {}
+            for name, method in STAGES:
+                obj = getattr(est, name, None)
+                if obj is not None:
+                    timers[name] = _Timed(obj, method)
+                    setattr(est, name, timers[name])
+            nls = getattr(est, "nls", None)
+            for s in smp[:left]:
+                t0 = time.thread_time_ns()
+                est.step(s)
+                step_ns += time.thread_time_ns() - t0
+                cycles += 1
+                fits += bool(np.any(getattr(nls, "fitted", False)))
+            left -= len(smp)
+            for name, t in timers.items():
+                totals[name] += object.__getattribute__(t, "ns")
+    out: dict[str, Any] = {name: round(ns / cycles / 1e3, 1) for name, ns in totals.items()} if cycles else {}
+    if cycles:
+        out["other"] = round((step_ns - sum(totals.values())) / cycles / 1e3, 1)
+        out["step"] = round(step_ns / cycles / 1e3, 1)
+        out["cycles"] = cycles
+        out["nls_fit_share"] = round(fits / cycles, 3)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # logs: a 10-minute drive recorded with the simulator (cached)
 
@@ -1030,6 +1109,11 @@ def run_bench(
             if r:
                 report["step_us"], raw["step"] = r
                 detail["step"] = {"n": int(r[1].size), "tdnn_model": model is not None, **info}
+            r = _try(
+                report, errors, "step_breakdown", lambda: step_breakdown(data, model, 2000 if plan.quick else 5000)
+            )
+            if r:
+                detail["step_breakdown_mean_us"] = r
 
     log_path = None
     if want & {"cycle", "replay", "load"}:
@@ -1172,14 +1256,21 @@ def format_table(report: dict[str, Any]) -> str:
     rat = report.get("ratios", {})
     lines.append("")
     lines.append(
-        f"ratios (p50, same run): NLS/TDNN {rat.get('nls_over_tdnn')}x (paper {rat.get('paper_nls_over_tdnn')}x); "
-        f"scipy/trfcd NLS {rat.get('scipy_over_trfcd_nls')}x; torch/numpy TDNN {rat.get('torch_over_numpy_tdnn')}x"
+        f"ratios (p50, same run): NLS/TDNN {_x(rat.get('nls_over_tdnn'))} (paper {_x(rat.get('paper_nls_over_tdnn'))}); "
+        f"scipy/trfcd NLS {_x(rat.get('scipy_over_trfcd_nls'))}; torch/numpy TDNN {_x(rat.get('torch_over_numpy_tdnn'))}"
     )
     ns = det.get("nls_scipy") or {}
     if ns:
         lines.append(
             f"NLS agreement on {ns.get('wheel_fits_compared')} wheel fits: |mu trfcd - mu scipy| < 1e-3 in "
             f"{_pct(ns.get('within_1e-3'))}, trfcd cost <= scipy's in {_pct(ns.get('trfcd_cost_not_worse'))}"
+        )
+    bd = det.get("step_breakdown_mean_us") or {}
+    if bd:
+        parts = ", ".join(f"{k} {bd[k]}" for k in (*(n for n, _ in STAGES), "other") if k in bd)
+        lines.append(
+            f"Estimator.step mean CPU time by stage (us, {bd.get('cycles')} cycles, NLS fit in "
+            f"{_pct(bd.get('nls_fit_share'))} of them): {parts}; total {bd.get('step')}"
         )
     cyc = det.get("cycle") or {}
     if cyc:
@@ -1223,6 +1314,10 @@ def format_table(report: dict[str, Any]) -> str:
     for k, v in (report.get("errors") or {}).items():
         lines.append(f"not measured: {k}: {v}")
     return "\n".join(lines)
+
+
+def _x(r: float | None) -> str:
+    return "n/a" if r is None else f"{r:.1f}x"
 
 
 def _pct(x: float | None) -> str:
