@@ -153,53 +153,46 @@ class NlsFitter:
         r = mag - y
         return np.sum(w * r * r, axis=1)
 
-    def _piece_coefficients(self, w, y, fz, ct, q, bp, order, rows):
+    def _piece_coefficients(self, w, y, fz, ct, q, bp, order):
         """Polynomial coefficients (W, N+1, P) of J on each piece, over self.pows (ascending powers).
 
         Piece j (0..N) lies between sorted breakpoints j-1 and j: samples 0..j-1 (sorted by breakpoint) are past
         their breakpoint, samples j..N-1 before it (Dugoff: saturated; Brush: sliding).
         """
-        wf, y, fz, ct = (a[rows, order] for a in (w.astype(float), y, fz, ct))
-        bps = bp[rows, order]
+        dug = self.model == "dugoff"
+        stacked = np.stack((w, y, fz, ct, bp, q) if dug else (w, y, fz, ct, bp))
+        srt = stacked[:, self._rows(order.shape[0]), order]  # one gather for all per-sample arrays
+        wf, y, fz, ct, bps = srt[0], srt[1], srt[2], srt[3], srt[4]
         W, N = y.shape
         P = self.pows.size
-        above = np.zeros((W, N, P))
-        below = np.zeros((W, N, P))
-        if self.model == "dugoff":
-            q = q[rows, order]
+        c0 = ct - y
+        if dug:
+            q = srt[5]
             # (Fz mu - q mu^2 - y)^2 = y^2 - 2 Fz y mu + (Fz^2 + 2 q y) mu^2 - 2 Fz q mu^3 + q^2 mu^4; a sample whose
             # breakpoint is below mu_min never saturates in range: its quartic (huge for alpha ~ 0) is left out
             wa = wf * (bps > self.mu_min)
             wy = wa * y
             wfz = wa * fz
-            above[..., 0] = wy * y
-            above[..., 1] = -2.0 * wfz * y
-            above[..., 2] = wfz * fz + 2.0 * q * wy
-            above[..., 3] = -2.0 * wfz * q
-            above[..., 4] = wa * q * q
-            c0 = ct - y
-            below[..., 0] = wf * c0 * c0
+            wq = wa * q
+            above = np.stack((wy * y, -2.0 * wfz * y, wfz * fz + 2.0 * q * wy, -2.0 * wfz * q, wq * q), axis=-1)
+            below = (wf * c0 * c0)[..., None]  # linear: (C t - y)^2, power 0
+            a_cols, b_cols = slice(0, 5), slice(0, 1)
         else:
-            # sliding: (Fz mu - y)^2; past k: (c0 - P v + Q v^2)^2 with v = 1/mu, c0 = C t - y, P = 3 k^2 Fz,
-            # Q = k^3 Fz. Column i holds power i - 4.
+            # sliding: (Fz mu - y)^2 (powers 0..2); past k: (c0 - P v + Q v^2)^2 with v = 1/mu, c0 = C t - y,
+            # P = 3 k^2 Fz, Q = k^3 Fz (powers -4..0). Column i holds power i - 4.
             wy = wf * y
-            above[..., 4] = wy * y
-            above[..., 5] = -2.0 * wy * fz
-            above[..., 6] = wf * fz * fz
+            above = np.stack((wy * y, -2.0 * wy * fz, wf * fz * fz), axis=-1)
             wb = wf * (bps < self.mu_max)  # samples sliding over the whole range need no Laurent part
             k2fz = bps * bps * fz
             Pc = 3.0 * k2fz
             Qc = k2fz * bps
-            c0 = ct - y
             wc0 = wb * c0
-            below[..., 4] = wc0 * c0
-            below[..., 3] = -2.0 * wc0 * Pc
-            below[..., 2] = wb * Pc * Pc + 2.0 * wc0 * Qc
-            below[..., 1] = -2.0 * wb * Pc * Qc
-            below[..., 0] = wb * Qc * Qc
+            wQ = wb * Qc
+            below = np.stack((wQ * Qc, -2.0 * wQ * Pc, wb * Pc * Pc + 2.0 * wc0 * Qc, -2.0 * wc0 * Pc, wc0 * c0), -1)
+            a_cols, b_cols = slice(4, 7), slice(0, 5)
         pc = np.zeros((W, N + 1, P))
-        np.cumsum(below, axis=1, out=pc[:, 1:])
-        pc[:, :N] += np.cumsum(above[:, ::-1], axis=1)[:, ::-1]
+        np.cumsum(below, axis=1, out=pc[:, 1:, b_cols])
+        pc[:, :N, a_cols] += np.cumsum(above[:, ::-1], axis=1)[:, ::-1]
         return pc, bps
 
     def _peval(self, coef: np.ndarray, x: np.ndarray, pmin: float) -> np.ndarray:
@@ -214,6 +207,42 @@ class NlsFitter:
             return r * x
         return r * x**pmin
 
+    def _polish(self, lo, hi, gends, c1, c2, p1, p2, mid) -> np.ndarray:
+        """Bracketed Newton per interval (python floats); an interval without an interior minimum gives its mid."""
+        out = []
+        tol = self.tol_mu
+        for j, (a, b) in enumerate(zip(lo, hi)):
+            ga, gb = gends[j]
+            if not (ga < 0.0 < gb):
+                out.append(mid[j])
+                continue
+            k1 = c1[j][::-1]
+            k2 = c2[j][::-1]
+            x = a - ga * (b - a) / (gb - ga)  # regula falsi start
+            for _ in range(self.max_iter):
+                g1 = 0.0
+                for cc in k1:
+                    g1 = g1 * x + cc
+                g2 = 0.0
+                for cc in k2:
+                    g2 = g2 * x + cc
+                if p1:
+                    g1 *= x**p1
+                    g2 *= x**p2
+                if g1 > 0.0:
+                    b = x
+                else:
+                    a = x
+                xn = x - g1 / g2 if g2 > 0.0 else -1.0
+                if not a <= xn <= b:
+                    xn = 0.5 * (a + b)
+                done = abs(xn - x) < tol
+                x = xn
+                if done:
+                    break
+            out.append(x)
+        return np.array(out)
+
     def fit(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> NlsFit:
         """Fit mu per wheel over (W, N) windows. Non-finite samples and Fz <= 1 N are left out; a wheel with fewer
         than 3 usable samples gets mu = nan."""
@@ -224,7 +253,7 @@ class NlsFitter:
         W, N = y.shape
         rows = self._rows(W)
         order = np.argsort(bp, axis=1)
-        pc, bps = self._piece_coefficients(w, y, fzs, ct, q, bp, order, rows)
+        pc, bps = self._piece_coefficients(w, y, fzs, ct, q, bp, order)
         pmin = float(self.pows[0])
         # candidates: every breakpoint (in its own piece; J is continuous there) and the grid
         grid = self.grid
@@ -262,28 +291,20 @@ class NlsFitter:
         eps = 1e-7 * (hi - lo)
         ends = np.stack([lo + eps, hi - eps], axis=-1)  # (W, 2, 2)
         gends = self._peval(c1[:, :, None, :], ends, p1)
-        g_lo = gends[..., 0]
-        g_hi = gends[..., 1]
-        interior = (g_lo < 0) & (g_hi > 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = lo - g_lo * (hi - lo) / (g_hi - g_lo)  # regula falsi start
-            x = np.where(interior, x, mid)
-            lo = np.where(interior, lo, mid)
-            hi = np.where(interior, hi, mid)
-            # Newton, safeguarded by the bracket (bisection where J'' <= 0 or the step leaves it); typically 2-4
-            # iterations from the regula-falsi start to 1e-8 in mu
-            for _ in range(self.max_iter):
-                g1 = self._peval(c1, x, p1)
-                g2 = self._peval(c2, x, p2)
-                xn = x - g1 / g2
-                up = g1 > 0
-                hi = np.where(up, x, hi)
-                lo = np.where(up, lo, x)
-                xn = np.where((g2 > 0) & (xn >= lo) & (xn <= hi), xn, 0.5 * (lo + hi))
-                done = np.abs(xn - x).max() < self.tol_mu
-                x = xn
-                if done:
-                    break
+        # Newton on J' = 0 in each interval where J' goes from - to + inside, safeguarded by the bracket
+        # (bisection where J'' <= 0 or the step leaves it); 2-4 iterations from the regula-falsi start to 1e-8.
+        # Written with python floats: these are at most 2 W tiny 1-D problems, where numpy's per-call cost
+        # (~1 us per op on (W, 2) arrays, ~25 ops per iteration) would dominate.
+        x = self._polish(
+            lo.ravel().tolist(),
+            hi.ravel().tolist(),
+            gends.reshape(-1, 2).tolist(),
+            c1.reshape(2 * W, -1).tolist(),
+            c2.reshape(2 * W, -1).tolist(),
+            p1,
+            p2,
+            mid.ravel().tolist(),
+        ).reshape(W, 2)
         jx = self._peval(c, x, pmin)
         k = jx.argmin(axis=1)[:, None]
         # ties (to the rounding of the expanded polynomials, ~1e-10 of the scale sum y^2) keep the candidate:
@@ -297,11 +318,15 @@ class NlsFitter:
         j = (res * res).sum(axis=1)
         info = np.where(w, d1 * d1, 0.0).sum(axis=1)
         n = np.count_nonzero(w, axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rms = np.sqrt(j / n)
-            sigma2 = j / np.maximum(n - 1.0, 1.0)
-            mu_std = np.where(info > 0, np.sqrt(sigma2 / info), np.inf)
-        mu = np.where(n >= 3, mu, np.nan)
+        nf = np.maximum(n, 1.0)
+        rms = np.sqrt(j / nf)
+        # standard error of mu: sigma^2 / sum (dF/dmu)^2, sigma^2 = J / (n - 1); inf when nothing depends on mu
+        mu_std = np.sqrt(j / np.maximum(nf - 1.0, 1.0) / np.maximum(info, 1e-300))
+        mu_std[info <= 0] = np.inf
+        bad = n < 3
+        if bad.any():
+            mu[bad] = np.nan
+            rms[n == 0] = np.nan
         return NlsFit(mu=mu, residual_rms=rms, n=n, mu_std=mu_std)
 
 
