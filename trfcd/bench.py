@@ -615,6 +615,23 @@ def measure_replay(log_path: Path) -> dict[str, Any]:
 # 2 and 4. the daemon on the virtual bus
 
 
+class _HandedToBus:
+    """A sink after the daemon's CAN output (the method of benchmarks/daemon_latency.py): perf_counter_ns when the
+    daemon has handed a cycle's TRFC frames to its bus, per cycle index (the daemon side of the latency)."""
+
+    def __init__(self, t0: float, n: int) -> None:
+        self.t0 = t0
+        self.ns = np.zeros(n, dtype=np.int64)
+
+    def on_estimate(self, est: Any, sample: Any) -> None:
+        k = round((float(est.t) - self.t0) / CYCLE_S)
+        if 0 <= k < self.ns.size and self.ns[k] == 0:
+            self.ns[k] = time.perf_counter_ns()
+
+    def close(self) -> None:
+        pass
+
+
 class _NoNotify:
     """sd_notify stand-in: the daemon under test is not a systemd service."""
 
@@ -717,6 +734,7 @@ class BusRun:
 
     sent_ns: np.ndarray  # per cycle: perf_counter_ns just before its cycle-closing frame went on the bus (0: none)
     out_ns: np.ndarray  # per cycle: perf_counter_ns when a receiver took its TRFC_RR frame off the bus (0: none)
+    handed_ns: np.ndarray  # per cycle: perf_counter_ns when the daemon had handed its TRFC frames to its bus
     wall_s: float
     frames_sent: int
     health: dict[str, Any]
@@ -727,6 +745,10 @@ class BusRun:
     def latency_ns(self) -> np.ndarray:
         ok = (self.sent_ns > 0) & (self.out_ns > 0)
         return (self.out_ns[ok] - self.sent_ns[ok]).astype(np.int64)
+
+    def handed_ns_latency(self) -> np.ndarray:
+        ok = (self.sent_ns > 0) & (self.handed_ns > 0)
+        return (self.handed_ns[ok] - self.sent_ns[ok]).astype(np.int64)
 
     def lost_cycles(self) -> int:
         return int(np.count_nonzero((self.sent_ns > 0) & (self.out_ns == 0)))
@@ -783,8 +805,15 @@ async def run_daemon_on_bus(sched: Schedule, drain_s: float = 0.5) -> BusRun:
 
     cfg, comp = _components()
     channel = f"trfcd-bench-{os.getpid()}-{time.monotonic_ns()}"
+    handed = _HandedToBus(sched.t0, sched.n_cycles)
     daemon = Daemon(
-        cfg, interface="virtual", channel=channel, components=comp, notifier=_NoNotify(), record_latency=True
+        cfg,
+        interface="virtual",
+        channel=channel,
+        components=comp,
+        notifier=_NoNotify(),
+        record_latency=True,
+        extra_sinks=[handed],
     )
     task = asyncio.get_running_loop().create_task(daemon.run(), name="bench-daemon")
     ready = asyncio.get_running_loop().create_task(daemon.ready.wait())
@@ -831,7 +860,7 @@ async def run_daemon_on_bus(sched: Schedule, drain_s: float = 0.5) -> BusRun:
         stop_obs.set()
         obs_thread.join(2.0)
         peer.shutdown()
-    return BusRun(sent_ns, out_ns, wall, stats.get("sent", 0), health, internal, stats.get("late", 0))
+    return BusRun(sent_ns, out_ns, handed.ns, wall, stats.get("sent", 0), health, internal, stats.get("late", 0))
 
 
 def measure_cycle(log_path: Path, n_cycles: int) -> tuple[dict[str, Any], BusRun]:
@@ -844,6 +873,7 @@ def measure_cycle(log_path: Path, n_cycles: int) -> tuple[dict[str, Any], BusRun
         "cycles": sched.n_cycles,
         "measured": int(lat.size),
         "lost_cycles": run.lost_cycles(),
+        "handed_to_bus_us": percentiles_us(run.handed_ns_latency()),
         "internal_us": percentiles_us(run.internal_us * 1e3),
         "dropped_cycles": run.health.get("dropped_cycles"),
         "wall_s": round(run.wall_s, 2),
@@ -1276,8 +1306,9 @@ def format_table(report: dict[str, Any]) -> str:
     if cyc:
         lines.append(
             f"daemon: {cyc.get('measured')} of {cyc.get('cycles')} cycles at real time, lost {cyc.get('lost_cycles')}; "
-            f"in-daemon (frame dequeued -> frames sent) p50 {cyc['internal_us']['p50']} us, "
-            f"p99 {cyc['internal_us']['p99']} us"
+            f"to frames handed to the daemon's bus p50 {cyc['handed_to_bus_us']['p50']} / p99 "
+            f"{cyc['handed_to_bus_us']['p99']} us; in-daemon (frame dequeued -> frames sent) p50 "
+            f"{cyc['internal_us']['p50']} / p99 {cyc['internal_us']['p99']} us"
         )
     rp = det.get("replay")
     if rp:
