@@ -26,6 +26,7 @@ import can
 
 from tests.busgen import FrameGen
 from tests.conftest import free_port
+from trfcd.estimation.types import Status
 
 TRFC_IDS = (0x300, 0x301, 0x302, 0x303)
 TRFC_STATUS_ID = 0x310
@@ -272,3 +273,13 @@ async def retained(port: int, topic: str, timeout_s: float = 3.0, **kw) -> bytes
         except TimeoutError:
             return None
     return None
+
+
+def check_mu_message(m: dict) -> None:
+    """One <prefix>/mu JSON object has the documented shape and physically sensible values."""
+    assert set(m) == {"time", "fl", "fr", "rl", "rr"}
+    for w in ("fl", "fr", "rl", "rr"):
+        assert set(m[w]) == {"mu", "status", "confidence", "mu_nls"}
+        assert m[w]["status"] in {s.name for s in Status}
+        assert m[w]["mu"] is None or 0.0 <= m[w]["mu"] <= 2.0
+        assert m[w]["confidence"] is None or 0.0 <= m[w]["confidence"] <= 1.0

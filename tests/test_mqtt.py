@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.opsharness import Feeder, Subscriber, retained
+from tests.opsharness import Feeder, Subscriber, check_mu_message, retained
 from trfcd.config import MqttConfig
 from trfcd.errors import ConfigError
-from trfcd.estimation.types import Estimate, Status
+from trfcd.estimation.types import Estimate
 from trfcd.io.mqtt import MqttPublisher, MqttSettings, estimate_payload, parse_mqtt_url
 
 pytestmark = pytest.mark.usefixtures("clean_mqtt_env")
@@ -381,9 +381,9 @@ async def test_tls(make_broker, tmp_path):
 
 
 # ---------------------------------------------------------------- the real daemon as an OS process
+# (estimates on MQTT in a normal run: tests/test_signals.py::test_daemon_run_sdnotify_mqtt_sigterm)
 
 READY_TIMEOUT_S = 20.0
-STATUS_NAMES = {s.name for s in Status}
 
 
 async def _until(cond, timeout_s: float, what: str) -> None:
@@ -399,42 +399,6 @@ async def _ready(ops, d) -> None:
         await asyncio.to_thread(ops.notify.wait_for, "READY=1", READY_TIMEOUT_S)
     except AssertionError:
         raise AssertionError(f"daemon never READY; stderr:\n{d.stderr()[-3000:]}") from None
-
-
-def _check_mu_message(m: dict) -> None:
-    assert set(m) == {"time", "fl", "fr", "rl", "rr"}
-    for w in ("fl", "fr", "rl", "rr"):
-        assert set(m[w]) == {"mu", "status", "confidence", "mu_nls"}
-        assert m[w]["status"] in STATUS_NAMES
-        assert m[w]["mu"] is None or 0.0 <= m[w]["mu"] <= 2.0
-        assert m[w]["confidence"] is None or 0.0 <= m[w]["confidence"] <= 1.0
-
-
-async def test_daemon_publishes_estimates(ops, broker):
-    d = ops.daemon(mqtt_url=broker.url + "/est")
-    await _ready(ops, d)
-    async with Subscriber(broker.port, prefix="est") as sub:
-        await _until(lambda: sub.on("status") == [b"online"], 5, "retained online")
-        feeder = Feeder(ops.server, n_cycles=200)
-        feeder.start()
-        await asyncio.to_thread(feeder.join, 10)
-        await _until(lambda: sub.on("health"), 3, "a health message")
-        d.signal(signal.SIGTERM)
-        assert await asyncio.to_thread(d.wait, 5) == 0
-        await _until(lambda: sub.on("status")[-1:] == [b"offline"], 2, "offline")
-    mus = [json.loads(p) for p in sub.on("mu")]
-    t0 = feeder.gen.t0
-    fed = [m for m in mus if m["time"] < t0 + 2.0 - 1e-6]
-    assert len(fed) == 20  # 2 s of bus time at the default 10 Hz
-    assert fed[0]["time"] == pytest.approx(t0, abs=1e-3)
-    assert np.allclose(np.diff([m["time"] for m in mus]), 0.1, atol=1e-3)
-    for m in mus:
-        _check_mu_message(m)
-    health = json.loads(sub.on("health")[-1])
-    for key in ("cycles", "stale_inputs", "bad_frames", "queue_drops", "reconnects", "mqtt_queue_drops",
-                "mqtt_reconnects"):  # fmt: skip
-        assert isinstance(health[key], int), key
-    assert health["cycles"] >= 200 and health["bad_frames"] == 0 and health["mqtt_queue_drops"] == 0
 
 
 @pytest.mark.slow
@@ -479,7 +443,7 @@ async def test_daemon_survives_broker_outage(ops, broker):
     assert max(b - a for a, b in itertools.pairwise(watchdogs)) < 0.4
     mus = [json.loads(p) for p in sub.on("mu")]
     for m in mus:
-        _check_mu_message(m)
+        check_mu_message(m)
     stderr = d.stderr()
     assert stderr.count("MQTT connection to") == 1 and "lost" in stderr  # logged once, not per retry
     assert stderr.count("MQTT reconnected") == 1

@@ -12,18 +12,21 @@ import signal
 import time
 
 import cantools
+import numpy as np
+import pytest
 
 from tests.opsharness import (
     TRFC_IDS,
     TRFC_STATUS_ID,
     Feeder,
     Subscriber,
+    check_mu_message,
     retained,
 )
 from trfcd.config import DEFAULT_DBC_FILE
 
 READY_TIMEOUT_S = 20.0  # imports + model load on a loaded 2-core machine
-N_FED = 150
+N_FED = 200  # 2 s: longer than the daemon's first periodic STATUS= (2 s after start)
 
 
 _DB = cantools.database.load_file(str(DEFAULT_DBC_FILE))
@@ -45,7 +48,8 @@ async def _wait(cond, timeout_s: float, what: str) -> None:
         await asyncio.sleep(0.02)
 
 
-async def test_sdnotify_sequence_and_sigterm(ops, broker):
+async def test_daemon_run_sdnotify_mqtt_sigterm(ops, broker):
+    """A normal run: READY, frames in and out, estimates and health on MQTT, then SIGTERM."""
     sig = signal.SIGTERM
     d = ops.daemon(mqtt_url=broker.url + "/ops")
     try:
@@ -54,7 +58,7 @@ async def test_sdnotify_sequence_and_sigterm(ops, broker):
         raise AssertionError(f"daemon never READY; stderr:\n{d.stderr()[-3000:]}") from None
     async with Subscriber(broker.port, prefix="ops") as sub:
         await _wait(lambda: sub.on("status")[-1:] == [b"online"], 5, "retained online")
-        feeder = Feeder(ops.server, n_cycles=N_FED)  # 1.5 s of bus traffic
+        feeder = Feeder(ops.server, n_cycles=N_FED)
         feeder.start()
         await asyncio.to_thread(feeder.join, 10)
         assert feeder.error is None and feeder.cycles_sent == N_FED
@@ -67,6 +71,7 @@ async def test_sdnotify_sequence_and_sigterm(ops, broker):
         exit_s = time.monotonic() - t_sig
         await _wait(lambda: sub.on("status")[-1:] == [b"offline"], 2, "offline on MQTT")
         health_msgs = sub.on("health")
+        mus = [json.loads(p) for p in sub.on("mu")]
 
     assert rc == 0, d.stderr()[-2000:]
     print(f"{sig.name}: exit {exit_s * 1e3:.0f} ms after the signal")
@@ -80,9 +85,9 @@ async def test_sdnotify_sequence_and_sigterm(ops, broker):
     assert len(watchdogs) >= 8 and watchdogs[0] > t_ready  # 0.2 s interval
     gaps = [b - a for a, b in itertools.pairwise(watchdogs)]
     assert max(gaps) < 0.4  # never missed the 0.4 s watchdog
-    status_lines = [f for f in fields if f.startswith("STATUS=")]
-    assert any("cycles" in f for f in status_lines), status_lines  # a periodic summary, not only READY's
     t_stopping = ops.notify.wait_for("STOPPING=1", 0.1)
+    periodic = [ln for t, lines in ops.notify.messages if t < t_stopping and "READY=1" not in lines for ln in lines]
+    assert any(ln.startswith("STATUS=") and "cycles" in ln for ln in periodic), fields  # a summary while running
     assert t_sig <= t_stopping <= t_sig + 1.0
     assert all(t <= t_stopping for t, lines in ops.notify.messages if "WATCHDOG=1" in lines)
 
@@ -101,6 +106,19 @@ async def test_sdnotify_sequence_and_sigterm(ops, broker):
     assert _decode_status(tail[-1])["daemon_state"] == 3  # STOPPING
 
     assert await retained(broker.port, "ops/status") == b"offline"
+
+    # <prefix>/mu: one JSON object per 0.1 s of bus time (default 10 Hz), every wheel's fields
+    t0 = feeder.gen.t0
+    fed = [m for m in mus if m["time"] < t0 + N_FED * 0.01 - 1e-6]
+    assert len(fed) == N_FED // 10
+    assert fed[0]["time"] == pytest.approx(t0, abs=1e-3)
+    assert np.allclose(np.diff([m["time"] for m in mus]), 0.1, atol=1e-3)
+    for m in mus:
+        check_mu_message(m)
+    for key in ("cycles", "stale_inputs", "bad_frames", "queue_drops", "reconnects", "mqtt_queue_drops",
+                "mqtt_reconnects"):  # fmt: skip
+        assert isinstance(health[key], int), key
+    assert health["mqtt_queue_drops"] == 0
 
 
 async def test_sigkill_publishes_last_will(ops, broker):
