@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import collections
 import contextlib
+import gc
 import logging
 import math
 import signal
@@ -196,6 +197,11 @@ class Daemon:
                 await self.mqtt.stop()
             raise
         self.health.state = DaemonState.RUNNING
+        # Latency: a full (generation 2) collection walks every object of the imported stack (numpy, scipy,
+        # cantools, python-can): measured 185 ms on this machine, i.e. 18 lost cycles. Everything alive now lives
+        # as long as the daemon, so move it out of the collector's sight; cycles then only pay for young objects.
+        gc.collect()
+        gc.freeze()
         log.info(
             "trfcd running on %s:%s (%d input frames, model id %d)",
             self.interface or "(python-can default)",
