@@ -30,6 +30,7 @@ While a value is held, confidence = (confidence when it was last estimated) * ex
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,39 +131,68 @@ class Arbiter:
         training domain; mu_nls / nls_fresh / nls_mu_std: the NLS value, whether it was fitted this cycle, and its
         standard error.
         """
+        # Per wheel in python floats: four wheels of scalar logic cost less than ~40 numpy calls on (4,) arrays.
         p = self.params
-        self.active |= np.abs(alpha_now) > self.alpha_threshold_rad
-        estimating = self.active & excited
-        tdnn_ok = np.isfinite(mu_tdnn)
-        nls_ok = nls_fresh & np.isfinite(mu_nls)
-        # persistent disagreement, with hysteresis
-        diff = np.abs(mu_tdnn - mu_nls)
-        both = estimating & tdnn_ok & nls_ok
-        dis = both & (diff > p.disagree_threshold)
-        self.disagree = np.clip(self.disagree + np.where(dis, 1, np.where(both, -1, 0)), 0, p.disagree_cycles)
-        self.fallback_disagree = np.where(
-            self.disagree >= p.disagree_cycles, True, np.where(self.disagree == 0, False, self.fallback_disagree)
+        thr = self.alpha_threshold_rad
+        decay = self._decay_per_cycle
+        active = self.active
+        mu_out = self.mu.tolist()
+        conf_out = self.confidence.tolist()
+        dis_out = self.disagree.tolist()
+        fb_out = self.fallback_disagree.tolist()
+        status_out = [int(Status.HOLD_LOW_EXCITATION)] * self.n_wheels
+        rows = zip(
+            alpha_now.tolist(),
+            fz_now.tolist(),
+            np.asarray(excited).tolist(),
+            np.asarray(mu_tdnn, dtype=float).tolist(),
+            np.asarray(tdnn_in_domain).tolist(),
+            np.asarray(mu_nls, dtype=float).tolist(),
+            np.asarray(nls_fresh).tolist(),
+            np.asarray(nls_mu_std, dtype=float).tolist(),
+            self.c_alpha.tolist(),
         )
-        use_nls = ~tdnn_ok | ~tdnn_in_domain | self.fallback_disagree
-        tdnn_pub = estimating & ~use_nls
-        nls_pub = estimating & use_nls & nls_ok
-        new_mu = np.where(tdnn_pub, mu_tdnn, np.where(nls_pub, mu_nls, self.mu))
-        new_mu = np.clip(new_mu, 0.0, MU_PUBLISH_MAX)
-        # confidence factors
-        with np.errstate(invalid="ignore", divide="ignore"):
-            alpha_peak = np.arctan(3.0 * np.maximum(new_mu, 0.05) * np.maximum(fz_now, 0.0) / self.c_alpha)
-            c_exc = np.clip(np.abs(alpha_now) / alpha_peak, 0.0, 1.0)
-            c_fit = 1.0 / (1.0 + (nls_mu_std / p.fit_std_ref) ** 2)
-            c_agree = 1.0 / (1.0 + (diff / p.agree_ref) ** 2)
-        c_exc = np.where(np.isfinite(c_exc), c_exc, 0.0)
-        c_fit = np.where(nls_ok & np.isfinite(c_fit), c_fit, 0.0)
-        c_agree = np.where(np.isfinite(c_agree), c_agree, 0.0)
-        conf_fresh = c_exc * c_fit * np.where(tdnn_pub, c_agree, p.fallback_factor)
-        published = tdnn_pub | nls_pub
-        self.confidence = np.where(published, conf_fresh, self.confidence * self._decay_per_cycle)
-        self.mu = new_mu
-        self.status = np.where(
-            tdnn_pub,
-            int(Status.TDNN),
-            np.where(estimating & use_nls, int(Status.NLS_FALLBACK), int(Status.HOLD_LOW_EXCITATION)),
-        ).astype(np.int64)
+        for i, (a, fz, exc, mt, dom, mn, fresh, std, ca) in enumerate(rows):
+            if abs(a) > thr:
+                active[i] = True
+            if not (active[i] and exc):
+                conf_out[i] *= decay  # HOLD_LOW_EXCITATION: hold the last value
+                continue
+            tdnn_ok = math.isfinite(mt)
+            nls_ok = bool(fresh) and math.isfinite(mn)
+            diff = abs(mt - mn) if tdnn_ok and nls_ok else math.nan
+            if tdnn_ok and nls_ok:  # persistent disagreement, with hysteresis
+                d = dis_out[i] + (1 if diff > p.disagree_threshold else -1)
+                d = min(max(d, 0), p.disagree_cycles)
+                dis_out[i] = d
+                if d >= p.disagree_cycles:
+                    fb_out[i] = True
+                elif d == 0:
+                    fb_out[i] = False
+            use_nls = not tdnn_ok or not dom or fb_out[i]
+            if not use_nls:
+                new, status = mt, Status.TDNN
+            elif nls_ok:
+                new, status = mn, Status.NLS_FALLBACK
+            else:  # NLS_FALLBACK without a fresh NLS value: hold
+                status_out[i] = int(Status.NLS_FALLBACK)
+                conf_out[i] *= decay
+                continue
+            new = min(max(new, 0.0), MU_PUBLISH_MAX)
+            # confidence: excitation x identifiability x agreement (see the module doc)
+            alpha_peak = math.atan(3.0 * max(new, 0.05) * max(fz, 0.0) / ca)
+            c_exc = min(abs(a) / alpha_peak, 1.0) if alpha_peak > 0 else 0.0
+            c_fit = 1.0 / (1.0 + (std / p.fit_std_ref) ** 2) if nls_ok and math.isfinite(std) else 0.0
+            if status == Status.TDNN:
+                c_agree = 1.0 / (1.0 + (diff / p.agree_ref) ** 2) if nls_ok else 0.0
+            else:
+                c_agree = p.fallback_factor
+            conf = c_exc * c_fit * c_agree
+            mu_out[i] = new
+            conf_out[i] = conf if math.isfinite(conf) else 0.0
+            status_out[i] = int(status)
+        self.mu = np.array(mu_out)
+        self.confidence = np.array(conf_out)
+        self.disagree = np.array(dis_out, dtype=np.int64)
+        self.fallback_disagree = np.array(fb_out, dtype=bool)
+        self.status = np.array(status_out, dtype=np.int64)
