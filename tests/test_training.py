@@ -60,7 +60,8 @@ def test_windows_follow_the_runtime_gate_and_mirror():
     f = _feature("a", 120, 0.8, 0.1, rng)
     recipe = ds.DatasetRecipe(taps=10, stride=1, alpha_threshold_rad=math.radians(1.0))
     k, w = ds.window_indices(f, recipe.taps, recipe.stride, recipe.alpha_threshold_rad, recipe.alpha_max_rad)
-    assert np.all(np.abs(f.alpha[k, w]) >= recipe.alpha_threshold_rad)
+    for kk, ww in zip(k, w):
+        assert np.abs(f.alpha[kk - recipe.taps + 1 : kk + 1, ww]).max() > recipe.alpha_threshold_rad
     assert k.min() >= recipe.taps - 1
     data = ds.windows_from_features([f], recipe, np.zeros(1, dtype=int))
     half = data.y.size // 2
@@ -106,29 +107,55 @@ def _cfg(**kw) -> tr.TrainConfig:
 
 def test_tiny_training_is_deterministic_and_learns():
     data = _tiny_dataset()
-    w1, _, h1 = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
-    w2, _, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
+    w1, h1 = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
+    w2, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
     assert np.array_equal(w1.w1, w2.w1) and np.array_equal(w1.w2, w2.w2) and w1.b2 == w2.b2
     fit = tr.evaluate_fit(w1, data)
     baseline = float(np.var(data.y[data.split == 2]))
     assert fit["test"]["mse"] < 0.5 * baseline  # better than predicting the mean
-    w3, _, _ = tr.train_network(data.x, data.y, data.split, _cfg(seed=5), progress=False)
+    w3, _ = tr.train_network(data.x, data.y, data.split, _cfg(seed=5), progress=False)
     assert not np.array_equal(w1.w1, w3.w1)
     assert h1["stop_reason"] in ("iterations", "validation patience", "time budget")
 
 
-def test_numpy_forward_equals_torch_and_normalisation_folds_exactly():
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(500, 20)) * np.r_[np.full(10, 0.5), np.full(10, 0.08)]
-    y = rng.uniform(0.3, 1.2, 500)
-    norm = tr.fit_normalisation(x, y)
-    w1n, b1n = rng.normal(size=(6, 20)), rng.normal(size=6)
-    w2n, b2n = rng.normal(size=6), 0.3
-    folded = tr.fold(norm, w1n, b1n, w2n, b2n)
-    xn = (x - norm.x_offset) / norm.x_scale
-    ref = (np.tanh(xn @ w1n.T + b1n) @ w2n + b2n) * norm.y_scale + norm.y_offset
-    assert np.max(np.abs(tr.predict_numpy(folded, x) - ref)) < 1e-9
-    assert np.max(np.abs(tr.torch_predict(folded, x) - tr.predict_numpy(folded, x))) < 1e-6
+@pytest.mark.parametrize("canonical", [False, True])
+def test_runtime_numpy_equals_torch(canonical):
+    """The exported TdnnModel (the daemon's numpy path) equals the torch network to 1e-6 on real-shaped windows."""
+    from trfcd.training.export import to_model
+
+    data = _tiny_dataset(seed=1)
+    net, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False, sign_canonical=canonical)
+    T = net.taps
+    dom = {"fyfz": [-2.0, 2.0], "alpha": [-0.3, 0.3]}
+    model = to_model(net, dom)
+    ref = tr.torch_predict(net, data.x)
+    got = model.predict_batch(data.x[:, :T], data.x[:, T:])
+    assert np.max(np.abs(got - ref)) < 1e-6
+    assert np.max(np.abs(tr.predict_numpy(net, data.x) - ref)) < 1e-9
+    # the per-cycle path (4 wheels at a time) too
+    assert np.max(np.abs(model.predict(data.x[:4, :T], data.x[:4, T:]) - ref[:4])) < 1e-6
+    if canonical:  # a mirrored window gives the same mu
+        assert np.allclose(tr.torch_predict(net, -data.x[:50]), ref[:50], atol=1e-12)
+
+
+def test_export_roundtrip_through_the_npz(tmp_path):
+    from trfcd.estimation.tdnn import TdnnModel
+    from trfcd.training.export import read_card, write_model
+
+    data = _tiny_dataset(seed=2)
+    net, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False, sign_canonical=True)
+    path = tmp_path / "m.npz"
+    write_model(path, net, data, {"seed": 4, "fit": tr.evaluate_fit(net, data)})
+    model = TdnnModel.load(path)
+    T = net.taps
+    assert model.sign_canonical and model.taps == T
+    assert np.max(np.abs(model.predict_batch(data.x[:, :T], data.x[:, T:]) - tr.torch_predict(net, data.x))) < 1e-6
+    card = read_card(path)
+    assert card["seed"] == 4 and set(card["fit"]) == {"training", "validation", "test", "total"}
+    lo, hi = card["input_ranges"]["alpha_rad"]
+    assert lo >= 0.0 - 1e-12 and hi <= np.abs(data.x[:, T:]).max() + 1e-12  # canonical: alpha windows are >= 0
+    with np.load(path, allow_pickle=False) as z:  # plain arrays only
+        assert "W1" in z.files and z["W1"].shape == (net.w1.shape[0], 2 * T)
 
 
 def test_metrics():

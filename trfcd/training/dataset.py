@@ -13,6 +13,7 @@ The split is by scenario (70/15/15), so no window (and no overlapping neighbour)
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -48,7 +49,7 @@ class DatasetRecipe:
     alpha_max_rad: float = 0.25  # windows with any |alpha| beyond this are dropped (spin-outs, off any tire chart)
     mirror: bool = True
     fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)
-    speed_range_m_s: tuple[float, float] = (7.0, 30.0)
+    speed_range_m_s: tuple[float, float] = (6.0, 30.0)
     max_steer_rad: float = math.radians(26.0)
     perturb_vehicle: bool = True
     workers: int = 1
@@ -67,8 +68,9 @@ class ScenarioFeatures:
     fy_fz: np.ndarray  # filtered Fy/Fz (estimator)
     alpha: np.ndarray  # filtered alpha, rad (estimator)
     mu: np.ndarray  # true mu
-    fz: np.ndarray  # estimated Fz, N
-    valid: np.ndarray  # (N,) the force observer's valid flag
+    fz: np.ndarray  # filtered estimated Fz, N
+    valid: np.ndarray  # (N,) the cycle entered the run-time windows (observer valid, inputs finite)
+    segment: np.ndarray | None = None  # (N,) signal-chain restarts so far; a window never spans two
 
 
 @dataclass
@@ -83,11 +85,27 @@ class Dataset:
     mirrored: np.ndarray  # bool
     weight: np.ndarray
     recipe: DatasetRecipe
+    fz: np.ndarray = field(default_factory=lambda: np.zeros(0))  # filtered Fz at the window's last cycle, N
     scenario_names: list[str] = field(default_factory=list)
     scenario_splits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     n_cycles: int = 0
     scenario_kinds: dict[str, int] = field(default_factory=dict)
     mu_hist: dict[str, int] = field(default_factory=dict)
+
+    def subset(self, mask: np.ndarray) -> Dataset:
+        """The windows where mask is true (same recipe and scenario bookkeeping)."""
+        m = np.asarray(mask, dtype=bool)
+        return dataclasses.replace(
+            self,
+            x=self.x[m],
+            y=self.y[m],
+            split=self.split[m],
+            scenario=self.scenario[m],
+            wheel=self.wheel[m],
+            mirrored=self.mirrored[m],
+            weight=self.weight[m],
+            fz=self.fz[m] if self.fz.size else self.fz,
+        )
 
     @property
     def n_scenarios(self) -> int:
@@ -164,10 +182,16 @@ def _mu_profile(rng: np.random.Generator, duration_s: float) -> tuple[list[list[
 
 
 def _steer_demand(rng: np.random.Generator, mu: float, speed: float, wheelbase: float, rho: float) -> float:
-    """Road-wheel angle (rad, > 0) giving a lateral acceleration demand rho * mu * g at this speed, plus slip."""
+    """Mean road-wheel angle (rad, > 0) demanding a lateral acceleration rho * mu * g at this speed.
+
+    Kinematic (Ackermann) angle plus the front slip angle the demand needs: in the linear region
+    alpha = ay m_front / C_alpha (per wheel ~ mu rho Fz / C_alpha), and past the limit (rho > 1) the driver
+    steers further into saturation, scaled by a random factor. The car is rear-driven and oversteers at the
+    limit, so large demands can spin it: the generator cuts a scenario where that happens (see simulate_features).
+    """
     kinematic = rho * mu * G * wheelbase / speed**2
-    # front slip needed near the limit grows with rho (the car understeers into saturation): 1-8 degrees
-    slip = math.radians(1.0 + 6.0 * min(rho, 1.3) * rng.uniform(0.6, 1.2))
+    fz_over_ca = 3000.0 / 45000.0  # static front load / cornering stiffness of the data-sheet car, rad
+    slip = min(rho, 1.0) * mu * fz_over_ca + max(rho - 1.0, 0.0) * mu * fz_over_ca * rng.uniform(1.0, 3.0)
     return kinematic + slip
 
 
@@ -175,8 +199,10 @@ def _steer_table(rng: np.random.Generator, kind: str, duration_s: float, amp: fl
     """Mean road-wheel steer angle as a piecewise-linear table [(t_s, delta_rad)], delta > 0 here (turn sign later)."""
     T = duration_s
     if kind == "constant":
+        if rng.random() < 0.5:  # already in the turn at t = 0 (the simulator settles it there)
+            return [(0.0, amp), (T, amp)]
         t0 = rng.uniform(0.3, 3.0)
-        t1 = t0 + rng.uniform(0.3, 2.5)
+        t1 = t0 + rng.uniform(0.8, 3.0)
         return [(0.0, 0.0), (t0, 0.0), (t1, amp), (T, amp)]
     if kind == "ramp":
         t0 = rng.uniform(0.5, 3.0)
@@ -226,8 +252,8 @@ def _steer_table(rng: np.random.Generator, kind: str, duration_s: float, amp: fl
         return _monotone(pts)
     if kind == "straight":
         ts = np.arange(0.0, T + 1e-9, 0.5)
-        d = np.cumsum(rng.normal(0.0, math.radians(0.15), ts.size))
-        return [(float(t), float(v)) for t, v in zip(ts, np.clip(d, -0.02, 0.02))]
+        d = np.cumsum(rng.normal(0.0, math.radians(0.05), ts.size))  # lane keeping: tiny corrections
+        return [(float(t), float(v)) for t, v in zip(ts, np.clip(d, -0.004, 0.004))]
     raise ValueError(f"unknown manoeuvre {kind!r}")
 
 
@@ -274,7 +300,9 @@ def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe)
     kind = str(rng.choice(MANOEUVRES, p=MANOEUVRE_P))
     mu_wheels, mu_mode = _mu_profile(rng, T)
     mu_front = float(np.mean([m for w in mu_wheels[:2] for _, m in w]))
-    speed = float(np.round(rng.uniform(*recipe.speed_range_m_s), 2))
+    lo, hi = recipe.speed_range_m_s
+    mid = min(max(16.0, lo), hi)  # most of the data where a stable car can be held at the limit
+    speed = float(np.round(rng.uniform(lo, mid) if rng.random() < 0.6 else rng.uniform(mid, hi), 2))
     # demand ratio: mostly at or past the limit (where mu is observable), some moderate
     rho = float(rng.choice([rng.uniform(0.85, 1.5), rng.uniform(0.4, 0.85)], p=[0.75, 0.25]))
     if kind == "straight":
@@ -345,8 +373,8 @@ def split_scenarios(n: int, fractions: Sequence[float], seed: int) -> np.ndarray
 def window_indices(
     feat: ScenarioFeatures, taps: int, stride: int, alpha_threshold_rad: float, alpha_max_rad: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(cycle, wheel) pairs whose window would be used at run time: |alpha| >= threshold at the window's last
-    cycle, the observer valid over the whole window, and no |alpha| beyond alpha_max_rad in it."""
+    """(cycle, wheel) pairs whose window would be used at run time: some |alpha| in the window over the threshold,
+    the observer valid over the whole window, and no |alpha| beyond alpha_max_rad in it."""
     n = feat.alpha.shape[0]
     if n < taps:
         return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
@@ -356,8 +384,12 @@ def window_indices(
     view = np.lib.stride_tricks.sliding_window_view(abs_a, taps, axis=0)
     wmax = view.max(axis=-1)  # row i covers cycles i .. i+taps-1
     valid_all = np.lib.stride_tricks.sliding_window_view(feat.valid.astype(bool), taps).all(axis=-1)
+    if feat.segment is not None:
+        seg = np.asarray(feat.segment)
+        valid_all &= seg[taps - 1 :] == seg[: n - taps + 1]
     rows = ks - (taps - 1)
-    ok = (abs_a[ks] >= alpha_threshold_rad) & (wmax[rows] <= alpha_max_rad) & valid_all[rows][:, None]
+    # the run-time gate (as the NLS estimator's): the window holds a sample with |alpha| over the threshold
+    ok = (wmax[rows] > alpha_threshold_rad) & (wmax[rows] <= alpha_max_rad) & valid_all[rows][:, None]
     ok &= np.isfinite(feat.fy_fz[ks]) & np.isfinite(feat.alpha[ks])
     kk, ww = np.nonzero(ok)
     return ks[kk], ww
@@ -367,7 +399,7 @@ def windows_from_features(
     feats: Sequence[ScenarioFeatures], recipe: DatasetRecipe, scenario_splits: np.ndarray
 ) -> Dataset:
     taps = recipe.taps
-    xs, ys, sc, wh, mi = [], [], [], [], []
+    xs, ys, sc, wh, mi, fzs = [], [], [], [], [], []
     n_cycles = 0
     for i, f in enumerate(feats):
         n_cycles += f.alpha.shape[0]
@@ -382,12 +414,14 @@ def windows_from_features(
         sc.append(np.full(k.size, i))
         wh.append(w)
         mi.append(np.zeros(k.size, dtype=bool))
+        fzs.append(f.fz[k, w])
         if recipe.mirror:  # the mirror manoeuvre: both channels change sign, mu does not
             xs.append(-x)
             ys.append(f.mu[k, w])
             sc.append(np.full(k.size, i))
             wh.append(w ^ 1)  # fl <-> fr, rl <-> rr
             mi.append(np.ones(k.size, dtype=bool))
+            fzs.append(f.fz[k, w])
     if not xs:
         raise ValueError("no windows: no scenario excited the tires past the threshold")
     scen = np.concatenate(sc)
@@ -405,6 +439,7 @@ def windows_from_features(
         mirrored=np.concatenate(mi),
         weight=np.ones(y.size),
         recipe=recipe,
+        fz=np.concatenate(fzs),
         scenario_names=[f.name for f in feats],
         scenario_splits=scenario_splits,
         n_cycles=n_cycles,
@@ -450,8 +485,10 @@ def build_dataset(
             feats = load_features(cache_file)
             log.info("loaded %d cached scenarios from %s", len(feats), cache_file)
     if feats is None:
-        fn = simulate_fn or simulate_features
-        feats = fn(plans, progress)
+        if simulate_fn is not None:
+            feats = simulate_fn(plans, progress)
+        else:
+            feats = simulate_features(plans, progress, workers=recipe.workers)
         if cache_file is not None:
             save_features(cache_file, feats)
     data = windows_from_features(feats, recipe, splits)
@@ -473,6 +510,9 @@ def save_features(path: Path, feats: Sequence[ScenarioFeatures]) -> None:
         "mu": np.concatenate([f.mu for f in feats]),
         "fz": np.concatenate([f.fz for f in feats]),
         "valid": np.concatenate([f.valid for f in feats]),
+        "segment": np.concatenate(
+            [f.segment if f.segment is not None else np.zeros(f.alpha.shape[0], int) for f in feats]
+        ),
     }
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **arrays)
@@ -483,14 +523,121 @@ def load_features(path: Path) -> list[ScenarioFeatures]:
     with np.load(path, allow_pickle=False) as z:
         lengths = z["lengths"]
         edges = np.concatenate([[0], np.cumsum(lengths)])
-        arr = {k: z[k] for k in ("fy_fz", "alpha", "mu", "fz", "valid")}
+        arr = {k: z[k] for k in ("fy_fz", "alpha", "mu", "fz", "valid", "segment")}
         names = [str(s) for s in z["names"]]
     return [
-        ScenarioFeatures(names[i], *(arr[k][edges[i] : edges[i + 1]] for k in ("fy_fz", "alpha", "mu", "fz", "valid")))
+        ScenarioFeatures(
+            names[i], *(arr[k][edges[i] : edges[i + 1]] for k in ("fy_fz", "alpha", "mu", "fz", "valid", "segment"))
+        )
         for i in range(len(names))
     ]
 
 
-def simulate_features(plans: list[dict[str, Any]], progress: bool = True) -> list[ScenarioFeatures]:
-    """Simulate the plans with the simulator's batch API and run the estimator chain on the bus signals."""
-    raise NotImplementedError("filled in once sim_bridge lands")
+SPIN_BETA_RAD = 0.12  # body slip beyond which the (driverless) car is taken to be spinning
+SPIN_MARGIN_S = 0.3
+
+
+def usable_cycles(truth: dict[str, np.ndarray]) -> int:
+    """Cycles before the car spins out (|beta| > SPIN_BETA_RAD or u < 3 m/s), minus a margin.
+
+    The generator has no driver to catch a slide; a real data set would not contain spins either. This uses the
+    truth only to choose which part of a run to keep, never as a network input.
+    """
+    u = np.asarray(truth["u"], dtype=float)
+    beta = np.abs(np.arctan2(np.asarray(truth["v"], dtype=float), np.maximum(np.abs(u), 1e-3)))
+    bad = np.flatnonzero((beta > SPIN_BETA_RAD) | (u < 3.0) | ~np.isfinite(beta))
+    if bad.size == 0:
+        return int(u.size)
+    return max(0, int(bad[0]) - round(SPIN_MARGIN_S / 0.01))
+
+
+def chain_features(smp: list[Any], vehicle: Any, taps: int = 50) -> dict[str, np.ndarray]:
+    """Filtered Fy/Fz, alpha, Fz, the pushed flag and the chain segment per cycle: `Estimator.features`, i.e. the
+    run-time observer, slip, filter and ring code path of `Estimator.step` (TDNN and NLS skipped)."""
+    from trfcd.estimation.pipeline import Estimator
+
+    est = Estimator(vehicle, model=_placeholder_model(taps), taps=taps)
+    f = est.features(smp)
+    return {
+        "fy_fz": f["fy_fz"],
+        "alpha": f["alpha"],
+        "fz": f["fz"],
+        "valid": f["pushed"],
+        "segment": f["segment"],
+    }
+
+
+def _placeholder_model(taps: int) -> Any:
+    """A zero network, so the feature path never loads (or warns about) the shipped weights: the features do
+    not depend on the network (Estimator.features skips it)."""
+    from trfcd.estimation.tdnn import TdnnModel
+
+    h = 1
+    return TdnnModel(
+        np.zeros((h, 2 * taps)),
+        np.zeros(h),
+        np.zeros((1, h)),
+        np.zeros(1),
+        np.zeros(2 * taps),
+        np.ones(2 * taps),
+        0.0,
+        1.0,
+        taps=taps,
+    )
+
+
+def _simulate_chunk(plans: list[dict[str, Any]], progress: bool) -> list[ScenarioFeatures]:
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import scenario_from_dict
+    from sim_bridge.simulate import simulate
+    from trfcd.params import load_vehicle
+
+    vehicle = load_vehicle()  # the estimator's data sheet (the simulated car is perturbed by the scenario)
+    out = []
+    from tqdm import tqdm
+
+    for plan in tqdm(plans, desc="simulate+chain", unit="scenario", disable=not progress, leave=False):
+        sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
+        res = simulate(sc)
+        n = usable_cycles(res.truth)
+        smp = samples(res)[:n]
+        if n < 60:
+            f = {k: np.zeros((0, 4)) for k in ("fy_fz", "alpha", "fz")}
+            f["valid"] = np.zeros(0, dtype=bool)
+            f["segment"] = np.zeros(0, dtype=np.int64)
+            n = 0
+        else:
+            f = chain_features(smp, vehicle)
+        out.append(
+            ScenarioFeatures(
+                name=plan["name"],
+                fy_fz=np.asarray(f["fy_fz"], dtype=float),
+                alpha=np.asarray(f["alpha"], dtype=float),
+                mu=np.asarray(res.truth["mu"][:n], dtype=float),
+                fz=np.asarray(f["fz"], dtype=float),
+                valid=np.asarray(f["valid"], dtype=bool),
+                segment=np.asarray(f["segment"], dtype=np.int64),
+            )
+        )
+    return out
+
+
+def simulate_features(plans: list[dict[str, Any]], progress: bool = True, workers: int = 1) -> list[ScenarioFeatures]:
+    """Simulate the plans (the simulator's compiled model) and run the estimator chain on their bus signals."""
+    if workers <= 1 or len(plans) < 2 * workers:
+        return _simulate_chunk(plans, progress)
+    import multiprocessing as mp
+
+    chunks = [plans[i::workers] for i in range(workers)]
+    ctx = mp.get_context("fork")
+    with ctx.Pool(workers) as pool:
+        parts = pool.map(_simulate_chunk_star, [(c, progress and i == 0) for i, c in enumerate(chunks)])
+    out: list[ScenarioFeatures | None] = [None] * len(plans)
+    for i, part in enumerate(parts):
+        for j, f in enumerate(part):
+            out[i + j * workers] = f
+    return [f for f in out if f is not None]
+
+
+def _simulate_chunk_star(args: tuple[list[dict[str, Any]], bool]) -> list[ScenarioFeatures]:
+    return _simulate_chunk(*args)

@@ -27,6 +27,7 @@ from trfcd.errors import TrfcdError
 log = logging.getLogger(__name__)
 
 SPLITS = ("training", "validation", "test")
+LBFGS_INNER = 5  # L-BFGS iterations per validation check
 
 
 def _say(msg: str) -> None:
@@ -45,8 +46,8 @@ class TrainConfig:
     adam_epochs: int = 30
     adam_batch: int = 1024
     adam_lr: float = 3e-3
-    lbfgs_iters: int = 1500
-    patience: int = 150  # L-BFGS iterations without a better validation mse before stopping
+    lbfgs_iters: int = 300  # outer L-BFGS steps of LBFGS_INNER iterations each
+    patience: int = 30  # outer L-BFGS steps without a better validation mse before stopping
     weight_decay: float = 1e-6  # L2 on the weights (not biases), relative to the mse
     time_budget_s: float = 420.0
 
@@ -62,45 +63,56 @@ class Normalisation:
 
 
 @dataclass
-class Weights:
-    """Plain numpy weights of the 1-hidden-layer TDNN on *raw* inputs (normalisation folded in).
+class Network:
+    """The trained TDNN as plain numpy arrays, exactly the fields of trfcd.estimation.tdnn.TdnnModel.
 
-    h = tanh(w1 @ x + b1), y = w2 @ h + b2; x is (n_in,) = [Fy/Fz taps..., alpha taps...].
+    z = (x' - x_offset) / x_scale, h = tanh(w1 z + b1), mu = (w2 h + b2) * y_scale + y_offset, where x' = s x and
+    s = sign(sum of the alpha taps) (+1 for 0) if sign_canonical, else 1. x is (n_in,) = [Fy/Fz taps oldest..newest,
+    alpha taps oldest..newest].
     """
 
     w1: np.ndarray  # (hidden, n_in)
     b1: np.ndarray  # (hidden,)
     w2: np.ndarray  # (hidden,)
     b2: float
+    norm: Normalisation
+    sign_canonical: bool = False
+
+    @property
+    def taps(self) -> int:
+        return self.w1.shape[1] // 2
+
+
+def canonicalise(x: np.ndarray, enabled: bool = True) -> np.ndarray:
+    """Sign canonicalisation of windows (n, 2T): both channels times the sign of the window's alpha sum (+1 for 0),
+    the same rule as trfcd.estimation.tdnn.canonical_sign, so left and right turns share one domain."""
+    if not enabled:
+        return x
+    taps = x.shape[1] // 2
+    s = np.where(np.sum(x[:, taps:], axis=1) >= 0.0, 1.0, -1.0)
+    return x * s[:, None]
 
 
 def fit_normalisation(x: np.ndarray, y: np.ndarray, n_channels: int = 2) -> Normalisation:
-    """One scale per input channel (all taps of a channel share it, so the window shape is not distorted)."""
+    """Per-channel affine scaling (all taps of a channel share it, so the window's shape is kept): mean and
+    standard deviation of the channel over the training windows; output to [-1, 1] over the targets."""
     n_in = x.shape[1]
     taps = n_in // n_channels
     off = np.zeros(n_in)
     sc = np.ones(n_in)
     for c in range(n_channels):
         block = x[:, c * taps : (c + 1) * taps]
-        off[c * taps : (c + 1) * taps] = 0.0  # symmetric channels (left/right mirror): keep zero at zero
-        sc[c * taps : (c + 1) * taps] = max(float(np.quantile(np.abs(block), 0.999)), 1e-9)
+        off[c * taps : (c + 1) * taps] = float(np.mean(block))
+        sc[c * taps : (c + 1) * taps] = max(float(np.std(block)), 1e-9)
     y_off = 0.5 * (float(y.max()) + float(y.min()))
     y_sc = max(0.5 * (float(y.max()) - float(y.min())), 1e-9)
     return Normalisation(off, sc, y_off, y_sc)
 
 
-def fold(norm: Normalisation, w1n: np.ndarray, b1n: np.ndarray, w2n: np.ndarray, b2n: float) -> Weights:
-    """Fold the normalisation into the weights so the run time needs only w1, b1, w2, b2 on raw inputs."""
-    w1 = w1n / norm.x_scale[None, :]
-    b1 = b1n - w1 @ norm.x_offset
-    w2 = w2n * norm.y_scale
-    b2 = float(b2n) * norm.y_scale + norm.y_offset
-    return Weights(w1, b1, w2, b2)
-
-
-def predict_numpy(weights: Weights, x: np.ndarray) -> np.ndarray:
-    """Reference numpy forward pass, (n, n_in) -> (n,)."""
-    return np.tanh(x @ weights.w1.T + weights.b1) @ weights.w2 + weights.b2
+def predict_numpy(net: Network, x: np.ndarray) -> np.ndarray:
+    """Reference numpy forward pass on raw windows, (n, n_in) -> (n,)."""
+    z = (canonicalise(x, net.sign_canonical) - net.norm.x_offset) / net.norm.x_scale
+    return (np.tanh(z @ net.w1.T + net.b1) @ net.w2 + net.b2) * net.norm.y_scale + net.norm.y_offset
 
 
 def metrics(y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
@@ -130,8 +142,9 @@ def train_network(
     cfg: TrainConfig,
     sample_weight: np.ndarray | None = None,
     progress: bool = True,
-) -> tuple[Weights, Normalisation, dict[str, Any]]:
-    """Train on rows with split == 0, early-stop on split == 1. Returns folded weights, normalisation, history.
+    sign_canonical: bool = False,
+) -> tuple[Network, dict[str, Any]]:
+    """Train on rows with split == 0, early-stop on split == 1. Returns the network and the history.
 
     x: (n, n_in) raw inputs; y: (n,) target mu; split: (n,) 0 training, 1 validation, 2 test.
     Deterministic for cfg.seed and cfg.threads (torch deterministic algorithms, fixed thread count).
@@ -147,6 +160,7 @@ def train_network(
     va = split == 1
     if not tr.any() or not va.any():
         raise TrfcdError("training needs non-empty training and validation splits")
+    x = canonicalise(x, sign_canonical)
     norm = fit_normalisation(x[tr], y[tr])
     xn = (x - norm.x_offset) / norm.x_scale
     yn = (y - norm.y_offset) / norm.y_scale
@@ -211,8 +225,16 @@ def train_network(
 
     if best["state"] is not None:
         model.load_state_dict(best["state"])
+    # max_iter > 1: torch's LBFGS keeps its history only within one step() call's loop; one iteration per call
+    # stalls after the first failed line search. Each outer step = LBFGS_INNER iterations, then a validation check.
     lbfgs = torch.optim.LBFGS(
-        model.parameters(), lr=1.0, max_iter=1, history_size=50, line_search_fn="strong_wolfe", tolerance_grad=1e-12
+        model.parameters(),
+        lr=1.0,
+        max_iter=LBFGS_INNER,
+        history_size=50,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=1e-12,
+        tolerance_change=1e-15,
     )
 
     def closure() -> Any:
@@ -246,24 +268,48 @@ def train_network(
     b1n = model[0].bias.detach().numpy().copy()
     w2n = model[2].weight.detach().numpy()[0].copy()
     b2n = float(model[2].bias.detach().numpy()[0])
-    weights = fold(norm, w1n, b1n, w2n, b2n)
+    net = Network(w1n, b1n, w2n, b2n, norm, sign_canonical)
     history.update(
         best_iteration=int(best["iter"]),
         stop_reason=stop_reason,
         train_seconds=time.perf_counter() - t_start,
         adam_epochs_run=len(history["adam"]),
     )
-    return weights, norm, history
+    return net, history
 
 
-def torch_predict(weights: Weights, x: np.ndarray) -> np.ndarray:
-    """Forward pass in torch (float64) on raw inputs with the folded weights: the reference for the numpy runtime."""
+def torch_module(net: Network) -> Any:
+    """The network as a float64 torch module on raw windows (canonicalisation and normalisation inside)."""
+    import torch
+
+    class Tdnn(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            f = lambda a: torch.nn.Parameter(torch.from_numpy(np.array(a, dtype=np.float64)), requires_grad=False)  # noqa: E731
+            self.hidden = torch.nn.Linear(net.w1.shape[1], net.w1.shape[0], dtype=torch.float64)
+            self.out = torch.nn.Linear(net.w1.shape[0], 1, dtype=torch.float64)
+            self.hidden.weight, self.hidden.bias = f(net.w1), f(net.b1)
+            self.out.weight, self.out.bias = f(net.w2[None, :]), f([net.b2])
+            self.x_offset, self.x_scale = f(net.norm.x_offset), f(net.norm.x_scale)
+            self.y_offset, self.y_scale = net.norm.y_offset, net.norm.y_scale
+            self.taps = net.taps
+
+        def forward(self, x: Any) -> Any:
+            if net.sign_canonical:
+                s = torch.where(x[:, self.taps :].sum(dim=1) >= 0.0, 1.0, -1.0).to(x.dtype)
+                x = x * s[:, None]
+            z = (x - self.x_offset) / self.x_scale
+            return self.out(torch.tanh(self.hidden(z))).squeeze(-1) * self.y_scale + self.y_offset
+
+    return Tdnn().eval()
+
+
+def torch_predict(net: Network, x: np.ndarray) -> np.ndarray:
+    """Forward pass in torch (float64): the reference the numpy runtime must match to 1e-6."""
     import torch
 
     with torch.no_grad():
-        xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
-        h = torch.tanh(xt @ torch.from_numpy(weights.w1).T + torch.from_numpy(weights.b1))
-        return (h @ torch.from_numpy(weights.w2) + weights.b2).numpy()
+        return torch_module(net)(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))).numpy()
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -288,11 +334,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
     parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--no-sign-canonical", action="store_true", help="the paper's plain input (mirror-trained)")
+    parser.add_argument("--no-threshold", action="store_true", help="skip the disagreement-threshold search")
 
 
 def run(args: argparse.Namespace) -> int:
     from trfcd.training import dataset as ds
-    from trfcd.training.export import default_model_path, write_model
+    from trfcd.training.export import default_model_path, error_histogram, write_model
 
     t0 = time.perf_counter()
     recipe = ds.DatasetRecipe(
@@ -308,30 +356,59 @@ def run(args: argparse.Namespace) -> int:
         lbfgs_iters=args.lbfgs_iters,
         time_budget_s=args.time_budget,
     )
-    _say(f"data set: {data.x.shape[0]} windows from {data.n_scenarios} scenarios ({t_data:.1f} s)")
-    weights, _norm, history = train_network(data.x, data.y, data.split, cfg, data.weight, progress=not args.no_progress)
-    fit = evaluate_fit(weights, data)
+    canonical = not args.no_sign_canonical
+    _say(
+        f"data set: {data.y.size} windows from {data.n_scenarios} scenarios, {data.n_cycles * 0.01:.0f} s of "
+        f"vehicle time ({t_data:.1f} s)"
+    )
+    if canonical:  # a mirrored window canonicalises to its original: train on each once
+        data = data.subset(~data.mirrored)
+    net, history = train_network(
+        data.x, data.y, data.split, cfg, data.weight, progress=not args.no_progress, sign_canonical=canonical
+    )
+    fit = evaluate_fit(net, data)
     out = Path(args.out) if args.out else default_model_path()
-    card = {
+    card: dict[str, Any] = {
+        "model": "TDNN (paper section 4): Fy/Fz and alpha, 50 taps each, 1 hidden layer of tanh, linear output",
+        "architecture": {"taps": net.taps, "hidden": int(net.w1.shape[0]), "sign_canonical": canonical},
+        "seed": args.seed,
         "data": data.card(),
-        "training": {**asdict(cfg), **{k: v for k, v in history.items() if k not in ("adam", "lbfgs")}},
+        "training": {
+            **asdict(cfg),
+            "optimiser": "Adam warm start + full-batch L-BFGS (strong Wolfe), float64, early stop on validation",
+            **{k: v for k, v in history.items() if k not in ("adam", "lbfgs")},
+        },
         "fit": fit,
-        "data_seconds": t_data,
-        "wall_seconds": time.perf_counter() - t0,
+        "error_histogram": error_histogram(net, data),
+        "timing_s": {"data": t_data, "optimiser": history["train_seconds"]},
     }
-    write_model(out, weights, data, card)
+    if not args.no_threshold:
+        from trfcd.training.threshold import choose_disagreement_threshold
+
+        write_model(out, net, data, card)  # the threshold search runs the estimator with this model
+        t1 = time.perf_counter()
+        card["arbiter"] = choose_disagreement_threshold(out, recipe, data, progress=not args.no_progress)
+        card["timing_s"]["threshold"] = time.perf_counter() - t1
+    card["timing_s"]["total"] = time.perf_counter() - t0
+    card["training_seconds"] = card["timing_s"]["total"]
+    write_model(out, net, data, card)
     _say(f"wrote {out} and {out.with_suffix('.json')}")
     _say(f"{'split':<11} {'R':>8} {'mse':>10} {'n':>8}")
     for split in (*SPLITS, "total"):
         m = fit[split]
         _say(f"{split:<11} {m['R']:8.4f} {m['mse']:10.3e} {m['n']:8d}")
-    _say(f"optimiser {history['train_seconds']:.1f} s, total {card['wall_seconds']:.1f} s ({history['stop_reason']})")
+    if "arbiter" in card:
+        _say(f"disagreement threshold (validation scenarios): {card['arbiter']['disagree_threshold']:.3f}")
+    t = card["timing_s"]
+    _say(
+        f"data {t['data']:.1f} s, optimiser {t['optimiser']:.1f} s ({history['stop_reason']}), total {t['total']:.1f} s"
+    )
     return 0
 
 
-def evaluate_fit(weights: Weights, data: Any) -> dict[str, dict[str, float]]:
+def evaluate_fit(net: Network, data: Any) -> dict[str, dict[str, float]]:
     """R and mse per split and in total, on raw (unweighted) windows."""
-    yhat = predict_numpy(weights, data.x)
+    yhat = predict_numpy(net, data.x)
     fit = {name: metrics(data.y[data.split == k], yhat[data.split == k]) for k, name in enumerate(SPLITS)}
     fit["total"] = metrics(data.y, yhat)
     return fit

@@ -1,0 +1,148 @@
+"""The arbiter's TDNN/NLS disagreement threshold, chosen from data (issue 3, section 6).
+
+The validation scenarios of the data recipe (never the test split, never the paper's scenarios) are simulated and
+run through the full `Estimator` with the new model and the Dugoff NLS. Every call the estimator makes into its
+arbiter is recorded; the arbiter's inputs do not depend on its own decisions, so the same cycles can be replayed
+through fresh arbiters with other thresholds. The chosen threshold minimises the RMS error of the *published* mu
+over the estimating cycles (status TDNN or NLS_FALLBACK) against the true mu; within 2 % of the best, the largest
+threshold wins (fewer switches). "Never fall back on disagreement" is a candidate too, so the search can conclude
+that the NLS does not help.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trfcd.estimation.types import Status
+
+log = logging.getLogger(__name__)
+
+CANDIDATES = (0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+NEVER = 2.0  # larger than any |mu_tdnn - mu_nls| the DBC can carry: disagreement never triggers the fallback
+ACTIVE = (int(Status.TDNN), int(Status.NLS_FALLBACK))
+
+
+class _Recorder:
+    """Wraps an Arbiter: forwards every call and keeps (method, args) for the replay."""
+
+    def __init__(self, arbiter: Any) -> None:
+        self._arb = arbiter
+        self.calls: list[tuple[str, tuple[Any, ...]]] = []
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._arb, name)
+        if name in ("step", "fault", "stale", "init"):
+
+            def wrapped(*args: Any) -> Any:
+                self.calls.append((name, tuple(np.array(a, copy=True) for a in args)))
+                return attr(*args)
+
+            return wrapped
+        return attr
+
+
+def record_validation_runs(
+    model_path: Path, plans: list[dict[str, Any]], progress: bool = False
+) -> list[tuple[list[tuple[str, tuple[Any, ...]]], np.ndarray, Any]]:
+    """Simulate the plans, run the full estimator, return (arbiter calls, true mu (N,4), estimator) per plan."""
+    from tqdm import tqdm
+
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import scenario_from_dict
+    from sim_bridge.simulate import simulate
+    from trfcd.estimation.pipeline import Estimator
+    from trfcd.params import load_vehicle
+    from trfcd.training.dataset import to_sim_dict, usable_cycles
+
+    vehicle = load_vehicle()
+    out = []
+    for plan in tqdm(plans, desc="threshold runs", unit="scenario", disable=not progress, leave=False):
+        sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
+        res = simulate(sc)
+        n = usable_cycles(res.truth)
+        if n < 100:
+            continue
+        est = Estimator(vehicle, model=model_path, nls_model="dugoff")
+        rec = _Recorder(est.arbiter)
+        est.arbiter = rec  # type: ignore[assignment]
+        for s in samples(res)[:n]:
+            est.step(s)
+        out.append((rec.calls, np.asarray(res.truth["mu"][:n], dtype=float), rec._arb))
+    return out
+
+
+def replay(calls: list[tuple[str, tuple[Any, ...]]], template: Any, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Published mu and status per recorded cycle through a fresh arbiter with another disagreement threshold."""
+    from trfcd.estimation.arbiter import Arbiter
+
+    params = replace(template.params, disagree_threshold=float(threshold))
+    arb = Arbiter(template.c_alpha, template.alpha_threshold_rad, template.mu0, params, template.n_wheels)
+    mu = np.empty((len(calls), arb.n_wheels))
+    status = np.empty((len(calls), arb.n_wheels), dtype=np.int64)
+    for i, (name, args) in enumerate(calls):
+        getattr(arb, name)(*args)
+        mu[i] = arb.mu
+        status[i] = arb.status
+    return mu, status
+
+
+def choose_disagreement_threshold(
+    model_path: Path, recipe: Any, data: Any, progress: bool = False, max_scenarios: int = 24
+) -> dict[str, Any]:
+    """Search the threshold on the recipe's validation scenarios; returns the card's "arbiter" entry."""
+    from trfcd.training.dataset import generate_plans, split_scenarios
+
+    plans = generate_plans(recipe)
+    splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
+    val = [p for p, s in zip(plans, splits) if s == 1][:max_scenarios]
+    runs = record_validation_runs(model_path, val, progress)
+    if not runs:
+        log.warning("no validation scenario for the threshold search: keeping the default")
+        return {"disagree_threshold": None, "selection": "no validation scenarios"}
+    table: dict[str, float] = {}
+    fallback_share: dict[str, float] = {}
+    diffs = []
+    for name, args in (c for calls, _, _ in runs for c in calls):
+        if name == "step":
+            mu_tdnn, mu_nls, fresh = args[3], args[5], args[6]
+            d = np.abs(mu_tdnn - mu_nls)[fresh & np.isfinite(mu_tdnn)]
+            diffs.append(d)
+    d_all = np.concatenate(diffs) if diffs else np.zeros(0)
+    for thr in (*CANDIDATES, NEVER):
+        se, n, n_fb = 0.0, 0, 0
+        for calls, mu_true, template in runs:
+            mu, status = replay(calls, template, thr)
+            act = np.isin(status, ACTIVE)
+            e = (mu - mu_true[: len(calls)])[act]
+            se += float(np.sum(e**2))
+            n += int(e.size)
+            n_fb += int(np.sum(status == int(Status.NLS_FALLBACK)))
+        key = "never" if thr == NEVER else f"{thr:g}"
+        table[key] = float(np.sqrt(se / max(n, 1)))
+        fallback_share[key] = n_fb / max(n, 1)
+    best = min(table.values())
+    chosen_key = max(
+        (k for k, v in table.items() if v <= 1.02 * best), key=lambda k: NEVER if k == "never" else float(k)
+    )
+    chosen = NEVER if chosen_key == "never" else float(chosen_key)
+    tmpl = runs[0][2]
+    return {
+        "disagree_threshold": chosen,
+        "disagree_cycles": int(tmpl.params.disagree_cycles),
+        "selection": {
+            "method": "min RMS of the published mu over estimating cycles of the validation scenarios "
+            "(largest threshold within 2 % of the best)",
+            "scenarios": len(runs),
+            "cycles": int(sum(len(c) for c, _, _ in runs)),
+            "rms_by_threshold": table,
+            "fallback_share_by_threshold": fallback_share,
+            "abs_diff_tdnn_nls_quantiles": {
+                q: float(np.quantile(d_all, float(q))) if d_all.size else None for q in ("0.5", "0.9", "0.95", "0.99")
+            },
+        },
+    }
