@@ -23,9 +23,11 @@ Prediction model (dt = 10 ms):
 - omega_i: I_w domega/dt = T_i - R Fx_i - f_r Fz_i R;
 - Fy_i relaxes to the combined-slip Dugoff force (paper eq. 3) at the fixed mu = ekf_mu (0.8), with the tire's
   lateral relaxation length: tau = sigma_y / V (a first-order lag in distance, as a real tire);
-- Fx_i relaxes to the quasi-static wheel balance (T_i - M_roll - I_w a_x / R) / R. A slip-based Dugoff Fx would
-  close a loop through omega with time constant I_w V / (R^2 C_sigma) ~ 6 ms at 20 m/s, stiffer than the 10 ms step
-  (an explicit EKF would oscillate), and the wheel balance measures Fx more directly than any slip model.
+- Fx_i relaxes to the quasi-static wheel balance (T_i - M_roll - I_w a_x / R) / R, with tau = I_w V / (R^2 C_sigma)
+  + sigma_x / V. A slip-based Dugoff Fx would close a loop through omega with time constant I_w V / (R^2 C_sigma)
+  ~ 6 ms at 20 m/s, stiffer than the 10 ms step (an explicit EKF would oscillate), and the wheel balance measures Fx
+  more directly than any slip model. Torque is drive (+) and brake (-), so braking is covered too.
+- m and Izz are the data sheet's scaled by the mass the observer weighs from the static loads (forces.py).
 
 Process noise Q (per step)      | value                                    | reason
 --------------------------------|------------------------------------------|-----------------------------------------
@@ -34,9 +36,9 @@ r                               | 1e-3 rad/s                               | unm
 omega_i                         | 0.05 rad/s                               | wheel bearing/brake drag, radius change
 Fx_i                            | 40 N + 5 % of the torque force           | motor torque error (1 %), rolling resist.
 Fy_i                            | |dFy/dmu| 0.3 (+) |C dFy/dC| 0.25 (+)    | the Dugoff prior is only as good as its
-                                | 30 N, scaled to a stationary spread      | mu (0.3..1.2 around 0.8) and C_alpha
-                                |                                          | (load dependence, tire spread); both
-                                |                                          | sensitivities are analytic
+                                | 30 N, scaled to a stationary spread;     | mu (0.3..1.2 around 0.8) and C_alpha
+                                | the mu part correlated 0.8 between       | (load dependence, tire spread); both
+                                | wheels (one road surface)                | sensitivities are analytic
 
 Because the force uncertainty is the Dugoff model's sensitivity to mu and C_alpha, an acceleration innovation is
 shared between wheels in proportion to how much each wheel's force can actually differ from the model: a wheel in
@@ -56,7 +58,11 @@ Observability (why per-wheel forces are only partly observable): the rigid-body 
 observable from the body motion at all; the front pair is separated only through sin(delta_fl) != sin(delta_fr) and
 the track-width lever arm. With Ackermann steering the four wheels' lateral lines of action meet at the turn centre,
 which makes the x, y, yaw rows of the two front wheels almost collinear (the front split is then only weakly
-observable). The splits come from the Dugoff prior and Q above; the axle sums from the accelerations.
+observable: for the paper's case-1 angles a 150 N left/right error moves the x balance by 6 N, below the
+accelerometer's noise and the drag/rolling-resistance model error). The splits come from the Dugoff prior and Q
+above; the axle sums from the accelerations. Measured on the simulator (paper scenarios, slalom): axle-sum RMS
+errors 30-50 N, front left-minus-right RMS error 130-160 N, i.e. the per-wheel Fy error is the prior's split.
+The reported fy_std / fz_std are conservative: on the simulator the RMS of error / std is 0.3-0.45.
 """
 
 from __future__ import annotations
