@@ -954,13 +954,17 @@ def training_from_card(card: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def measure_training_run(data: BenchData, iters: int = 10) -> dict[str, Any] | None:
-    """A short timed torch run of the trainer (trfcd.training.train.train_network) on the bench's own windows
-    (simulated scenarios through the run-time chain, truth mu as the target): windows processed per second."""
+def measure_training_run(data: BenchData, epochs: int = 3) -> dict[str, Any] | None:
+    """Training throughput: a timed run of the trainer (trfcd.training.train.train_network, torch) for `epochs`
+    Adam epochs (no L-BFGS) on the bench's own windows (simulated scenarios through the run-time chain, truth mu as
+    target). Samples per second = training windows x epochs / wall time (each window one forward and backward
+    pass per epoch, plus one validation pass per epoch). None without torch."""
     try:
         import torch  # noqa: F401
     except ImportError:
         return None
+    import dataclasses
+
     from trfcd.training.train import TrainConfig, train_network
 
     # one row per wheel window: [Fy/Fz taps, alpha taps] -> truth mu, as the trainer's data set is laid out
@@ -973,17 +977,34 @@ def measure_training_run(data: BenchData, iters: int = 10) -> dict[str, Any] | N
     rng = np.random.default_rng(0)
     split = np.where(rng.random(x.shape[0]) < 0.85, 0, 1)
     n_tr = int((split == 0).sum())
-    cfg = TrainConfig(adam_epochs=2, lbfgs_iters=iters, patience=iters + 1, time_budget_s=120.0)
-    t0 = time.perf_counter()
-    _, _, hist = train_network(x, y, split, cfg, progress=False)
-    wall = time.perf_counter() - t0
-    passes = hist.get("adam_epochs_run", 2) + iters  # at least one full pass per L-BFGS iteration
+    if n_tr > 30_000:  # enough for a steady rate; keeps the bench short
+        keep = np.flatnonzero(split == 0)[30_000:]
+        split[keep] = 2  # rows the trainer ignores
+        n_tr = 30_000
+
+    def timed(n_epochs: int) -> tuple[float, int]:
+        cfg = dataclasses.replace(TrainConfig(), adam_epochs=n_epochs, lbfgs_iters=0, time_budget_s=1e6)
+        t0 = time.perf_counter()
+        res = train_network(x, y, split, cfg, progress=False)
+        wall = time.perf_counter() - t0
+        hist = res[-1] if isinstance(res, tuple) and isinstance(res[-1], dict) else {}
+        return wall, int(hist.get("adam_epochs_run", n_epochs))
+
+    # the fixed cost (torch set-up, tensors, model) cancels in the difference of two runs
+    timed(1)  # warm-up: imports, first allocations
+    w1, e1 = timed(1)
+    w2, e2 = timed(1 + epochs)
+    per_epoch = (w2 - w1) / max(e2 - e1, 1)
+    cfg = TrainConfig()
     return {
-        "source": "timed run of trfcd.training.train.train_network (2 Adam epochs + L-BFGS iterations)",
+        "source": "timed here: trfcd.training.train.train_network, Adam epochs (1 and 1 + n runs, difference)",
         "windows": n_tr,
-        "wall_s": round(wall, 2),
-        "lbfgs_iters": iters,
-        "samples_per_s_lower_bound": round(n_tr * passes / wall, 1),
+        "epochs": e2 - e1,
+        "batch": cfg.adam_batch,
+        "threads": cfg.threads,
+        "epoch_s": round(per_epoch, 3),
+        "samples_per_s": round(n_tr / per_epoch, 1) if per_epoch > 0 else None,
+        "wall_s": round(w1 + w2, 2),
     }
 
 
@@ -1049,7 +1070,7 @@ class Plan:
     quick: bool
 
 
-FULL = Plan(SCENARIOS, None, None, MIN_CYCLES, None, MIN_CYCLES, 600.0, 60.0, 10, False)
+FULL = Plan(SCENARIOS, None, None, MIN_CYCLES, None, MIN_CYCLES, 600.0, 60.0, 3, False)
 QUICK = Plan(QUICK_SCENARIOS, 1000, 500, 100, None, 300, 20.0, 3.0, 0, True)
 
 
@@ -1337,8 +1358,8 @@ def format_table(report: dict[str, Any]) -> str:
     if tr.get("timed_run"):
         t = tr["timed_run"]
         lines.append(
-            f"training (timed run here): {t['windows']} windows, {t['wall_s']} s, >= {t['samples_per_s_lower_bound']} "
-            "samples/s"
+            f"training throughput (timed run here, Adam, batch {t['batch']}, {t['threads']} threads): "
+            f"{t['samples_per_s']:.0f} samples/s ({t['windows']} windows, {t['epoch_s']} s per epoch)"
         )
     if report.get("plots"):
         lines.append(f"plots: {', '.join(report['plots'])}")
