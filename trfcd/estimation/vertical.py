@@ -9,8 +9,11 @@ suspension motion and the body attitude, and the loads are a linear output of th
 (static load at the design position + spring + damper + anti-roll bar; the unsprung-mass inertia m_u d2zu/dt2 is
 below 10 N on a flat road and is left out). The body accelerations and rates enter as measurements of the same
 state: the roll and pitch moment balances of the whole car (the lateral/longitudinal tire forces act h below the
-CG, so c sum(Fz_l - Fz_r) = h m a_y + Ixx dp/dt), the gyro rates and the kinematic link between suspension
-deflection, tire deflection and body attitude.
+CG and the rolled sprung weight shifts sideways, so with the measured specific force f_y,
+c sum(Fz_l - Fz_r) = h m f_y + m_u h g sin(phi) + Ixx dp/dt), the gyro rates and the kinematic link between
+suspension deflection, tire deflection and body attitude (phi = [(hz_r - hz_l) + (Fz_r - Fz_l) / k_t] / track,
+averaged over the axles; theta likewise over the wheelbase). A payload compresses the springs from the design
+position, so the loads include it; the observer weighs the car from them (forces.py).
 
 State vector x (12)                          | unit  | meaning
 ---------------------------------------------|-------|----------------------------------------------------------
@@ -32,9 +35,10 @@ Measurement noise R                           | sigma              | reason
 hz_i (potentiometer)                          | 2e-4 m             | 1e-4 m sensor noise (sim/data sheet) x2
 p, q gyro (through the Euler rates)           | 3e-3 rad/s         | 1.2e-3 rad/s white at 100 Hz + bias wander
 roll / pitch kinematics (pseudo-measurement)  | 1.5e-3 rad         | tire-deflection and unsprung-mass lag residual
-roll moment  c sum(Fz_l - Fz_r) = h m a_y     | 20 % + 400 N m     | CG height and mass known to ~10-20 %; a payload
+roll moment (above)                           | 20 % + 400 N m     | CG height and mass known to ~10-20 %; a payload
                                               |                    | (100 kg, 0.4 m off the CG) moves the static balance
-pitch moment a Fz_f - b Fz_r = -h m a_x + Iyy dq | 20 % + 400 N m  | as above
+pitch moment a dFz_f - b dFz_r = -h (m f_x +  | 20 % + 400 N m     | as above
+  drag) + m_u h g sin(theta) + Iyy dq/dt      |                    |
 
 The moment balances are deliberately weak: the suspension is the precise load cell, and a payload off the CG biases
 a balance written about the data-sheet CG. Measured on the simulator, stronger balances make Fz slightly worse
