@@ -240,3 +240,15 @@ def test_simulated_scenario_through_the_real_observer():
     # the front tires are near saturation at mu 0.6: the NLS (Dugoff, model-mismatched) lands near the truth
     assert np.abs(out["mu_nls"][-100:, :2] - 0.6).mean() < 0.2
     assert np.all((out["confidence"] >= 0) & (out["confidence"] <= 1))
+
+
+def test_model_card_sets_arbiter_params(tmp_path):
+    rng = np.random.default_rng(11)
+    path = _model(rng).save(
+        tmp_path / "tdnn.npz", card={"arbiter": {"disagree_threshold": 0.07, "disagree_cycles": 30}}
+    )
+    est = Estimator(VEHICLE, model=path, observer=TireObserver())
+    assert est.arbiter.params.disagree_threshold == 0.07 and est.arbiter.params.disagree_cycles == 30
+    bad = _model(rng).save(tmp_path / "bad.npz", card={"arbiter": {"disagree_treshold": 0.07}})
+    with pytest.raises(ConfigError, match=r"arbiter\.disagree_treshold"):
+        Estimator(VEHICLE, model=bad, observer=TireObserver())

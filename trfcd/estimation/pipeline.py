@@ -104,13 +104,21 @@ class Estimator:
         self.extra_nls = {
             m: NlsEstimator(NlsFitter(m, self.c_alpha), self.alpha_threshold_rad, self.mu0) for m in extra_nls
         }
-        self.arbiter = Arbiter(self.c_alpha, self.alpha_threshold_rad, self.mu0, arbiter_params)
+        if arbiter_params is None and self.model is not None and isinstance(self.model.card.get("arbiter"), dict):
+            # the trained model's card may carry the arbiter thresholds chosen from data (training engineer)
+            from trfcd.estimation.tdnn import card_path
+            from trfcd.tomlconfig import load_dataclass
+
+            where = card_path(self.model.path) if self.model.path else "<model card>"
+            arbiter_params = load_dataclass(ArbiterParams, self.model.card["arbiter"], file=where, prefix="arbiter")
+        self.arbiter_params = arbiter_params or ArbiterParams()
+        self.arbiter = Arbiter(self.c_alpha, self.alpha_threshold_rad, self.mu0, self.arbiter_params)
         T = self.taps
         self._ring = np.zeros((4, 4, 2 * T))  # (channel, wheel, 2T): each sample written twice -> views
         self._x12 = np.empty(12)
         m = self.model
         if m is not None:
-            margin = (arbiter_params or ArbiterParams()).domain_margin
+            margin = self.arbiter_params.domain_margin
             self._dom_fyfz = _widen(m.domain_fyfz, margin)
             self._dom_alpha = _widen(m.domain_alpha, margin)
             self._dom_fz = None if m.domain_fz is None else _widen(m.domain_fz, margin)

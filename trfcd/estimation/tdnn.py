@@ -24,7 +24,9 @@ Weights file (``.npz``, loaded with ``allow_pickle=False``), ``format_version`` 
     activation      optional str, "tanh" (the only one supported)
 
 A JSON model card sits beside the weights (``tdnn.json`` next to ``tdnn.npz``): data recipe, seed, metrics;
-`TdnnModel.load` reads it into ``.card`` (an empty dict when absent). Any problem with the weights file raises
+`TdnnModel.load` reads it into ``.card`` (an empty dict when absent). An optional
+``"arbiter"`` object in the card sets `trfcd.estimation.arbiter.ArbiterParams` (e.g. the disagreement threshold
+chosen from data); the Estimator uses it unless given explicit parameters. Any problem with the weights file raises
 ConfigError with one line naming the file.
 """
 
