@@ -1166,6 +1166,23 @@ def run_bench(
             if r:
                 detail["step_breakdown_mean_us"] = r
 
+    card = model_card() if "training" in want else None
+    training: dict[str, Any] = {}
+    if "training" not in want:
+        pass
+    elif card is not None:
+        training["card"] = training_from_card(card)
+        report["training_s"] = training["card"].get("wall_s")
+    else:
+        errors["training_card"] = "no model card trfcd/models/tdnn.json"
+    if "training" in want and plan.train_iters and data is not None:
+        r = _try(report, errors, "training_run", lambda: measure_training_run(data, plan.train_iters))
+        if r:
+            training["timed_run"] = r
+    detail["training"] = training
+    data = None  # the daemon runs below should not share the process with ~100 MB of windows
+    gc.collect()
+
     log_path = None
     if want & {"cycle", "replay", "load"}:
         log_path = _try(report, errors, "drive_log", lambda: drive_log(cache_dir, plan.replay_s))
@@ -1191,21 +1208,6 @@ def run_bench(
                 stats, _run = r
                 detail["load"] = stats.pop("_extra")
                 report["load"] = stats
-
-    card = model_card() if "training" in want else None
-    training: dict[str, Any] = {}
-    if "training" not in want:
-        pass
-    elif card is not None:
-        training["card"] = training_from_card(card)
-        report["training_s"] = training["card"].get("wall_s")
-    else:
-        errors["training_card"] = "no model card trfcd/models/tdnn.json"
-    if "training" in want and plan.train_iters and data is not None:
-        r = _try(report, errors, "training_run", lambda: measure_training_run(data, plan.train_iters))
-        if r:
-            training["timed_run"] = r
-    detail["training"] = training
 
     report["ratios"] = ratios(report)
     report["targets"] = targets(report)
