@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from sim_bridge.frames import samples
-from sim_bridge.scenario import load_scenario
+from sim_bridge.scenario import load_scenario, scenario_from_dict
 from sim_bridge.simulate import simulate
 from trfcd.estimation.forces import ForceObserver
 from trfcd.estimation.types import CYCLE_S, WHEELS
@@ -44,6 +44,53 @@ def generalisation_set() -> list:
     for base in (ramp, c1):
         out.append(dataclasses.replace(base, name=f"{base.name}+mass10", vehicle_overrides=MASS_OVERRIDE))
         out.append(dataclasses.replace(base, name=f"{base.name}+mf", vehicle_overrides=MF_OVERRIDE))
+    return out + extra_set()
+
+
+def _per_wheel(fl_deg: float, fr_deg: float) -> dict:
+    return {
+        "input": "per_wheel",
+        "unit": "deg",
+        "fl": {"type": "constant", "value": fl_deg},
+        "fr": {"type": "constant", "value": fr_deg},
+    }
+
+
+def extra_set() -> list:
+    """Off-grid and edge-of-domain mu, other speeds, braking in a turn (no noise value was chosen on these)."""
+    table = [
+        ("cs_mu0.35_7mps", 7.0, _per_wheel(-18.36, -15.82), 0.35, None),
+        ("cs_mu1.15_10mps", 10.0, _per_wheel(-12.0, -10.5), 1.15, None),
+        ("cs_mu0.55_15mps", 15.0, _per_wheel(-6.0, -5.6), 0.55, None),
+        ("gentle_turn_25mps", 25.0, _per_wheel(-1.0, -1.0), 0.8, None),
+        (
+            "sine_mu1.05_25mps",
+            25.0,
+            {
+                "input": "steering_wheel",
+                "unit": "deg",
+                "type": "sine",
+                "amplitude": 40,
+                "frequency_hz": 1.0,
+                "start_s": 2.0,
+            },
+            1.05,
+            None,
+        ),
+        (
+            "brake_in_turn",
+            12.0,
+            {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -8.0},
+            0.8,
+            {"type": "table", "points": [[0, 12], [4, 12], [7, 8], [10, 8], [13, 12]]},
+        ),
+    ]
+    out = []
+    for i, (name, speed, steering, mu, profile) in enumerate(table):
+        d = {"duration_s": 15.0, "speed_m_s": speed, "seed": 100 + i, "steering": steering, "mu": {"all": mu}}
+        if profile is not None:
+            d["speed_profile"] = profile
+        out.append(scenario_from_dict(d, name=name))
     return out
 
 
