@@ -3,8 +3,8 @@
 
 cycle latency: a feeder thread plays a simulated drive onto a python-can `virtual` bus at real time; the daemon
 (the real trfcd.daemon.Daemon) runs in the asyncio loop of the main thread. For every cycle the latency is from
-the moment the feeder hands the cycle-closing frame (the cycle's last input frame) to the bus, to the moment the
-daemon has handed that cycle's TRFC_FL..RR frames to its bus (an extra sink after the CAN output records it).
+the moment the cycle-closing frame (the cycle's last input frame) is on the bus (the feeder's send returned: it
+sits in the daemon's receive queue), to the moment the daemon has handed that cycle's TRFC_FL..RR frames to its bus (an extra sink after the CAN output records it).
 `internal` is the daemon's own figure (reader arrival -> frames sent; what TRFC_Status.cycle_time carries) and
 `step` the Estimator.step share of it.
 
@@ -95,8 +95,8 @@ def _feed(result, channel: str, sent: dict[int, float], speed: float, stop: thre
                 time.sleep(delay)
             for msg in frames[:-1]:
                 bus.send(msg)
+            bus.send(frames[-1])  # the cycle-closing frame: once send returns it is in the daemon's rx queue
             sent[k] = time.perf_counter()
-            bus.send(frames[-1])  # the cycle-closing frame
     finally:
         bus.shutdown()
 

@@ -23,6 +23,7 @@ import gc
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -42,6 +43,7 @@ log = logging.getLogger("trfcd.daemon")
 STATUS_EVERY_S = 15.0  # STATUS= and the INFO summary line
 SILENT_TIMEOUT_S = 0.05  # wall time without any frame before the timer closes cycles on bus-time estimates
 TIMER_PERIOD_S = 0.01
+SWITCH_INTERVAL_S = 0.0005  # GIL switch interval while running (see Daemon.run)
 
 
 def _quiet_notifier_thread_errors() -> None:
@@ -202,6 +204,12 @@ class Daemon:
         # as long as the daemon, so move it out of the collector's sight; cycles then only pay for young objects.
         gc.collect()
         gc.freeze()
+        # Buses without a file descriptor (virtual, slcan, remote, ...) are read by python-can's Notifier thread;
+        # a frame it received waits for the GIL up to the switch interval (5 ms by default) while the loop
+        # computes. 0.5 ms took the p99 latency of the daemon's own path from 2.3 to 0.9 ms
+        # (benchmarks/daemon_latency.py). SocketCAN is read in the loop itself (add_reader) and does not care.
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval, SWITCH_INTERVAL_S))
         log.info(
             "trfcd running on %s:%s (%d input frames, model id %d)",
             self.interface or "(python-can default)",
@@ -234,6 +242,7 @@ class Daemon:
             await self._shutdown()
             for sig in installed:
                 loop.remove_signal_handler(sig)
+            sys.setswitchinterval(switch_interval)
         return 0
 
     async def _consume(self) -> None:
