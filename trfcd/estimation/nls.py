@@ -15,8 +15,9 @@ Solver (a 1-D problem per wheel, all wheels at once):
 2. Safeguarded Newton on J'(mu) = 0 inside the bracket (exact J'' including the residual term, bisection when
    the Newton step leaves the bracket or the curvature is not positive), a few iterations to 1e-9 in mu.
 
-Why not scipy.optimize.least_squares per wheel: it costs several ms for four wheels per call; this is the same
-minimiser (tests compare them within 1e-3) at about 0.1 ms. The structure used: writing t = |tan a|, the model
+Why not scipy.optimize.least_squares per wheel: one call per wheel costs ~14 ms for four wheels (measured, p50, on
+the shared 2-core dev machine); this finds the same minimiser (tests compare them within 1e-3, and it never ends
+in a worse local minimum than scipy's best of three starts) in ~0.25 ms there. The structure used: writing t = |tan a|, the model
 magnitudes are
   Dugoff: |F| = mu Fz - mu^2 Fz^2 / (4 C t) while mu < 2 C t / Fz (saturated: quadratic in mu), else C t;
   Brush:  |F| = mu Fz while mu <= C t / (3 Fz) (sliding), else C t - P / mu + Q / mu^2 with P = 3 k^2 Fz,
