@@ -252,3 +252,15 @@ def test_model_card_sets_arbiter_params(tmp_path):
     bad = _model(rng).save(tmp_path / "bad.npz", card={"arbiter": {"disagree_treshold": 0.07}})
     with pytest.raises(ConfigError, match=r"arbiter\.disagree_treshold"):
         Estimator(VEHICLE, model=bad, observer=TireObserver())
+
+
+def test_slow_car_is_not_excited():
+    # 1 m/s with GNSS-like lateral velocity noise: eq. 1 gives several degrees of "slip" that is not excitation
+    rng = np.random.default_rng(12)
+    samples = _samples(300, 0.0, u=1.0)
+    for s in samples:
+        s.velocity[1] = rng.normal(0, 0.1)
+    out = _est(_model(rng)).run(samples)
+    assert np.abs(out["alpha"][50:, 0]).max() > THR  # the raw signal does cross alpha_thres
+    assert np.all(out["status"][49:] == Status.HOLD_LOW_EXCITATION)
+    assert np.all(out["mu"] == 0.5)

@@ -12,7 +12,9 @@ Pure: no I/O (beyond loading the weights once), no clock, no asyncio; the state 
 counters, arbiter) is explicit and `reset()` clears it. `step` never raises on bad input values: a non-finite
 sample or an invalid observer cycle is a FAULT cycle (nothing enters the filter or the windows), a stale required
 input is a STALE_INPUT cycle (the chain does not step and resumes by itself), and a gap in bus time longer than
-`max_gap_s` restarts the signal chain (observer, filter, windows; the arbiter keeps its held values).
+`max_gap_s` restarts the signal chain (observer, filter, windows; the arbiter keeps its held values). Below
+`min_speed_m_s` no slip angle counts as lateral excitation (eq. 1 divides by ~u: velocity noise would look like
+slip), so a slow or standing car holds.
 
 Batch helpers for training and evaluation run exactly this chain: `Estimator.run(samples)` (every output, per
 cycle) and `Estimator.features(samples)` + `feature_windows(...)` (the TDNN inputs, through the same observer,
@@ -42,6 +44,7 @@ log = logging.getLogger(__name__)
 DEFAULT_TAPS = 50
 FZ_MIN_N = 100.0  # Fy/Fz uses at least this load (a lifted wheel must not blow the ratio up)
 MAX_GAP_S = 0.5  # a longer gap in bus time restarts the observer, the filter and the windows
+MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral excitation
 
 # ring channels
 _FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
@@ -79,6 +82,7 @@ class Estimator:
         extra_nls: Sequence[NlsModel] = (),
         taps: int | None = None,
         max_gap_s: float = MAX_GAP_S,
+        min_speed_m_s: float = MIN_SPEED_M_S,
     ) -> None:
         if observer is None:
             from trfcd.estimation.forces import ForceObserver
@@ -93,6 +97,8 @@ class Estimator:
         self.alpha_threshold_rad = float(alpha_threshold_rad)
         self.mu0 = float(mu0)
         self.max_gap_s = float(max_gap_s)
+        self.min_speed_m_s = float(min_speed_m_s)
+        self._zeros4 = np.zeros(4)
         body = vehicle.body
         est = vehicle.estimator
         cf, cr = est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad
@@ -227,6 +233,9 @@ class Estimator:
         self.pushed = True
         self.fill = min(self.fill + 1, T)
         thr = self.alpha_threshold_rad
+        if vel[0] < self.min_speed_m_s:
+            # slow: eq. 1 divides by ~u, so velocity noise alone would look like slip; not excitation
+            af = self._zeros4
         self._exc_age = np.where(np.abs(af) > thr, 0, self._exc_age + 1)
         if self.features_only:
             return self._estimate(t, sample.stale, fx, fy, fz)
