@@ -237,53 +237,65 @@ def _load_scenarios(names: list[str], generalisation: bool) -> list[Any]:
 
 
 def _samples_from_bus(result: Any) -> list[Any]:
-    """The DBC-encoded frames of the run, decoded and assembled into Samples by the daemon's own code."""
+    """The run's DBC-encoded CAN frames, decoded and assembled into Samples by the daemon's own code."""
     from sim_bridge.frames import iter_frames
-    from trfcd.io.cycles import samples_from_frames
+    from trfcd.io.codec import InputDecoder, load_dbc
+    from trfcd.io.cycles import CycleAssembler
 
-    return list(samples_from_frames(iter_frames(result)))
+    assembler = CycleAssembler(InputDecoder(load_dbc()))
+    out: list[Any] = []
+    for msg in iter_frames(result):
+        out.extend(assembler.feed(msg))
+    out.extend(assembler.flush())
+    return out
 
 
-def run_chain(scenario: Any, result: Any, model: Any, bus: bool = False) -> ChainRun:
-    """Run the Dugoff- and Brush-checked estimators over one simulated scenario."""
+def arbiter_params_from_card(card: dict[str, Any]) -> Any:
+    """The arbiter tuning the model card carries (the data-chosen disagreement threshold), else the defaults."""
+    from trfcd.estimation.arbiter import ArbiterParams
+
+    arb = card.get("arbiter") or {}
+    kw = {k: arb[k] for k in ("disagree_threshold", "disagree_cycles") if isinstance(arb.get(k), int | float)}
+    return ArbiterParams(**kw)
+
+
+def run_chain(
+    scenario: Any, result: Any, model: Any, bus: bool = False, card: dict[str, Any] | None = None
+) -> ChainRun:
+    """The full estimator (TDNN + Dugoff NLS, with a Brush NLS beside it) over one simulated scenario."""
     from sim_bridge.frames import samples
     from trfcd.estimation.pipeline import Estimator
     from trfcd.params import load_vehicle
 
     vehicle = load_vehicle()  # the estimator knows only the data sheet, never the scenario's overrides
-    sim_vehicle = scenario.vehicle()
+    sim_vehicle = result.vehicle
     smp = _samples_from_bus(result) if bus else samples(result)
+    est = Estimator(
+        vehicle,
+        model=model,
+        nls_model="dugoff",
+        extra_nls=("brush",),
+        arbiter_params=arbiter_params_from_card(card or {}),
+    )
+    t_start = time.perf_counter()
+    rec = est.run(smp)
+    wall = time.perf_counter() - t_start
     n = len(smp)
-    est_d = Estimator(vehicle, model=model, nls_model="dugoff")
-    est_b = Estimator(vehicle, model=model, nls_model="brush")
-    keys = ("mu", "status", "confidence", "mu_tdnn", "mu_nls", "fy", "fz", "alpha")
-    rec = {k: np.empty((n, 4)) for k in keys}
-    mu_brush = np.empty((n, 4))
-    status_b = np.empty((n, 4))
-    step_us = np.empty(n)
-    for i, s in enumerate(smp):
-        t0 = time.perf_counter()
-        e = est_d.step(s)
-        step_us[i] = (time.perf_counter() - t0) * 1e6
-        for k in keys:
-            rec[k][i] = getattr(e, k)
-        eb = est_b.step(s)
-        mu_brush[i] = eb.mu_nls
-        status_b[i] = eb.status
     truth = result.truth
     m = sim_vehicle.body.mass_kg * sim_vehicle.body.gravity_m_s2
     L = sim_vehicle.body.wheelbase_m
     front = m * sim_vehicle.body.b_m / (2 * L)
     rear = m * sim_vehicle.body.a_m / (2 * L)
-    t = np.asarray(result.t, dtype=float)
+    t = np.asarray(result.t, dtype=float)[:n]
+    status = rec["status"].astype(int)
     return ChainRun(
         name=scenario.name,
         t=t - t[0],
         mu_true=np.asarray(truth["mu"], dtype=float)[:n],
-        mu={"tdnn": rec["mu_tdnn"], "nls_dugoff": rec["mu_nls"], "nls_brush": mu_brush},
+        mu={"tdnn": rec["mu_tdnn"], "nls_dugoff": rec["mu_nls"], "nls_brush": rec["mu_nls_brush"]},
         mu_published=rec["mu"],
-        status=rec["status"].astype(int),
-        status_brush=status_b.astype(int),
+        status=status,
+        status_brush=status,  # one arbiter: both NLS variants start at the same alpha threshold crossing
         confidence=rec["confidence"],
         fy=rec["fy"],
         fz=rec["fz"],
@@ -292,7 +304,7 @@ def run_chain(scenario: Any, result: Any, model: Any, bus: bool = False) -> Chai
         fz_true=np.asarray(truth["fz"], dtype=float)[:n],
         alpha_true=np.asarray(truth["alpha"], dtype=float)[:n],
         static_load_n=np.array([front, front, rear, rear]),
-        step_us=step_us,
+        step_us=np.full(n, wall / max(n, 1) * 1e6),
     )
 
 
@@ -321,7 +333,7 @@ def evaluate(
     for sc, res in tqdm(
         list(zip(scenarios, results)), desc="evaluate", unit="scenario", disable=not progress, leave=False
     ):
-        runs.append(run_chain(sc, res, model, bus=bus))
+        runs.append(run_chain(sc, res, model, bus=bus, card=card))
     report: dict[str, Any] = {"scenarios": {r.name: scenario_report(r) for r in runs}}
     fit = card.get("fit", {})
     report["tdnn_fit"] = {

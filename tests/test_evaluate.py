@@ -1,0 +1,128 @@
+"""trfcd evaluate: the scoring rules and the DESIGN.md JSON on a short simulated scenario."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+
+from trfcd import evaluate as ev
+from trfcd.estimation.types import WHEELS, Status
+
+H, S = int(Status.HOLD_LOW_EXCITATION), int(Status.TDNN)
+
+
+def test_rms_runs_from_each_wheels_first_active_cycle():
+    n = 100
+    truth = np.full((n, 4), 0.8)
+    est = np.full((n, 4), 0.5)  # mu0 while holding
+    status = np.full((n, 4), H)
+    status[40:, 0] = S  # fl active from cycle 40
+    est[40:, 0] = 0.8 + 0.1 * (-1.0) ** np.arange(60)  # +-0.1 around the truth
+    status[90:, 1] = int(Status.NLS_FALLBACK)  # fr active from 90: its held 0.5 counts from there on
+    status[95:, 1] = H  # ... and after it loses excitation again (held value still scored)
+    rms = ev.rms_from_first_active(est, truth, status)
+    assert rms[0] == pytest.approx(0.1)
+    assert rms[1] == pytest.approx(0.3)
+    assert rms[2] is None and rms[3] is None
+
+
+def test_confidence_analysis_bins_and_rank_correlation():
+    rng = np.random.default_rng(0)
+    n = 4000
+    conf = rng.uniform(0, 1, (n, 4))
+    err = rng.normal(0, 1, (n, 4)) * (0.2 * (1 - conf) + 0.01)  # error shrinks as confidence grows
+    run = ev.ChainRun(
+        name="x",
+        t=np.arange(n) * 0.01,
+        mu_true=np.full((n, 4), 0.8),
+        mu={m: np.zeros((n, 4)) for m in ev.METHODS},
+        mu_published=0.8 + err,
+        status=np.full((n, 4), S),
+        status_brush=np.full((n, 4), S),
+        confidence=conf,
+        fy=np.zeros((n, 4)),
+        fz=np.zeros((n, 4)),
+        alpha=np.zeros((n, 4)),
+        fy_true=np.zeros((n, 4)),
+        fz_true=np.zeros((n, 4)),
+        alpha_true=np.zeros((n, 4)),
+        static_load_n=np.full(4, 3000.0),
+        step_us=np.zeros(n),
+    )
+    out = ev.confidence_analysis([run])
+    rms = [b["rms"] for b in out["bins"]]
+    assert all(a > b for a, b in itertools.pairwise(rms))
+    assert sum(b["n"] for b in out["bins"]) == n * 4 == out["n"]
+    assert out["spearman_conf_vs_abs_error"] < -0.3
+
+
+SHORT = """
+name = "short_left_turn"
+duration_s = 4.0
+speed_m_s = 9.0
+seed = 3
+[steering]
+input = "road_wheel"
+unit = "deg"
+type = "constant"
+value = -14.0
+[mu]
+all = [[0.0, 0.9], [2.0, 0.6]]
+"""
+
+
+@pytest.fixture
+def tiny_model(tmp_path):
+    """A small (untrained, seeded) network in the shipped file format, with a model card."""
+    from trfcd.training.export import to_model
+    from trfcd.training.train import Network, Normalisation
+
+    rng = np.random.default_rng(0)
+    T, Hn = 50, 6
+    net = Network(
+        w1=rng.normal(0, 0.1, (Hn, 2 * T)),
+        b1=rng.normal(0, 0.1, Hn),
+        w2=rng.normal(0, 0.1, Hn),
+        b2=0.0,
+        norm=Normalisation(np.zeros(2 * T), np.r_[np.full(T, 0.5), np.full(T, 0.05)], 0.75, 0.45),
+        sign_canonical=True,
+    )
+    card = {"fit": {k: {"R": 0.9, "mse": 1e-3, "n": 10} for k in ("training", "validation", "test", "total")}}
+    path = tmp_path / "tdnn.npz"
+    to_model(net, {"fyfz": [-1.5, 1.5], "alpha": [-0.3, 0.3]}, card).save(path, card)
+    return path
+
+
+@pytest.mark.slow
+def test_evaluate_json_has_the_design_shape(tmp_path, tiny_model, capsys):
+    scen = tmp_path / "short_left_turn.toml"
+    scen.write_text(SHORT)
+    parser = __import__("argparse").ArgumentParser()
+    ev.add_arguments(parser)
+    args = parser.parse_args([str(scen), "--only", "--json", "--model", str(tiny_model), "--plots", str(tmp_path)])
+    assert ev.run(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report) >= {"scenarios", "tdnn_fit"}
+    sc = report["scenarios"]["short_left_turn"]
+    assert set(sc) == {"rms", "forces"}
+    assert set(sc["rms"]) == {"tdnn", "nls_dugoff", "nls_brush"}
+    assert set(sc["forces"]) == {"fy_rms_pct", "fz_rms_pct"}
+    for block in (*sc["rms"].values(), *sc["forces"].values()):
+        assert list(block) == list(WHEELS)
+        for v in block.values():
+            assert v is None or (isinstance(v, float) and math.isfinite(v) and v >= 0)
+    # a 14 deg left turn excites the front wheels: they are scored; mu stays within the DBC range
+    for m in ("tdnn", "nls_dugoff", "nls_brush"):
+        assert sc["rms"][m]["fl"] is not None and sc["rms"][m]["fl"] < 2.0
+    assert sc["forces"]["fz_rms_pct"]["fl"] < 25.0  # the EKF's Fz is in the right place (static load ~2.7 kN)
+    assert report["tdnn_fit"]["R"] == dict.fromkeys(("training", "validation", "test", "total"), 0.9)
+    assert "bins" in report["confidence"]
+    act = report["activation"]["short_left_turn"]["fl"]
+    assert act["start_s"] is not None and act["alpha_est_cross_s"] is not None
+    assert abs(act["start_s"] - act["alpha_est_cross_s"]) <= 0.55  # starts with the crossing (window fill)
+    for name in ("mu_short_left_turn.png", "forces_short_left_turn.png", "tdnn_error_histogram.png", "confidence.png"):
+        assert (tmp_path / name).stat().st_size > 5000
