@@ -43,6 +43,7 @@ log = logging.getLogger("trfcd.daemon")
 STATUS_EVERY_S = 15.0  # STATUS= and the INFO summary line
 SILENT_TIMEOUT_S = 0.05  # wall time without any frame before the timer closes cycles on bus-time estimates
 TIMER_PERIOD_S = 0.01
+LATE_US = 10_000.0  # a cycle whose frames went out more than one cycle after its closing frame is late
 SWITCH_INTERVAL_S = 0.0005  # GIL switch interval while running (see Daemon.run)
 
 
@@ -125,6 +126,14 @@ class Daemon:
         self._consumer_task: asyncio.Task[None] | None = None
         self.ready = asyncio.Event()
 
+    def _loop_exception(self, loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        """A bus read by the loop itself (SocketCAN: add_reader) raises in a loop callback when it fails."""
+        exc = context.get("exception")
+        if isinstance(exc, can.CanError | OSError) and self.link is not None and not self.link.down:
+            self.link.fail(exc)
+            return
+        loop.default_exception_handler(context)
+
     def stop(self) -> None:
         """Ask the daemon to stop (signal handlers, tests)."""
         self._stop.set()
@@ -184,6 +193,7 @@ class Daemon:
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
         _quiet_notifier_thread_errors()
+        loop.set_exception_handler(self._loop_exception)
         if self.notifier is None:
             from trfcd.io.sdnotify import SdNotifier
 
@@ -263,6 +273,9 @@ class Daemon:
                 if pipeline.feed(msg):
                     lat_us = (time.perf_counter() - t_in) * 1e6
                     health.last_cycle_us = lat_us
+                    if lat_us > LATE_US:
+                        health.late_cycles += 1
+                        health.dropped_cycles += 1
                     if latencies is not None:
                         latencies.append(lat_us)
                 n += 1

@@ -116,10 +116,11 @@ class BusSender:
         return False
 
     def _try(self, msg: can.Message) -> str:
-        """'ok', 'full' or 'error'."""
+        """'ok', 'full', 'down' (no bus: reconnecting) or 'error'."""
         bus = self.bus
         if bus is None:
-            return "error"
+            self.health.tx_bus_down += 1
+            return "down"
         try:
             bus.send(msg, timeout=0)
         except Exception as exc:
@@ -146,6 +147,9 @@ class BusSender:
                 sent += 1
                 continue
             entry[1] += 1
+            if result == "down":
+                self._pending.popleft()
+                continue
             if entry[1] >= self.retries or result == "error":
                 self._pending.popleft()
                 self.health.queue_drops += 1
@@ -160,6 +164,8 @@ class BusSender:
                     self._pending.popleft()
                     self.health.queue_drops += 1
                 self._pending.append([msg, 0])
+            elif result == "down":
+                pass  # counted as tx_bus_down; the bus is being reopened
             else:
                 self.health.queue_drops += 1
         return sent

@@ -64,7 +64,9 @@ class Health:
     queue_drops: int = 0  # frames given up after the bounded retries, plus rx overflow drops
     reconnects: int = 0
     bus_errors: int = 0
-    dropped_cycles: int = 0  # cycles whose estimate could not be produced or sent in time
+    dropped_cycles: int = 0  # cycles not processed within one cycle period (late) or whose estimate failed
+    late_cycles: int = 0  # of which late: frame in -> frames out took longer than the 10 ms cycle
+    tx_bus_down: int = 0  # frames not sent because the bus was down (reconnecting)
     input_faults: int = 0  # current Input mask of stale inputs
     last_cycle_us: float = 0.0  # processing time of the last cycle, frame in to frames out
     state: DaemonState = DaemonState.STARTING
@@ -94,6 +96,8 @@ class Health:
             "reconnects": self.reconnects,
             "bus_errors": self.bus_errors,
             "dropped_cycles": self.dropped_cycles,
+            "late_cycles": self.late_cycles,
+            "tx_bus_down": self.tx_bus_down,
             "last_cycle_us": round(self.last_cycle_us, 1),
         }
 
