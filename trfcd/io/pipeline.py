@@ -3,11 +3,14 @@
 They differ only in where frames come from (a bus, a log, the simulator) and in the sinks. Bus time drives it:
 the same frames give the same Samples and so the same Estimates, whatever the source.
 
-The NLS checker runs inside ``Estimator.step``, inline, once per cycle: the estimator engineer's budget for a full
-step (EKF + TDNN + NLS for 4 wheels) is well under the 10 ms cycle (see benchmarks/daemon_latency.py for the
-measured p50/p99 of the whole cycle on the virtual bus), so no worker is needed and no cycle is ever delayed by a
-result still in flight. A step that raises is counted as a dropped cycle, the estimator is reset, and a FAULT
-estimate goes out instead, so the consumers still see the cycle.
+The NLS checker runs inside ``Estimator.step``, inline, once per cycle, because the whole step fits the cycle
+budget: measured with benchmarks/daemon_latency.py on this 2-core machine shared with other jobs (load 3-4),
+``Estimator.step`` (EKF + TDNN + NLS, 4 wheels) took p50 0.7 ms, p99 1.2-5 ms, max 5-6 ms against the 10 ms cycle,
+and no cycle was lost. A worker would not help here: the NLS is many small numpy calls that hold the GIL, so a
+thread would still stall the loop, and a process would add an IPC hop to every cycle. If a step ever runs over, the
+cycle is counted late (health.late_cycles) and frames keep being read and queued meanwhile (bounded reader). A
+step that raises is counted as a dropped cycle, the estimator is reset, and a FAULT estimate goes out instead, so
+the consumers still see the cycle.
 """
 
 from __future__ import annotations
