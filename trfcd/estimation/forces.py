@@ -6,7 +6,8 @@ Two stages run every 10 ms cycle, in cascade:
    wheel loads are the corner force balance (static load + spring + damper + anti-roll bar) fused with the roll and
    pitch moment balances of the body accelerations and with the gyro. Outputs Fz (4) and the attitude (phi, theta)
    that the planar stage needs to take gravity out of the IMU's specific force. The loads also weigh the car:
-   the mass both stages use is sum(Fz) / g (a payload compresses the springs from their design position).
+   the mass both stages use is sum(Fz) / g and the CG position a = L Fz_rear / sum(Fz) (a payload compresses the
+   springs from their design position).
 2. `trfcd.estimation.planar.PlanarEKF` (15 states): u, v, r, the four wheel spins and the per-wheel Fx and Fy.
    Prediction: planar rigid body + wheel spin dynamics + the Dugoff tire at the fixed mu = 0.8 (paper);
    correction: IMU specific force (gravity removed through roll/pitch), yaw rate, GNSS velocity, wheel speeds.
@@ -38,6 +39,7 @@ __all__ = ["ForceObserver", "Forces"]
 
 MASS_TAU_S = 2.0  # low-pass of the mass estimate: slower than body heave/pitch (1.4 Hz), faster than loading
 MASS_RANGE = (0.7, 1.6)  # plausible mass / data-sheet mass (empty car with a light driver .. full payload)
+CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 
 
 def _nan4() -> np.ndarray:
@@ -71,40 +73,43 @@ class ForceObserver:
         self.planar = PlanarEKF(vehicle)
         self._failing = False
         self.resets = 0
-        self.mass_kg = vehicle.body.mass_kg  # estimated from the static loads (_update_mass)
+        self.mass_kg = vehicle.body.mass_kg  # weighed from the static loads (_weigh)
+        self.cg_a_m = vehicle.body.a_m  # CG to front axle, from the static front/rear split (_weigh)
 
     def reset(self) -> None:
         """Forget the state; the next step initialises from its measurements."""
         self.vertical.reset()
         self.planar.reset()
         self.mass_kg = self.vertical.m_nominal
+        self.cg_a_m = self.vertical.a
         self.planar.set_mass_scale(1.0)
+        self.planar.set_cg(self.cg_a_m)
         self.vertical.m = self.mass_kg
 
-    def _update_mass(self, sum_fz_n: float, dt_s: float, first: bool) -> None:
-        """The car's mass from its static weight on the springs: m = sum(Fz) / g, low-passed (MASS_TAU_S).
+    def _weigh(self, fz: np.ndarray, ax_m_s2: float, dt_s: float, first: bool) -> None:
+        """The car's mass and CG position from its static loads: m = sum(Fz) / g, a = L Fz_rear / sum(Fz).
 
         hz is measured from the data-sheet design position (BRIEF), so a payload shows as compression and the
-        loads include it; the planar balances (sum Fy = m a_y) and the moment balances then use the same mass.
-        On a flat road sum(Fz) = m g up to the body's heave acceleration, which the low-pass averages out.
+        loads include it; the planar balances (sum Fy = m a_y, the yaw moment) then use the same car. On a flat
+        road sum(Fz) = m g up to the body's heave acceleration, and the rear share is corrected for the pitch load
+        transfer h m a_x / L; the low-pass (MASS_TAU_S) averages the rest.
         """
-        m_nom = self.vertical.m_nominal
-        m_now = min(max(sum_fz_n / self.vertical.g, MASS_RANGE[0] * m_nom), MASS_RANGE[1] * m_nom)
+        vf = self.vertical
+        m_nom = vf.m_nominal
+        sum_fz = float(fz.sum())
+        m_now = min(max(sum_fz / vf.g, MASS_RANGE[0] * m_nom), MASS_RANGE[1] * m_nom)
+        L = vf.a + vf.b
+        rear = (float(fz[2] + fz[3]) - vf.h * m_now * ax_m_s2 / L) / max(sum_fz, 1.0)
+        a_now = L * min(max(rear, CG_RANGE[0]), CG_RANGE[1])
         if first:
-            self.mass_kg = m_now
+            self.mass_kg, self.cg_a_m = m_now, a_now
         else:
-            self.mass_kg += (dt_s / MASS_TAU_S) * (m_now - self.mass_kg)
-        self.vertical.m = self.mass_kg
+            k = dt_s / MASS_TAU_S
+            self.mass_kg += k * (m_now - self.mass_kg)
+            self.cg_a_m += k * (a_now - self.cg_a_m)
+        vf.m = self.mass_kg
         self.planar.set_mass_scale(self.mass_kg / m_nom)
-
-    def _invalid(self, why: str) -> Forces:
-        self.reset()
-        self.resets += 1
-        if not self._failing:
-            log.warning("force observer reset: %s", why)
-            self._failing = True
-        z = np.zeros(4)
-        return Forces(fx=z.copy(), fy=z.copy(), fz=self.vertical.Fz0.copy(), valid=False)
+        self.planar.set_cg(self.cg_a_m)
 
     def step(self, sample: Sample, dt_s: float) -> Forces:
         """Advance both filters by one cycle of dt_s seconds with the bus signals of `sample`."""
@@ -117,7 +122,7 @@ class ForceObserver:
         first = not (vf.initialised and pf.initialised)
         vf.step(hz, acc, gyro, dt_s, float(vel[0]))
         fz = vf.fz()
-        self._update_mass(float(fz.sum()), dt_s, first)
+        self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")

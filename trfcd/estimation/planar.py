@@ -143,6 +143,7 @@ class PlanarEKF:
         self.cda = 0.5 * body.air_density_kg_m3 * body.drag_area_m2
         a, b, c = body.a_m, body.b_m, body.half_track_m
         self.xw = np.array([a, a, -b, -b])  # wheel positions from the CG, body axes
+        self.wheelbase = a + b
         self.yw = np.array([-c, c, -c, c])
         self.rw = wheel.radius_m
         self.iw = wheel.inertia_kg_m2
@@ -213,6 +214,12 @@ class PlanarEKF:
         self._hvals = [0.0] * len(hidx)
         self._q_diag_flat = np.arange(N_STATE) * (N_STATE + 1)
         self.initialised = False
+
+    def set_cg(self, a_m: float) -> None:
+        """Move the CG: a_m from the front axle (the wheelbase is fixed); wheel positions follow."""
+        b_m = self.wheelbase - a_m
+        self.xw[:] = (a_m, a_m, -b_m, -b_m)
+        self._xw_l = self.xw.tolist()
 
     def set_mass_scale(self, scale: float) -> None:
         """Use mass and yaw inertia = data sheet x scale (a payload spread like the car's own mass)."""
