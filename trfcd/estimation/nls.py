@@ -100,6 +100,7 @@ class NlsFitter:
             p = self.pows
             self._dcoef = ((0, p, p[0] - 1.0), (0, p * (p - 1.0), p[0] - 2.0))
         self._rows_cache: dict[int, np.ndarray] = {}
+        self._off_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._arange_cache: dict[int, np.ndarray] = {}
         self._c_col = self.c_alpha[:, None]
 
@@ -108,6 +109,17 @@ class NlsFitter:
         if a is None:
             a = self._arange_cache[N] = np.arange(N)
         return a
+
+    def _offsets(self, W: int, N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = (W, N)
+        got = self._off_cache.get(key)
+        if got is None:
+            off = self._rows(W) * 1e4  # rows apart: breakpoints are clipped to 1e3 for the search
+            got = self._off_cache[key] = (off, (self.grid + off).ravel(), self._rows(W) * N)
+        return got
+
+    def _full_n(self, W: int, N: int) -> np.ndarray:
+        return np.full(W, N)
 
     def _rows(self, W: int) -> np.ndarray:
         rows = self._rows_cache.get(W)
@@ -118,7 +130,8 @@ class NlsFitter:
     def _samples(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray):
         """Per-sample weights, observed magnitudes y, model constants and breakpoints (all (W, N))."""
         w = fz > _FZ_MIN  # False for nan too
-        if not (w.all() and np.isfinite(alpha.sum() + fy.sum())):  # slow path only with bad samples
+        all_valid = bool(w.all() and np.isfinite(alpha.sum() + fy.sum()))
+        if not all_valid:  # slow path only with bad samples
             w &= np.isfinite(alpha) & np.isfinite(fy) & np.isfinite(fz)
             alpha = np.where(w, alpha, 0.0)
             fy = np.where(w, fy, 0.0)
@@ -265,9 +278,9 @@ class NlsFitter:
         piece = np.empty((W, N + G), dtype=np.intp)
         piece[:, :N] = self._arange(N)
         # grid pieces: number of breakpoints below each grid point, one searchsorted over rows offset apart
-        off = rows * 1e4
+        off, grid_off, row_n = self._offsets(W, N)
         flat = (np.minimum(bps, 1e3) + off).ravel()
-        piece[:, N:] = np.searchsorted(flat, (grid + off).ravel()).reshape(W, G) - rows * N
+        piece[:, N:] = np.searchsorted(flat, grid_off).reshape(W, G) - row_n
         inrange = (cand >= self.mu_min) & (cand <= self.mu_max)
         cpos = np.where(inrange, cand, 1.0)
         jc = self._peval(pc[rows, piece], cpos, pmin)
@@ -284,7 +297,7 @@ class NlsFitter:
         lo = np.concatenate([left, cstar], axis=1)
         hi = np.concatenate([cstar, right], axis=1)
         mid = 0.5 * (lo + hi)
-        pidx = np.searchsorted(flat, (mid + off).ravel()).reshape(W, 2) - rows * N
+        pidx = np.searchsorted(flat, (mid + off).ravel()).reshape(W, 2) - row_n
         c = pc[rows, pidx]  # (W, 2, P)
         (s1, f1, p1), (s2, f2, p2) = self._dcoef
         c1 = c[..., s1:] * f1  # J' and J'' as polynomials (zero terms dropped)
@@ -315,10 +328,15 @@ class NlsFitter:
         mu = np.where(better, x[rows, k], cstar)[:, 0]
         # residual and information at mu*, sample by sample (no cancellation)
         mag, d1 = self._mag_d1(mu[:, None], y, fzs, ct, bp, q)
-        res = np.where(w, mag - y, 0.0)
+        res = mag - y
+        if w.all():
+            n = self._full_n(W, N)
+        else:
+            res[~w] = 0.0
+            d1[~w] = 0.0
+            n = np.count_nonzero(w, axis=1)
         j = (res * res).sum(axis=1)
-        info = np.where(w, d1 * d1, 0.0).sum(axis=1)
-        n = np.count_nonzero(w, axis=1)
+        info = (d1 * d1).sum(axis=1)
         nf = np.maximum(n, 1.0)
         rms = np.sqrt(j / nf)
         # standard error of mu: sigma^2 / sum (dF/dmu)^2, sigma^2 = J / (n - 1); inf when nothing depends on mu
