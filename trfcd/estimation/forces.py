@@ -111,6 +111,16 @@ class ForceObserver:
         self.planar.set_mass_scale(self.mass_kg / m_nom)
         self.planar.set_cg(self.cg_a_m)
 
+    def _invalid(self, why: str) -> Forces:
+        """Reset both filters and report an invalid cycle (logged once per run of consecutive failures)."""
+        self.reset()
+        self.resets += 1
+        if not self._failing:
+            log.warning("force observer reset: %s", why)
+            self._failing = True
+        z = np.zeros(4)
+        return Forces(fx=z.copy(), fy=z.copy(), fz=self.vertical.Fz0.copy(), valid=False)
+
     def step(self, sample: Sample, dt_s: float) -> Forces:
         """Advance both filters by one cycle of dt_s seconds with the bus signals of `sample`."""
         acc, gyro, vel = sample.accel, sample.gyro, sample.velocity
