@@ -231,7 +231,8 @@ def test_simulated_scenario_through_the_real_observer():
     est = Estimator(VEHICLE, model=_model(np.random.default_rng(10), domain_alpha=(-0.3, 0.3)))
     out = est.run(sim_samples(res))
     st = out["status"]
-    assert np.all(st[60:] != Status.FAULT)
+    assert np.all(st[:49] == Status.INIT)  # incl. the observer's initialising cycle: not a fault
+    assert np.all(st != Status.FAULT)
     assert np.all(np.isin(st[-100:, :2], [Status.TDNN, Status.NLS_FALLBACK]))
     tr = res.truth
     # the chain sees the physics: left turn -> alpha > 0, Fy < 0 on the front wheels; filtered alpha near truth

@@ -209,8 +209,12 @@ class Estimator:
         x[0:4] = fy
         x[4:8] = fz
         x[8:12] = alpha
-        if not (forces.valid and np.isfinite(x.sum())):
-            arb.fault()
+        finite = bool(np.isfinite(x.sum()))
+        if not (forces.valid and finite):
+            if finite and self.fill == 0:
+                arb.init()  # the observer's initialising cycle at the start of the chain: not a fault
+            else:
+                arb.fault()
             self._last_forces = (fx, fy, fz)
             return self._estimate(t, sample.stale, fx, fy, fz)
         self._last_forces = (fx, fy, fz)
