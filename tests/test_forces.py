@@ -45,11 +45,17 @@ def test_static_car_gives_static_loads_and_no_horizontal_force():
     assert np.all(f.fy_std > 0)
 
 
-def test_uniform_compression_adds_spring_force():
-    """A payload compressing every corner by 10 mm adds k * 10 mm per wheel (the anti-roll bars do not act)."""
-    f = run(ForceObserver(VEH), [at_rest(np.full(4, 0.01))] * 200)[-1]
+def test_uniform_compression_adds_spring_force_and_weighs_the_payload():
+    """A payload compressing every corner by 10 mm adds k * 10 mm per wheel (the anti-roll bars do not act), and
+    the observer's mass and CG follow the loads (sum Fz / g; a = L Fz_rear / sum Fz)."""
+    obs = ForceObserver(VEH)
+    f = run(obs, [at_rest(np.full(4, 0.01))] * 200)[-1]
     k = np.array([VEH.suspension.spring_front_n_m] * 2 + [VEH.suspension.spring_rear_n_m] * 2)
     np.testing.assert_allclose(f.fz, STATIC + 0.01 * k, rtol=3e-3)
+    assert obs.mass_kg == pytest.approx(f.fz.sum() / G, rel=1e-3)
+    assert obs.mass_kg == pytest.approx(M + 0.01 * k.sum() / G, rel=5e-3)  # ~ +64 kg
+    assert obs.cg_a_m == pytest.approx(L * (f.fz[2] + f.fz[3]) / f.fz.sum(), rel=1e-3)
+    assert obs.cg_a_m > A  # the rear springs are stiffer: the payload sits behind the CG
 
 
 # ---- a steady left turn computed by hand (linear tires, bicycle equilibrium) -----------------------------------
