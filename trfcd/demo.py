@@ -2,7 +2,8 @@
 virtual bus, a live table per wheel, then the RMS summary and a PNG of mu against truth.
 
 Nothing here is demo-only logic: the daemon is the same Daemon class `trfcd --channel ...` runs, on python-can's
-`virtual` interface; the bridge is sim_bridge.bridge.publish. The table reads the estimates the daemon produced
+`virtual` interface; the bridge sends sim_bridge.frames.iter_cycles paced like
+sim_bridge.bridge.publish (with back-pressure, see _publish). The table reads the estimates the daemon produced
 (a sink) and the simulator's truth of the same cycle.
 """
 
@@ -87,8 +88,33 @@ class LiveTable:
         self._lines = len(rows)
 
 
+MAX_BACKLOG_FRAMES = 21  # 3 cycles: the bridge waits for the daemon rather than overflow it on a slow machine
+
+
+async def _publish(cycles: Any, bus: can.BusABC, speed: float, health: Any) -> int:
+    """The simulator bridge, paced by simulated time at `speed` x real time (as sim_bridge.bridge.publish), but
+    never more than MAX_BACKLOG_FRAMES ahead of the daemon: on a slow or busy machine the demo slows down instead
+    of dropping frames, so its table and RMS show the estimator, not an overloaded demo."""
+    loop = asyncio.get_running_loop()
+    sent = 0
+    wall0 = t_first = None
+    for frames in cycles:
+        if t_first is None:
+            t_first, wall0 = frames[0].timestamp, loop.time()
+        lag = 0.0
+        while sent - health.frames_in > MAX_BACKLOG_FRAMES:
+            await asyncio.sleep(0.001)
+            lag += 0.001
+        wall0 += lag  # keep the pace from here on rather than catch up in a burst
+        await asyncio.sleep(max(0.0, wall0 + (frames[0].timestamp - t_first) / speed - loop.time()))
+        for msg in frames:
+            bus.send(msg)
+            sent += 1
+    return sent
+
+
 async def _demo(args: argparse.Namespace) -> int:
-    from sim_bridge.bridge import publish
+    from sim_bridge.frames import iter_cycles
     from sim_bridge.scenario import load_scenario
     from sim_bridge.simulate import simulate
     from trfcd.daemon import Daemon
@@ -137,7 +163,7 @@ async def _demo(args: argparse.Namespace) -> int:
 
     refresher = asyncio.create_task(refresh())
     try:
-        sent = await publish(result, bridge_bus, speed=speed)
+        sent = await _publish(iter_cycles(result), bridge_bus, speed, daemon.health)
         # let the daemon drain what is queued (bounded wait)
         deadline = time.monotonic() + 2.0
         while daemon.health.cycles < result.n and time.monotonic() < deadline:
