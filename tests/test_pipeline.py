@@ -241,6 +241,25 @@ def test_simulated_scenario_through_the_real_observer():
     # the front tires are near saturation at mu 0.6: the NLS (Dugoff, model-mismatched) lands near the truth
     assert np.abs(out["mu_nls"][-100:, :2] - 0.6).mean() < 0.2
     assert np.all((out["confidence"] >= 0) & (out["confidence"] <= 1))
+    # on the chain's own windows, the NLS fitter finds scipy.optimize.least_squares' minimum
+    from scipy.optimize import least_squares
+
+    _, wa, wy, wz = est.windows()
+    fit = est.nls.fitter.fit(wa, wy, wz)
+    compared = 0
+    for w in range(4):
+        if not fit.mu_std[w] < 0.2:
+            continue
+        compared += 1
+        ref = min(
+            (
+                least_squares(lambda m, w=w: dugoff_fy(wa[w], wz[w], m[0], C_ALPHA[w]) - wy[w], [x0], bounds=(0.05, 2))
+                for x0 in (0.2, 0.7, 1.5)
+            ),
+            key=lambda r: r.cost,
+        )
+        assert fit.mu[w] == pytest.approx(ref.x[0], abs=1e-3)
+    assert compared >= 2
 
 
 def test_model_card_sets_arbiter_params(tmp_path):
