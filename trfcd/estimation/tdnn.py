@@ -117,7 +117,7 @@ class TdnnModel:
         self._w1_alpha = np.ascontiguousarray(w1n[:, T:].T)
         self._w2n = np.ascontiguousarray(self.W2[0] * self.y_std)  # (H,)
         self._b2n = float(self.b2[0] * self.y_std + self.y_mean)
-        self._bufs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._bufs: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def model_id(self) -> int:
@@ -128,9 +128,9 @@ class TdnnModel:
     def predict(self, window_fyfz: np.ndarray, window_alpha: np.ndarray) -> np.ndarray:
         """mu per wheel from (W, T) windows of Fy/Fz and alpha (rad), oldest first. Returns a new (W,) array."""
         W = window_fyfz.shape[0]
-        bufs = self._bufs.get(W)
-        if bufs is None:
-            bufs = self._bufs[W] = (np.empty((W, self.hidden)), np.empty((W, self.hidden)))
+        bufs = self._bufs
+        if bufs is None or bufs[0].shape[0] != W:  # preallocated for the usual 4 wheels; batches reallocate
+            bufs = self._bufs = (np.empty((W, self.hidden)), np.empty((W, self.hidden)))
         h, h2 = bufs
         np.matmul(window_fyfz, self._w1_fyfz, out=h)
         np.matmul(window_alpha, self._w1_alpha, out=h2)
@@ -143,7 +143,7 @@ class TdnnModel:
         out += self._b2n
         return out
 
-    def predict_batch(self, windows_fyfz: np.ndarray, windows_alpha: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    def predict_batch(self, windows_fyfz: np.ndarray, windows_alpha: np.ndarray, chunk: int = 16384) -> np.ndarray:
         """mu for many windows: (M, T), (M, T) -> (M,). Same arithmetic as `predict` (for training/evaluation)."""
         windows_fyfz = np.asarray(windows_fyfz, dtype=float)
         windows_alpha = np.asarray(windows_alpha, dtype=float)
