@@ -113,12 +113,15 @@ def run_one(scenario, vehicle) -> dict:
         est["fx"][k], est["fy"][k], est["fz"][k] = f.fx, f.fy, f.fz
         valid[k] = f.valid
     tr = res.truth
+    spin_s = res.meta.get("spin_s")
+    if spin_s is not None:  # the car spun out: forces after that are not a tire-estimation problem; score before
+        valid &= (res.t - res.t[0]) < float(spin_s)
     sim_v = res.vehicle
     L = sim_v.body.wheelbase_m
     mg = sim_v.body.mass_kg * sim_v.body.gravity_m_s2
     static = np.array([mg * sim_v.body.b_m / (2 * L)] * 2 + [mg * sim_v.body.a_m / (2 * L)] * 2)
-    peak_fy = np.abs(tr["fy"]).max(axis=0)
-    row = {"name": scenario.name, "valid_frac": float(valid.mean())}
+    peak_fy = np.abs(tr["fy"][valid]).max(axis=0)
+    row = {"name": scenario.name, "valid_frac": float(valid.mean()), "spin_s": spin_s}
     for key in ("fx", "fy", "fz"):
         err = est[key][valid] - tr[key][valid]
         row[f"{key}_rms_n"] = np.sqrt(np.mean(err**2, axis=0))
@@ -153,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                     k: dict(zip(WHEELS, np.round(r[k], 3).tolist()))
                     for k in ("fz_rms_n", "fz_rms_pct", "fy_rms_n", "fy_rms_pct", "fx_rms_n", "peak_fy_n")
                 }
+                | {"spin_s": r["spin_s"]}
                 for r in rows
             },
             "step_us": timing,
@@ -165,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         for key, unit in (("fz", "Fz"), ("fy", "Fy")):
             cells = "".join(f"{n:8.0f}N {p:4.1f}%" for n, p in zip(r[f"{key}_rms_n"], r[f"{key}_rms_pct"]))
-            print(f"{r['name'] if key == 'fz' else '':34s} {unit:6s}{cells}")
+            label = r["name"] if key == "fz" else ("" if r["spin_s"] is None else f"  (spun at {r['spin_s']:.1f} s)")
+            print(f"{label:34s} {unit:6s}{cells}")
     print(
         f"step (one ForceObserver.step, all four wheels): p50 {timing['p50']:.0f} us, p99 {timing['p99']:.0f} us, "
         f"max {timing['max']:.0f} us over {steps.size} steps (wall clock)"
