@@ -102,7 +102,7 @@ def test_holds_mu0_then_estimates_after_alpha_thres():
 def test_nls_recovers_mu_through_the_chain():
     # steady cornering on a Dugoff tire, slow steer sweep so the window spans a range of slip angles
     steer = -np.deg2rad(5.0) - np.deg2rad(2.0) * np.sin(np.linspace(0, 6 * np.pi, 600))
-    est = _est(observer=TireObserver(mu=[0.4, 0.6, 0.8, 1.0]))
+    est = _est(False, observer=TireObserver(mu=[0.4, 0.6, 0.8, 1.0]))  # False: no TDNN, NLS only
     out = est.run(_samples(600, steer))
     assert out["mu_nls"][-1, :2] == pytest.approx([0.4, 0.6], abs=0.01)  # front wheels saturate
     assert np.all(out["status"][-1, :2] == Status.NLS_FALLBACK)  # no TDNN model given
@@ -269,8 +269,8 @@ def test_model_card_sets_arbiter_params(tmp_path):
     )
     est = Estimator(VEHICLE, model=path, observer=TireObserver())
     assert est.arbiter.params.disagree_threshold == 0.07 and est.arbiter.params.disagree_cycles == 30
-    bad = _model(rng).save(tmp_path / "bad.npz", card={"arbiter": {"disagree_treshold": 0.07}})
-    with pytest.raises(ConfigError, match=r"arbiter\.disagree_treshold"):
+    bad = _model(rng).save(tmp_path / "bad.npz", card={"arbiter": {"disagree_cycles": 0.5, "selection": {"x": 1}}})
+    with pytest.raises(ConfigError, match=r"arbiter\.disagree_cycles"):
         Estimator(VEHICLE, model=bad, observer=TireObserver())
 
 

@@ -23,6 +23,7 @@ slip, filter and ring code path as `step`, with the TDNN and NLS skipped).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -50,14 +51,16 @@ MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral 
 _FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
 
 
-def resolve_model(model: TdnnModel | str | Path | None) -> TdnnModel | None:
-    """A TdnnModel from a model, a path, or None (the shipped trfcd/models/tdnn.npz).
+def resolve_model(model: TdnnModel | str | Path | bool | None) -> TdnnModel | None:
+    """A TdnnModel from a model, a path, or None (the shipped trfcd/models/tdnn.npz); False: no TDNN (NLS only).
 
     An explicit path that is missing or bad raises ConfigError. If the *default* file does not exist (no model
     shipped yet), a warning is logged and None is returned: the estimator then runs NLS-only (NLS_FALLBACK).
     """
     if isinstance(model, TdnnModel):
         return model
+    if model is False:
+        return None
     if model is None or str(model) == "":
         if not DEFAULT_MODEL_FILE.exists():
             log.warning("no TDNN model at %s: running NLS-only (status NLS_FALLBACK)", DEFAULT_MODEL_FILE)
@@ -67,12 +70,19 @@ def resolve_model(model: TdnnModel | str | Path | None) -> TdnnModel | None:
 
 
 class Estimator:
-    """The per-cycle friction estimator for one vehicle (see the module doc)."""
+    """The per-cycle friction estimator for one vehicle (see the module doc).
+
+    model: a TdnnModel, a weights path, None (the shipped trfcd/models/tdnn.npz; NLS-only with a warning if none
+    is shipped) or False (no TDNN: NLS only). arbiter_params: None = the model card's "arbiter" object, else
+    defaults. observer: the force observer (default trfcd.estimation.forces.ForceObserver(vehicle)); tests may pass
+    a stand-in with the same step/reset interface. extra_nls: further NLS models fitted on the same windows
+    (their mu appears in `run()` as mu_nls_<model>).
+    """
 
     def __init__(
         self,
         vehicle: VehicleParams,
-        model: TdnnModel | str | Path | None = None,
+        model: TdnnModel | str | Path | bool | None = None,
         nls_model: NlsModel = "dugoff",
         alpha_threshold_rad: float = float(np.deg2rad(1.0)),
         mu0: float = 0.5,
@@ -116,7 +126,10 @@ class Estimator:
             from trfcd.tomlconfig import load_dataclass
 
             where = card_path(self.model.path) if self.model.path else "<model card>"
-            arbiter_params = load_dataclass(ArbiterParams, self.model.card["arbiter"], file=where, prefix="arbiter")
+            # keys that are not ArbiterParams fields are the exporter's notes (e.g. how a threshold was chosen)
+            known = {f.name for f in dataclasses.fields(ArbiterParams)}
+            given = {k: v for k, v in self.model.card["arbiter"].items() if k in known}
+            arbiter_params = load_dataclass(ArbiterParams, given, file=where, prefix="arbiter")
         self.arbiter_params = arbiter_params or ArbiterParams()
         self.arbiter = Arbiter(self.c_alpha, self.alpha_threshold_rad, self.mu0, self.arbiter_params)
         T = self.taps
