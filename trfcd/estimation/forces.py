@@ -96,10 +96,11 @@ class ForceObserver:
         """
         vf = self.vertical
         m_nom = vf.m_nominal
-        sum_fz = float(fz.sum())
+        f0, f1, f2, f3 = fz.tolist()
+        sum_fz = f0 + f1 + f2 + f3
         m_now = min(max(sum_fz / vf.g, MASS_RANGE[0] * m_nom), MASS_RANGE[1] * m_nom)
         L = vf.a + vf.b
-        rear = (float(fz[2] + fz[3]) - vf.h * m_now * ax_m_s2 / L) / max(sum_fz, 1.0)
+        rear = (f2 + f3 - vf.h * m_now * ax_m_s2 / L) / max(sum_fz, 1.0)
         a_now = L * min(max(rear, CG_RANGE[0]), CG_RANGE[1])
         if first:
             self.mass_kg, self.cg_a_m = m_now, a_now

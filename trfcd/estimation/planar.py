@@ -82,6 +82,8 @@ FX = slice(7, 11)
 FY = slice(11, 15)
 N_MEAS = 9  # u, v, r, omega x4, f_x, f_y
 
+_TORQUE_BIT = int(Input.TORQUE)  # plain ints: IntFlag arithmetic costs ~3 us per operation
+_WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
 DT_TOL_S = 1e-6  # dt changes smaller than this reuse the cached F entries
 V_MIN_M_S = 1.0  # slip kinematics use at least this speed (standstill has no slip angle)
 KAPPA_MAX = 0.9
@@ -218,8 +220,8 @@ class PlanarEKF:
     def set_cg(self, a_m: float) -> None:
         """Move the CG: a_m from the front axle (the wheelbase is fixed); wheel positions follow."""
         b_m = self.wheelbase - a_m
-        self.xw[:] = (a_m, a_m, -b_m, -b_m)
-        self._xw_l = self.xw.tolist()
+        self._xw_l = [a_m, a_m, -b_m, -b_m]
+        self.xw = np.array(self._xw_l)
 
     def set_mass_scale(self, scale: float) -> None:
         """Use mass and yaw inertia = data sheet x scale (a payload spread like the car's own mass)."""
@@ -303,7 +305,7 @@ class PlanarEKF:
         d_l, t_l, fz_l = delta.tolist(), torque.tolist(), fz.tolist()
         xw_l, yw_l, ca_l = self._xw_l, self._yw_l, self._ca_l
         ax_corr = float(accel[0]) - g * math.sin(theta)  # yaw-frame a_x (gravity removed)
-        torque_stale = bool(stale & Input.TORQUE)
+        torque_stale = bool(stale & _TORQUE_BIT)
         dtm = dt / m
         dti = dt / izz
         cda = self.cda
@@ -464,7 +466,7 @@ class PlanarEKF:
 
         # correction: S = H P H^T + R, K = P H^T S^-1 (S is SPD: Cholesky solve)
         R = self.R
-        if stale & Input.WHEEL_SPEED:
+        if stale & _WHEEL_SPEED_BIT:
             R = R.copy()
             R[self._diag_omega, self._diag_omega] = 1e6  # a held wheel speed carries no information
         PHt = P @ H.T
