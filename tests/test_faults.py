@@ -47,10 +47,15 @@ async def test_silent_sensor_goes_stale_within_3_cycles_then_recovers(drive):
     # all four wheels, and the status frame names the input
     for e in run.estimates[silent[0] + 2 : silent[-1]]:
         assert list(e.status) == [Status.STALE_INPUT] * 4
-    faults = [
-        DB.decode_message(0x310, m.data)["input_faults"] for m in run.by_id(0x310) if _k(m.timestamp, t0) in silent
+    during = [
+        DB.decode_message(0x310, m.data, decode_choices=False)
+        for m in run.by_id(0x310)
+        if _k(m.timestamp, t0) in silent
     ]
-    assert Input.IMU_GYRO in faults[1:] and set(faults) <= {0, int(Input.IMU_GYRO)}
+    assert [x["input_faults"] for x in during[1:]] == [int(Input.IMU_GYRO)] * (len(during) - 1)
+    assert [x["daemon_state"] for x in during[1:]] == [2] * (
+        len(during) - 1
+    )  # DEGRADED while a required input is stale
     assert run.daemon.health.stale_inputs == 1
 
 

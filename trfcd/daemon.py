@@ -43,6 +43,7 @@ log = logging.getLogger("trfcd.daemon")
 STATUS_EVERY_S = 15.0  # STATUS= and the INFO summary line
 SILENT_TIMEOUT_S = 0.05  # wall time without any frame before the timer closes cycles on bus-time estimates
 TIMER_PERIOD_S = 0.01
+STATUS_FALLBACK_S = 0.25  # send TRFC_Status from the timer when no cycle sent one for this long
 LATE_US = 10_000.0  # a cycle whose frames went out more than one cycle after its closing frame is late
 SWITCH_INTERVAL_S = 0.0005  # GIL switch interval while running (see Daemon.run)
 
@@ -296,8 +297,8 @@ class Daemon:
             last_ts = self.pipeline.assembler.last_ts
             if last_ts is not None and silent >= self.silent_timeout_s:
                 self.pipeline.tick(last_ts + silent)
-            if self.can_out is not None and now - self._last_status_wall >= 0.1:
-                # no cycle sent a status frame for 100 ms: a bus silent since start-up, or the bus is down
+            if self.can_out is not None and now - self._last_status_wall >= STATUS_FALLBACK_S:
+                # no cycle sent a status frame (due every 100 ms): a bus silent since start-up, or the bus is down
                 state = DaemonState.DEGRADED if self.link.down or last_ts is None else self.health.state
                 if last_ts is None:
                     self.health.input_faults = 0x7F

@@ -14,9 +14,9 @@ from typing import IO, Any, Protocol
 
 import can
 
-from trfcd.estimation.types import CYCLE_S, WHEELS, Estimate, Sample, Status
+from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, WHEELS, Estimate, Sample, Status
 from trfcd.io.codec import OutputEncoder
-from trfcd.io.health import Health
+from trfcd.io.health import DaemonState, Health
 
 log = logging.getLogger("trfcd.outputs")
 
@@ -65,13 +65,17 @@ class CanOutput:
         self._n = 0
 
     def status_frame(self, timestamp: float = 0.0, state: int | None = None) -> can.Message:
+        """TRFC_Status from the health counters; RUNNING reads DEGRADED while a required input is stale."""
         h = self.health
+        st = int(h.state if state is None else state)
+        if st == DaemonState.RUNNING and h.input_faults & REQUIRED_INPUTS:
+            st = int(DaemonState.DEGRADED)
         return self.encoder.encode_status(
             cycle_time_ms=h.last_cycle_us / 1000.0,
             input_faults=h.input_faults,
             dropped_cycles=h.dropped_cycles,
             model_id=self.model_id,
-            daemon_state=int(h.state if state is None else state),
+            daemon_state=st,
             timestamp=timestamp,
         )
 
