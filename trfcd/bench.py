@@ -934,23 +934,33 @@ def model_card(model_path: Path | None = None) -> dict[str, Any] | None:
         return None
 
 
+def _num(*values: Any) -> float | None:
+    """The first value that is a finite number."""
+    for v in values:
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+            return float(v)
+    return None
+
+
 def training_from_card(card: dict[str, Any]) -> dict[str, Any]:
-    """Wall time and throughput of the training run that produced the shipped model, as its card records them."""
+    """Wall time of the training run that produced the shipped model (`trfcd train`: data generation through the
+    run-time chain, optimiser, threshold selection), as its card records it, and the test R it reached."""
     tr = card.get("training", {}) or {}
     fit = card.get("fit", {}) or {}
-    data = card.get("data", {}) or {}
+    timing = card.get("timing_s", {}) or {}
     out: dict[str, Any] = {"source": "model card trfcd/models/tdnn.json"}
-    out["wall_s"] = card.get("wall_seconds")
-    out["optimiser_s"] = tr.get("train_seconds")
-    out["data_s"] = card.get("data_seconds")
-    out["test_R"] = (fit.get("test") or {}).get("R")
-    n_train = (fit.get("training") or {}).get("n")
-    out["training_windows"] = n_train
+    out["wall_s"] = _num(card.get("training_seconds"), timing.get("total"), card.get("wall_seconds"))
+    out["optimiser_s"] = _num(timing.get("optimiser"), tr.get("train_seconds"))
+    out["data_s"] = _num(timing.get("data"), card.get("data_seconds"))
+    out["test_R"] = _num((fit.get("test") or {}).get("R"))
+    out["training_windows"] = (fit.get("training") or {}).get("n")
     out["stop_reason"] = tr.get("stop_reason")
-    out["best_iteration"] = tr.get("best_iteration")
-    out["data_windows"] = sum(int((fit.get(k) or {}).get("n") or 0) for k in ("training", "validation", "test")) or (
-        data.get("windows")
-    )
+    out["adam_epochs_run"] = tr.get("adam_epochs_run")
+    n, opt = out["training_windows"], out["optimiser_s"]
+    epochs = tr.get("adam_epochs_run")
+    if isinstance(n, int) and opt and isinstance(epochs, int):
+        # a floor: the Adam epochs alone (the L-BFGS iterations process the training set again, uncounted)
+        out["samples_per_s_floor"] = round(n * epochs / opt, 1)
     return out
 
 
@@ -1354,8 +1364,9 @@ def format_table(report: dict[str, Any]) -> str:
     if tr.get("card"):
         c = tr["card"]
         lines.append(
-            f"training (model card): {c.get('wall_s')} s wall ({c.get('optimiser_s')} s optimiser) to test R "
-            f"{c.get('test_R')}, {c.get('training_windows')} training windows"
+            f"training (model card): {_f(c.get('wall_s'), '.0f')} s wall for `trfcd train` ({_f(c.get('data_s'), '.0f')} "
+            f"s data, {_f(c.get('optimiser_s'), '.0f')} s optimiser) to test R {_f(c.get('test_R'), '.4f')} (paper: 7002 s, "
+            f"R 0.9406), {c.get('training_windows')} training windows"
         )
     if tr.get("timed_run"):
         t = tr["timed_run"]
@@ -1368,6 +1379,10 @@ def format_table(report: dict[str, Any]) -> str:
     for k, v in (report.get("errors") or {}).items():
         lines.append(f"not measured: {k}: {v}")
     return "\n".join(lines)
+
+
+def _f(v: float | None, spec: str) -> str:
+    return "n/a" if v is None else format(v, spec)
 
 
 def _x(r: float | None) -> str:
