@@ -92,3 +92,47 @@ def test_fuzzed_frames_are_counted_by_cause_and_never_raise(frames):
     for s in samples:
         for arr in (s.accel, s.gyro, s.velocity, s.omega, s.delta, s.hz, s.torque):
             assert all(math.isfinite(x) for x in arr)
+
+
+_PIPE: dict = {}
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(frame, min_size=1, max_size=80), st.integers(0, 2**32 - 1))
+def test_fuzzed_traffic_through_the_whole_pipeline(frames, seed):
+    """Random but decodable traffic through the real estimator and the CAN output: nothing escapes, every
+    cycle gives an estimate and its frames, and every frame out is well-formed."""
+    from tests.daemon_helpers import components
+    from trfcd.io.codec import check_crc
+    from trfcd.io.health import Health
+    from trfcd.io.outputs import CanOutput
+    from trfcd.io.pipeline import Pipeline
+
+    if "comps" not in _PIPE:
+        _PIPE["comps"] = components()
+    comps = _PIPE["comps"]
+    comps.estimator.reset()
+    health = Health()
+    out: list[can.Message] = []
+    estimates = []
+    pipe = Pipeline(comps.assembler(health), comps.estimator, [CanOutput(comps.encoder, out.extend, health)], health)
+    pipe.on_cycle = lambda est, sample: estimates.append(est)
+    gen = FrameGen()
+    for m in gen.cycles(5):
+        pipe.feed(m)
+    ts = T0 + 0.05
+    for frame_id, dlc, payload, kind, step in frames:
+        ts += step
+        if kind == "error":
+            msg = can.Message(timestamp=ts, is_error_frame=True, arbitration_id=frame_id)
+        else:
+            msg = can.Message(timestamp=ts, arbitration_id=frame_id, data=payload[:dlc], is_extended_id=False)
+        pipe.feed(msg)
+    pipe.flush()
+    assert len(estimates) == health.cycles
+    assert health.dropped_cycles == 0  # the estimator never raised on in-range values
+    assert all(check_crc(f.data) and f.dlc == 8 for f in out)
+    assert sum(f.arbitration_id == 0x300 for f in out) == health.cycles
+    for e in estimates:
+        assert all(0 <= int(s) <= 5 for s in e.status)
+        assert all((0.0 <= c <= 1.0) for c in e.confidence)
