@@ -392,11 +392,13 @@ class NlsEstimator:
         if do.any():
             f = self.fitter.fit(alpha_win, fy_win, fz_win)
             ok = do & np.isfinite(f.mu)
-            self.mu = np.where(ok, f.mu, self.mu)
-            self.residual_rms = np.where(ok, f.residual_rms, self.residual_rms)
-            self.mu_std = np.where(ok, f.mu_std, self.mu_std)
-            self.n = np.where(ok, f.n, self.n)
+            if ok.all():
+                self.mu, self.residual_rms, self.mu_std, self.n = f.mu, f.residual_rms, f.mu_std, f.n
+            else:
+                self.mu = np.where(ok, f.mu, self.mu)
+                self.residual_rms = np.where(ok, f.residual_rms, self.residual_rms)
+                self.mu_std = np.where(ok, f.mu_std, self.mu_std)
+                self.n = np.where(ok, f.n, self.n)
             self.fitted = ok
-        return NlsFit(
-            mu=self.mu.copy(), residual_rms=self.residual_rms.copy(), n=self.n.copy(), mu_std=self.mu_std.copy()
-        )
+        # the state arrays are replaced each cycle, never written in place, so the result may share them
+        return NlsFit(mu=self.mu, residual_rms=self.residual_rms, n=self.n, mu_std=self.mu_std)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,8 @@ DEFAULT_TAPS = 50
 FZ_MIN_N = 100.0  # Fy/Fz uses at least this load (a lifted wheel must not blow the ratio up)
 MAX_GAP_S = 0.5  # a longer gap in bus time restarts the observer, the filter and the windows
 MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral excitation
+
+_REQUIRED = int(REQUIRED_INPUTS)
 
 # ring channels
 _FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
@@ -141,6 +144,9 @@ class Estimator:
             self._dom_fyfz = _widen(m.domain_fyfz, margin)
             self._dom_alpha = _widen(m.domain_alpha, margin)
             self._dom_fz = None if m.domain_fz is None else _widen(m.domain_fz, margin)
+            self._dom_fyfz_t = tuple(self._dom_fyfz.tolist())
+            self._dom_alpha_t = tuple(self._dom_alpha.tolist())
+            self._dom_fz_t = None if self._dom_fz is None else tuple(self._dom_fz.tolist())
         self.features_only = False  # True: skip TDNN/NLS/arbiter (the training feature path)
         self.reset()
 
@@ -174,7 +180,7 @@ class Estimator:
             e.reset()
         self.arbiter.reset()
         self.mu_tdnn = np.full(4, self.mu0)
-        self.tdnn_active = np.zeros(4, dtype=bool)
+        self._tdnn_active = [False] * 4  # the wheel's slip has exceeded alpha_thres (TDNN output published from then)
         self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
         self.cycles = 0
         self.pushed = False  # this cycle's values entered the windows
@@ -188,8 +194,8 @@ class Estimator:
         self.fill = 0  # samples in the windows since the chain (re)started, up to taps
         self.segment = getattr(self, "segment", -1) + 1  # chain restarts so far (feature_windows splits on them)
         T = self.taps
-        self._exc_age = np.full(4, T, dtype=np.int64)  # cycles since |alpha| > alpha_thres
-        self._ood_age = np.full(4, T, dtype=np.int64)  # cycles since an input left the training domain
+        self._exc_age = [T] * 4  # cycles since |alpha| > alpha_thres, per wheel
+        self._ood_age = [T] * 4  # cycles since an input left the training domain, per wheel
         self._filtered = np.full(12, np.nan)
 
     def windows(self) -> np.ndarray:
@@ -203,17 +209,17 @@ class Estimator:
         self.pushed = False
         arb = self.arbiter
         t = float(sample.t)
-        if sample.stale & REQUIRED_INPUTS:
+        if int(sample.stale) & _REQUIRED:
             arb.stale()
             return self._estimate(t, sample.stale, *self._last_forces)
         dt = CYCLE_S if self._t_last is None else t - self._t_last
-        if not (dt > 0.0 and np.isfinite(dt)):
+        if not (dt > 0.0 and math.isfinite(dt)):
             dt = CYCLE_S
         elif dt > self.max_gap_s:
             log.info("gap of %.3f s in bus time: restarting the signal chain", dt)
             self._reset_chain()
             dt = CYCLE_S
-        self._t_last = t if np.isfinite(t) else self._t_last
+        self._t_last = t if math.isfinite(t) else self._t_last
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
         vel = sample.velocity
@@ -249,11 +255,16 @@ class Estimator:
         self._pos = p = (p + 1) % T
         self.pushed = True
         self.fill = min(self.fill + 1, T)
+        # per-wheel bookkeeping in python floats (cheaper than a dozen numpy calls on (4,) arrays)
         thr = self.alpha_threshold_rad
         if vel[0] < self.min_speed_m_s:
             # slow: eq. 1 divides by ~u, so velocity noise alone would look like slip; not excitation
             af = self._zeros4
-        self._exc_age = np.where(np.abs(af) > thr, 0, self._exc_age + 1)
+        afl = af.tolist()
+        exc_now = [abs(a) > thr for a in afl]
+        ages = self._exc_age
+        for i in range(4):
+            ages[i] = 0 if exc_now[i] else ages[i] + 1
         if self.features_only:
             return self._estimate(t, sample.stale, fx, fy, fz)
         if self.fill < T:
@@ -261,18 +272,27 @@ class Estimator:
             return self._estimate(t, sample.stale, fx, fy, fz)
         win = ring[:, :, p : p + T]
         wfz, wa = win[_FYFZ], win[_ALPHA]
-        excited = self._exc_age < T
-        self.tdnn_active |= np.abs(af) > thr
+        excited = np.array([a < T for a in ages])
+        act = self._tdnn_active
+        for i in range(4):
+            act[i] = act[i] or exc_now[i]
         m = self.model
         if m is not None:
-            s = canonical_sign(wa) if m.sign_canonical else 1.0
-            ood = _outside(s * fyfz, self._dom_fyfz) | _outside(s * af, self._dom_alpha)
-            if self._dom_fz is not None:
-                ood |= _outside(fzf, self._dom_fz)
-            self._ood_age = np.where(ood, 0, self._ood_age + 1)
-            in_domain = self._ood_age >= T
+            sg = canonical_sign(wa).tolist() if m.sign_canonical else (1.0, 1.0, 1.0, 1.0)
+            (flo, fhi), (alo, ahi) = self._dom_fyfz_t, self._dom_alpha_t
+            zl = fzf.tolist() if self._dom_fz_t is not None else None
+            oods = self._ood_age
+            for i, (q, a, si) in enumerate(zip(fyfz.tolist(), afl, sg)):
+                q *= si
+                a *= si
+                ood = not (flo <= q <= fhi and alo <= a <= ahi)
+                if zl is not None:
+                    zlo, zhi = self._dom_fz_t
+                    ood = ood or not zlo <= zl[i] <= zhi
+                oods[i] = 0 if ood else oods[i] + 1
+            in_domain = np.array([o >= T for o in oods])
             raw = m.predict(wfz, wa)
-            self.mu_tdnn = np.where(self.tdnn_active, raw, self.mu0)
+            self.mu_tdnn = np.where(act, raw, self.mu0)
         else:
             in_domain = np.zeros(4, dtype=bool)
             self.mu_tdnn = np.full(4, np.nan)
@@ -401,10 +421,6 @@ def _widen(dom: np.ndarray, margin: float) -> np.ndarray:
         return np.array([lo, hi])
     w = (hi - lo) * margin
     return np.array([lo - w, hi + w])
-
-
-def _outside(x: np.ndarray, dom: np.ndarray) -> np.ndarray:
-    return (x < dom[0]) | (x > dom[1])
 
 
 __all__ = ["Estimator", "Status", "feature_windows", "resolve_model"]
