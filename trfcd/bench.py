@@ -863,6 +863,67 @@ async def run_daemon_on_bus(sched: Schedule, drain_s: float = 0.5) -> BusRun:
     return BusRun(sent_ns, out_ns, handed.ns, wall, stats.get("sent", 0), health, internal, stats.get("late", 0))
 
 
+def daemon_breakdown(log_path: Path, n_cycles: int = 3000) -> dict[str, Any]:
+    """Mean CPU us per cycle of each stage of the daemon's per-cycle work, run synchronously in this thread on the
+    recorded drive: decode alone (InputDecoder.decode, 7 frames), assemble (CycleAssembler.feed incl. decode),
+    Estimator.step, encode (CanOutput.frames_for: 4 wheel frames, TRFC_Status every 10th cycle), and send (python-can
+    virtual bus with one receiver: it deep-copies every frame per receiver; socketcan would be one syscall each)."""
+    import can
+
+    from trfcd.io.health import Health
+    from trfcd.io.outputs import CanOutput
+
+    cycles, _ = _input_cycles(log_path, n_cycles)
+    _, comp = _components()
+    health = Health()
+    asm = comp.assembler(health)
+    est = comp.estimator
+    channel = f"trfcd-bench-bd-{os.getpid()}-{time.monotonic_ns()}"
+    tx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    rx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    pending: list[Any] = []
+    out = CanOutput(comp.encoder, pending.extend, health, model_id=comp.model_id)
+    clock = time.thread_time_ns
+    tot = dict.fromkeys(("decode", "assemble", "step", "encode", "send"), 0)
+    n = 0
+    try:
+        with gc_off():
+            for frames in cycles:
+                t0 = clock()
+                for msg in frames:
+                    with contextlib.suppress(Exception):
+                        comp.decoder.decode(msg)
+                t1 = clock()
+                samples = []
+                for msg in frames:
+                    samples += asm.feed(msg)
+                t2 = clock()
+                tot["decode"] += t1 - t0
+                tot["assemble"] += t2 - t1
+                for sample in samples:
+                    t2 = clock()
+                    e = est.step(sample)
+                    t3 = clock()
+                    pending.clear()
+                    out.on_estimate(e, sample)
+                    t4 = clock()
+                    for m in pending:
+                        tx.send(m, timeout=0)
+                    t5 = clock()
+                    tot["step"] += t3 - t2
+                    tot["encode"] += t4 - t3
+                    tot["send"] += t5 - t4
+                    n += 1
+                while rx.recv(0) is not None:  # keep the receiver's queue short (untimed)
+                    pass
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    res: dict[str, Any] = {k: round(v / max(n, 1) / 1e3, 1) for k, v in tot.items()}
+    res["cycles"] = n
+    return res
+
+
 def measure_cycle(log_path: Path, n_cycles: int) -> tuple[dict[str, Any], BusRun]:
     """2. The daemon's cycle latency at real time (100 cycles/s, 7 frames each) on an otherwise idle virtual bus."""
     sched = make_schedule(log_path, n_cycles, speed=1.0)
@@ -1200,6 +1261,11 @@ def run_bench(
         log_path, rec_s = log_path
         detail["drive_log"] = {"path": str(log_path), "recorded_now_s": round(rec_s, 1)}
         if "cycle" in want:
+            bd = _try(
+                report, errors, "daemon_breakdown", lambda: daemon_breakdown(log_path, 500 if plan.quick else 3000)
+            )
+            if bd:
+                detail["daemon_breakdown_mean_us"] = bd
             r = _try(report, errors, "cycle", lambda: measure_cycle(log_path, plan.cycle_n))
             if r:
                 stats, run = r
@@ -1342,6 +1408,13 @@ def format_table(report: dict[str, Any]) -> str:
             f"to frames handed to the daemon's bus p50 {cyc['handed_to_bus_us']['p50']} / p99 "
             f"{cyc['handed_to_bus_us']['p99']} us; in-daemon (frame dequeued -> frames sent) p50 "
             f"{cyc['internal_us']['p50']} / p99 {cyc['internal_us']['p99']} us"
+        )
+    dbd = det.get("daemon_breakdown_mean_us") or {}
+    if dbd:
+        lines.append(
+            f"daemon work per cycle, mean CPU us ({dbd.get('cycles')} cycles, one thread, no bus wait): assemble "
+            f"{dbd['assemble']} (of which decode {dbd['decode']}), step {dbd['step']}, encode {dbd['encode']}, "
+            f"virtual-bus send {dbd['send']}"
         )
     rp = det.get("replay")
     if rp:
