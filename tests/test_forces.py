@@ -132,6 +132,9 @@ def test_steady_turn_matches_hand_computed_forces():
     np.testing.assert_allclose(f.fy[2:].sum(), truth["fy"][2:].sum(), rtol=0.02)
     np.testing.assert_allclose(f.fy, truth["fy"], rtol=0.06)
     np.testing.assert_allclose(f.fx, truth["fx"], atol=25.0)
+    # filtered u, v, r: v within 0.01 m/s (a tenth of the GNSS noise; the hand case's tires are linear, Dugoff's
+    # at mu 0.8 start to saturate, so the filter trades a little v for consistent forces)
+    np.testing.assert_allclose(f.velocity, [sample.velocity[0], sample.velocity[1], sample.gyro[2]], atol=1e-2)
 
 
 def test_mirrored_turn_gives_mirrored_forces():

@@ -54,6 +54,8 @@ class Forces:
     alpha > 0, i.e. to the left in a left turn). fz: normal load, + pressing the tire on the road.
     valid: False on a reset cycle (non-finite input/state) and on the initialising cycle.
     fz_std, fy_std: the filters' 1-sigma (N).
+    velocity: the planar filter's u (m/s), v (m/s), r (rad/s): GNSS fused with the accelerometer and gyro; its v
+    RMS error is 1.1-2x smaller than the raw GNSS v's on the simulator (a candidate input for eq. 1's slip angles).
     """
 
     fx: np.ndarray
@@ -62,6 +64,7 @@ class Forces:
     valid: bool
     fz_std: np.ndarray = field(default_factory=_nan4)
     fy_std: np.ndarray = field(default_factory=_nan4)
+    velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
 class ForceObserver:
@@ -145,4 +148,5 @@ class ForceObserver:
             valid=not first,
             fz_std=vf.fz_std(),
             fy_std=np.sqrt(np.maximum(pf.P.diagonal()[FY], 0.0)),
+            velocity=pf.x[0:3].copy(),
         )

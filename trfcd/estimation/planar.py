@@ -31,7 +31,9 @@ Prediction model (dt = 10 ms):
 
 Process noise Q (per step)      | value                                    | reason
 --------------------------------|------------------------------------------|-----------------------------------------
-u, v                            | 0.01 m/s                                 | unmodelled: pitch/roll coupling, bank
+u, v                            | 3e-3 m/s                                 | the accelerometer pins the kinematics;
+                                |                                          | left: road bank/grade (1 % = 0.1 m/s^2),
+                                |                                          | which GNSS then corrects in ~0.3 s
 r                               | 1e-3 rad/s                               | unmodelled aligning moments
 omega_i                         | 0.05 rad/s                               | wheel bearing/brake drag, radius change
 Fx_i                            | 40 N + 5 % of the torque force           | motor torque error (1 %), rolling resist.
@@ -89,7 +91,7 @@ V_MIN_M_S = 1.0  # slip kinematics use at least this speed (standstill has no sl
 KAPPA_MAX = 0.9
 
 # Process noise (1 sigma per step), see the table above.
-SIGMA_UV_M_S = 0.01
+SIGMA_UV_M_S = 0.003
 SIGMA_R_RAD_S = 1e-3
 SIGMA_OMEGA_RAD_S = 0.05
 SIGMA_FX_N = 40.0
