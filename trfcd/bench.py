@@ -585,16 +585,22 @@ def measure_replay(log_path: Path) -> dict[str, Any]:
     from trfcd.replay import iter_log, replay
 
     _, comp = _components()
+    keep: list[Any] = []
+    n_read = 0
     t0 = time.perf_counter()
-    frames = list(iter_log(log_path))
+    for msg in iter_log(log_path):
+        n_read += 1
+        if len(keep) < 70_000:
+            keep.append(msg)
     read_s = time.perf_counter() - t0
     dec = comp.decoder
     t0 = time.perf_counter()
-    for msg in frames:
+    for msg in keep:
         with contextlib.suppress(Exception):
             dec.decode(msg)
     decode_s = time.perf_counter() - t0
-    del frames
+    n_decoded = len(keep)
+    keep.clear()
     _, comp = _components()  # a fresh estimator
     res = replay(log_path, comp, keep=False)
     return {
@@ -605,8 +611,8 @@ def measure_replay(log_path: Path) -> dict[str, Any]:
         "wall_s": round(res.wall_s, 3),
         "x_realtime": round(res.x_realtime, 2),
         "frames_per_s": round(res.stats.frames / res.wall_s, 1) if res.wall_s > 0 else None,
-        "read_only_frames_per_s": round(res.stats.frames / read_s, 1) if read_s > 0 else None,
-        "decode_only_frames_per_s": round(res.stats.frames / decode_s, 1) if decode_s > 0 else None,
+        "read_only_frames_per_s": round(n_read / read_s, 1) if read_s > 0 else None,
+        "decode_only_frames_per_s": round(n_decoded / decode_s, 1) if decode_s > 0 else None,
         "bad_frames": dict(res.health.bad_frames),
     }
 
