@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sim_bridge.frames import iter_frames
-from tests.daemon_helpers import STATUS_ID, TRFC_IDS, has_real_model, run_live, short_drive
+from tests.daemon_helpers import STATUS_ID, TRFC_IDS, components, has_real_model, run_live, short_drive
 from trfcd.config import DEFAULT_DBC_FILE
 from trfcd.estimation.types import Status
 from trfcd.io.codec import check_crc
@@ -89,3 +89,24 @@ def test_unopenable_interface_is_one_line_with_a_hint():
     assert len(lines) == 1 and "Traceback" not in proc.stderr  # (log lines, e.g. "no TDNN model", may precede)
     assert lines[0].startswith("trfcd: cannot open CAN interface socketcan channel vcan0")
     assert "ip link add dev vcan0 type vcan" in lines[0]
+
+
+def test_settings_precedence_cli_then_config_then_python_can(monkeypatch):
+    """--interface/--channel win over [bus], which wins over python-can's own config (CAN_INTERFACE/CAN_CHANNEL)."""
+    from trfcd.config import BusConfig, Config
+    from trfcd.daemon import Daemon
+    from trfcd.io.bus import open_bus
+
+    cfg = Config(bus=BusConfig(interface="virtual", channel="from-config"))
+    comps = components()
+    assert Daemon(cfg, components=comps).channel == "from-config"
+    d = Daemon(cfg, interface="virtual", channel="from-cli", components=comps)
+    assert (d.interface, d.channel) == ("virtual", "from-cli")
+    # nothing given: python-can resolves its environment (and config file)
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "from-env")
+    bus = open_bus()
+    try:
+        assert bus.channel_info == "Virtual bus channel from-env"
+    finally:
+        bus.shutdown()
