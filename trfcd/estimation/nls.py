@@ -179,6 +179,7 @@ class NlsFitter:
         wf, y, fz, ct, bps = srt[0], srt[1], srt[2], srt[3], srt[4]
         W, N = y.shape
         P = self.pows.size
+        pc = np.empty((W, N + 1, P))
         c0 = ct - y
         if dug:
             q = srt[5]
@@ -187,26 +188,43 @@ class NlsFitter:
             wa = wf * (bps > self.mu_min)
             wy = wa * y
             wfz = wa * fz
-            wq = wa * q
-            above = np.stack((wy * y, -2.0 * wfz * y, wfz * fz + 2.0 * q * wy, -2.0 * wfz * q, wq * q), axis=-1)
-            below = (wf * c0 * c0)[..., None]  # linear: (C t - y)^2, power 0
-            a_cols, b_cols = slice(0, 5), slice(0, 1)
+            above = np.empty((W, N, 5))
+            np.multiply(wy, y, out=above[..., 0])
+            np.multiply(wfz, -2.0 * y, out=above[..., 1])
+            np.multiply(wfz, fz, out=above[..., 2])
+            above[..., 2] += 2.0 * q * wy
+            np.multiply(wfz, -2.0 * q, out=above[..., 3])
+            np.multiply(wa * q, q, out=above[..., 4])
+            # suffix sums over samples j..N-1 (a cumsum of the reversed samples, written reversed into pieces)
+            np.cumsum(above[:, ::-1], axis=1, out=pc[:, N - 1 :: -1])
+            pc[:, N] = 0.0
+            # linear samples past their breakpoint: (C t - y)^2 at power 0, prefix sums
+            pc[:, 1:, 0] += np.cumsum(wf * c0 * c0, axis=1)
         else:
             # sliding: (Fz mu - y)^2 (powers 0..2); past k: (c0 - P v + Q v^2)^2 with v = 1/mu, c0 = C t - y,
             # P = 3 k^2 Fz, Q = k^3 Fz (powers -4..0). Column i holds power i - 4.
-            wy = wf * y
-            above = np.stack((wy * y, -2.0 * wy * fz, wf * fz * fz), axis=-1)
             wb = wf * (bps < self.mu_max)  # samples sliding over the whole range need no Laurent part
             k2fz = bps * bps * fz
             Pc = 3.0 * k2fz
             Qc = k2fz * bps
             wc0 = wb * c0
             wQ = wb * Qc
-            below = np.stack((wQ * Qc, -2.0 * wQ * Pc, wb * Pc * Pc + 2.0 * wc0 * Qc, -2.0 * wc0 * Pc, wc0 * c0), -1)
-            a_cols, b_cols = slice(4, 7), slice(0, 5)
-        pc = np.zeros((W, N + 1, P))
-        np.cumsum(below, axis=1, out=pc[:, 1:, b_cols])
-        pc[:, :N, a_cols] += np.cumsum(above[:, ::-1], axis=1)[:, ::-1]
+            below = np.empty((W, N, 5))
+            np.multiply(wQ, Qc, out=below[..., 0])
+            np.multiply(wQ, -2.0 * Pc, out=below[..., 1])
+            np.multiply(wb * Pc, Pc, out=below[..., 2])
+            below[..., 2] += 2.0 * wc0 * Qc
+            np.multiply(wc0, -2.0 * Pc, out=below[..., 3])
+            np.multiply(wc0, c0, out=below[..., 4])
+            pc[:, 0, :5] = 0.0
+            np.cumsum(below, axis=1, out=pc[:, 1:, :5])
+            pc[:, :, 5:] = 0.0
+            wy = wf * y
+            above = np.empty((W, N, 3))
+            np.multiply(wy, y, out=above[..., 0])
+            np.multiply(wy, -2.0 * fz, out=above[..., 1])
+            np.multiply(wf * fz, fz, out=above[..., 2])
+            pc[:, :N, 4:] += np.cumsum(above[:, ::-1], axis=1)[:, ::-1]
         return pc, bps
 
     def _peval(self, coef: np.ndarray, x: np.ndarray, pmin: float) -> np.ndarray:
