@@ -110,28 +110,47 @@ def time_calls(
     fn: Callable[..., Any],
     warmup: int = 200,
     info: dict[str, Any] | None = None,
+    per_call_cpu: bool = False,
 ) -> np.ndarray:
     """Durations (ns) of ``fn(*make_args(i))`` for i in range(n); the argument set-up is not timed.
 
     The first `warmup` calls (on the first arguments) are run untimed; the GC is off in the timed loop. `info`
     (if given) gets the mean wall time per call and this thread's mean CPU time per loop iteration (us): on a
-    shared machine a wall mean well above the CPU mean means the process was waiting for a core.
+    shared machine a wall mean well above the CPU mean means the process was waiting for a core. With
+    `per_call_cpu` (for calls of 100 us and more: the thread clock costs ~0.4 us a read) `info["cpu_us"]` gets the
+    percentiles of each call's own CPU time, which other processes do not inflate.
     """
     for i in range(min(warmup, n)):
         fn(*make_args(i))
     out = np.empty(n, dtype=np.int64)
+    cpu_calls = np.empty(n if per_call_cpu else 0, dtype=np.int64)
     clock = time.perf_counter_ns
+    tclock = time.thread_time_ns
     with gc_off():
-        cpu0 = time.thread_time_ns()
-        for i in range(n):
-            args = make_args(i)
-            t0 = clock()
-            fn(*args)
-            out[i] = clock() - t0
-        cpu = time.thread_time_ns() - cpu0
+        cpu0 = tclock()
+        if per_call_cpu:
+            for i in range(n):
+                args = make_args(i)
+                c0 = tclock()
+                t0 = clock()
+                fn(*args)
+                out[i] = clock() - t0
+                cpu_calls[i] = tclock() - c0
+        else:
+            for i in range(n):
+                args = make_args(i)
+                t0 = clock()
+                fn(*args)
+                out[i] = clock() - t0
+        cpu = tclock() - cpu0
     if info is not None and n:
         info["wall_mean_us"] = round(float(out.mean()) / 1e3, 2)
         info["cpu_mean_us"] = round(cpu / n / 1e3, 2)  # includes the (untimed) argument set-up
+        if per_call_cpu:
+            info["cpu_us"] = percentiles_us(cpu_calls)
+            cpu_sink = info.pop("_cpu_ns_sink", None)
+            if cpu_sink is not None:
+                cpu_sink.append(cpu_calls)
     return out
 
 
@@ -310,7 +329,7 @@ def measure_nls(
 ) -> tuple[dict[str, float], np.ndarray]:
     """``fitter.fit(alpha, fy, fz)`` on (4, 50) windows: trfcd's NLS, all four wheels per call."""
     a, fy, fz = data.alpha, data.fy, data.fz
-    ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), fitter.fit, info=info)
+    ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), fitter.fit, info=info, per_call_cpu=True)
     return percentiles_us(ns), ns
 
 
@@ -375,7 +394,9 @@ def measure_nls_scipy(
         mu_hist[i] = ref.mu  # 2 small copies (< 1 us) next to a fit of several ms
         cost_hist[i] = ref.cost
 
-    ns = time_calls(idx.size, lambda i: (i, a[idx[i]], fy[idx[i]], fz[idx[i]]), call, warmup=0, info=info)
+    ns = time_calls(
+        idx.size, lambda i: (i, a[idx[i]], fy[idx[i]], fz[idx[i]]), call, warmup=0, info=info, per_call_cpu=True
+    )
     n_cmp = close = not_worse = 0
     for j in range(0, idx.size, max(1, idx.size // 500)):
         i = idx[j]
@@ -408,6 +429,7 @@ def measure_step(
     for s in data.samples[0][:300]:
         warm.step(s)
     chunks = []
+    cpu_arrays: list[np.ndarray] = []
     cpu_us = 0.0
     left = n_max if n_max is not None else data.cycles
     for smp in data.samples:
@@ -416,13 +438,16 @@ def measure_step(
         est = Estimator(data.vehicle, model=model)
         smp = smp[:left]
         left -= len(smp)
-        part: dict[str, Any] = {}
-        chunks.append(time_calls(len(smp), lambda i, smp=smp: (smp[i],), est.step, warmup=0, info=part))
+        part: dict[str, Any] = {"_cpu_ns_sink": cpu_arrays}
+        chunks.append(
+            time_calls(len(smp), lambda i, smp=smp: (smp[i],), est.step, warmup=0, info=part, per_call_cpu=True)
+        )
         cpu_us += part.get("cpu_mean_us", 0.0) * len(smp)
     ns = np.concatenate(chunks) if chunks else np.zeros(0, dtype=np.int64)
     if info is not None and ns.size:
         info["wall_mean_us"] = round(float(ns.mean()) / 1e3, 2)
         info["cpu_mean_us"] = round(cpu_us / ns.size, 2)
+        info["cpu_us"] = percentiles_us(np.concatenate(cpu_arrays))
     return percentiles_us(ns), ns
 
 
@@ -1387,6 +1412,16 @@ def format_table(report: dict[str, Any]) -> str:
         mc = f"{d['wall_mean_us']:.0f}/{d['cpu_mean_us']:.0f}" if "cpu_mean_us" in d else ""
         lines.append(
             f"{label:<30} {n!s:>6} {v['p50']:>9.1f} {v['p99']:>9.1f} {v['max']:>9.1f} {mc:>13}  {target} {mark}".rstrip()
+        )
+    cpu_rows = [
+        (label, (det.get(dkey) or {}).get("cpu_us"))
+        for _, label, dkey in rows
+        if isinstance((det.get(dkey) or {}).get("cpu_us"), dict)
+    ]
+    if cpu_rows:
+        lines.append(
+            "same calls in thread CPU time (not inflated by other processes): "
+            + "; ".join(f"{lab} p50 {c['p50']:.0f} / p99 {c['p99']:.0f} / max {c['max']:.0f} us" for lab, c in cpu_rows)
         )
     rat = report.get("ratios", {})
     lines.append("")
