@@ -130,8 +130,10 @@ class Daemon:
     def _loop_exception(self, loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
         """A bus read by the loop itself (SocketCAN: add_reader) raises in a loop callback when it fails."""
         exc = context.get("exception")
-        if isinstance(exc, can.CanError | OSError) and self.link is not None and not self.link.down:
-            self.link.fail(exc)
+        from_reader = "_on_message_available" in repr(context.get("handle"))
+        if (isinstance(exc, can.CanError) or (from_reader and isinstance(exc, OSError))) and self.link is not None:
+            if not self.link.down:
+                self.link.fail(exc)
             return
         loop.default_exception_handler(context)
 
@@ -254,6 +256,7 @@ class Daemon:
             for sig in installed:
                 loop.remove_signal_handler(sig)
             sys.setswitchinterval(switch_interval)
+            loop.set_exception_handler(None)
         return 0
 
     async def _consume(self) -> None:
