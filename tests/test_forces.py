@@ -259,3 +259,20 @@ def test_held_wheel_speed_is_not_used():
     run(obs2, [sample] * 200)
     out2 = run(obs2, [dataclasses.replace(held, stale=0)] * 50)
     assert max(np.max(np.abs(f.fx - truth["fx"])) for f in out2) > 10 * dev
+
+
+def test_missing_torque_degrades_gracefully():
+    """Torque is not a required input: with the message stale (values held at 0), the drive force of the driven
+    (rear) wheels comes from the body's x balance, shared equally, and nothing blows up."""
+    sample, truth = steady_turn()
+    obs = ForceObserver(VEH)
+    held = dataclasses.replace(sample, torque=np.zeros(4), stale=int(Input.TORQUE))
+    out = run(obs, [held] * 500)
+    assert obs.resets == 0 and all(f.valid for f in out[1:])
+    assert np.isfinite(obs.planar.P).all() and np.all(np.linalg.eigvalsh(obs.planar.P) > 0)
+    np.testing.assert_allclose(out[-1].fx, truth["fx"], atol=40.0)
+    np.testing.assert_allclose(out[-1].fy, truth["fy"], rtol=0.06)
+    # fresh again: back to the wheel balance without a reset
+    back = run(obs, [sample] * 100)
+    assert obs.resets == 0 and back[-1].valid
+    np.testing.assert_allclose(back[-1].fx, truth["fx"], atol=25.0)

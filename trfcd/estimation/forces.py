@@ -15,8 +15,8 @@ Two stages run every 10 ms cycle, in cascade:
 The state vectors and the reason for every noise value are tabulated in the two modules' docstrings (README-ready).
 Only `Sample` (bus signals) enters; simulator truth never does.
 
-A non-finite input, state or covariance resets both filters; that cycle reports ``valid=False`` (logged once per
-run of consecutive failures). The first cycle after a reset initialises from the measurements and is also
+A non-finite input, state or covariance resets both filters; that cycle reports ``valid=False`` (logged once, and
+again only after QUIET_CYCLES clean cycles). The first cycle after a reset initialises from the measurements and is also
 ``valid=False``.
 """
 
@@ -39,6 +39,7 @@ __all__ = ["ForceObserver", "Forces"]
 
 MASS_TAU_S = 2.0  # low-pass of the mass estimate: slower than body heave/pitch (1.4 Hz), faster than loading
 MASS_RANGE = (0.7, 1.6)  # plausible mass / data-sheet mass (empty car with a light driver .. full payload)
+QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
 CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 
 
@@ -75,6 +76,7 @@ class ForceObserver:
         self.vertical = VerticalEKF(vehicle)
         self.planar = PlanarEKF(vehicle)
         self._failing = False
+        self._clean = 0
         self.resets = 0
         self.mass_kg = vehicle.body.mass_kg  # weighed from the static loads (_weigh)
         self.cg_a_m = vehicle.body.a_m  # CG to front axle, from the static front/rear split (_weigh)
@@ -116,12 +118,13 @@ class ForceObserver:
         self.planar.set_cg(self.cg_a_m)
 
     def _invalid(self, why: str) -> Forces:
-        """Reset both filters and report an invalid cycle (logged once per run of consecutive failures)."""
+        """Reset both filters and report an invalid cycle (logged once, then again after QUIET_CYCLES clean cycles)."""
         self.reset()
         self.resets += 1
         if not self._failing:
-            log.warning("force observer reset: %s", why)
+            log.warning("force observer reset: %s (further resets logged after %d clean cycles)", why, QUIET_CYCLES)
             self._failing = True
+        self._clean = 0
         z = np.zeros(4)
         return Forces(fx=z.copy(), fy=z.copy(), fz=self.vertical.Fz0.copy(), valid=False)
 
@@ -140,7 +143,9 @@ class ForceObserver:
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")
-        self._failing = False
+        self._clean += 1
+        if self._clean >= QUIET_CYCLES:
+            self._failing = False
         return Forces(
             fx=pf.x[FX].copy(),
             fy=pf.x[FY].copy(),

@@ -96,7 +96,8 @@ SIGMA_R_RAD_S = 1e-3
 SIGMA_OMEGA_RAD_S = 0.05
 SIGMA_FX_N = 40.0
 SIGMA_FX_REL = 0.05
-SIGMA_FX_STALE_N = 100.0  # Fx random walk per step while the torque signal is held
+SIGMA_FX_STALE_N = 100.0  # common drive-force change per step while the torque signal is held
+BETA_EQUAL_SHARE = 0.1  # per step: driven wheels' Fx pulled to their mean while the torque is unknown
 SIGMA_MU = 0.3
 MU_CORRELATION = 0.8  # mu errors are mostly common to the four wheels (one road)
 SIGMA_C_REL = 0.25
@@ -187,6 +188,12 @@ class PlanarEKF:
         self._qdiag[R_] = SIGMA_R_RAD_S**2
         self._qdiag[OMEGA] = SIGMA_OMEGA_RAD_S**2
         self._dt = -1.0
+        self._torque_stale = False
+        drive = vehicle.drivetrain.driven
+        self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
+        self._driven_idx = [i for i in range(4) if self._driven_l[i]]
+        self._driven_arr = np.array(self._driven_l, dtype=float)
+        self._driven_outer = np.outer(self._driven_arr, self._driven_arr) * (1.0 - (1.0 - BETA_EQUAL_SHARE) ** 2)
         self._xw_l = self.xw.tolist()
         self._yw_l = self.yw.tolist()
         self._ca_l = self.c_alpha.tolist()
@@ -218,6 +225,18 @@ class PlanarEKF:
         self._hvals = [0.0] * len(hidx)
         self._q_diag_flat = np.arange(N_STATE) * (N_STATE + 1)
         self.initialised = False
+
+    def _equal_share(self, fxs: list[float], fx_new: list[float]) -> None:
+        """Torque unknown: the driven wheels' Fx relax to their mean (one motor command, equal split); F rows."""
+        idx = self._driven_idx
+        mean = sum(fxs[i] for i in idx) / len(idx)
+        b = BETA_EQUAL_SHARE
+        F = self.F
+        for i in idx:
+            fx_new[i] = fxs[i] + b * (mean - fxs[i])
+            for j in idx:
+                F[7 + i, 7 + j] = b / len(idx)
+            F[7 + i, 7 + i] = 1.0 - b + b / len(idx)
 
     def set_cg(self, a_m: float) -> None:
         """Move the CG: a_m from the front axle (the wheelbase is fixed); wheel positions follow."""
@@ -267,7 +286,9 @@ class PlanarEKF:
         F = self.F
         F[:] = 0.0
         F[np.arange(7), np.arange(7)] = 1.0  # u, v, r, omega (variable entries are overwritten each step)
-        F[np.arange(3, 7), self._diag_fx] = -dt * self.rw / self.iw  # I_w domega/dt = -R Fx + ...
+        # I_w domega/dt = T - R Fx - M_roll (no coupling on driven wheels while their torque is unknown)
+        unknown = self._driven_arr if self._torque_stale else np.zeros(4)
+        F[np.arange(3, 7), self._diag_fx] = (1.0 - unknown) * (-dt * self.rw / self.iw)
 
     # ---- filter ---------------------------------------------------------------------------------------------
     def step(
@@ -287,7 +308,8 @@ class PlanarEKF:
         """One predict + correct cycle (SI units; arrays of 4 in wheel order fl fr rl rr).
 
         stale: `Input` bits of held (not fresh) inputs. A held wheel speed is not used as a measurement; with a
-        held torque the Fx prior (the wheel balance) is switched off and Fx is a free random walk.
+        held torque the wheel balance is switched off (the Fx prior and the spin dynamics) and Fx is a random walk
+        that only the body balances inform.
 
         The per-wheel model (slip kinematics, Dugoff prior and its analytic Jacobian, body forces) is written in
         scalar Python on purpose: a numpy call on a 4-element array costs ~1 us of overhead, ~20x the arithmetic,
@@ -296,8 +318,11 @@ class PlanarEKF:
         if not self.initialised:
             self.initialise(vel, gyro, omega, delta, torque, fz)
             return
-        if abs(dt - self._dt) > DT_TOL_S:  # bus-time differences jitter in the last bits
+        torque_stale = bool(stale & _TORQUE_BIT)
+        if abs(dt - self._dt) > DT_TOL_S or torque_stale != self._torque_stale:  # dt jitters in the last bits
+            self._torque_stale = torque_stale
             self._set_dt(dt)
+            self.Q[FX, FX] = 0.0
         x = self.x
         m, izz, rw, iw, g = self.m, self.izz, self.rw, self.iw, self.g
         mu, c_sig, sig_y, sig_x = self.mu, self.c_sigma, self.sigma_y, self.sigma_x
@@ -306,8 +331,8 @@ class PlanarEKF:
         oms, fxs, fys = xs[3:7], xs[7:11], xs[11:15]
         d_l, t_l, fz_l = delta.tolist(), torque.tolist(), fz.tolist()
         xw_l, yw_l, ca_l = self._xw_l, self._yw_l, self._ca_l
+        driven = self._driven_l
         ax_corr = float(accel[0]) - g * math.sin(theta)  # yaw-frame a_x (gravity removed)
-        torque_stale = bool(stale & _TORQUE_BIT)
         dtm = dt / m
         dti = dt / izz
         cda = self.cda
@@ -373,11 +398,13 @@ class PlanarEKF:
             # relaxation (first-order lag in distance) of Fy and of Fx
             beta_y = 1.0 - math.exp(-dt * vxg / sig_y)
             beta_x = 1.0 - math.exp(-dt / (iw * vxg / (rw * rw * c_sig) + sig_x / vxg))
-            if torque_stale:
-                beta_x = 0.0
+            unknown = torque_stale and driven[i]  # a held torque signal: undriven wheels keep T = 0
+            ti = 0.0 if torque_stale else t_l[i]
+            if unknown:
+                beta_x = 0.0  # replaced below by the equal-share relaxation between driven wheels
             # wheel balance: I_w domega/dt = T - R Fx - M_roll; quasi-static Fx prior
             m_roll = f_roll_rw * fz_l[i] * math.tanh(2.0 * oms[i])
-            fx_qs = (t_l[i] - m_roll - (iw / rw) * ax_corr) / rw
+            fx_qs = (ti - m_roll - (iw / rw) * ax_corr) / rw
             # body forces (yaw frame) and yaw moment
             fxi, fyi = fxs[i], fys[i]
             fxb = fxi * cdi - fyi * sdi
@@ -386,7 +413,10 @@ class PlanarEKF:
             sfy += fyb
             mz += xi * fyb - yi * fxb
             # new states
-            om_new[i] = oms[i] + (dt / iw) * (t_l[i] - rw * fxi - m_roll)
+            if unknown:  # unknown torque: the spin says nothing about Fx (omega is a random walk)
+                om_new[i] = oms[i]
+            else:
+                om_new[i] = oms[i] + (dt / iw) * (ti - rw * fxi - m_roll)
             fx_new[i] = fxi + beta_x * (fx_qs - fxi)
             fy_new[i] = fyi + beta_y * (fy_dug - fyi)
             # F entries, in the order of self._f_idx
@@ -407,13 +437,15 @@ class PlanarEKF:
             w2 = 1.0 - (1.0 - beta_y) ** 2
             smu[i] = SIGMA_MU * math.sqrt(w2) * dfy_dmu
             qfy[i] = ((SIGMA_C_REL * dfy_dc) ** 2 + SIGMA_FY_FLOOR_N**2) * w2 + smu[i] * smu[i]
-            if torque_stale:
-                qfx[i] = SIGMA_FX_STALE_N**2
+            if unknown:
+                qfx[i] = SIGMA_FX_N**2 * (1.0 - (1.0 - BETA_EQUAL_SHARE) ** 2)
             else:
-                qfx[i] = (SIGMA_FX_N + (SIGMA_FX_REL / rw) * abs(t_l[i])) ** 2 * (1.0 - (1.0 - beta_x) ** 2)
+                qfx[i] = (SIGMA_FX_N + (SIGMA_FX_REL / rw) * abs(ti)) ** 2 * (1.0 - (1.0 - beta_x) ** 2)
         fvals[44:50] = (1.0 - dtm * 2.0 * cda * abs(u), dt * r, dt * v, -dt * r, 1.0, -dt * u)
         F = self.F
         F.flat[self._f_idx] = fvals
+        if torque_stale:
+            self._equal_share(fxs, fx_new)
         # state prediction x = f(x)
         x[:] = [
             u + dt * (v * r + sfx / m),
@@ -429,6 +461,8 @@ class PlanarEKF:
         qd = self._qdiag
         qd[7:15] = qfx + qfy
         Q.flat[self._q_diag_flat] = qd  # the Fy diagonal: independent part + the full mu part
+        if torque_stale:  # the drive force of the driven wheels moves together (one motor command)
+            Q[FX, FX] = SIGMA_FX_STALE_N**2 * self._driven_outer + np.diag(qfx)
         P = F @ self.P @ F.T + Q
 
         # measurement model h(x) and its Jacobian H (rows 0..6 are constant selections)
