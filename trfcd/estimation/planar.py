@@ -28,6 +28,9 @@ Prediction model (dt = 10 ms):
   ~ 6 ms at 20 m/s, stiffer than the 10 ms step (an explicit EKF would oscillate), and the wheel balance measures Fx
   more directly than any slip model. Torque is drive (+) and brake (-), so braking is covered too.
 - m and Izz are the data sheet's scaled by the mass the observer weighs from the static loads (forces.py).
+- Held inputs (Sample.stale): a held wheel speed is not a measurement; with the torque held (not required by the
+  pipeline), undriven wheels keep T = 0, the driven wheels' spins are decoupled and their Fx share the drive force
+  equally (one motor command), which the x balance then measures.
 
 Process noise Q (per step)      | value                                    | reason
 --------------------------------|------------------------------------------|-----------------------------------------
