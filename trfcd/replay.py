@@ -148,8 +148,9 @@ def replay(
     out_csv: str | Path | None = None,
     log_out: str | Path | None = None,
     keep: bool = True,
+    progress: bool = False,
 ) -> ReplayResult:
-    """Run the pipeline over a log; returns the estimates (if `keep`) and the counts."""
+    """Run the pipeline over a log; returns the estimates (if `keep`) and the counts (`progress`: a tqdm bar)."""
     health = Health()
     sinks: list[Any] = []
     recorder = EstimateRecorder()
@@ -163,13 +164,22 @@ def replay(
         sinks.append(CanOutput(components.encoder, writer, health, model_id=components.model_id))
     pipeline = Pipeline(components.assembler(health), components.estimator, sinks, health)
     stats = LogStats()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(unit=" frames", unit_scale=True, desc=Path(path).name, file=sys.stderr)
     t0 = time.perf_counter()
     try:
-        for msg in iter_log(path, stats):
+        for n, msg in enumerate(iter_log(path, stats), 1):
             pipeline.feed(msg)
+            if bar is not None and n % 5000 == 0:
+                bar.update(5000)
         pipeline.flush()
     finally:
         pipeline.close()
+        if bar is not None:
+            bar.close()
         if writer is not None:
             writer.close()
     wall = time.perf_counter() - t0
@@ -281,7 +291,7 @@ def run(args: argparse.Namespace) -> int:
     config_file = args.config or (DEFAULT_CONFIG_FILE if DEFAULT_CONFIG_FILE.exists() else None)
     components = build_components(cfg, config_file=config_file, dbc=args.dbc)
     keep = bool(args.plot or args.truth)
-    res = replay(args.log, components, out_csv=args.out, log_out=args.log_out, keep=keep)
+    res = replay(args.log, components, out_csv=args.out, log_out=args.log_out, keep=keep, progress=sys.stderr.isatty())
     h, st = res.health, res.stats
     bad = ", ".join(f"{k} {v}" for k, v in sorted(h.bad_frames.items())) or "none"
     _out(
