@@ -98,14 +98,6 @@ class CycleAssembler:
         """Bus time of the last frame (re-based), None before the first."""
         return self._last_ts
 
-    @property
-    def open_cycle_t(self) -> float | None:
-        """Bus time of the open cycle, None when no cycle is open."""
-        return None if self._open_k is None else self._t(self._open_k)
-
-    def cycle_time(self, k: int) -> float:
-        return self._t(k)
-
     def feed(self, msg: can.Message) -> list[Sample]:
         """One received frame; returns the Samples it closed (usually none or one; more after a gap)."""
         health = self.health

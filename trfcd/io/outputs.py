@@ -157,17 +157,6 @@ class CandumpWriter:
         self._writer.stop()
 
 
-class FanOut:
-    """Several transmit callables as one (e.g. the bus and a --log-out writer)."""
-
-    def __init__(self, *targets: Callable[[list[can.Message]], Any]) -> None:
-        self.targets = targets
-
-    def __call__(self, frames: list[can.Message]) -> None:
-        for target in self.targets:
-            target(frames)
-
-
 class EstimateRecorder:
     """Keeps every estimate in memory (replay plots, demo summary, tests)."""
 
