@@ -250,15 +250,6 @@ def _samples_from_bus(result: Any) -> list[Any]:
     return out
 
 
-def arbiter_params_from_card(card: dict[str, Any]) -> Any:
-    """The arbiter tuning the model card carries (the data-chosen disagreement threshold), else the defaults."""
-    from trfcd.estimation.arbiter import ArbiterParams
-
-    arb = card.get("arbiter") or {}
-    kw = {k: arb[k] for k in ("disagree_threshold", "disagree_cycles") if isinstance(arb.get(k), int | float)}
-    return ArbiterParams(**kw)
-
-
 def run_chain(
     scenario: Any, result: Any, model: Any, bus: bool = False, card: dict[str, Any] | None = None
 ) -> ChainRun:
@@ -270,13 +261,8 @@ def run_chain(
     vehicle = load_vehicle()  # the estimator knows only the data sheet, never the scenario's overrides
     sim_vehicle = result.vehicle
     smp = _samples_from_bus(result) if bus else samples(result)
-    est = Estimator(
-        vehicle,
-        model=model,
-        nls_model="dugoff",
-        extra_nls=("brush",),
-        arbiter_params=arbiter_params_from_card(card or {}),
-    )
+    # arbiter tuning as at run time: from the model card's "arbiter" object (the data-chosen threshold)
+    est = Estimator(vehicle, model=model, nls_model="dugoff", extra_nls=("brush",))
     t_start = time.perf_counter()
     rec = est.run(smp)
     wall = time.perf_counter() - t_start

@@ -40,11 +40,11 @@ G = 9.81
 class DatasetRecipe:
     """Everything that determines the data set (its hash names the cache entry). Angles rad, speeds m/s, times s."""
 
-    n_scenarios: int = 110
-    duration_s: float = 20.0
+    n_scenarios: int = 300
+    duration_s: float = 16.0
     seed: int = 0
     taps: int = 50
-    stride: int = 3
+    stride: int = 4
     alpha_threshold_rad: float = math.radians(1.0)
     alpha_max_rad: float = 0.25  # windows with any |alpha| beyond this are dropped (spin-outs, off any tire chart)
     mirror: bool = True
@@ -52,7 +52,7 @@ class DatasetRecipe:
     speed_range_m_s: tuple[float, float] = (6.0, 30.0)
     max_steer_rad: float = math.radians(26.0)
     perturb_vehicle: bool = True
-    workers: int = 1
+    workers: int = 2
 
     def key(self) -> str:
         d = asdict(self)
@@ -71,6 +71,7 @@ class ScenarioFeatures:
     fz: np.ndarray  # filtered estimated Fz, N
     valid: np.ndarray  # (N,) the cycle entered the run-time windows (observer valid, inputs finite)
     segment: np.ndarray | None = None  # (N,) signal-chain restarts so far; a window never spans two
+    sat_true: np.ndarray | None = None  # (N,4) |Fy| / (mu Fz) of the truth: a diagnostic, never a network input
 
 
 @dataclass
@@ -86,11 +87,13 @@ class Dataset:
     weight: np.ndarray
     recipe: DatasetRecipe
     fz: np.ndarray = field(default_factory=lambda: np.zeros(0))  # filtered Fz at the window's last cycle, N
+    sat: np.ndarray = field(default_factory=lambda: np.zeros(0))  # true |Fy|/(mu Fz) there (diagnostic only)
     scenario_names: list[str] = field(default_factory=list)
     scenario_splits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     n_cycles: int = 0
     scenario_kinds: dict[str, int] = field(default_factory=dict)
     mu_hist: dict[str, int] = field(default_factory=dict)
+    source: dict[str, str] = field(default_factory=dict)  # which simulator/estimator code made the features
 
     def subset(self, mask: np.ndarray) -> Dataset:
         """The windows where mask is true (same recipe and scenario bookkeeping)."""
@@ -105,6 +108,7 @@ class Dataset:
             mirrored=self.mirrored[m],
             weight=self.weight[m],
             fz=self.fz[m] if self.fz.size else self.fz,
+            sat=self.sat[m] if self.sat.size else self.sat,
         )
 
     @property
@@ -126,6 +130,18 @@ class Dataset:
             "mu": [float(self.y.min()), float(self.y.max())],
         }
 
+    def saturation_share(self) -> dict[str, float]:
+        """Share of windows by how close the tire works to its limit (truth |Fy| / (mu Fz) at the last cycle)."""
+        s = self.sat[np.isfinite(self.sat)] if self.sat.size else np.zeros(0)
+        if not s.size:
+            return {}
+        return {
+            "below_0.5": float(np.mean(s < 0.5)),
+            "0.5-0.8": float(np.mean((s >= 0.5) & (s < 0.8))),
+            "0.8-0.95": float(np.mean((s >= 0.8) & (s < 0.95))),
+            "0.95_and_above": float(np.mean(s >= 0.95)),
+        }
+
     def card(self) -> dict[str, Any]:
         counts = {name: int(np.sum(self.split == k)) for k, name in enumerate(("training", "validation", "test"))}
         scen = {
@@ -142,8 +158,10 @@ class Dataset:
             "windows_per_split": counts,
             "manoeuvres": self.scenario_kinds,
             "mu_levels_in_windows": self.mu_hist,
+            "saturation_share": self.saturation_share(),
             "inputs": "estimator chain (EKF forces -> Fy/Fz, eq. 1 alpha -> 5 Hz low-pass), never simulator truth",
             "excluded_scenarios": list(EVALUATION_SCENARIOS),
+            "source": self.source,
         }
 
 
@@ -267,16 +285,20 @@ def _monotone(pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
 
 
 MANOEUVRES = ("constant", "ramp", "ramp_down", "sine", "slalom", "lane_change", "steps", "straight")
-MANOEUVRE_P = (0.30, 0.14, 0.06, 0.13, 0.09, 0.09, 0.15, 0.04)
+MANOEUVRE_P = (0.40, 0.14, 0.03, 0.10, 0.07, 0.07, 0.16, 0.03)
 
 
 def _vehicle_overrides(rng: np.random.Generator) -> dict[str, Any]:
-    """Perturb the simulated car away from the data sheet the estimator uses (nested vehicle.toml keys)."""
+    """Perturb the simulated car away from the data sheet the estimator uses (nested vehicle.toml keys).
+
+    Body (mass, CG height, inertias) always; the tire's Magic Formula shape (C, E, cornering stiffness c1) in half
+    the scenarios, by amounts a real tire differs from its data sheet (wear, pressure, temperature).
+    """
 
     def f(lo: float, hi: float) -> float:
         return float(np.round(rng.uniform(lo, hi), 4))
 
-    return {
+    out: dict[str, Any] = {
         "body": {
             "mass_kg": 1100.0 * f(0.88, 1.15),
             "cg_height_m": 0.5 * f(0.85, 1.2),
@@ -284,14 +306,12 @@ def _vehicle_overrides(rng: np.random.Generator) -> dict[str, Any]:
             "ixx_kg_m2": 337.5 * f(0.85, 1.15),
             "iyy_kg_m2": 1350.0 * f(0.85, 1.15),
         },
-        "tire": {
-            "lateral": {
-                "C": 1.30 * f(0.92, 1.08),
-                "E": f(-0.9, 0.2),
-                "stiffness_c1": 15.0 * f(0.88, 1.12),
-            }
-        },
     }
+    if rng.random() < 0.5:
+        out["tire"] = {
+            "lateral": {"C": 1.30 * f(0.95, 1.05), "E": -0.5 + f(-0.25, 0.25), "stiffness_c1": 15.0 * f(0.92, 1.08)}
+        }
+    return out
 
 
 def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe) -> tuple[dict[str, Any], str]:
@@ -304,7 +324,7 @@ def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe)
     mid = min(max(16.0, lo), hi)  # most of the data where a stable car can be held at the limit
     speed = float(np.round(rng.uniform(lo, mid) if rng.random() < 0.6 else rng.uniform(mid, hi), 2))
     # demand ratio: mostly at or past the limit (where mu is observable), some moderate
-    rho = float(rng.choice([rng.uniform(0.85, 1.5), rng.uniform(0.4, 0.85)], p=[0.75, 0.25]))
+    rho = float(rng.uniform(0.5, 1.6) if rng.random() < 0.85 else rng.uniform(0.25, 0.5))
     if kind == "straight":
         rho = 0.0
     amp = min(_steer_demand(rng, mu_front, speed, 3.4, rho), recipe.max_steer_rad) if rho > 0 else 0.0
@@ -399,7 +419,7 @@ def windows_from_features(
     feats: Sequence[ScenarioFeatures], recipe: DatasetRecipe, scenario_splits: np.ndarray
 ) -> Dataset:
     taps = recipe.taps
-    xs, ys, sc, wh, mi, fzs = [], [], [], [], [], []
+    xs, ys, sc, wh, mi, fzs, sats = [], [], [], [], [], [], []
     n_cycles = 0
     for i, f in enumerate(feats):
         n_cycles += f.alpha.shape[0]
@@ -415,6 +435,8 @@ def windows_from_features(
         wh.append(w)
         mi.append(np.zeros(k.size, dtype=bool))
         fzs.append(f.fz[k, w])
+        sat = f.sat_true[k, w] if f.sat_true is not None else np.full(k.size, np.nan)
+        sats.append(sat)
         if recipe.mirror:  # the mirror manoeuvre: both channels change sign, mu does not
             xs.append(-x)
             ys.append(f.mu[k, w])
@@ -422,6 +444,7 @@ def windows_from_features(
             wh.append(w ^ 1)  # fl <-> fr, rl <-> rr
             mi.append(np.ones(k.size, dtype=bool))
             fzs.append(f.fz[k, w])
+            sats.append(sat)
     if not xs:
         raise ValueError("no windows: no scenario excited the tires past the threshold")
     scen = np.concatenate(sc)
@@ -440,6 +463,7 @@ def windows_from_features(
         weight=np.ones(y.size),
         recipe=recipe,
         fz=np.concatenate(fzs),
+        sat=np.concatenate(sats),
         scenario_names=[f.name for f in feats],
         scenario_splits=scenario_splits,
         n_cycles=n_cycles,
@@ -473,14 +497,25 @@ def build_dataset(
     cache_dir: Path | None = DEFAULT_CACHE_DIR,
     progress: bool = True,
     simulate_fn: Callable[[list[dict[str, Any]], bool], list[ScenarioFeatures]] | None = None,
+    reuse_stale_cache: bool = False,
 ) -> Dataset:
-    """Generate (or load from the cache) the features of every scenario of the recipe and cut the windows."""
+    """Generate (or load from the cache) the features of every scenario of the recipe and cut the windows.
+
+    The cache entry is named by the recipe and by a fingerprint of the simulator and estimator sources, so a
+    changed EKF regenerates the features. reuse_stale_cache: take the newest entry of this recipe even if the
+    sources changed since (for quick experiments; never for the shipped model).
+    """
     plans = generate_plans(recipe)
     splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
     feats = None
     cache_file = None
     if cache_dir is not None:
         cache_file = Path(cache_dir) / f"features_{recipe.key()}_{source_fingerprint()}.npz"
+        if not cache_file.exists() and reuse_stale_cache:
+            older = sorted(Path(cache_dir).glob(f"features_{recipe.key()}_*.npz"), key=lambda p: p.stat().st_mtime)
+            if older:
+                log.warning("reusing %s: built from older simulator/estimator sources", older[-1])
+                cache_file = older[-1]
         if cache_file.exists():
             feats = load_features(cache_file)
             log.info("loaded %d cached scenarios from %s", len(feats), cache_file)
@@ -492,11 +527,25 @@ def build_dataset(
         if cache_file is not None:
             save_features(cache_file, feats)
     data = windows_from_features(feats, recipe, splits)
+    data.source = {"features_file": cache_file.name if cache_file is not None else "", "git_head": _git_head()}
     kinds: dict[str, int] = {}
     for p in plans:
         kinds[p["kind"]] = kinds.get(p["kind"], 0) + 1
     data.scenario_kinds = kinds
     return data
+
+
+def _git_head() -> str:
+    """The checkout's commit (for the model card), '' outside a git checkout."""
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=False
+        )
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return out.stdout.strip()
 
 
 def save_features(path: Path, feats: Sequence[ScenarioFeatures]) -> None:
@@ -523,14 +572,10 @@ def load_features(path: Path) -> list[ScenarioFeatures]:
     with np.load(path, allow_pickle=False) as z:
         lengths = z["lengths"]
         edges = np.concatenate([[0], np.cumsum(lengths)])
-        arr = {k: z[k] for k in ("fy_fz", "alpha", "mu", "fz", "valid", "segment")}
+        keys = ("fy_fz", "alpha", "mu", "fz", "valid", "segment", "sat_true")
+        arr = {k: z[k] for k in keys}
         names = [str(s) for s in z["names"]]
-    return [
-        ScenarioFeatures(
-            names[i], *(arr[k][edges[i] : edges[i + 1]] for k in ("fy_fz", "alpha", "mu", "fz", "valid", "segment"))
-        )
-        for i in range(len(names))
-    ]
+    return [ScenarioFeatures(names[i], *(arr[k][edges[i] : edges[i + 1]] for k in keys)) for i in range(len(names))]
 
 
 SPIN_BETA_RAD = 0.12  # body slip beyond which the (driverless) car is taken to be spinning
@@ -593,6 +638,7 @@ def _simulate_chunk(plans: list[dict[str, Any]], progress: bool) -> list[Scenari
     from trfcd.params import load_vehicle
 
     vehicle = load_vehicle()  # the estimator's data sheet (the simulated car is perturbed by the scenario)
+    logging.getLogger("sim_bridge.simulate").setLevel(logging.WARNING)  # spin-outs are expected and cut here
     out = []
     from tqdm import tqdm
 
@@ -617,6 +663,7 @@ def _simulate_chunk(plans: list[dict[str, Any]], progress: bool) -> list[Scenari
                 fz=np.asarray(f["fz"], dtype=float),
                 valid=np.asarray(f["valid"], dtype=bool),
                 segment=np.asarray(f["segment"], dtype=np.int64),
+                sat_true=np.abs(res.truth["fy"][:n]) / np.maximum(res.truth["mu"][:n] * res.truth["fz"][:n], 1.0),
             )
         )
     return out

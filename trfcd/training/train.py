@@ -327,6 +327,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE_DIR, help="dataset cache folder")
     parser.add_argument("--no-cache", action="store_true", help="regenerate the data set even if cached")
+    parser.add_argument(
+        "--reuse-stale-cache", action="store_true", help="use this recipe's newest cache even if the sources changed"
+    )
     parser.add_argument("--hidden", type=int, default=c.hidden, help="hidden tanh neurons")
     parser.add_argument("--threads", type=int, default=c.threads, help="torch threads (fixed for determinism)")
     parser.add_argument("--workers", type=int, default=d.workers, help="processes for data generation")
@@ -346,7 +349,12 @@ def run(args: argparse.Namespace) -> int:
     recipe = ds.DatasetRecipe(
         n_scenarios=args.scenarios, duration_s=args.duration, seed=args.seed, workers=args.workers
     )
-    data = ds.build_dataset(recipe, cache_dir=None if args.no_cache else args.cache, progress=not args.no_progress)
+    data = ds.build_dataset(
+        recipe,
+        cache_dir=None if args.no_cache else args.cache,
+        progress=not args.no_progress,
+        reuse_stale_cache=args.reuse_stale_cache,
+    )
     t_data = time.perf_counter() - t0
     cfg = TrainConfig(
         hidden=args.hidden,
@@ -357,12 +365,12 @@ def run(args: argparse.Namespace) -> int:
         time_budget_s=args.time_budget,
     )
     canonical = not args.no_sign_canonical
+    if canonical:  # a mirrored window canonicalises to its original: train on each once
+        data = data.subset(~data.mirrored)
     _say(
         f"data set: {data.y.size} windows from {data.n_scenarios} scenarios, {data.n_cycles * 0.01:.0f} s of "
         f"vehicle time ({t_data:.1f} s)"
     )
-    if canonical:  # a mirrored window canonicalises to its original: train on each once
-        data = data.subset(~data.mirrored)
     net, history = train_network(
         data.x, data.y, data.split, cfg, data.weight, progress=not args.no_progress, sign_canonical=canonical
     )
