@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/forces_accuracy.py            # paper scenarios + generalisation set
     .venv/bin/python benchmarks/forces_accuracy.py --json     # machine-readable
     .venv/bin/python benchmarks/forces_accuracy.py ramp_steer slalom
+    .venv/bin/python benchmarks/forces_accuracy.py --paper-only --markdown   # README table
 
 The observer is always configured with the data-sheet car (configs/vehicle.toml); scenarios with vehicle overrides
 simulate a different car than the one the observer knows. Only bus signals (sim_bridge.frames.samples) enter the
@@ -138,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("scenarios", nargs="*", help="scenario names/paths (default: paper + generalisation set)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--paper-only", action="store_true", help="only the paper's three scenarios")
+    ap.add_argument("--markdown", action="store_true", help="print a Markdown table (for the README)")
     args = ap.parse_args(argv)
     vehicle = load_vehicle()
     if args.scenarios:
@@ -163,6 +165,24 @@ def main(argv: list[str] | None = None) -> int:
             "step_cpu_us": cpu_timing,
         }
         print(json.dumps(out, indent=1))
+        return 0
+    if args.markdown:
+        print(
+            "| scenario | "
+            + " | ".join(f"Fz {w}" for w in WHEELS)
+            + " | "
+            + " | ".join(f"Fy {w}" for w in WHEELS)
+            + " |"
+        )
+        print("|---" * 9 + "|")
+        for r in rows:
+            fz = " | ".join(f"{n:.0f} N ({p:.1f} %)" for n, p in zip(r["fz_rms_n"], r["fz_rms_pct"]))
+            fy = " | ".join(f"{n:.0f} N ({p:.1f} %)" for n, p in zip(r["fy_rms_n"], r["fy_rms_pct"]))
+            print(f"| {r['name']} | {fz} | {fy} |")
+        print(
+            f"\nRMS error vs simulator truth (Fz in % of the static load, Fy in % of the peak |Fy|); one step "
+            f"{cpu_timing['p50']:.0f} us p50 / {cpu_timing['p99']:.0f} us p99 thread CPU time."
+        )
         return 0
     hdr = f"{'scenario':34s} {'':6s}" + "".join(f"{w:>15s}" for w in WHEELS)
     print(hdr)
