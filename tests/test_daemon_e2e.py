@@ -79,7 +79,8 @@ async def test_virtual_bus_end_to_end(drive):
 
 def test_unopenable_interface_is_one_line_with_a_hint():
     proc = subprocess.run(
-        [sys.executable, "-m", "trfcd", "--interface", "socketcan", "--channel", "vcan0"],
+        # a vcan name no machine has up (where SocketCAN exists, that is "no such device"; here: no AF_CAN)
+        [sys.executable, "-m", "trfcd", "--interface", "socketcan", "--channel", "vcantrfcdnone"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -87,8 +88,8 @@ def test_unopenable_interface_is_one_line_with_a_hint():
     assert proc.returncode == 1
     lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("trfcd:")]
     assert len(lines) == 1 and "Traceback" not in proc.stderr  # (log lines, e.g. "no TDNN model", may precede)
-    assert lines[0].startswith("trfcd: cannot open CAN interface socketcan channel vcan0")
-    assert "ip link add dev vcan0 type vcan" in lines[0]
+    assert lines[0].startswith("trfcd: cannot open CAN interface socketcan channel vcantrfcdnone")
+    assert "ip link add dev vcantrfcdnone type vcan" in lines[0]
 
 
 def test_settings_precedence_cli_then_config_then_python_can(monkeypatch):
