@@ -75,6 +75,10 @@ async def test_virtual_bus_end_to_end(drive):
     assert st["dropped_cycles"] <= d.health.dropped_cycles == d.health.late_cycles
     assert 0 < st["cycle_time"] < 50.0  # ms, frame in to frames out
     assert len(d.latencies_us) > drive.n * 0.9
+    # after the drive the bus is silent: the wall-clock timer keeps closing cycles, and they say STALE_INPUT
+    assert d.health.timer_cycles > 0
+    assert DB.decode_message(0x300, fl[-1].data)["status"] == "STALE_INPUT"
+    assert DB.decode_message(STATUS_ID, run.by_id(STATUS_ID)[-1].data, decode_choices=False)["input_faults"] == 0x7F
 
 
 def test_unopenable_interface_is_one_line_with_a_hint():
