@@ -222,8 +222,12 @@ class Estimator:
         self._t_last = t if math.isfinite(t) else self._t_last
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
-        vel = sample.velocity
-        alpha = self.slip.step(float(vel[0]), float(vel[1]), float(sample.gyro[2]), sample.delta)
+        # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw
+        # GNSS velocity: measured on the simulator, 10-30 % lower slip-angle RMS error (ramp, slalom, sine, case 1).
+        u, v, r = forces.velocity
+        if not (forces.valid and math.isfinite(u + v + r)):
+            u, v, r = sample.velocity[0], sample.velocity[1], sample.gyro[2]
+        alpha = self.slip.step(float(u), float(v), float(r), sample.delta)
         x = self._x12
         x[0:4] = fy
         x[4:8] = fz
@@ -257,7 +261,7 @@ class Estimator:
         self.fill = min(self.fill + 1, T)
         # per-wheel bookkeeping in python floats (cheaper than a dozen numpy calls on (4,) arrays)
         thr = self.alpha_threshold_rad
-        if vel[0] < self.min_speed_m_s:
+        if u < self.min_speed_m_s:
             # slow: eq. 1 divides by ~u, so velocity noise alone would look like slip; not excitation
             af = self._zeros4
         afl = af.tolist()
