@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 
 import cantools
 import numpy as np
 
-DBC_FILE = Path(__file__).resolve().parent.parent / "dbc" / "trfcd.dbc"
+from trfcd import resources
+
+DBC_FILE = resources.DBC_FILE
 
 # Fixed order of the input messages within a 10 ms cycle (BRIEF: frame i stamped t0 + k*0.01 + i*50e-6).
 INPUT_MESSAGES: tuple[str, ...] = (

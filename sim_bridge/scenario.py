@@ -19,12 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from trfcd import resources
 from trfcd.errors import ConfigError
 from trfcd.estimation.types import WHEELS
 from trfcd.params import DEFAULT_VEHICLE_FILE, VehicleParams, load_vehicle, vehicle_from_dict
 from trfcd.tomlconfig import deep_update, load_dataclass, read_toml
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+SCENARIO_DIR = resources.SCENARIO_DIR
 DEFAULT_T0_S = 1700000000.0
 
 PROFILE_TYPES = ("constant", "ramp", "sine", "table")

@@ -14,8 +14,9 @@ import cantools
 import numpy as np
 import pytest
 
-from trfcd.config import DEFAULT_DBC_FILE, PROJECT_DIR
+from trfcd.config import DEFAULT_DBC_FILE
 from trfcd.io.codec import check_crc
+from trfcd.resources import SCENARIO_DIR
 
 pytest.importorskip("can_remote", reason="python-can-remote not installed (the cross-process CAN transport)")
 
@@ -27,7 +28,7 @@ SIM_BRIDGE = [sys.executable, "-c", "import sys; from sim_bridge.cli import main
 def test_daemon_and_bridge_as_two_processes(tmp_path: Path):
     from tests.opsharness import DaemonProcess, Listener, NotifySocket, RemoteCanServer
 
-    base = (PROJECT_DIR / "configs" / "scenarios" / "constant_steer_case1.toml").read_text()
+    base = (SCENARIO_DIR / "constant_steer_case1.toml").read_text()
     text = base.replace("duration_s = 50.0", "duration_s = 4.0").replace("speed_m_s = 8.5", "speed_m_s = 10.0")
     text = text.split("[mu]")[0] + "[mu]\nall = 0.75\n"
     scenario = tmp_path / "xproc_turn.toml"

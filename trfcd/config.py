@@ -14,11 +14,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from trfcd.errors import ConfigError
+from trfcd.resources import CONFIG_DIR, DBC_FILE
 from trfcd.tomlconfig import load_dataclass, read_toml
 
-PROJECT_DIR = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG_FILE = PROJECT_DIR / "configs" / "trfcd.toml"
-DEFAULT_DBC_FILE = PROJECT_DIR / "dbc" / "trfcd.dbc"
+DEFAULT_CONFIG_FILE = CONFIG_DIR / "trfcd.toml"
+DEFAULT_DBC_FILE = DBC_FILE
 DEFAULT_MODEL_FILE = Path(__file__).resolve().parent / "models" / "tdnn.npz"
 
 

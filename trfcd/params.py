@@ -10,9 +10,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from trfcd.resources import CONFIG_DIR
 from trfcd.tomlconfig import deep_update, load_dataclass, read_toml
 
-DEFAULT_VEHICLE_FILE = Path(__file__).resolve().parent.parent / "configs" / "vehicle.toml"
+DEFAULT_VEHICLE_FILE = CONFIG_DIR / "vehicle.toml"
 
 
 def _positive(obj: Any, *names: str) -> list[tuple[str, str]]:
