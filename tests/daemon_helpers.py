@@ -130,6 +130,7 @@ async def run_live(
     await asyncio.wait_for(daemon.ready.wait(), 10)
     # no can_filters: python-can's software filter makes recv(0) return None on a non-matching frame
     monitor = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    frames = list(frames)
     bridge = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     try:
         pub = publish_frames(frames, bridge, speed)
@@ -137,6 +138,13 @@ async def run_live(
             await asyncio.gather(pub, during(daemon))
         else:
             await pub
+        # faster than real time the daemon may be behind: let it drain its queue first (bounded), then the tail
+        ids = {f["can_id"] for f in daemon.components.decoder.can_filters()}  # what passes the daemon's filters
+        expected = sum(1 for m in frames if not m.is_error_frame and m.arbitration_id in ids) if during is None else 0
+        for _ in range(500):
+            if daemon.health.frames_in >= expected:
+                break
+            await asyncio.sleep(0.01)
         await asyncio.sleep(tail_s)
     finally:
         daemon.stop()
