@@ -5,7 +5,7 @@ the same frames give the same Samples and so the same Estimates, whatever the so
 
 The NLS checker runs inside ``Estimator.step``, inline, once per cycle, because the whole step fits the cycle
 budget: measured with benchmarks/daemon_latency.py on this 2-core machine shared with other jobs (load 3-4),
-``Estimator.step`` (EKF + TDNN + NLS, 4 wheels) took p50 0.7 ms, p99 1.2-5 ms, max 5-6 ms against the 10 ms cycle,
+``Estimator.step`` (EKF + TDNN + NLS, 4 wheels) took p50 0.75-1.1 ms, p99 1.5-5 ms, max 2-9.5 ms against the 10 ms cycle,
 and no cycle was lost. A worker would not help here: the NLS is many small numpy calls that hold the GIL, so a
 thread would still stall the loop, and a process would add an IPC hop to every cycle. If a step ever runs over, the
 cycle is counted late (health.late_cycles) and frames keep being read and queued meanwhile (bounded reader). A
