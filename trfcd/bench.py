@@ -965,6 +965,8 @@ def measure_cycle(log_path: Path, n_cycles: int) -> tuple[dict[str, Any], BusRun
         "cycles": sched.n_cycles,
         "measured": int(lat.size),
         "lost_cycles": run.lost_cycles(),
+        "cycles_later_than_10ms": int(np.count_nonzero(lat > 10_000_000)),
+        "daemon_late_cycles": run.health.get("late_cycles"),
         "handed_to_bus_us": percentiles_us(run.handed_ns_latency()),
         "internal_us": percentiles_us(run.internal_us * 1e3),
         "dropped_cycles": run.health.get("dropped_cycles"),
@@ -988,7 +990,8 @@ def measure_load(log_path: Path, duration_s: float, total_fps: float = 4000.0, f
     achieved = run.frames_sent / run.wall_s if run.wall_s > 0 else 0.0
     out = {
         "frames_per_s": round(achieved, 1),
-        "lost_cycles": run.lost_cycles() + int(h.get("dropped_cycles") or 0),  # never sent, or sent as FAULT
+        # never sent, or the estimate failed (the daemon's dropped_cycles also counts late ones: reported apart)
+        "lost_cycles": run.lost_cycles() + max(int(h.get("dropped_cycles") or 0) - int(h.get("late_cycles") or 0), 0),
         "queue_overflows": rx_over + int(h.get("tx_queue_full") or 0),
         "cycle_p99_us": percentiles_us(lat)["p99"],
     }
@@ -1008,7 +1011,10 @@ def measure_load(log_path: Path, duration_s: float, total_fps: float = 4000.0, f
         "stale_cycles": h.get("stale_cycles"),
         "bad_frames": h.get("bad_frames_by_cause"),
         "injector_late_frames": run.late_sends,
+        "cycles_later_than_10ms": int(np.count_nonzero(lat > 10_000_000)),
         "cycles_later_than_100ms": int(np.count_nonzero(lat > 100_000_000)),
+        "daemon_late_cycles": h.get("late_cycles"),
+        "daemon_dropped_cycles": h.get("dropped_cycles"),
     }
     return {**out, "_extra": extra}, run
 
@@ -1445,7 +1451,8 @@ def format_table(report: dict[str, Any]) -> str:
     cyc = det.get("cycle") or {}
     if cyc:
         lines.append(
-            f"daemon: {cyc.get('measured')} of {cyc.get('cycles')} cycles at real time, lost {cyc.get('lost_cycles')}; "
+            f"daemon: {cyc.get('measured')} of {cyc.get('cycles')} cycles at real time, lost {cyc.get('lost_cycles')}, "
+            f"later than 10 ms {cyc.get('cycles_later_than_10ms')}; "
             f"to frames handed to the daemon's bus p50 {cyc['handed_to_bus_us']['p50']} / p99 "
             f"{cyc['handed_to_bus_us']['p99']} us; in-daemon (frame dequeued -> frames sent) p50 "
             f"{cyc['internal_us']['p50']} / p99 {cyc['internal_us']['p99']} us"
@@ -1472,7 +1479,8 @@ def format_table(report: dict[str, Any]) -> str:
             f"load: {ld['frames_per_s']:.0f} frames/s for {e.get('duration_s')} s (half foreign IDs; trfcd inputs at "
             f"{e.get('input_speed_x_realtime')}x real time): lost cycles {ld['lost_cycles']} "
             f"({_mark(tg.get('load_no_lost_cycles'))}), queue overflows {ld['queue_overflows']}, "
-            f"cycle p99 {ld['cycle_p99_us']} us"
+            f"cycle p99 {ld['cycle_p99_us']} us; {e.get('cycles_later_than_10ms')} of {e.get('cycles')} cycles "
+            f"later than 10 ms"
         )
     tr = det.get("training") or {}
     if tr.get("card"):
