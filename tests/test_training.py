@@ -162,3 +162,18 @@ def test_metrics():
     y = np.array([0.3, 0.6, 0.9, 1.2])
     m = tr.metrics(y, y + 0.01)
     assert m["R"] == pytest.approx(1.0) and m["mse"] == pytest.approx(1e-4) and m["n"] == 4
+
+
+def test_feature_cache_roundtrip(tmp_path):
+    rng = np.random.default_rng(3)
+    feats = [_feature(f"s{i}", 80 + i, 0.5 + 0.1 * i, 0.1, rng) for i in range(3)]
+    for f in feats:
+        f.segment = np.zeros(f.alpha.shape[0], dtype=np.int64)
+        f.sat_true = rng.uniform(0, 1, f.alpha.shape)
+    path = tmp_path / "features.npz"
+    ds.save_features(path, feats)
+    back = ds.load_features(path)
+    assert [f.name for f in back] == [f.name for f in feats]
+    for a, b in zip(feats, back):
+        for key in ("fy_fz", "alpha", "mu", "fz", "valid", "segment", "sat_true"):
+            assert np.array_equal(getattr(a, key), getattr(b, key))

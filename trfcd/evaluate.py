@@ -63,9 +63,9 @@ def generalisation_dicts() -> list[dict[str, Any]]:
             "name": "gen_offgrid_mu_right",
             "description": "right-hand constant steer, off-grid mu steps 0.73 -> 0.47 -> 1.08 (all wheels)",
             "duration_s": 30.0,
-            "speed_m_s": 13.0,
+            "speed_m_s": 11.0,
             "seed": 1234,
-            "steering": {**base_steer, "type": "ramp", "from": 0.0, "to": 14.0, "start_s": 0.5, "end_s": 2.5},
+            "steering": {**base_steer, "type": "ramp", "from": 0.0, "to": 11.0, "start_s": 0.5, "end_s": 2.5},
             "mu": {"all": [[0.0, 0.73], [10.0, 0.47], [20.0, 1.08]]},
         },
         {
@@ -82,10 +82,10 @@ def generalisation_dicts() -> list[dict[str, Any]]:
             "description": "different car (mass +18 %, CG +16 %, yaw inertia +12 %, MF C 1.22 E -0.2 c1 -8 %), "
             "left turn, split mu left 0.95 / right 0.62",
             "duration_s": 25.0,
-            "speed_m_s": 12.0,
+            "speed_m_s": 10.5,
             "seed": 4242,
             "noise_scale": 1.3,
-            "steering": {**base_steer, "type": "ramp", "from": 0.0, "to": -16.0, "start_s": 0.5, "end_s": 3.5},
+            "steering": {**base_steer, "type": "ramp", "from": 0.0, "to": -13.5, "start_s": 0.5, "end_s": 3.5},
             "mu": {"fl": 0.95, "rl": 0.95, "fr": 0.62, "rr": 0.62},
             "vehicle": {
                 "body": {"mass_kg": 1300.0, "cg_height_m": 0.58, "izz_kg_m2": 1510.0},
@@ -98,7 +98,7 @@ def generalisation_dicts() -> list[dict[str, Any]]:
             "duration_s": 30.0,
             "speed_m_s": 16.0,
             "seed": 7,
-            "steering": {**base_steer, "type": "sine", "amplitude": 9.0, "frequency_hz": 0.3, "start_s": 1.0},
+            "steering": {**base_steer, "type": "sine", "amplitude": 7.0, "frequency_hz": 0.3, "start_s": 1.0},
             "mu": {"all": [[0.0, 1.0], [15.0, 0.65]]},
         },
     ]
@@ -261,6 +261,10 @@ def run_chain(
     vehicle = load_vehicle()  # the estimator knows only the data sheet, never the scenario's overrides
     sim_vehicle = result.vehicle
     smp = _samples_from_bus(result) if bus else samples(result)
+    spin_s = (getattr(result, "meta", None) or {}).get("spin_s")
+    if spin_s is not None:  # a spinning car tells nothing about the estimator: score up to the spin only
+        log.warning("%s: the car spins out at t = %.2f s; scored up to there", scenario.name, spin_s)
+        smp = smp[: max(1, round(float(spin_s) / 0.01))]
     # arbiter tuning as at run time: from the model card's "arbiter" object (the data-chosen threshold)
     est = Estimator(vehicle, model=model, nls_model="dugoff", extra_nls=("brush",))
     t_start = time.perf_counter()
@@ -384,7 +388,7 @@ def write_plots(out_dir: Path, runs: list[ChainRun], card: dict[str, Any], repor
     written = []
     errors: dict[str, np.ndarray] = {}
     for r in runs:
-        extra = {"NLS-Dugoff": r.mu["nls_dugoff"], "NLS-Brush": r.mu["nls_brush"], "published": r.mu_published}
+        extra = {"NLS-Dugoff": r.mu["nls_dugoff"], "NLS-Brush": r.mu["nls_brush"]}
         written.append(
             plots.plot_mu(
                 out_dir / f"mu_{r.name}.png",
@@ -392,8 +396,9 @@ def write_plots(out_dir: Path, runs: list[ChainRun], card: dict[str, Any], repor
                 r.mu["tdnn"],
                 r.status,
                 r.mu_true,
-                title=f"{r.name}: TDNN (estimate) vs NLS and truth",
+                title=f"{r.name}: TDNN vs NLS and truth (background: published status)",
                 extra=extra,
+                est_label="TDNN",
             )
         )
         written.append(

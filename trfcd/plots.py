@@ -85,11 +85,12 @@ def plot_mu(
     mu_true: np.ndarray | None = None,
     title: str = "",
     extra: Mapping[str, np.ndarray] | None = None,
+    est_label: str = "estimate",
 ) -> Path:
     """Published mu per wheel against time (2x2 panels), with the truth and the status as background shading.
 
     t: (N,) s; mu_est: (N,4); status: (N,4) Status values or None; mu_true: (N,4) or None;
-    extra: more (N,4) estimates to overlay, by label (e.g. {"NLS-Dugoff": mu_nls}).
+    extra: more (N,4) estimates to overlay, by label (e.g. {"NLS-Dugoff": mu_nls}); est_label: legend of mu_est.
     """
     plt = _pyplot()
     tt = _relative_time(np.asarray(t, dtype=float))
@@ -103,7 +104,7 @@ def plot_mu(
         if st is not None:
             _shade_status(ax, tt, st[:, i])
             seen.update(int(v) for v in np.unique(st[:, i]))
-        ax.plot(tt, est[:, i], color="C0", lw=1.2, label="estimate")
+        ax.plot(tt, est[:, i], color="C0", lw=1.2, label=est_label, zorder=4)
         if tru is not None:
             ax.plot(tt, tru[:, i], color="k", lw=1.3, ls="--", label="truth", zorder=5)
         for j, (label, arr) in enumerate((extra or {}).items()):

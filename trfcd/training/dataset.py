@@ -40,8 +40,8 @@ G = 9.81
 class DatasetRecipe:
     """Everything that determines the data set (its hash names the cache entry). Angles rad, speeds m/s, times s."""
 
-    n_scenarios: int = 300
-    duration_s: float = 16.0
+    n_scenarios: int = 420
+    duration_s: float = 12.0
     seed: int = 0
     taps: int = 50
     stride: int = 4
@@ -180,20 +180,22 @@ def _mu_profile(rng: np.random.Generator, duration_s: float) -> tuple[list[list[
     n_seg = int(rng.choice([1, 2, 3, 4], p=[0.3, 0.35, 0.25, 0.1]))
     cuts = np.sort(rng.uniform(0.15, 0.9, size=n_seg - 1)) * duration_s
     starts = [0.0, *(float(np.round(c, 2)) for c in cuts)]
-    mode = rng.choice(["all", "left_right", "per_wheel", "front_rear"], p=[0.5, 0.3, 0.1, 0.1])
+    # split friction (left/right, per wheel) is a minority: the force observer cannot split an axle's force
+    # between two tires of different grip (it models both with one mu), so those windows carry biased Fy/Fz
+    mode = rng.choice(["all", "left_right", "per_wheel", "front_rear"], p=[0.65, 0.2, 0.05, 0.1])
     wheels: list[list[tuple[float, float]]] = [[], [], [], []]
     for t in starts:
         base = level()
         if mode == "all":
             mus = [base] * 4
         elif mode == "left_right":
-            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.35), 0.3, 1.2))
+            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.25), 0.3, 1.2))
             mus = [base, other, base, other]
         elif mode == "front_rear":
             other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.35), 0.3, 1.2))
             mus = [base, base, other, other]
         else:
-            mus = [float(np.clip(base + rng.uniform(-0.25, 0.25), 0.3, 1.2)) for _ in range(4)]
+            mus = [float(np.clip(base + rng.uniform(-0.15, 0.15), 0.3, 1.2)) for _ in range(4)]
         for w in range(4):
             wheels[w].append((t, round(mus[w], 3)))
     return wheels, str(mode)
@@ -324,7 +326,7 @@ def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe)
     mid = min(max(16.0, lo), hi)  # most of the data where a stable car can be held at the limit
     speed = float(np.round(rng.uniform(lo, mid) if rng.random() < 0.6 else rng.uniform(mid, hi), 2))
     # demand ratio: mostly at or past the limit (where mu is observable), some moderate
-    rho = float(rng.uniform(0.5, 1.6) if rng.random() < 0.85 else rng.uniform(0.25, 0.5))
+    rho = float(rng.uniform(0.6, 1.6) if rng.random() < 0.85 else rng.uniform(0.3, 0.6))
     if kind == "straight":
         rho = 0.0
     amp = min(_steer_demand(rng, mu_front, speed, 3.4, rho), recipe.max_steer_rad) if rho > 0 else 0.0
@@ -562,6 +564,9 @@ def save_features(path: Path, feats: Sequence[ScenarioFeatures]) -> None:
         "segment": np.concatenate(
             [f.segment if f.segment is not None else np.zeros(f.alpha.shape[0], int) for f in feats]
         ),
+        "sat_true": np.concatenate(
+            [f.sat_true if f.sat_true is not None else np.full(f.alpha.shape, np.nan) for f in feats]
+        ),
     }
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **arrays)
@@ -573,7 +578,7 @@ def load_features(path: Path) -> list[ScenarioFeatures]:
         lengths = z["lengths"]
         edges = np.concatenate([[0], np.cumsum(lengths)])
         keys = ("fy_fz", "alpha", "mu", "fz", "valid", "segment", "sat_true")
-        arr = {k: z[k] for k in keys}
+        arr = {k: z[k] if k in z.files else np.full((int(lengths.sum()), 4), np.nan) for k in keys}
         names = [str(s) for s in z["names"]]
     return [ScenarioFeatures(names[i], *(arr[k][edges[i] : edges[i + 1]] for k in keys)) for i in range(len(names))]
 

@@ -6,7 +6,8 @@ arbiter is recorded; the arbiter's inputs do not depend on its own decisions, so
 through fresh arbiters with other thresholds. The chosen threshold minimises the RMS error of the *published* mu
 over the estimating cycles (status TDNN or NLS_FALLBACK) against the true mu; within 2 % of the best, the largest
 threshold wins (fewer switches). "Never fall back on disagreement" is a candidate too, so the search can conclude
-that the NLS does not help.
+that the NLS does not help. The same replay then picks the confidence scales (fit_std_ref, agree_ref) under
+which the confidence ranks the published error best (section 6: confidence must mean something).
 """
 
 from __future__ import annotations
@@ -76,19 +77,60 @@ def record_validation_runs(
     return out
 
 
-def replay(calls: list[tuple[str, tuple[Any, ...]]], template: Any, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """Published mu and status per recorded cycle through a fresh arbiter with another disagreement threshold."""
+def replay(
+    calls: list[tuple[str, tuple[Any, ...]]], template: Any, threshold: float | None = None, **overrides: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Published mu, status and confidence per recorded cycle through a fresh arbiter with other parameters."""
     from trfcd.estimation.arbiter import Arbiter
 
-    params = replace(template.params, disagree_threshold=float(threshold))
+    params = template.params
+    if threshold is not None:
+        params = replace(params, disagree_threshold=float(threshold))
+    if overrides:
+        params = replace(params, **overrides)
     arb = Arbiter(template.c_alpha, template.alpha_threshold_rad, template.mu0, params, template.n_wheels)
     mu = np.empty((len(calls), arb.n_wheels))
     status = np.empty((len(calls), arb.n_wheels), dtype=np.int64)
+    conf = np.empty((len(calls), arb.n_wheels))
     for i, (name, args) in enumerate(calls):
         getattr(arb, name)(*args)
         mu[i] = arb.mu
         status[i] = arb.status
-    return mu, status
+        conf[i] = arb.confidence
+    return mu, status, conf
+
+
+FIT_STD_REFS = (0.02, 0.05, 0.1, 0.2, 0.4)
+AGREE_REFS = (0.05, 0.1, 0.2, 0.4)
+
+
+def choose_confidence_params(runs: list[Any], threshold: float) -> dict[str, Any]:
+    """The confidence scales (fit_std_ref, agree_ref) that make confidence rank the published error best on the
+    validation runs: the largest Spearman anti-correlation of confidence and |mu error| over estimating cycles."""
+    from scipy.stats import spearmanr
+
+    table: dict[str, float] = {}
+    best: tuple[float, float, float] | None = None
+    for fs in FIT_STD_REFS:
+        for ar in AGREE_REFS:
+            errs, confs = [], []
+            for calls, mu_true, template in runs:
+                mu, status, conf = replay(calls, template, threshold, fit_std_ref=fs, agree_ref=ar)
+                act = np.isin(status, ACTIVE)
+                errs.append(np.abs(mu - mu_true[: len(calls)])[act])
+                confs.append(conf[act])
+            e, c = np.concatenate(errs), np.concatenate(confs)
+            rho = float(spearmanr(c, e).statistic) if e.size > 10 and np.std(c) > 0 else 0.0
+            table[f"fit_std_ref={fs:g},agree_ref={ar:g}"] = rho
+            if best is None or rho < best[0]:
+                best = (rho, fs, ar)
+    assert best is not None
+    return {
+        "fit_std_ref": best[1],
+        "agree_ref": best[2],
+        "spearman_conf_vs_abs_error": best[0],
+        "spearman_by_params": table,
+    }
 
 
 def choose_disagreement_threshold(
@@ -116,7 +158,7 @@ def choose_disagreement_threshold(
     for thr in (*CANDIDATES, NEVER):
         se, n, n_fb = 0.0, 0, 0
         for calls, mu_true, template in runs:
-            mu, status = replay(calls, template, thr)
+            mu, status, _ = replay(calls, template, thr)
             act = np.isin(status, ACTIVE)
             e = (mu - mu_true[: len(calls)])[act]
             se += float(np.sum(e**2))
@@ -131,9 +173,17 @@ def choose_disagreement_threshold(
     )
     chosen = NEVER if chosen_key == "never" else float(chosen_key)
     tmpl = runs[0][2]
+    conf = choose_confidence_params(runs, chosen)
     return {
         "disagree_threshold": chosen,
         "disagree_cycles": int(tmpl.params.disagree_cycles),
+        "fit_std_ref": conf["fit_std_ref"],
+        "agree_ref": conf["agree_ref"],
+        "confidence_selection": {
+            "method": "max Spearman anti-correlation of confidence and |published mu error|, validation scenarios",
+            "spearman_conf_vs_abs_error": conf["spearman_conf_vs_abs_error"],
+            "spearman_by_params": conf["spearman_by_params"],
+        },
         "selection": {
             "method": "min RMS of the published mu over estimating cycles of the validation scenarios "
             "(largest threshold within 2 % of the best)",

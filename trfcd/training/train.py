@@ -336,6 +336,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
     parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
     parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
+    parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--no-sign-canonical", action="store_true", help="the paper's plain input (mirror-trained)")
     parser.add_argument("--no-threshold", action="store_true", help="skip the disagreement-threshold search")
@@ -363,6 +364,7 @@ def run(args: argparse.Namespace) -> int:
         adam_epochs=args.adam_epochs,
         lbfgs_iters=args.lbfgs_iters,
         time_budget_s=args.time_budget,
+        weight_decay=args.weight_decay,
     )
     canonical = not args.no_sign_canonical
     if canonical:  # a mirrored window canonicalises to its original: train on each once
