@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -94,9 +95,12 @@ def test_generator_is_deterministic_and_never_uses_the_paper_scenarios():
 
 def test_generated_scenarios_are_valid_simulator_input():
     scenario = pytest.importorskip("sim_bridge.scenario")
-    for p in ds.generate_plans(ds.DatasetRecipe(n_scenarios=25, seed=2)):
-        s = scenario.scenario_from_dict(ds.to_sim_dict(p), name=p["name"])
-        assert s.duration_s == p["duration_s"]
+    for seed in (0, 2, 3):
+        for p in ds.generate_plans(ds.DatasetRecipe(n_scenarios=60, seed=seed)):
+            s = scenario.scenario_from_dict(ds.to_sim_dict(p), name=p["name"])
+            assert s.duration_s == p["duration_s"]
+            for sched in s.mu:
+                assert all(b[0] - a[0] >= 0.5 for a, b in itertools.pairwise(sched))
 
 
 def _cfg(**kw) -> tr.TrainConfig:

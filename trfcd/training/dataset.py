@@ -179,7 +179,11 @@ def _mu_profile(rng: np.random.Generator, duration_s: float) -> tuple[list[list[
 
     n_seg = int(rng.choice([1, 2, 3, 4], p=[0.3, 0.35, 0.25, 0.1]))
     cuts = np.sort(rng.uniform(0.15, 0.9, size=n_seg - 1)) * duration_s
-    starts = [0.0, *(float(np.round(c, 2)) for c in cuts)]
+    starts = [0.0]
+    for c in cuts:  # strictly increasing, at least 0.5 s apart
+        c = float(np.round(c, 2))
+        if c >= starts[-1] + 0.5:
+            starts.append(c)
     # split friction (left/right, per wheel) is a minority: the force observer cannot split an axle's force
     # between two tires of different grip (it models both with one mu), so those windows carry biased Fy/Fz
     mode = rng.choice(["all", "left_right", "per_wheel", "front_rear"], p=[0.65, 0.2, 0.05, 0.1])
