@@ -32,6 +32,7 @@ sample, i.e. when the data cannot tell mu (the linear region does not depend on 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -43,6 +44,10 @@ MODELS: tuple[str, ...] = ("dugoff", "brush")
 MU_MIN = 0.05
 MU_MAX = 2.0
 _CT_FLOOR = 1e-9  # N: floor of C|tan a| so alpha = 0 gives no division by zero (its force is 0 either way)
+WARM_MAX_JUMP = 0.05  # a warm-started minimiser further than this from the previous one: global search instead
+GLOBAL_EVERY = 20  # cycles: the global search runs at least this often even while warm starts succeed
+_PROD_I = np.array([0, 1, 1, 2, 1, 2, 3])  # refine: products V[i] V[j] of (y, Fz, q, C t - y)
+_PROD_J = np.array([0, 0, 1, 0, 2, 2, 3])
 _FZ_MIN = 1.0  # N: a sample with less load (lifted wheel, bad estimate) is left out of the fit
 
 
@@ -275,13 +280,16 @@ class NlsFitter:
             out.append(x)
         return np.array(out)
 
-    def fit(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> NlsFit:
+    def fit(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray, samples=None) -> NlsFit:
         """Fit mu per wheel over (W, N) windows. Non-finite samples and Fz <= 1 N are left out; a wheel with fewer
-        than 3 usable samples gets mu = nan."""
-        alpha = np.asarray(alpha, dtype=float)
-        fy = np.asarray(fy, dtype=float)
-        fz = np.asarray(fz, dtype=float)
-        w, y, fzs, ct, bp, q = self._samples(alpha, fy, fz)
+        than 3 usable samples gets mu = nan. `samples`: `prepare(alpha, fy, fz)` if already at hand. Afterwards
+        `grid_j` holds J (W, G) at the points of `grid`."""
+        if samples is None:
+            alpha = np.asarray(alpha, dtype=float)
+            fy = np.asarray(fy, dtype=float)
+            fz = np.asarray(fz, dtype=float)
+            samples = self._samples(alpha, fy, fz)
+        w, y, fzs, ct, bp, q = samples
         W, N = y.shape
         rows = self._rows(W)
         order = np.argsort(bp, axis=1)
@@ -303,6 +311,7 @@ class NlsFitter:
         cpos = np.where(inrange, cand, 1.0)
         jc = self._peval(pc[rows, piece], cpos, pmin)
         jc[~inrange] = np.inf
+        self.grid_j = jc[:, N:]
         ib = jc.argmin(axis=1)[:, None]
         cstar = cand[rows, ib]  # (W, 1)
         jstar = jc[rows, ib]
@@ -344,7 +353,11 @@ class NlsFitter:
         tol = 1e-10 * (y * y).sum(axis=1, keepdims=True)
         better = jx[rows, k] < jstar - tol
         mu = np.where(better, x[rows, k], cstar)[:, 0]
-        # residual and information at mu*, sample by sample (no cancellation)
+        return self._finish(mu, w, y, fzs, ct, bp, q)
+
+    def _finish(self, mu, w, y, fzs, ct, bp, q) -> NlsFit:
+        """The fit at mu (W,): residual and information sample by sample (no cancellation), mu_std, n."""
+        W, N = y.shape
         mag, d1 = self._mag_d1(mu[:, None], y, fzs, ct, bp, q)
         res = mag - y
         if w.all():
@@ -366,6 +379,115 @@ class NlsFitter:
             rms[n == 0] = np.nan
         return NlsFit(mu=mu, residual_rms=rms, n=n, mu_std=mu_std)
 
+    def prepare(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray):
+        """The per-sample quantities of (W, N) windows for `refine` and `grid_residual`: (w, y, fz, ct, bp, q).
+
+        None of them shares memory with the inputs (the caller's windows may be views of a ring that moves on)."""
+        w, y, fzs, ct, bp, q = self._samples(alpha, fy, fz)
+        if fzs is fz:
+            fzs = fzs.copy()
+        return w, y, fzs, ct, bp, q
+
+    def grid_residual(self, samples, k: int) -> np.ndarray:
+        """Sample k's squared residual (W, G) at each mu of `grid` (0 where the sample is unusable); Dugoff."""
+        k %= samples[1].shape[1]
+        w, y, fzs, ct, bp, q = (a[:, k : k + 1] for a in samples)
+        g = self.grid
+        r = np.where(g < bp, (fzs - q * g) * g, ct)
+        r -= y
+        r *= r
+        r *= w
+        return r
+
+    def refine(
+        self, samples, mu_start: list[float], need: list[bool]
+    ) -> tuple[NlsFit, list[float], list[float]] | None:
+        """Warm start: Newton on J from mu_start (W,), the previous cycle's minimiser, on the polynomial piece of
+        J that contains it (samples: from `prepare`). Returns the fit, J at its mu per wheel (nan where not
+        needed) and sum y^2 per wheel, or None: the caller then runs `fit`, the global search (the reference and the fallback). Whether
+        the local minimum is the global one is the caller's check (NlsEstimator: against J on a grid).
+
+        None unless, for every wheel with need[i]: Newton converged (|step| < tol_mu) to a strict interior minimum
+        (J'' > 0, mu_min < mu < mu_max) within WARM_MAX_JUMP of mu_start, in the piece of its own saturation set
+        (re-pieced at most once). Dugoff only (None for Brush), and only for windows where every sample is usable.
+        Wheels without need[i] get mu = nan.
+        """
+        if self.model != "dugoff":
+            return None
+        w, y, fzs, ct, bp, q = samples
+        if not w.all():
+            return None
+        W, N = y.shape
+        # per-sample products for the polynomial sums of r^2 on a piece: saturated (Fz mu - q mu^2 - y)^2 needs y^2,
+        # Fz y, Fz^2, q y, Fz q, q^2; linear (C t - y)^2. Built as V[I] * V[J] (3 numpy calls instead of 9).
+        V = np.empty((4, W, N))
+        V[0] = y
+        V[1] = fzs
+        V[2] = q
+        np.subtract(ct, y, out=V[3])
+        prod = V[_PROD_I] * V[_PROD_J]  # (7, W, N)
+        mu_lo, mu_hi, tol = self.mu_min, self.mu_max, self.tol_mu
+        x = list(mu_start)
+        jx = [math.nan] * W
+        todo = [i for i in range(W) if need[i]]
+        sel = np.empty((W, 2, N))
+        for _pass in range(2):
+            sat = bp > np.array(x)[:, None]  # saturated at x (mu < bp): the piece of J containing x
+            sel[:, 0] = sat
+            np.logical_not(sat, out=sel[:, 1])
+            coef = np.matmul(sel, prod.transpose(1, 2, 0)).tolist()  # (W, 2, 7): [saturated sums, linear sums]
+            left = []
+            for i in todo:
+                (k0, s_zy, s_zz, s_qy, s_zq, k4, _), l0 = coef[i][0], coef[i][1][6]
+                k1, k2, k3 = -2.0 * s_zy, s_zz + 2.0 * s_qy, -2.0 * s_zq
+                xi = x0 = x[i]
+                ok = False
+                for _ in range(self.max_iter):
+                    g1 = k1 + xi * (2.0 * k2 + xi * (3.0 * k3 + 4.0 * k4 * xi))
+                    g2 = 2.0 * k2 + xi * (6.0 * k3 + 12.0 * k4 * xi)
+                    if not g2 > 0.0:
+                        break
+                    dx = g1 / g2
+                    xi -= dx
+                    if abs(dx) < tol:
+                        ok = mu_lo < xi < mu_hi and abs(xi - mu_start[i]) < WARM_MAX_JUMP
+                        break
+                if not ok:
+                    return None
+                x[i] = xi
+                jx[i] = l0 + k0 + xi * (k1 + xi * (k2 + xi * (k3 + xi * k4)))
+                if xi != x0:
+                    left.append(i)
+            if not left:
+                break
+            # the piece is right if no breakpoint lies between where it was taken and the solution
+            sat_new = bp > np.array(x)[:, None]
+            moved = (sat_new != sat).any(axis=1).tolist()
+            todo = [i for i in left if moved[i]]
+            if not todo:
+                break
+        else:
+            return None
+        # J and the information sum (dF/dmu)^2 at the solution from the piece's sums (python floats): the per-sample
+        # evaluation of `_finish` costs ~40 us more for four wheels (measured); the expanded sums lose ~1e-16 of
+        # sum y^2 to rounding, far below the residual of any real window (J is clamped at 0 for noise-free data)
+        mu_l = [math.nan] * W
+        rms_l = [math.nan] * W
+        std_l = [math.nan] * W
+        nf = float(N)
+        for i in range(W):
+            if not need[i]:
+                continue
+            (_, _, s_zz, _, s_zq, s_qq, _) = coef[i][0]
+            xi = x[i]
+            j = max(jx[i], 0.0)
+            info = s_zz + xi * (-4.0 * s_zq + 4.0 * s_qq * xi)  # sum over saturated samples of (Fz - 2 q mu)^2
+            mu_l[i] = xi
+            rms_l[i] = math.sqrt(j / nf)
+            std_l[i] = math.sqrt(j / max(nf - 1.0, 1.0) / info) if info > 0.0 else math.inf
+        fit = NlsFit(mu=np.array(mu_l), residual_rms=np.array(rms_l), n=self._full_n(W, N), mu_std=np.array(std_l))
+        return fit, jx, [c[0][0] + c[1][0] for c in coef]
+
 
 class NlsEstimator:
     """The paper's NLS estimator per wheel: mu0 until the slip angle first exceeds alpha_thres, then a fit every
@@ -376,11 +498,21 @@ class NlsEstimator:
     angle, and returns the current NlsFit (mu held / mu0 where not fitting; residual nan there).
     """
 
-    def __init__(self, fitter: NlsFitter, alpha_threshold_rad: float, mu0: float = 0.5, n_wheels: int = 4) -> None:
+    def __init__(
+        self,
+        fitter: NlsFitter,
+        alpha_threshold_rad: float,
+        mu0: float = 0.5,
+        n_wheels: int = 4,
+        *,
+        global_every: int = GLOBAL_EVERY,
+    ) -> None:
         self.fitter = fitter
         self.alpha_threshold_rad = float(alpha_threshold_rad)
         self.mu0 = float(mu0)
         self.n_wheels = int(n_wheels)
+        self.global_every = int(global_every)  # 1: the global search every cycle (no warm starts)
+        self._use_warm = self.global_every > 1 and fitter.model == "dugoff"
         self.reset()
 
     def reset(self) -> None:
@@ -391,6 +523,63 @@ class NlsEstimator:
         self.mu_std = np.full(w, np.inf)
         self.n = np.zeros(w, dtype=int)
         self.fitted = np.zeros(w, dtype=bool)  # this cycle's value is a fresh fit
+        self.warm_fits = 0  # fits so far by warm start / by the global search
+        self.global_fits = 0
+        self.cold_start()
+
+    def cold_start(self) -> None:
+        """The next fit is a global search (the windows no longer continue the last fitted ones)."""
+        self._since_global = self.global_every
+        self._prev = None  # last call's windows (alpha, fy, fz), to recognise a one-sample shift
+        self._smp = None  # last call's per-sample quantities (NlsFitter.prepare), while self._jgrid follows them
+
+    def _track(self, alpha_win: np.ndarray, fy_win: np.ndarray, fz_win: np.ndarray) -> bool:
+        """Whether the windows are the last call's moved by one sample; keeps the check grid's residuals of the
+        samples in the window in step (the entering sample's row replaces the leaving one's)."""
+        if not self._use_warm:
+            return False
+        prev = self._prev
+        shifted = (
+            prev is not None
+            and prev[0].shape == alpha_win.shape
+            and bool((alpha_win[:, :-1] == prev[0][:, 1:]).all())
+            and bool((fy_win[:, :-1] == prev[1][:, 1:]).all())
+            and bool((fz_win[:, :-1] == prev[2][:, 1:]).all())
+        )
+        if prev is None or prev[0].shape != alpha_win.shape:
+            self._prev = prev = (alpha_win.copy(), fy_win.copy(), fz_win.copy())
+        else:
+            np.copyto(prev[0], alpha_win)
+            np.copyto(prev[1], fy_win)
+            np.copyto(prev[2], fz_win)
+        if not shifted:
+            self._smp = None
+        return shifted
+
+    def _warm(self, alpha_win: np.ndarray, fy_win: np.ndarray, fz_win: np.ndarray, need: list[bool]) -> NlsFit | None:
+        """The warm-started fit if, for every needed wheel, its J is below J at every point of the grid (else a better
+        basin may exist elsewhere: the minimum has jumped, the global search takes over). J on the grid is carried
+        from the last global search, one entering and one leaving sample per cycle (~20 us instead of ~150 us for
+        the whole window, measured)."""
+        fitter = self.fitter
+        smp = fitter.prepare(alpha_win, fy_win, fz_win)
+        last, self._smp = self._smp, smp
+        if last is None:
+            return None
+        # J on the grid moved on by one sample: the leaving sample (the last window's oldest) out, the entering in
+        self._jgrid += fitter.grid_residual(smp, -1)
+        self._jgrid -= fitter.grid_residual(last, 0)
+        got = fitter.refine(smp, self.mu.tolist(), need)
+        if got is None:
+            return None
+        f, jx, ysq = got
+        jg = self._jgrid.min(axis=1).tolist()
+        for i, nd in enumerate(need):
+            # better than every grid point by more than fit's tie tolerance (1e-10 sum y^2, the rounding of the
+            # expanded polynomials): otherwise the global search may prefer a candidate (its flat-J rule)
+            if nd and not jx[i] < jg[i] - 1e-10 * ysq[i]:
+                return None
+        return f
 
     def step(
         self,
@@ -400,15 +589,41 @@ class NlsEstimator:
         alpha_now: np.ndarray,
         excited: np.ndarray | None = None,
     ) -> NlsFit:
-        """One cycle. `excited` (W,) bool: the window holds |alpha| > alpha_thres (computed if None)."""
+        """One cycle. `excited` (W,) bool: the window holds |alpha| > alpha_thres (computed if None).
+
+        A wheel that was fitted in the previous call is warm-started from its last mu (`NlsFitter.refine`: the
+        window moved one sample); the global search (`NlsFitter.fit`) runs when any fitted wheel was not fitted
+        in the previous call, when a warm start is rejected, and at least every `global_every` calls.
+        """
         thr = self.alpha_threshold_rad
         self.active |= np.abs(alpha_now) > thr
         if excited is None:
             excited = np.max(np.abs(alpha_win), axis=1) > thr
         do = self.active & excited
+        prev = self.fitted
         self.fitted = do
+        shifted = self._track(alpha_win, fy_win, fz_win)
         if do.any():
-            f = self.fitter.fit(alpha_win, fy_win, fz_win)
+            f = None
+            tried = False
+            if shifted and self._since_global < self.global_every:
+                need = do.tolist()
+                if all(p or not d for p, d in zip(prev.tolist(), need)):
+                    tried = True
+                    f = self._warm(alpha_win, fy_win, fz_win, need)
+            if f is None:
+                if self._use_warm:  # J on the grid from scratch (drops the rounding of the running sum)
+                    if not tried:  # (_warm leaves this window's samples in self._smp)
+                        self._smp = self.fitter.prepare(alpha_win, fy_win, fz_win)
+                    f = self.fitter.fit(alpha_win, fy_win, fz_win, samples=self._smp)
+                    self._jgrid = self.fitter.grid_j.copy()
+                else:
+                    f = self.fitter.fit(alpha_win, fy_win, fz_win)
+                self._since_global = 1
+                self.global_fits += 1
+            else:
+                self._since_global += 1
+                self.warm_fits += 1
             ok = do & np.isfinite(f.mu)
             if ok.all():
                 self.mu, self.residual_rms, self.mu_std, self.n = f.mu, f.residual_rms, f.mu_std, f.n
@@ -418,5 +633,7 @@ class NlsEstimator:
                 self.mu_std = np.where(ok, f.mu_std, self.mu_std)
                 self.n = np.where(ok, f.n, self.n)
             self.fitted = ok
+        else:
+            self._smp = None  # the grid J was not moved on with the windows
         # the state arrays are replaced each cycle, never written in place, so the result may share them
         return NlsFit(mu=self.mu, residual_rms=self.residual_rms, n=self.n, mu_std=self.mu_std)

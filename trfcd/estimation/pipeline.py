@@ -189,6 +189,9 @@ class Estimator:
         """Restart the signal chain (observer, filter, windows) but keep what was estimated."""
         self.observer.reset()
         self.lowpass.reset()
+        self.nls.cold_start()
+        for e in self.extra_nls.values():
+            e.cold_start()
         self._ring[...] = 0.0
         self._pos = 0
         self.fill = 0  # samples in the windows since the chain (re)started, up to taps
