@@ -126,3 +126,25 @@ def test_evaluate_json_has_the_design_shape(tmp_path, tiny_model, capsys):
     assert abs(act["start_s"] - act["alpha_est_cross_s"]) <= 0.55  # starts with the crossing (window fill)
     for name in ("mu_short_left_turn.png", "forces_short_left_turn.png", "tdnn_error_histogram.png", "confidence.png"):
         assert (tmp_path / name).stat().st_size > 5000
+
+
+@pytest.mark.slow
+def test_bus_path_gives_the_same_estimates_as_samples(tmp_path, tiny_model):
+    """Through DBC-encoded frames and the daemon's decoder/cycle assembly, the chain sees the same values."""
+    import tomllib
+
+    from sim_bridge.scenario import scenario_from_dict
+    from sim_bridge.simulate import simulate
+    from trfcd.estimation.tdnn import TdnnModel
+
+    d = tomllib.loads(SHORT)
+    d["duration_s"] = 2.0
+    sc = scenario_from_dict(d, name="short")
+    res = simulate(sc)
+    model = TdnnModel.load(tiny_model)
+    a = ev.run_chain(sc, res, model, bus=False)
+    b = ev.run_chain(sc, res, model, bus=True)
+    assert a.mu_true.shape == b.mu_true.shape
+    assert np.allclose(a.fz, b.fz, atol=1e-6) and np.allclose(a.alpha, b.alpha, atol=1e-9, equal_nan=True)
+    assert np.allclose(a.mu["tdnn"], b.mu["tdnn"], atol=1e-9, equal_nan=True)
+    assert np.array_equal(a.status, b.status)
