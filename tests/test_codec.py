@@ -174,3 +174,30 @@ def test_fast_output_packing_equals_cantools():
              "model_id": h["model_id"], "counter": c, "daemon_state": h["daemon_state"], "crc": 0}, strict=False,
         )  # fmt: skip
         assert bytes(f.data[:7]) == ref[:7]
+
+
+def test_fast_input_decoding_equals_cantools():
+    """The shift/mask input decoder gives cantools' values bit for bit (random payloads of every input frame)."""
+    db = load_dbc()
+    dec = InputDecoder(db)
+    ref = InputDecoder(db)
+    ref._unpack = dict.fromkeys(ref._unpack)  # None: every frame through cantools' Message.decode
+    assert all(p is not None for p in dec._unpack.values())
+    rng = np.random.default_rng(5)
+    compared = 0
+    for src in dec.frames.values():
+        for _ in range(300):
+            data = bytearray(rng.integers(0, 256, src.length, dtype=np.uint8).tobytes())
+            msg = can.Message(arbitration_id=src.frame_id, is_extended_id=src.extended, data=data)
+            try:
+                want = ref.decode(msg)
+            except DecodeError as e:
+                with pytest.raises(DecodeError) as got:
+                    dec.decode(msg)
+                assert got.value.cause == e.cause
+                continue
+            got = dec.decode(msg)
+            assert got[0] == want[0] and got[2] == want[2]
+            assert got[1] == want[1] and all(isinstance(v, float) for v in got[1].values())
+            compared += 1
+    assert compared > 300

@@ -179,6 +179,7 @@ class InputDecoder:
         self.frames: dict[int, SourceFrame] = {}
         self._messages: dict[int, Any] = {}
         self._checks: dict[int, tuple[tuple[str, int, float, float, float, float], ...]] = {}
+        self._unpack: dict[int, Any] = {}  # integer shifts instead of cantools' decode (see _unpack_plan)
         for msg_name, targets in by_msg.items():
             message = db.get_message_by_name(msg_name)
             frame_key = message.frame_id | 2147483648 if message.is_extended_frame else message.frame_id
@@ -201,6 +202,7 @@ class InputDecoder:
                 hi_c = math.inf if hi is None else hi + 1e-9 * max(1.0, abs(hi))
                 checks.append((sig_name, index, scale, offset, lo_c, hi_c))
             self._checks[frame_key] = tuple(checks)
+            self._unpack[frame_key] = _unpack_plan(message, checks, counter)
 
     @staticmethod
     def key(msg: can.Message) -> int:
@@ -221,6 +223,27 @@ class InputDecoder:
         data = msg.data
         if msg.dlc != src.length or len(data) != src.length:
             raise DecodeError("dlc", f"{src.name}: DLC {msg.dlc}, expected {src.length}")
+        plan = self._unpack[key]
+        if plan is not None:
+            fields, counter_field = plan
+            word = int.from_bytes(data, "little")
+            values = {}
+            for sig_name, index, start, mask, sign, conv_scale, conv_offset, scale, offset, lo, hi in fields:
+                r = (word >> start) & mask
+                if r & sign:
+                    r -= sign << 1
+                # the DBC conversion exactly as cantools (raw * scale + offset), then the mapping's
+                value = (r * conv_scale + conv_offset) * scale + offset
+                if not lo <= value <= hi:
+                    if value != value or value in (math.inf, -math.inf):
+                        raise DecodeError("nan", f"{src.name}.{sig_name}: non-finite value {value}")
+                    raise DecodeError("range", f"{src.name}.{sig_name}: {value:g} outside the DBC range")
+                values[index] = float(value)
+            if counter_field is None:
+                return src, values, None
+            c_start, c_mask, c_sign = counter_field
+            c = (word >> c_start) & c_mask
+            return src, values, c - (c_sign << 1) if c & c_sign else c
         try:
             raw = self._messages[key].decode(bytes(data), decode_choices=False, scaling=True)
         except Exception as exc:
@@ -236,6 +259,48 @@ class InputDecoder:
             values[index] = float(value)
         counter = int(raw[src.counter]) if src.counter is not None else None
         return src, values, counter
+
+
+def _unpack_plan(message: Any, checks: list[tuple[str, int, float, float, float, float]], counter: Any) -> Any:
+    """Shift/mask decoding of a message's input signals and counter, or None where cantools must decode it.
+
+    Hand-written because cantools' Message.decode is about half of the per-frame decode cost (pyinstrument on a
+    replay of constant_steer_case1: 0.48 s of 1.22 s for 35,000 frames); Intel-order integer signals with a
+    linear conversion decode as (word >> start) & mask, sign-extended, then raw * scale + offset, the same
+    arithmetic as cantools (tests/test_codec.py checks them value for value).
+    """
+    from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
+
+    linear = (IdentityConversion, LinearConversion, LinearIntegerConversion)
+
+    def field(sig: Any) -> tuple[int, int, int] | None:
+        if sig.byte_order != "little_endian" or sig.is_multiplexer or sig.multiplexer_ids:
+            return None
+        if sig.conversion.is_float or not isinstance(sig.conversion, linear):
+            return None
+        sign = 1 << (sig.length - 1) if sig.is_signed else 0
+        return sig.start, (1 << sig.length) - 1, sign
+
+    if message.is_multiplexed():
+        return None
+    fields = []
+    for sig_name, index, scale, offset, lo, hi in checks:
+        sig = message.get_signal_by_name(sig_name)
+        f = field(sig)
+        if f is None:
+            return None
+        conv = sig.conversion
+        conv_scale = getattr(conv, "scale", 1)
+        conv_offset = getattr(conv, "offset", 0)
+        fields.append((sig_name, index, *f, conv_scale, conv_offset, scale, offset, lo, hi))
+    counter_field = None
+    if counter is not None:
+        f = field(counter)
+        conv = counter.conversion
+        if f is None or getattr(conv, "scale", 1) != 1 or getattr(conv, "offset", 0) != 0:
+            return None
+        counter_field = f
+    return tuple(fields), counter_field
 
 
 def sample_from_values(t: float, values: np.ndarray, stale: int) -> Sample:
