@@ -227,10 +227,10 @@ class Estimator:
         fx, fy, fz = forces.fx, forces.fy, forces.fz
         # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw
         # GNSS velocity: measured on the simulator, 10-30 % lower slip-angle RMS error (ramp, slalom, sine, case 1).
-        u, v, r = forces.velocity
+        u, v, r = forces.velocity.tolist()
         if not (forces.valid and math.isfinite(u + v + r)):
-            u, v, r = sample.velocity[0], sample.velocity[1], sample.gyro[2]
-        alpha = self.slip.step(float(u), float(v), float(r), sample.delta)
+            u, v, r = float(sample.velocity[0]), float(sample.velocity[1]), float(sample.gyro[2])
+        alpha = self.slip.step(u, v, r, sample.delta)
         x = self._x12
         x[0:4] = fy
         x[4:8] = fz
@@ -273,10 +273,10 @@ class Estimator:
         for i in range(4):
             ages[i] = 0 if exc_now[i] else ages[i] + 1
         if self.features_only:
-            return self._estimate(t, sample.stale, fx, fy, fz)
+            return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
         if self.fill < T:
             arb.init()
-            return self._estimate(t, sample.stale, fx, fy, fz)
+            return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
         win = ring[:, :, p : p + T]
         wfz, wa = win[_FYFZ], win[_ALPHA]
         excited = np.array([a < T for a in ages])
@@ -285,7 +285,8 @@ class Estimator:
             act[i] = act[i] or exc_now[i]
         m = self.model
         if m is not None:
-            sg = canonical_sign(wa).tolist() if m.sign_canonical else (1.0, 1.0, 1.0, 1.0)
+            sign = canonical_sign(wa) if m.sign_canonical else None
+            sg = sign.tolist() if sign is not None else (1.0, 1.0, 1.0, 1.0)
             (flo, fhi), (alo, ahi) = self._dom_fyfz_t, self._dom_alpha_t
             zl = fzf.tolist() if self._dom_fz_t is not None else None
             oods = self._ood_age
@@ -298,7 +299,7 @@ class Estimator:
                     ood = ood or not zlo <= zl[i] <= zhi
                 oods[i] = 0 if ood else oods[i] + 1
             in_domain = np.array([o >= T for o in oods])
-            raw = m.predict(wfz, wa)
+            raw = m.predict(wfz, wa, sign)
             self.mu_tdnn = np.where(act, raw, self.mu0)
         else:
             in_domain = np.zeros(4, dtype=bool)
@@ -308,12 +309,16 @@ class Estimator:
         for e in self.extra_nls.values():
             e.step(wa, wy, wz, af, excited)
         arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nfit.mu, self.nls.fitted, nfit.mu_std)
-        return self._estimate(t, sample.stale, fx, fy, fz)
+        return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 
-    def _estimate(self, t: float, stale: int, fx: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> Estimate:
+    def _estimate(
+        self, t: float, stale: int, fx: np.ndarray, fy: np.ndarray, fz: np.ndarray, fy_fz: np.ndarray | None = None
+    ) -> Estimate:
+        """The cycle's Estimate (copies of the state). fy_fz: this cycle's Fy/Fz if step computed it (same formula)."""
         arb = self.arbiter
         y = self._filtered
-        fzf = y[4:8]
+        if fy_fz is None:
+            fy_fz = y[0:4] / np.maximum(y[4:8], FZ_MIN_N)
         return Estimate(
             t=t,
             mu=arb.mu.copy(),
@@ -326,7 +331,7 @@ class Estimator:
             fy=np.array(fy, dtype=float),
             fz=np.array(fz, dtype=float),
             alpha=y[8:12].copy(),
-            fy_fz=y[0:4] / np.maximum(fzf, FZ_MIN_N),
+            fy_fz=fy_fz,
             stale=int(stale),
         )
 

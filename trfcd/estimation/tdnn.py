@@ -125,8 +125,10 @@ class TdnnModel:
         return int(self.sha256[:8], 16) if self.sha256 else 0
 
     # -- inference ---------------------------------------------------------------------------------------------
-    def predict(self, window_fyfz: np.ndarray, window_alpha: np.ndarray) -> np.ndarray:
-        """mu per wheel from (W, T) windows of Fy/Fz and alpha (rad), oldest first. Returns a new (W,) array."""
+    def predict(self, window_fyfz: np.ndarray, window_alpha: np.ndarray, sign: np.ndarray | None = None) -> np.ndarray:
+        """mu per wheel from (W, T) windows of Fy/Fz and alpha (rad), oldest first. Returns a new (W,) array.
+
+        sign: canonical_sign(window_alpha) when the caller has it already (the estimator: saves ~3 us)."""
         W = window_fyfz.shape[0]
         bufs = self._bufs
         if bufs is None or bufs[0].shape[0] != W:  # preallocated for the usual 4 wheels; batches reallocate
@@ -136,7 +138,9 @@ class TdnnModel:
         np.matmul(window_alpha, self._w1_alpha, out=h2)
         h += h2
         if self.sign_canonical:
-            h *= canonical_sign(window_alpha)[:, None]  # (s x) W = s (x W): the sign is applied after the matmul
+            if sign is None:
+                sign = canonical_sign(window_alpha)
+            h *= sign[:, None]  # (s x) W = s (x W): the sign is applied after the matmul
         h += self._b1n
         np.tanh(h, out=h)
         out = h @ self._w2n
