@@ -588,8 +588,11 @@ class NlsEstimator:
         fz_win: np.ndarray,
         alpha_now: np.ndarray,
         excited: np.ndarray | None = None,
+        shifted: bool | None = None,
     ) -> NlsFit:
-        """One cycle. `excited` (W,) bool: the window holds |alpha| > alpha_thres (computed if None).
+        """One cycle. `excited` (W,) bool: the window holds |alpha| > alpha_thres (computed if None). `shifted`:
+        the caller vouches that the windows are the last call's moved on by exactly one sample (the Estimator,
+        which calls `cold_start` when its windows restart); None: compared here (~8 us).
 
         A wheel that was fitted in the previous call is warm-started from its last mu (`NlsFitter.refine`: the
         window moved one sample); the global search (`NlsFitter.fit`) runs when any fitted wheel was not fitted
@@ -602,7 +605,12 @@ class NlsEstimator:
         do = self.active & excited
         prev = self.fitted
         self.fitted = do
-        shifted = self._track(alpha_win, fy_win, fz_win)
+        if shifted is None or not self._use_warm:
+            shifted = self._track(alpha_win, fy_win, fz_win)
+        else:
+            self._prev = None  # (compare again if a later caller stops vouching)
+            if not shifted:
+                self._smp = None
         if do.any():
             f = None
             tried = False

@@ -184,6 +184,8 @@ class Estimator:
         self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
         self.cycles = 0
         self.pushed = False  # this cycle's values entered the windows
+        self._pushes = 0  # cycles that entered the windows so far
+        self._nls_pushes = -2  # _pushes at the last NLS call
 
     def _reset_chain(self) -> None:
         """Restart the signal chain (observer, filter, windows) but keep what was estimated."""
@@ -261,6 +263,7 @@ class Estimator:
         ring[:, :, p + T] = ring[:, :, p]
         self._pos = p = (p + 1) % T
         self.pushed = True
+        self._pushes += 1
         self.fill = min(self.fill + 1, T)
         # per-wheel bookkeeping in python floats (cheaper than a dozen numpy calls on (4,) arrays)
         thr = self.alpha_threshold_rad
@@ -305,9 +308,12 @@ class Estimator:
             in_domain = np.zeros(4, dtype=bool)
             self.mu_tdnn = np.full(4, np.nan)
         wy, wz = win[_FY], win[_FZ]
-        nfit = self.nls.step(wa, wy, wz, af, excited)
+        # the NLS warm start needs to know whether the windows moved on by one sample since its last call
+        shifted = self._pushes == self._nls_pushes + 1
+        self._nls_pushes = self._pushes
+        nfit = self.nls.step(wa, wy, wz, af, excited, shifted=shifted)
         for e in self.extra_nls.values():
-            e.step(wa, wy, wz, af, excited)
+            e.step(wa, wy, wz, af, excited, shifted=shifted)
         arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nfit.mu, self.nls.fitted, nfit.mu_std)
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 

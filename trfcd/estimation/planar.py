@@ -460,7 +460,7 @@ class PlanarEKF:
         ]
         Q = self.Q
         smu_a = np.array(smu)
-        Q[FY, FY] = MU_CORRELATION * np.outer(smu_a, smu_a)
+        Q[FY, FY] = MU_CORRELATION * (smu_a[:, None] * smu_a[None, :])  # np.outer, without its ~2 us of python
         qd = self._qdiag
         qd[7:15] = qfx + qfy
         Q.flat[self._q_diag_flat] = qd  # the Fy diagonal: independent part + the full mu part
