@@ -781,6 +781,22 @@ class BusRun:
         ok = (self.sent_ns > 0) & (self.handed_ns > 0)
         return (self.handed_ns[ok] - self.sent_ns[ok]).astype(np.int64)
 
+    def decomposition(self) -> dict[str, dict[str, float]] | None:
+        """Percentiles (us) of the three legs of the cycle latency: frame sent -> dequeued by the daemon (python-can
+        Notifier thread -> asyncio loop), dequeued -> TRFC frames handed to the daemon's bus (the daemon's own
+        figure), handed -> received by the other node. None unless every cycle has all stamps (the daemon's own
+        figures are per cycle, in order)."""
+        ok = (self.sent_ns > 0) & (self.out_ns > 0) & (self.handed_ns > 0)
+        if not ok.all() or self.internal_us.size < ok.size:
+            return None
+        internal_ns = self.internal_us[: ok.size] * 1e3
+        handed = (self.handed_ns - self.sent_ns).astype(float)
+        return {
+            "sent_to_dequeued_us": percentiles_us(handed - internal_ns),
+            "dequeued_to_handed_us": percentiles_us(internal_ns),
+            "handed_to_received_us": percentiles_us((self.out_ns - self.handed_ns).astype(float)),
+        }
+
     def lost_cycles(self) -> int:
         return int(np.count_nonzero((self.sent_ns > 0) & (self.out_ns == 0)))
 
@@ -969,6 +985,7 @@ def measure_cycle(log_path: Path, n_cycles: int) -> tuple[dict[str, Any], BusRun
         "daemon_late_cycles": run.health.get("late_cycles"),
         "handed_to_bus_us": percentiles_us(run.handed_ns_latency()),
         "internal_us": percentiles_us(run.internal_us * 1e3),
+        "legs": run.decomposition(),
         "dropped_cycles": run.health.get("dropped_cycles"),
         "wall_s": round(run.wall_s, 2),
     }
@@ -1182,16 +1199,35 @@ FULL = Plan(SCENARIOS, None, None, MIN_CYCLES, None, MIN_CYCLES, 600.0, 60.0, 3,
 QUICK = Plan(QUICK_SCENARIOS, 1000, 500, 100, None, 300, 20.0, 3.0, 0, True)
 
 
+def cpu_pressure_us() -> int | None:
+    """Linux PSI: total microseconds in which at least one runnable task waited for a CPU (/proc/pressure/cpu)."""
+    try:
+        for line in Path("/proc/pressure/cpu").read_text().splitlines():
+            if line.startswith("some"):
+                return int(line.rsplit("total=", 1)[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 def _try(report: dict[str, Any], errors: dict[str, str], name: str, fn: Callable[[], Any]) -> Any:
-    """Run one measurement; a part whose code is missing or fails is reported in `errors`, not as a figure."""
+    """Run one measurement; a part whose code is missing or fails is reported in `errors`, not as a figure.
+
+    Records the part's wall time (`bench_s`) and the machine's CPU pressure during it (`cpu_pressure_pct`: share
+    of the time some task was waiting for a CPU, Linux PSI; this bench's own threads count too)."""
     t0 = time.perf_counter()
+    p0 = cpu_pressure_us()
     try:
         value = fn()
     except Exception as exc:  # a bench part must not hide the others
         log.debug("bench part %s failed", name, exc_info=True)
         errors[name] = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
         return None
-    report.setdefault("bench_s", {})[name] = round(time.perf_counter() - t0, 2)
+    wall = time.perf_counter() - t0
+    report.setdefault("bench_s", {})[name] = round(wall, 2)
+    p1 = cpu_pressure_us()
+    if p0 is not None and p1 is not None and wall > 0:
+        report.setdefault("cpu_pressure_pct", {})[name] = round(100.0 * (p1 - p0) / 1e6 / wall, 1)
     return value
 
 
@@ -1390,6 +1426,8 @@ def format_table(report: dict[str, Any]) -> str:
         f"trfcd bench{' --quick' if report.get('quick') else ''} on {m.get('cpu')}, {m.get('cores')} cores "
         f"({m.get('cores_usable')} usable); load average at start {la}, at end {m.get('load_avg_end')}",
         f"python {m.get('python')}, numpy {m.get('numpy')}, scipy {m.get('scipy')}",
+        "CPU pressure during the parts (share of time some task waited for a CPU, PSI): "
+        + (", ".join(f"{k} {v} %" for k, v in (report.get("cpu_pressure_pct") or {}).items()) or "n/a"),
         "",
         f"{'per call, 4 wheels':<30} {'n':>6} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'mean/cpu us':>13}  target",
     ]
@@ -1456,6 +1494,14 @@ def format_table(report: dict[str, Any]) -> str:
             f"to frames handed to the daemon's bus p50 {cyc['handed_to_bus_us']['p50']} / p99 "
             f"{cyc['handed_to_bus_us']['p99']} us; in-daemon (frame dequeued -> frames sent) p50 "
             f"{cyc['internal_us']['p50']} / p99 {cyc['internal_us']['p99']} us"
+        )
+    legs = (det.get("cycle") or {}).get("legs")
+    if legs:
+        lines.append(
+            "daemon cycle legs p50 / p99 us: frame sent -> dequeued by the loop (Notifier thread) "
+            f"{legs['sent_to_dequeued_us']['p50']} / {legs['sent_to_dequeued_us']['p99']}; dequeued -> frames handed "
+            f"to the bus {legs['dequeued_to_handed_us']['p50']} / {legs['dequeued_to_handed_us']['p99']}; handed -> "
+            f"received {legs['handed_to_received_us']['p50']} / {legs['handed_to_received_us']['p99']}"
         )
     dbd = det.get("daemon_breakdown_mean_us") or {}
     if dbd:
