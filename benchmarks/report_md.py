@@ -14,7 +14,7 @@ from typing import Any
 ROWS = (
     ("tdnn_us", "TDNN, numpy (`TdnnModel.predict`)", "<= 20 us"),
     ("tdnn_torch_us", "TDNN, torch, same weights", ""),
-    ("nls_us", "NLS, trfcd (`NlsFitter.fit`)", "<= 200 us"),
+    ("nls_us", "NLS, trfcd, per cycle (`NlsEstimator.step`: warm start, periodic global search)", "<= 200 us"),
     ("nls_scipy_us", "NLS, `scipy.optimize.least_squares`, same windows", "trfcd >= 10x faster"),
     ("step_us", "`Estimator.step` (whole chain)", "p99 <= 1 ms"),
     ("cycle_us", "daemon cycle, virtual bus (cycle-closing frame in -> TRFC_RR out)", "p99 <= 2 ms"),
@@ -59,6 +59,12 @@ def table(r: dict[str, Any]) -> str:
             out.append(
                 f"| {label} | {n} | {v['p50']:.1f} | {v['p99']:.1f} | {v['max']:.1f} | {cpu_s} | {target} {ok} |"
             )
+    ng = det.get("nls_global")
+    if ng:
+        out.append(
+            f"| NLS, trfcd, global search alone (`NlsFitter.fit` from scratch) | {ng.get('n')} | {ng['p50']:.1f} | "
+            f"{ng['p99']:.1f} | {ng['max']:.1f} | | |"
+        )
     rat = r.get("ratios", {})
     out += [
         "",

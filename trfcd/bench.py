@@ -202,6 +202,8 @@ class BenchData:
     fy: np.ndarray  # filtered lateral force, N (NLS input)
     fz: np.ndarray  # filtered normal load, N (NLS input)
     mu_true: np.ndarray  # (M, 4) simulator truth mu at each window's last cycle (training targets only)
+    shift: np.ndarray  # (M,) bool: window m is window m - 1 moved on by one sample (same scenario and segment)
+    first: np.ndarray  # (M,) bool: the first window of a scenario
     vehicle: Any
     sim_s: float = 0.0
 
@@ -234,7 +236,7 @@ def load_data(names: Sequence[str], vehicle: Any = None) -> BenchData:
     vehicle = vehicle or load_vehicle()
     t0 = time.perf_counter()
     all_samples = []
-    chans: list[list[np.ndarray]] = [[], [], [], [], []]
+    chans: list[list[np.ndarray]] = [[], [], [], [], [], [], []]
     for name in names:
         result = simulate(load_scenario(name))
         smp = sim_samples(result)
@@ -242,10 +244,18 @@ def load_data(names: Sequence[str], vehicle: Any = None) -> BenchData:
         est = Estimator(vehicle, model=None)
         feats = est.features(smp)
         wins, ends = feature_windows(feats, est.taps, ("fy_fz", "alpha", "fy", "fz"))
-        for c, w in zip(chans, [*wins, np.asarray(result.truth["mu"], dtype=float)[ends]]):
+        pos = (np.cumsum(feats["pushed"]) - 1)[ends]  # index of the window's last sample among pushed ones
+        seg = np.asarray(feats["segment"])[ends]
+        shift = np.zeros(ends.size, dtype=bool)
+        shift[1:] = (pos[1:] == pos[:-1] + 1) & (seg[1:] == seg[:-1])
+        first = np.zeros(ends.size, dtype=bool)
+        first[:1] = True
+        for c, w in zip(chans, [*wins, np.asarray(result.truth["mu"], dtype=float)[ends], shift, first]):
             c.append(w)
-    fy_fz, alpha, fy, fz, mu = (np.concatenate(c, axis=0) for c in chans)
-    return BenchData(list(names), all_samples, fy_fz, alpha, fy, fz, mu, vehicle, time.perf_counter() - t0)
+    fy_fz, alpha, fy, fz, mu, shift, first = (np.concatenate(c, axis=0) for c in chans)
+    return BenchData(
+        list(names), all_samples, fy_fz, alpha, fy, fz, mu, shift, first, vehicle, time.perf_counter() - t0
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -330,6 +340,63 @@ def measure_nls(
     """``fitter.fit(alpha, fy, fz)`` on (4, 50) windows: trfcd's NLS, all four wheels per call."""
     a, fy, fz = data.alpha, data.fy, data.fz
     ns = time_calls(idx.size, lambda i: (a[idx[i]], fy[idx[i]], fz[idx[i]]), fitter.fit, info=info, per_call_cpu=True)
+    return percentiles_us(ns), ns
+
+
+def measure_nls_estimator(
+    data: BenchData, idx: np.ndarray, info: dict[str, Any] | None = None
+) -> tuple[dict[str, float], np.ndarray]:
+    """trfcd's NLS as the estimator runs it each cycle: ``NlsEstimator.step`` (the Estimator's own instance and
+    settings) over every window in order, so its warm start from the last cycle's fit and its periodic global
+    search run as they do at run time; a fresh estimator per scenario, ``cold_start`` where the windows restart.
+    The times of the windows in `idx` (all four wheels excited: all four are fitted) are reported."""
+    from trfcd.estimation.pipeline import Estimator
+
+    a, fy, fz, shift = data.alpha, data.fy, data.fz, data.shift
+    thr = Estimator(data.vehicle, model=None).alpha_threshold_rad
+    want = np.zeros(data.n_windows, dtype=bool)
+    want[idx] = True
+    clock = time.perf_counter_ns
+    tclock = time.thread_time_ns
+    warm = Estimator(data.vehicle, model=None).nls
+    for m in range(min(200, data.n_windows)):
+        am = a[m]
+        warm.step(am, fy[m], fz[m], am[:, -1], (np.abs(am) > thr).any(axis=1), shifted=bool(shift[m]))
+    ns = np.empty(int(want.sum()), dtype=np.int64)
+    cpu = np.empty_like(ns)
+    j = 0
+    fits = {"warm": 0, "global": 0}
+    nls = None
+    with gc_off():
+        for m in range(data.n_windows):
+            am = a[m]
+            exc = (np.abs(am) > thr).any(axis=1)
+            sh = bool(shift[m])
+            if nls is None or data.first[m]:
+                if nls is not None:
+                    fits["warm"] += nls.warm_fits
+                    fits["global"] += nls.global_fits
+                nls = Estimator(data.vehicle, model=None).nls  # a new drive
+            elif not sh:
+                nls.cold_start()  # the chain restarted (as the Estimator does)
+            c0 = tclock()
+            t0 = clock()
+            nls.step(am, fy[m], fz[m], am[:, -1], exc, shifted=sh)
+            t1 = clock()
+            c1 = tclock()
+            if want[m]:
+                ns[j] = t1 - t0
+                cpu[j] = c1 - c0
+                j += 1
+    if nls is not None:
+        fits["warm"] += nls.warm_fits
+        fits["global"] += nls.global_fits
+    if info is not None and j:
+        info["wall_mean_us"] = round(float(ns.mean()) / 1e3, 2)
+        info["cpu_mean_us"] = round(float(cpu.mean()) / 1e3, 2)
+        info["cpu_us"] = percentiles_us(cpu)
+        info["warm_fits"] = fits["warm"]
+        info["global_fits"] = fits["global"]
     return percentiles_us(ns), ns
 
 
@@ -1286,10 +1353,20 @@ def run_bench(
         detail["nls"] = {"windows_all_wheels_excited": int(idx.size), "model": fitter.model}
         if "nls" in want:
             info = {}
-            r = _try(report, errors, "nls", lambda: measure_nls(data, fitter, _spread(idx, plan.nls_n), info))
+            n_idx = _spread(idx, plan.nls_n)
+            r = _try(report, errors, "nls", lambda: measure_nls_estimator(data, n_idx, info))
             if r:
                 report["nls_us"], raw["nls"] = r
-                detail["nls"].update(n=int(r[1].size), **info)
+                detail["nls"].update(n=int(r[1].size), what="NlsEstimator.step per cycle (warm start + global)", **info)
+            info = {}
+            r = _try(report, errors, "nls_global", lambda: measure_nls(data, fitter, n_idx, info))
+            if r:
+                detail["nls_global"] = {
+                    "what": "NlsFitter.fit alone: the global search from scratch on each window",
+                    "n": int(r[1].size),
+                    **r[0],
+                    **info,
+                }
         if "nls_scipy" in want:
             info = {}
             r = _try(
@@ -1436,7 +1513,7 @@ def format_table(report: dict[str, Any]) -> str:
     rows = [
         ("tdnn_us", "TDNN numpy", "tdnn"),
         ("tdnn_torch_us", "TDNN torch (same weights)", "tdnn_torch"),
-        ("nls_us", "NLS trfcd (NlsFitter.fit)", "nls"),
+        ("nls_us", "NLS trfcd (per cycle)", "nls"),
         ("nls_scipy_us", "NLS scipy least_squares", "nls_scipy"),
         ("step_us", "Estimator.step", "step"),
         ("cycle_us", "daemon cycle, virtual bus", "cycle"),
@@ -1473,6 +1550,14 @@ def format_table(report: dict[str, Any]) -> str:
         f"ratios (p50, same run): NLS/TDNN {_x(rat.get('nls_over_tdnn'))} (paper {_x(rat.get('paper_nls_over_tdnn'))}); "
         f"scipy/trfcd NLS {_x(rat.get('scipy_over_trfcd_nls'))}; torch/numpy TDNN {_x(rat.get('torch_over_numpy_tdnn'))}"
     )
+    ng = det.get("nls_global") or {}
+    nl = det.get("nls") or {}
+    if ng:
+        lines.append(
+            f"NLS trfcd per cycle = NlsEstimator.step ({nl.get('warm_fits')} warm-started fits, {nl.get('global_fits')} "
+            f"global searches); the global search alone (NlsFitter.fit): p50 {ng['p50']} / p99 {ng['p99']} / max "
+            f"{ng['max']} us"
+        )
     ns = det.get("nls_scipy") or {}
     if ns:
         lines.append(
