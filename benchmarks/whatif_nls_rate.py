@@ -3,9 +3,9 @@ it buy, and how much would it change the published mu?
 
     .venv/bin/python benchmarks/whatif_nls_rate.py [--seconds 60] [--every 1,2,5,10] [--log X.log]
 
-Nothing in trfcd is changed: for each rate k the benchmark wraps the estimator's own ``NlsFitter.fit`` so that it
-fits on every k-th call and returns the previous fit otherwise (so the arbiter sees a fit at most k - 1 cycles
-old as fresh), then replays the first `--seconds` of the bench's recorded drive through ``trfcd.replay.replay``.
+Nothing in trfcd is changed: for each rate k the benchmark wraps the estimator's own ``NlsEstimator.step`` so that
+it runs on every k-th cycle (then as a global search: the windows moved on by k samples) and returns the previous
+result otherwise (so the arbiter sees a fit at most k - 1 cycles old as fresh), then replays the first `--seconds` of the bench's recorded drive through ``trfcd.replay.replay``.
 Reported per k: replay x real time (wall), Estimator.step mean CPU us per cycle, and the largest and RMS change
 of the published mu, the NLS mu and the confidence against k = 1 (same frames), and the share of wheel-cycles
 whose status changed.
@@ -26,19 +26,23 @@ import numpy as np
 from trfcd import bench
 
 
-def _decimate(fitter: Any, every: int) -> None:
-    """Make `fitter.fit` fit on every `every`-th call only (instance attribute; the class is untouched)."""
-    real = fitter.fit
+def _decimate(nls: Any, every: int) -> None:
+    """Make the NLS estimator `nls` (NlsEstimator) step on every `every`-th cycle only: in between it returns its
+    last result, still marked fresh (instance attribute; the class is untouched). After a skip the windows have
+    moved on by `every` samples, so the real step is told they did not move on by one (no warm start)."""
+    real = nls.step
     state: dict[str, Any] = {"n": 0, "last": None}
 
-    def fit(alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray) -> Any:
+    def step(alpha_win: Any, fy_win: Any, fz_win: Any, alpha_now: Any, excited: Any = None, shifted: Any = None) -> Any:
         n = state["n"]
         state["n"] = n + 1
         if state["last"] is None or n % every == 0:
-            state["last"] = real(alpha, fy, fz)
+            state["last"] = real(
+                alpha_win, fy_win, fz_win, alpha_now, excited, shifted=bool(shifted) if every == 1 else False
+            )
         return state["last"]
 
-    fitter.fit = fit
+    nls.step = step
 
 
 class _StepCpu:
@@ -70,7 +74,7 @@ def run(log: Path, every: list[int]) -> dict[str, Any]:
     base: dict[str, np.ndarray] | None = None
     for k in every:
         _, comp = bench._components()
-        _decimate(comp.estimator.nls.fitter, k)
+        _decimate(comp.estimator.nls, k)
         timed = _StepCpu(comp.estimator)
         comp.estimator = timed
         with bench.gc_off():
