@@ -4,14 +4,18 @@ Every figure is measured in one run on this machine over simulator data (scenari
 random arrays), so the ratios between methods hold even when the absolute times drift on a shared machine:
 
 1. per-iteration latency for all four wheels per call: the TDNN in numpy (``TdnnModel.predict``), the same weights
-   in torch (if torch imports), trfcd's NLS fit (``NlsFitter.fit``), the same cost minimised by
-   ``scipy.optimize.least_squares`` on the same windows, and the whole ``Estimator.step``;
+   in torch (if torch imports), trfcd's NLS as the estimator runs it each cycle (``NlsEstimator.step``: warm start
+   from the last fit, periodic global search; the global search ``NlsFitter.fit`` alone is reported beside it),
+   the same cost minimised by ``scipy.optimize.least_squares`` on the same windows, and the whole
+   ``Estimator.step``;
 2. the daemon's cycle latency on python-can's ``virtual`` bus, from the cycle-closing input frame put on the bus to
    the last mu frame (TRFC_RR) of that cycle taken off the bus by a second receiver (the real ``Daemon`` as an
    asyncio task, in-process);
 3. replay throughput (``trfcd.replay.replay``) over a 10-minute candump log, as a multiple of real time, and
    frames per second;
-4. the daemon under a saturated virtual bus (4,000 frames/s, half of them IDs trfcd does not use);
+4. the daemon under a saturated virtual bus: 4,000 frames/s, half of them random IDs outside the DBC, the other
+   half trfcd's own inputs (the recorded drive played at 2,000 / 700 = 2.86x real time, since trfcd's 7 inputs
+   at 100 Hz alone are 700 frames/s);
 5. training: wall time and samples per second, from the shipped model card (and a short timed torch run).
 
 Timing: ``time.perf_counter_ns`` around each call, a warm-up first, the garbage collector off in the timed loop.
