@@ -532,6 +532,27 @@ class NlsEstimator:
         self._since_global = self.global_every
         self._prev = None  # last call's windows (alpha, fy, fz), to recognise a one-sample shift
         self._smp = None  # last call's per-sample quantities (NlsFitter.prepare), while self._jgrid follows them
+        self._rows: np.ndarray | None = None  # ring of the entering samples' grid residuals (_push_row)
+        self._rows_n = 0
+        self._rows_pos = 0
+
+    def _push_row(self, smp, continuous: bool) -> np.ndarray:
+        """The grid residuals (W, G) of the window's entering sample, kept in a ring of the last N of them
+        (restarted unless `continuous`: the window is the last call's moved on by one)."""
+        new = self.fitter.grid_residual(smp, -1)
+        W, N = smp[1].shape
+        rows = self._rows
+        if rows is None or rows.shape[:2] != (W, N):
+            rows = self._rows = np.empty((W, N, new.shape[1]))
+            continuous = False
+        if not continuous:
+            self._rows_n = 0
+            self._rows_pos = 0
+        pos = self._rows_pos
+        rows[:, pos] = new
+        self._rows_pos = (pos + 1) % N
+        self._rows_n += 1
+        return new
 
     def _track(self, alpha_win: np.ndarray, fy_win: np.ndarray, fz_win: np.ndarray) -> bool:
         """Whether the windows are the last call's moved by one sample; keeps the check grid's residuals of the
@@ -565,10 +586,16 @@ class NlsEstimator:
         smp = fitter.prepare(alpha_win, fy_win, fz_win)
         last, self._smp = self._smp, smp
         if last is None:
+            self._push_row(smp, False)
             return None
-        # J on the grid moved on by one sample: the leaving sample (the last window's oldest) out, the entering in
-        self._jgrid += fitter.grid_residual(smp, -1)
-        self._jgrid -= fitter.grid_residual(last, 0)
+        # J on the grid moved on by one sample: the leaving sample (the last window's oldest) out, the entering in;
+        # the leaving sample's row is in the ring once it has followed a whole window (else computed again)
+        rows = self._rows
+        if self._rows_n >= rows.shape[1]:
+            self._jgrid -= rows[:, self._rows_pos]
+        else:
+            self._jgrid -= fitter.grid_residual(last, 0)
+        self._jgrid += self._push_row(smp, True)
         got = fitter.refine(smp, self.mu.tolist(), need)
         if got is None:
             return None
@@ -621,8 +648,10 @@ class NlsEstimator:
                     f = self._warm(alpha_win, fy_win, fz_win, need)
             if f is None:
                 if self._use_warm:  # J on the grid from scratch (drops the rounding of the running sum)
-                    if not tried:  # (_warm leaves this window's samples in self._smp)
+                    if not tried:  # (_warm leaves this window's samples in self._smp and pushes its row)
+                        continuous = self._smp is not None
                         self._smp = self.fitter.prepare(alpha_win, fy_win, fz_win)
+                        self._push_row(self._smp, continuous)
                     f = self.fitter.fit(alpha_win, fy_win, fz_win, samples=self._smp)
                     self._jgrid = self.fitter.grid_j.copy()
                 else:
