@@ -380,7 +380,7 @@ class NlsFitter:
         return NlsFit(mu=mu, residual_rms=rms, n=n, mu_std=mu_std)
 
     def prepare(self, alpha: np.ndarray, fy: np.ndarray, fz: np.ndarray):
-        """The per-sample quantities of (W, N) windows for `refine` and `grid_residual`: (w, y, fz, ct, bp, q).
+        """The per-sample quantities of (W, N) windows for `refine` and `grid_residuals`: (w, y, fz, ct, bp, q).
 
         None of them shares memory with the inputs (the caller's windows may be views of a ring that moves on)."""
         w, y, fzs, ct, bp, q = self._samples(alpha, fy, fz)
@@ -388,10 +388,9 @@ class NlsFitter:
             fzs = fzs.copy()
         return w, y, fzs, ct, bp, q
 
-    def grid_residual(self, samples, k: int) -> np.ndarray:
-        """Sample k's squared residual (W, G) at each mu of `grid` (0 where the sample is unusable); Dugoff."""
-        k %= samples[1].shape[1]
-        w, y, fzs, ct, bp, q = (a[:, k : k + 1] for a in samples)
+    def grid_residuals(self, samples) -> np.ndarray:
+        """Every sample's squared residual (W, N, G) at each mu of `grid` (0 where unusable); Dugoff."""
+        w, y, fzs, ct, bp, q = (a[..., None] for a in samples)
         g = self.grid
         r = np.where(g < bp, (fzs - q * g) * g, ct)
         r -= y
@@ -414,18 +413,29 @@ class NlsFitter:
         """
         if self.model != "dugoff":
             return None
-        w, y, fzs, ct, bp, q = samples
+        w, bp = samples[0], samples[4]
         if not w.all():
             return None
+        return self.refine_sums(self.products(samples), bp, mu_start, need)
+
+    def products(self, samples) -> np.ndarray:
+        """Per-sample products (W, N, 7) for the polynomial sums of r^2 on a piece (Dugoff): saturated
+        (Fz mu - q mu^2 - y)^2 needs y^2, Fz y, Fz^2, q y, Fz q, q^2; linear (C t - y)^2."""
+        _, y, fzs, ct, _, q = samples
         W, N = y.shape
-        # per-sample products for the polynomial sums of r^2 on a piece: saturated (Fz mu - q mu^2 - y)^2 needs y^2,
-        # Fz y, Fz^2, q y, Fz q, q^2; linear (C t - y)^2. Built as V[I] * V[J] (3 numpy calls instead of 9).
-        V = np.empty((4, W, N))
+        V = np.empty((4, W, N))  # built as V[I] * V[J]: 3 numpy calls instead of 9
         V[0] = y
         V[1] = fzs
         V[2] = q
         np.subtract(ct, y, out=V[3])
-        prod = V[_PROD_I] * V[_PROD_J]  # (7, W, N)
+        return (V[_PROD_I] * V[_PROD_J]).transpose(1, 2, 0)
+
+    def refine_sums(
+        self, prod: np.ndarray, bp: np.ndarray, mu_start: list[float], need: list[bool]
+    ) -> tuple[NlsFit, list[float], list[float]] | None:
+        """`refine` from the per-sample products (W, N, 7, see `products`) and breakpoints (W, N) of the window's
+        samples, in any order (only their sums enter)."""
+        W, N = bp.shape
         mu_lo, mu_hi, tol = self.mu_min, self.mu_max, self.tol_mu
         x = list(mu_start)
         jx = [math.nan] * W
@@ -435,7 +445,7 @@ class NlsFitter:
             sat = bp > np.array(x)[:, None]  # saturated at x (mu < bp): the piece of J containing x
             sel[:, 0] = sat
             np.logical_not(sat, out=sel[:, 1])
-            coef = np.matmul(sel, prod.transpose(1, 2, 0)).tolist()  # (W, 2, 7): [saturated sums, linear sums]
+            coef = np.matmul(sel, prod).tolist()  # (W, 2, 7): [saturated sums, linear sums]
             left = []
             for i in todo:
                 (k0, s_zy, s_zz, s_qy, s_zq, k4, _), l0 = coef[i][0], coef[i][1][6]
@@ -513,6 +523,7 @@ class NlsEstimator:
         self.n_wheels = int(n_wheels)
         self.global_every = int(global_every)  # 1: the global search every cycle (no warm starts)
         self._use_warm = self.global_every > 1 and fitter.model == "dugoff"
+        self._c_list = np.broadcast_to(fitter.c_alpha, (self.n_wheels,)).tolist()
         self.reset()
 
     def reset(self) -> None:
@@ -531,28 +542,23 @@ class NlsEstimator:
         """The next fit is a global search (the windows no longer continue the last fitted ones)."""
         self._since_global = self.global_every
         self._prev = None  # last call's windows (alpha, fy, fz), to recognise a one-sample shift
-        self._smp = None  # last call's per-sample quantities (NlsFitter.prepare), while self._jgrid follows them
-        self._rows: np.ndarray | None = None  # ring of the entering samples' grid residuals (_push_row)
-        self._rows_n = 0
-        self._rows_pos = 0
+        # the window's samples for the warm start, in a ring (slot order; the oldest at _ring_pos): per-sample
+        # products (W, N, 7), breakpoints (W, N) and squared residuals on the grid (W, N, G); rebuilt by every
+        # global search, moved on by one sample per warm cycle; _jgrid (W, G) is J on the grid
+        self._ring_ok = False
+        self._ring_pos = 0
 
-    def _push_row(self, smp, continuous: bool) -> np.ndarray:
-        """The grid residuals (W, G) of the window's entering sample, kept in a ring of the last N of them
-        (restarted unless `continuous`: the window is the last call's moved on by one)."""
-        new = self.fitter.grid_residual(smp, -1)
-        W, N = smp[1].shape
-        rows = self._rows
-        if rows is None or rows.shape[:2] != (W, N):
-            rows = self._rows = np.empty((W, N, new.shape[1]))
-            continuous = False
-        if not continuous:
-            self._rows_n = 0
-            self._rows_pos = 0
-        pos = self._rows_pos
-        rows[:, pos] = new
-        self._rows_pos = (pos + 1) % N
-        self._rows_n += 1
-        return new
+    def _rebuild(self, smp) -> None:
+        """The ring from the whole window (after a global search); not usable with an unusable sample in it."""
+        fitter = self.fitter
+        if not smp[0].all():
+            self._ring_ok = False
+            return
+        self._ring_prod = np.ascontiguousarray(fitter.products(smp))
+        self._ring_bp = smp[4].copy()
+        self._ring_rows = fitter.grid_residuals(smp)
+        self._ring_pos = 0
+        self._ring_ok = True
 
     def _track(self, alpha_win: np.ndarray, fy_win: np.ndarray, fz_win: np.ndarray) -> bool:
         """Whether the windows are the last call's moved by one sample; keeps the check grid's residuals of the
@@ -574,37 +580,60 @@ class NlsEstimator:
             np.copyto(prev[1], fy_win)
             np.copyto(prev[2], fz_win)
         if not shifted:
-            self._smp = None
+            self._ring_ok = False
         return shifted
 
     def _warm(self, alpha_win: np.ndarray, fy_win: np.ndarray, fz_win: np.ndarray, need: list[bool]) -> NlsFit | None:
         """The warm-started fit if, for every needed wheel, its J is below J at every point of the grid (else a better
-        basin may exist elsewhere: the minimum has jumped, the global search takes over). J on the grid is carried
-        from the last global search, one entering and one leaving sample per cycle (~20 us instead of ~150 us for
-        the whole window, measured)."""
+        basin may exist elsewhere: the minimum has jumped, the global search takes over).
+
+        Only the entering sample is computed (python floats, the same operations as NlsFitter._samples but
+        math.tan for np.tan) and replaces the leaving one in the ring: the piece sums and J on the grid then cost
+        one small matmul and one grid row. Measured per warm cycle: ~45 us, against ~93 us recomputing the whole
+        window and ~220 us for the global search (thread CPU, constant_steer_case1 windows).
+        """
         fitter = self.fitter
-        smp = fitter.prepare(alpha_win, fy_win, fz_win)
-        last, self._smp = self._smp, smp
-        if last is None:
-            self._push_row(smp, False)
-            return None
-        # J on the grid moved on by one sample: the leaving sample (the last window's oldest) out, the entering in;
-        # the leaving sample's row is in the ring once it has followed a whole window (else computed again)
-        rows = self._rows
-        if self._rows_n >= rows.shape[1]:
-            self._jgrid -= rows[:, self._rows_pos]
-        else:
-            self._jgrid -= fitter.grid_residual(last, 0)
-        self._jgrid += self._push_row(smp, True)
-        got = fitter.refine(smp, self.mu.tolist(), need)
+        W, N = self._ring_bp.shape
+        alphas, fys, fzs = alpha_win[:, -1].tolist(), fy_win[:, -1].tolist(), fz_win[:, -1].tolist()
+        cs = self._c_list
+        isfinite = math.isfinite
+        prods = []
+        col = [[0.0] * W for _ in range(5)]  # y, Fz, C t, breakpoint, q of the entering sample
+        for i in range(W):
+            a, f, z = alphas[i], fys[i], fzs[i]
+            if not (z > _FZ_MIN and isfinite(a) and isfinite(f)):
+                self._ring_ok = False  # an unusable sample: global searches until the window is clean again
+                return None
+            t = math.tan(a)
+            y = -(1.0 if t > 0.0 else -1.0 if t < 0.0 else 0.0) * f
+            ct = max(cs[i] * abs(t), _CT_FLOOR)
+            bp = 2.0 * ct / z
+            q = z * z / (4.0 * ct)
+            c0 = ct - y
+            prods.append((y * y, z * y, z * z, q * y, z * q, q * q, c0 * c0))
+            col[0][i], col[1][i], col[2][i], col[3][i], col[4][i] = y, z, ct, bp, q
+        yy, zz, cc, bb, qq = np.array(col)[:, :, None]
+        g = fitter.grid
+        r = np.where(g < bb, (zz - qq * g) * g, cc)
+        r -= yy
+        r *= r
+        pos = self._ring_pos
+        jg = self._jgrid
+        jg -= self._ring_rows[:, pos]
+        jg += r
+        self._ring_rows[:, pos] = r
+        self._ring_prod[:, pos] = prods
+        self._ring_bp[:, pos] = col[3]
+        self._ring_pos = (pos + 1) % N
+        got = fitter.refine_sums(self._ring_prod, self._ring_bp, self.mu.tolist(), need)
         if got is None:
             return None
         f, jx, ysq = got
-        jg = self._jgrid.min(axis=1).tolist()
+        jmin = jg.min(axis=1).tolist()
         for i, nd in enumerate(need):
             # better than every grid point by more than fit's tie tolerance (1e-10 sum y^2, the rounding of the
             # expanded polynomials): otherwise the global search may prefer a candidate (its flat-J rule)
-            if nd and not jx[i] < jg[i] - 1e-10 * ysq[i]:
+            if nd and not jx[i] < jmin[i] - 1e-10 * ysq[i]:
                 return None
         return f
 
@@ -637,23 +666,19 @@ class NlsEstimator:
         else:
             self._prev = None  # (compare again if a later caller stops vouching)
             if not shifted:
-                self._smp = None
+                self._ring_ok = False
         if do.any():
             f = None
-            tried = False
-            if shifted and self._since_global < self.global_every:
+            if shifted and self._ring_ok and self._since_global < self.global_every:
                 need = do.tolist()
                 if all(p or not d for p, d in zip(prev.tolist(), need)):
-                    tried = True
                     f = self._warm(alpha_win, fy_win, fz_win, need)
             if f is None:
-                if self._use_warm:  # J on the grid from scratch (drops the rounding of the running sum)
-                    if not tried:  # (_warm leaves this window's samples in self._smp and pushes its row)
-                        continuous = self._smp is not None
-                        self._smp = self.fitter.prepare(alpha_win, fy_win, fz_win)
-                        self._push_row(self._smp, continuous)
-                    f = self.fitter.fit(alpha_win, fy_win, fz_win, samples=self._smp)
+                if self._use_warm:  # J on the grid and the ring from scratch (drops the running sums' rounding)
+                    smp = self.fitter.prepare(alpha_win, fy_win, fz_win)
+                    f = self.fitter.fit(alpha_win, fy_win, fz_win, samples=smp)
                     self._jgrid = self.fitter.grid_j.copy()
+                    self._rebuild(smp)
                 else:
                     f = self.fitter.fit(alpha_win, fy_win, fz_win)
                 self._since_global = 1
@@ -671,6 +696,6 @@ class NlsEstimator:
                 self.n = np.where(ok, f.n, self.n)
             self.fitted = ok
         else:
-            self._smp = None  # the grid J was not moved on with the windows
+            self._ring_ok = False  # the ring was not moved on with the windows
         # the state arrays are replaced each cycle, never written in place, so the result may share them
         return NlsFit(mu=self.mu, residual_rms=self.residual_rms, n=self.n, mu_std=self.mu_std)
