@@ -237,7 +237,7 @@ class Estimator:
         x[0:4] = fy
         x[4:8] = fz
         x[8:12] = alpha
-        finite = bool(np.isfinite(x.sum()))
+        finite = math.isfinite(x.sum())
         if not (forces.valid and finite):
             if finite and self.fill == 0:
                 arb.init()  # the observer's initialising cycle at the start of the chain: not a fault
@@ -325,18 +325,23 @@ class Estimator:
         y = self._filtered
         if fy_fz is None:
             fy_fz = y[0:4] / np.maximum(y[4:8], FZ_MIN_N)
+        # the float outputs copied in one call (rows of one new (9, 4) block) rather than nine small copies
+        nls = self.nls
+        block = np.concatenate(
+            (arb.mu, arb.confidence, self.mu_tdnn, nls.mu, nls.residual_rms, fx, fy, fz, y[8:12]), dtype=float
+        ).reshape(9, 4)
         return Estimate(
             t=t,
-            mu=arb.mu.copy(),
+            mu=block[0],
             status=arb.status.copy(),
-            confidence=arb.confidence.copy(),
-            mu_tdnn=np.array(self.mu_tdnn, dtype=float),
-            mu_nls=self.nls.mu.copy(),
-            nls_residual=self.nls.residual_rms.copy(),
-            fx=np.array(fx, dtype=float),
-            fy=np.array(fy, dtype=float),
-            fz=np.array(fz, dtype=float),
-            alpha=y[8:12].copy(),
+            confidence=block[1],
+            mu_tdnn=block[2],
+            mu_nls=block[3],
+            nls_residual=block[4],
+            fx=block[5],
+            fy=block[6],
+            fz=block[7],
+            alpha=block[8],
             fy_fz=fy_fz,
             stale=int(stale),
         )
