@@ -25,6 +25,14 @@ magnitudes are
 and the residual with the observed force is (|F| - y) with y = -sign(alpha) Fy, so every quantity is a few
 vector ops on a (wheels, N) array.
 
+Per cycle (`NlsEstimator`): the window moves on by one sample, so the last minimiser is warm-started
+(`NlsFitter.refine_sums`: Newton on the polynomial piece of J containing it, from piece sums kept in a ring of the
+window's samples, only the entering sample computed) and accepted only as a strict interior minimum within 0.05 of
+the last one that beats J on the whole grid (J on the grid is carried along the same way, so a basin jump is seen);
+otherwise, after a chain restart, and every GLOBAL_EVERY fits the global search above runs. Dugoff only (Brush:
+the global search every cycle). Measured: ~65-80 us per cycle for four wheels against ~220 us for the global search;
+benchmarks/step_equivalence.py: mu within 5.2e-5 of the global search where identifiable (mu_std < 0.05).
+
 The fit reports, per wheel: mu, the residual RMS (N), the number of samples used, and mu_std, the standard error
 of mu from the curvature (Gauss-Newton information sum (dF/dmu)^2): large when the window has no saturated
 sample, i.e. when the data cannot tell mu (the linear region does not depend on mu).

@@ -5,7 +5,7 @@
            -> 5 Hz low-pass on Fy, Fz and alpha             trfcd.estimation.lowpass   (Fy/Fz = Fy_f / Fz_f)
            -> 50-tap windows (ring buffer)                  (Fy/Fz, alpha, Fy, Fz) per wheel
            -> TDNN (numpy)                                  trfcd.estimation.tdnn
-           -> NLS (Dugoff | Brush) + its residual           trfcd.estimation.nls
+           -> NLS (Dugoff | Brush) + its residual           trfcd.estimation.nls       (warm-started per cycle)
            -> arbiter: published mu, status, confidence     trfcd.estimation.arbiter
 
 Pure: no I/O (beyond loading the weights once), no clock, no asyncio; the state (observer, filter, ring,
