@@ -551,8 +551,8 @@ class NlsEstimator:
         self._since_global = self.global_every
         self._prev = None  # last call's windows (alpha, fy, fz), to recognise a one-sample shift
         # the window's samples for the warm start, in a ring (slot order; the oldest at _ring_pos): per-sample
-        # products (W, N, 7), breakpoints (W, N) and squared residuals on the grid (W, N, G); rebuilt by every
-        # global search, moved on by one sample per warm cycle; _jgrid (W, G) is J on the grid
+        # products (W, N, 7) and quantities (5, W, N: y, Fz, C t, breakpoint, q); rebuilt by every global search,
+        # moved on by one sample per warm cycle; _jgrid (W, G) is J on the grid
         self._ring_ok = False
         self._ring_pos = 0
 
@@ -563,8 +563,7 @@ class NlsEstimator:
             self._ring_ok = False
             return
         self._ring_prod = np.ascontiguousarray(fitter.products(smp))
-        self._ring_bp = smp[4].copy()
-        self._ring_rows = fitter.grid_residuals(smp)
+        self._ring_q = np.array(smp[1:6])  # (5, W, N): y, Fz, C t, breakpoint, q
         self._ring_pos = 0
         self._ring_ok = True
 
@@ -597,11 +596,11 @@ class NlsEstimator:
 
         Only the entering sample is computed (python floats, the same operations as NlsFitter._samples but
         math.tan for np.tan) and replaces the leaving one in the ring: the piece sums and J on the grid then cost
-        one small matmul and one grid row. Measured per warm cycle: ~45 us, against ~93 us recomputing the whole
-        window and ~220 us for the global search (thread CPU, constant_steer_case1 windows).
+        one small matmul and two grid rows. Measured per warm NlsEstimator.step: ~65 us, against ~93 us
+        recomputing the whole window and ~220 us for the global search (thread CPU, constant_steer_case1).
         """
         fitter = self.fitter
-        W, N = self._ring_bp.shape
+        W, N = self._ring_q.shape[1:]
         alphas, fys, fzs = alpha_win[:, -1].tolist(), fy_win[:, -1].tolist(), fz_win[:, -1].tolist()
         cs = self._c_list
         isfinite = math.isfinite
@@ -620,20 +619,26 @@ class NlsEstimator:
             c0 = ct - y
             prods.append((y * y, z * y, z * z, q * y, z * q, q * q, c0 * c0))
             col[0][i], col[1][i], col[2][i], col[3][i], col[4][i] = y, z, ct, bp, q
-        yy, zz, cc, bb, qq = np.array(col)[:, :, None]
+        # squared residuals on the grid of the leaving (its stored quantities) and the entering sample, in one pass;
+        # recomputing the leaving one is cheaper overall than keeping every sample's row (41 us more per global
+        # search, measured)
+        pos = self._ring_pos
+        ring_q = self._ring_q
+        pair = np.empty((5, W, 2))
+        pair[:, :, 0] = ring_q[:, :, pos]
+        pair[:, :, 1] = col
+        yy, zz, cc, bb, qq = pair[..., None]
         g = fitter.grid
         r = np.where(g < bb, (zz - qq * g) * g, cc)
         r -= yy
         r *= r
-        pos = self._ring_pos
         jg = self._jgrid
-        jg -= self._ring_rows[:, pos]
-        jg += r
-        self._ring_rows[:, pos] = r
+        jg -= r[:, 0]
+        jg += r[:, 1]
+        ring_q[:, :, pos] = col
         self._ring_prod[:, pos] = prods
-        self._ring_bp[:, pos] = col[3]
         self._ring_pos = (pos + 1) % N
-        got = fitter.refine_sums(self._ring_prod, self._ring_bp, self.mu.tolist(), need)
+        got = fitter.refine_sums(self._ring_prod, ring_q[3], self.mu.tolist(), need)
         if got is None:
             return None
         f, jx, ysq = got
