@@ -14,6 +14,10 @@ same inputs again and compares. Pass/fail rules (the training engineer trains th
 - the published mu / status / confidence are reported (they follow mu_nls through the arbiter), not gated.
 
 Use a fixed copy of the TDNN weights for both runs (--model), since trfcd/models/ may be retrained meanwhile.
+The reference of the speed work was saved from commit d20c207 (before it); to save one from any commit:
+
+    git archive d20c207 trfcd configs dbc | tar -x -C /tmp/base && cp -r trfcd/models /tmp/base/trfcd/
+    PYTHONPATH=/tmp/base .venv/bin/python benchmarks/step_equivalence.py save /tmp/ref.npz --model M.npz
 """
 
 from __future__ import annotations
