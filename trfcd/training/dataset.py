@@ -40,11 +40,11 @@ G = 9.81
 class DatasetRecipe:
     """Everything that determines the data set (its hash names the cache entry). Angles rad, speeds m/s, times s."""
 
-    n_scenarios: int = 420
+    n_scenarios: int = 600
     duration_s: float = 12.0
     seed: int = 0
     taps: int = 50
-    stride: int = 4
+    stride: int = 5
     alpha_threshold_rad: float = math.radians(1.0)
     alpha_max_rad: float = 0.25  # windows with any |alpha| beyond this are dropped (spin-outs, off any tire chart)
     mirror: bool = True

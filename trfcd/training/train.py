@@ -49,7 +49,7 @@ class TrainConfig:
     lbfgs_iters: int = 300  # outer L-BFGS steps of LBFGS_INNER iterations each
     patience: int = 30  # outer L-BFGS steps without a better validation mse before stopping
     weight_decay: float = 1e-6  # L2 on the weights (not biases), relative to the mse
-    time_budget_s: float = 420.0
+    time_budget_s: float = 400.0
 
 
 @dataclass
@@ -389,6 +389,7 @@ def run(args: argparse.Namespace) -> int:
             **{k: v for k, v in history.items() if k not in ("adam", "lbfgs")},
         },
         "fit": fit,
+        "fit_test_by_saturation": fit_by_saturation(net, data),
         "error_histogram": error_histogram(net, data),
         "timing_s": {"data": t_data, "optimiser": history["train_seconds"]},
     }
@@ -422,6 +423,26 @@ def evaluate_fit(net: Network, data: Any) -> dict[str, dict[str, float]]:
     fit = {name: metrics(data.y[data.split == k], yhat[data.split == k]) for k, name in enumerate(SPLITS)}
     fit["total"] = metrics(data.y, yhat)
     return fit
+
+
+SAT_CLASSES = (("below_0.5", 0.0, 0.5), ("0.5-0.8", 0.5, 0.8), ("0.8-0.95", 0.8, 0.95), ("0.95_and_above", 0.95, 9.0))
+
+
+def fit_by_saturation(net: Network, data: Any) -> dict[str, Any]:
+    """Test-split R and mse by how close the tire worked to its limit (truth |Fy|/(mu Fz), diagnostic only): mu is
+    observable only near saturation, so this separates what the data cannot tell from what the net gets wrong."""
+    sat = getattr(data, "sat", np.zeros(0))
+    if not np.size(sat):
+        return {}
+    yhat = predict_numpy(net, data.x)
+    te = data.split == 2
+    out: dict[str, Any] = {}
+    for name, lo, hi in SAT_CLASSES:
+        m = te & (sat >= lo) & (sat < hi)
+        out[name] = metrics(data.y[m], yhat[m])
+    m = te & (sat >= 0.8)
+    out["identifiable_0.8_and_above"] = metrics(data.y[m], yhat[m])
+    return out
 
 
 def dumps(obj: Any) -> str:
