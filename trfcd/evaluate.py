@@ -221,6 +221,17 @@ def confidence_analysis(runs: list[ChainRun], edges: tuple[float, ...] = CONFIDE
     return {"bins": bins, "spearman_conf_vs_abs_error": rho, "n": int(e.size)}
 
 
+def confidence_split(run: ChainRun, lo: float = 0.4, hi: float = 0.8) -> dict[str, Any]:
+    """RMS error of the published mu over one run's active cycles with confidence < lo and >= hi."""
+    act = np.isin(run.status, ACTIVE)
+    e = run.mu_published - run.mu_true
+    out: dict[str, Any] = {}
+    for key, sel in ((f"below_{lo:g}", act & (run.confidence < lo)), (f"from_{hi:g}", act & (run.confidence >= hi))):
+        n = int(sel.sum())
+        out[key] = {"n": n, "rms": float(np.sqrt(np.mean(e[sel] ** 2))) if n else None}
+    return out
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Running the chain
 
@@ -333,6 +344,7 @@ def evaluate(
     thr = math.radians(1.0)
     report["activation"] = {r.name: activation(r, thr) for r in runs}
     report["confidence"] = confidence_analysis(runs)
+    report["confidence"]["by_scenario"] = {r.name: confidence_split(r) for r in runs}
     return report, runs, card
 
 
@@ -411,7 +423,8 @@ def write_plots(out_dir: Path, runs: list[ChainRun], card: dict[str, Any], repor
             )
         )
         act = np.isin(r.status, ACTIVE)
-        errors[r.name] = (r.mu_true - r.mu["tdnn"])[act]
+        key = r.name if r.name in PAPER_SCENARIOS else "other scenarios (pooled)"
+        errors[key] = np.concatenate([errors.get(key, np.zeros(0)), (r.mu_true - r.mu["tdnn"])[act]])
     hist = card.get("error_histogram")
     written.append(
         plots.plot_error_histogram(
@@ -423,9 +436,19 @@ def write_plots(out_dir: Path, runs: list[ChainRun], card: dict[str, Any], repor
     )
     conf = report["confidence"]
     edges = np.array([b["lo"] for b in conf["bins"]] + [conf["bins"][-1]["hi"]])
-    rms = np.array([np.nan if b["rms"] is None else b["rms"] for b in conf["bins"]])
+    series = {"all scenarios": np.array([np.nan if b["rms"] is None else b["rms"] for b in conf["bins"]])}
+    paper = [r for r in runs if r.name in PAPER_SCENARIOS]
+    if paper and len(paper) < len(runs):
+        pc = confidence_analysis(paper)
+        series["the paper's three"] = np.array([np.nan if b["rms"] is None else b["rms"] for b in pc["bins"]])
     written.append(
-        plots.plot_confidence(out_dir / "confidence.png", edges, rms, np.array([b["n"] for b in conf["bins"]]))
+        plots.plot_confidence(
+            out_dir / "confidence.png",
+            edges,
+            series,
+            np.array([b["n"] for b in conf["bins"]]),
+            title="RMS error of the published mu by confidence (active wheel-cycles)",
+        )
     )
     return written
 

@@ -225,27 +225,35 @@ def plot_error_histogram(
 def plot_confidence(
     path: str | Path,
     bin_edges: np.ndarray,
-    rms_error: np.ndarray,
+    rms_error: np.ndarray | Mapping[str, np.ndarray],
     counts: np.ndarray,
     title: str = "|mu error| against confidence",
 ) -> Path:
-    """RMS mu error per confidence bin (bars) with the sample count (line, right axis)."""
+    """RMS mu error per confidence bin (bars; one group per series if a dict is given) with the sample count of
+    the first series (line, right axis)."""
     plt = _pyplot()
     edges = np.asarray(bin_edges, dtype=float)
-    rms = np.asarray(rms_error, dtype=float)
+    series = dict(rms_error) if isinstance(rms_error, Mapping) else {"RMS error": rms_error}
     cnt = np.asarray(counts, dtype=float)
     centres = 0.5 * (edges[:-1] + edges[1:])
-    widths = np.diff(edges) * 0.9
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ok = np.isfinite(rms)
-    ax.bar(centres[ok], rms[ok], width=widths[ok], color="C0", alpha=0.8, label="RMS error")
+    k = len(series)
+    widths = np.diff(edges) * 0.9 / k
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    for j, (label, vals) in enumerate(series.items()):
+        rms = np.asarray(vals, dtype=float)
+        ok = np.isfinite(rms)
+        x = edges[:-1] + np.diff(edges) * 0.05 + widths * (j + 0.5)
+        ax.bar(x[ok], rms[ok], width=widths[ok], color=f"C{j}", alpha=0.85, label=label)
     ax.set_xlabel("confidence [-]")
     ax.set_ylabel("RMS mu error [-]")
     ax.set_xlim(edges[0], edges[-1])
     ax.grid(True, alpha=0.3)
     ax2 = ax.twinx()
-    ax2.plot(centres, cnt, "o-", color="C3", ms=3, lw=1, label="samples")
-    ax2.set_ylabel("samples")
+    ax2.plot(centres, cnt, "o-", color="C3", ms=3, lw=1, label="wheel-cycles")
+    ax2.set_ylabel("wheel-cycles")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper right")
     ax.set_title(title)
     fig.tight_layout()
     out = Path(path)
