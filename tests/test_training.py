@@ -181,3 +181,42 @@ def test_feature_cache_roundtrip(tmp_path):
     for a, b in zip(feats, back):
         for key in ("fy_fz", "alpha", "mu", "fz", "valid", "segment", "sat_true"):
             assert np.array_equal(getattr(a, key), getattr(b, key))
+
+
+def test_threshold_replay_reproduces_the_estimator(tmp_path):
+    """Replaying the recorded arbiter calls with the estimator's own parameters gives its published mu exactly; a
+    lower disagreement threshold can only add NLS_FALLBACK cycles."""
+    pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import scenario_from_dict
+    from sim_bridge.simulate import simulate
+    from trfcd.estimation.pipeline import Estimator
+    from trfcd.estimation.types import Status
+    from trfcd.params import load_vehicle
+    from trfcd.training import threshold as th
+    from trfcd.training.export import write_model
+
+    recipe = ds.DatasetRecipe(taps=50)
+    rng = np.random.default_rng(0)
+    feats = [_feature(f"s{i}", 200, float(rng.choice(ds.MU_GRID)), 0.12, rng) for i in range(12)]
+    data = ds.windows_from_features(feats, recipe, ds.split_scenarios(12, recipe.fractions, 0))
+    net, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False, sign_canonical=True)
+    path = tmp_path / "m.npz"
+    write_model(path, net, data, {})
+    d = {
+        "duration_s": 3.0,
+        "speed_m_s": 9.0,
+        "seed": 1,
+        "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -15.0},
+        "mu": 0.7,
+    }
+    res = simulate(scenario_from_dict(d, name="replay"))
+    est = Estimator(load_vehicle(), model=path)
+    rec = th._Recorder(est.arbiter)
+    est.arbiter = rec
+    published = np.array([est.step(s).mu for s in samples(res)])
+    mu, status, _ = th.replay(rec.calls, rec._arb)
+    assert np.array_equal(mu, published)
+    _, status_low, _ = th.replay(rec.calls, rec._arb, threshold=0.01)
+    fb = int(Status.NLS_FALLBACK)
+    assert np.sum(status_low == fb) >= np.sum(status == fb)
