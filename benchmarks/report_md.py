@@ -101,7 +101,7 @@ def table(r: dict[str, Any]) -> str:
     if t:
         out.append(
             f"| training throughput (Adam, batch {t.get('batch')}, {t.get('threads')} threads, timed here) | "
-            f"{t.get('samples_per_s'):.0f} samples/s | |"
+            f"{t.get('samples_per_s') or float('nan'):.0f} samples/s | |"
         )
     bd = det.get("step_breakdown_mean_us") or {}
     if bd:

@@ -1191,6 +1191,8 @@ def measure_training_run(data: BenchData, epochs: int = 3) -> dict[str, Any] | N
     w1, e1 = timed(1)
     w2, e2 = timed(1 + epochs)
     per_epoch = (w2 - w1) / max(e2 - e1, 1)
+    if not per_epoch > 0:  # early stopping ran no more epochs in the longer run: fall back to the whole run
+        per_epoch = w2 / max(e2, 1)
     cfg = TrainConfig()
     return {
         "source": "timed here: trfcd.training.train.train_network, Adam epochs (1 and 1 + n runs, difference)",
@@ -1629,7 +1631,7 @@ def format_table(report: dict[str, Any]) -> str:
         t = tr["timed_run"]
         lines.append(
             f"training throughput (timed run here, Adam, batch {t['batch']}, {t['threads']} threads): "
-            f"{t['samples_per_s']:.0f} samples/s ({t['windows']} windows, {t['epoch_s']} s per epoch)"
+            f"{_f(t.get('samples_per_s'), '.0f')} samples/s ({t['windows']} windows, {t['epoch_s']} s per epoch)"
         )
     if report.get("plots"):
         lines.append(f"plots: {', '.join(report['plots'])}")
