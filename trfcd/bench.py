@@ -1241,11 +1241,9 @@ def plot_latency_histogram(path: str | Path, series: dict[str, np.ndarray], titl
     ax.grid(True, alpha=0.3, which="both")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    from trfcd.plots import save_figure
+
+    return save_figure(fig, path, dpi=100)
 
 
 # ---------------------------------------------------------------------------------------------------------------
