@@ -8,19 +8,13 @@ import cantools
 import numpy as np
 
 from trfcd import resources
+from trfcd.io import codec
 
 DBC_FILE = resources.DBC_FILE
 
-# Fixed order of the input messages within a 10 ms cycle (BRIEF: frame i stamped t0 + k*0.01 + i*50e-6).
-INPUT_MESSAGES: tuple[str, ...] = (
-    "IMU_Accel",
-    "IMU_Gyro",
-    "GNSS_Velocity",
-    "Wheel_Speed",
-    "Steering_Angle",
-    "Suspension_Deflection",
-    "Wheel_Torque",
-)
+# Fixed order of the input messages within a 10 ms cycle (frame i stamped t0 + k*0.01 + i*50e-6): the order of
+# trfcd's own input table, so that the last frame of a cycle (Wheel_Torque) is the one that completes it.
+INPUT_MESSAGES: tuple[str, ...] = tuple(codec.INPUT_MESSAGES)
 FRAME_SPACING_S = 50e-6
 COUNTER_SIGNAL = "counter"
 

@@ -10,15 +10,7 @@ import numpy as np
 from trfcd.io.codec import INPUT_MESSAGES, load_dbc
 
 T0 = 1_700_000_000.0
-ORDER = (
-    "IMU_Accel",
-    "IMU_Gyro",
-    "GNSS_Velocity",
-    "Wheel_Speed",
-    "Steering_Angle",
-    "Suspension_Deflection",
-    "Wheel_Torque",
-)
+ORDER: tuple[str, ...] = tuple(INPUT_MESSAGES)  # the simulator's send order (sim_bridge.dbc)
 
 BASE_VALUES: dict[str, float] = {
     "ax": 0.1, "ay": -2.0, "az": -9.81, "p": 0.01, "q": -0.002, "r": -0.2, "u": 20.0, "v": -0.3, "w": 0.0,
