@@ -25,7 +25,7 @@ import aiomqtt
 import can
 
 from tests.busgen import FrameGen
-from tests.conftest import free_port
+from tests.conftest import free_port, stop_process
 from trfcd.estimation.types import Status
 
 TRFC_IDS = (0x300, 0x301, 0x302, 0x303)
@@ -64,13 +64,7 @@ class RemoteCanServer:
         return can.Bus(interface="remote", channel=self.url, **kwargs)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc)
 
 
 class Feeder(threading.Thread):
