@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from trfcd.estimation.tdnn import input_layout, odd_columns
 from trfcd.training import dataset as ds
 
 torch = pytest.importorskip("torch")
@@ -26,14 +27,20 @@ def _feature(name: str, n: int, mu: float, alpha_amp: float, rng: np.random.Gene
         fy_fz=fyfz,
         alpha=a,
         mu=np.full((n, 4), mu),
-        fz=np.full((n, 4), 3000.0),
+        fz=3000.0
+        + 400.0 * np.array([-1.0, 1.0, -0.5, 0.5]) * a / max(alpha_amp, 1e-9)
+        + 20 * rng.standard_normal(a.shape),
         valid=np.ones(n, dtype=bool),
     )
 
 
-def _tiny_dataset(n_scen: int = 20, seed: int = 0) -> ds.Dataset:
+PAPER = ("fy_fz", "alpha")
+EXTENDED = ds.DatasetRecipe().inputs  # the shipped model's blocks: + Fz now, the axle partner's Fy/Fz and Fz
+
+
+def _tiny_dataset(n_scen: int = 20, seed: int = 0, inputs: tuple[str, ...] = PAPER) -> ds.Dataset:
     rng = np.random.default_rng(seed)
-    recipe = ds.DatasetRecipe(n_scenarios=n_scen, taps=10, stride=2, seed=seed)
+    recipe = ds.DatasetRecipe(n_scenarios=n_scen, taps=10, stride=2, seed=seed, inputs=inputs)
     feats = [
         _feature(f"s{i}", 200, float(rng.choice(ds.MU_GRID)), float(rng.uniform(0.05, 0.15)), rng)
         for i in range(n_scen)
@@ -64,12 +71,24 @@ def test_windows_follow_the_runtime_gate_and_mirror():
     for kk, ww in zip(k, w):
         assert np.abs(f.alpha[kk - recipe.taps + 1 : kk + 1, ww]).max() > recipe.alpha_threshold_rad
     assert k.min() >= recipe.taps - 1
-    data = ds.windows_from_features([f], recipe, np.zeros(1, dtype=int))
+    data = ds.windows_from_features([f], ds.DatasetRecipe(**{**recipe.__dict__, "inputs": PAPER}), np.zeros(1))
     half = data.y.size // 2
     # window layout: [Fy/Fz oldest..newest, alpha oldest..newest]; the newest tap is the gated cycle
     assert np.allclose(data.x[:half, recipe.taps - 1], f.fy_fz[k, w])
     assert np.allclose(data.x[:half, -1], f.alpha[k, w])
     assert np.allclose(data.x[half:], -data.x[:half]) and np.allclose(data.y[half:], data.y[:half])
+    # the extended layout: the blocks in order; the partner is the other wheel of the axle; the mirror image
+    # flips Fy/Fz and alpha (own and partner) but not the loads, and swaps the wheels
+    ext = ds.windows_from_features([f], recipe, np.zeros(1, dtype=int))
+    assert recipe.inputs == EXTENDED
+    cols = dict(input_layout(recipe.inputs, recipe.taps))
+    assert ext.x.shape[1] == 3 * recipe.taps + 2 and ext.y.size == data.y.size
+    assert np.allclose(ext.x[:half, cols["fz"]][:, 0], f.fz[k, w])
+    assert np.allclose(ext.x[:half, cols["fz_partner"]][:, 0], f.fz[k, w ^ 1])
+    assert np.allclose(ext.x[:half, cols["fy_fz_partner"]][:, -1], f.fy_fz[k, w ^ 1])
+    odd = odd_columns(recipe.inputs, recipe.taps)
+    assert np.allclose(ext.x[half:, odd], -ext.x[:half, odd]) and np.allclose(ext.x[half:, ~odd], ext.x[:half, ~odd])
+    assert np.array_equal(ext.wheel[half:], ext.wheel[:half] ^ 1)
     # an observer reset inside a window drops it
     f.valid[60] = False
     k2, _ = ds.window_indices(f, recipe.taps, recipe.stride, recipe.alpha_threshold_rad, recipe.alpha_max_rad)
@@ -122,44 +141,58 @@ def test_tiny_training_is_deterministic_and_learns():
     assert h1["stop_reason"] in ("iterations", "validation patience", "time budget")
 
 
+@pytest.mark.parametrize("inputs", [PAPER, EXTENDED], ids=["paper", "extended"])
 @pytest.mark.parametrize("canonical", [False, True])
-def test_runtime_numpy_equals_torch(canonical):
+def test_runtime_numpy_equals_torch(canonical, inputs):
     """The exported TdnnModel (the daemon's numpy path) equals the torch network to 1e-6 on real-shaped windows."""
     from trfcd.training.export import to_model
 
-    data = _tiny_dataset(seed=1)
-    net, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False, sign_canonical=canonical)
+    data = _tiny_dataset(seed=1, inputs=inputs)
+    net, _ = tr.train_network(
+        data.x, data.y, data.split, _cfg(), progress=False, sign_canonical=canonical, inputs=inputs
+    )
     T = net.taps
+    assert T == 10 and net.inputs == inputs
     dom = {"fyfz": [-2.0, 2.0], "alpha": [-0.3, 0.3]}
     model = to_model(net, dom)
     ref = tr.torch_predict(net, data.x)
-    got = model.predict_batch(data.x[:, :T], data.x[:, T:])
-    assert np.max(np.abs(got - ref)) < 1e-6
+    assert np.max(np.abs(model.predict_x(data.x) - ref)) < 1e-6
     assert np.max(np.abs(tr.predict_numpy(net, data.x) - ref)) < 1e-9
-    # the per-cycle path (4 wheels at a time) too
-    assert np.max(np.abs(model.predict(data.x[:4, :T], data.x[:4, T:]) - ref[:4])) < 1e-6
+    if inputs == PAPER:
+        assert np.max(np.abs(model.predict_batch(data.x[:, :T], data.x[:, T:]) - ref)) < 1e-6
+    # the per-cycle path: the four wheels of one cycle, as the estimator's ring holds them
+    rng = np.random.default_rng(3)
+    f = _feature("c", 60, 0.7, 0.12, rng)
+    k = np.full(4, 55)
+    idx = k[:, None] + np.arange(-T + 1, 1)[None, :]
+    x4 = ds.window_inputs(f, k, idx, np.arange(4), inputs)
+    got = model.predict(f.fy_fz[idx[0]].T.copy(), f.alpha[idx[0]].T.copy(), None, f.fz[55].copy())
+    assert np.max(np.abs(got - tr.torch_predict(net, x4))) < 1e-6
     if canonical:  # a mirrored window gives the same mu
-        assert np.allclose(tr.torch_predict(net, -data.x[:50]), ref[:50], atol=1e-12)
+        odd = odd_columns(inputs, T)
+        assert np.allclose(tr.torch_predict(net, np.where(odd, -data.x[:50], data.x[:50])), ref[:50], atol=1e-12)
 
 
 def test_export_roundtrip_through_the_npz(tmp_path):
     from trfcd.estimation.tdnn import TdnnModel
     from trfcd.training.export import read_card, write_model
 
-    data = _tiny_dataset(seed=2)
-    net, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False, sign_canonical=True)
+    data = _tiny_dataset(seed=2, inputs=EXTENDED)
+    net, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False, sign_canonical=True, inputs=EXTENDED)
     path = tmp_path / "m.npz"
     write_model(path, net, data, {"seed": 4, "fit": tr.evaluate_fit(net, data)})
     model = TdnnModel.load(path)
     T = net.taps
-    assert model.sign_canonical and model.taps == T
-    assert np.max(np.abs(model.predict_batch(data.x[:, :T], data.x[:, T:]) - tr.torch_predict(net, data.x))) < 1e-6
+    assert model.sign_canonical and model.taps == T and model.inputs == EXTENDED
+    assert model.uses_fz and model.uses_partner
+    assert np.max(np.abs(model.predict_x(data.x) - tr.torch_predict(net, data.x))) < 1e-6
     card = read_card(path)
     assert card["seed"] == 4 and set(card["fit"]) == {"training", "validation", "test", "total"}
     lo, hi = card["input_ranges"]["alpha_rad"]
-    assert lo >= 0.0 - 1e-12 and hi <= np.abs(data.x[:, T:]).max() + 1e-12  # canonical: alpha windows are >= 0
+    alpha = data.x[:, dict(input_layout(EXTENDED, T))["alpha"]]
+    assert lo >= 0.0 - 1e-12 and hi <= np.abs(alpha).max() + 1e-12  # canonical: alpha windows are >= 0
     with np.load(path, allow_pickle=False) as z:  # plain arrays only
-        assert "W1" in z.files and z["W1"].shape == (net.w1.shape[0], 2 * T)
+        assert "W1" in z.files and z["W1"].shape == (net.w1.shape[0], 3 * T + 2)
 
 
 def test_metrics():

@@ -280,10 +280,10 @@ def _idx(n: int, n_max: int | None) -> np.ndarray:
 def measure_tdnn(
     data: BenchData, model: Any, n_max: int | None = None, info: dict[str, Any] | None = None
 ) -> tuple[dict[str, float], np.ndarray]:
-    """``model.predict(fy_fz window (4,50), alpha window (4,50))`` over every full window."""
+    """``model.predict(fy_fz window (4,50), alpha window (4,50), None, fz now (4,))`` over every full window."""
     idx = _idx(data.n_windows, n_max)
-    fyfz, alpha = data.fy_fz, data.alpha
-    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), model.predict, info=info)
+    fyfz, alpha, fz_now = data.fy_fz, data.alpha, np.ascontiguousarray(data.fz[:, :, -1])
+    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i], None, fz_now[i]), model.predict, info=info)
     return percentiles_us(ns), ns
 
 
@@ -291,8 +291,11 @@ def torch_tdnn(model: Any) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarra
     """The TdnnModel's forward pass in torch with the same weights (float64, one thread), or None without torch.
 
     Same arithmetic as ``TdnnModel.predict``: normalisation folded into the first layer, sign canonicalisation
-    of each wheel's windows when the model asks for it. Returns (predict(fy_fz (4,T), alpha (4,T)) -> (4,), info).
+    of each wheel's windows when the model asks for it, the model's input blocks gathered in torch. Returns
+    (predict(fy_fz (4,T), alpha (4,T), fz (4,)) -> (4,), info).
     """
+    from trfcd.estimation.tdnn import INPUT_BLOCKS, PARTNER, odd_columns
+
     try:
         import torch
     except ImportError:
@@ -307,13 +310,17 @@ def torch_tdnn(model: Any) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarra
     tb1 = torch.from_numpy(b1n)
     tw2 = torch.from_numpy(w2n)
     canon = bool(getattr(model, "sign_canonical", False))
+    blocks = [INPUT_BLOCKS[n] for n in model.inputs]
+    odd = torch.from_numpy(odd_columns(model.inputs, T))
+    partner = torch.from_numpy(PARTNER)
 
-    def predict(fy_fz: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    def predict(fy_fz: np.ndarray, alpha: np.ndarray, fz: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             a = torch.from_numpy(alpha)
-            x = torch.cat((torch.from_numpy(fy_fz), a), dim=1)  # (4, 2T)
+            src = {"fy_fz": torch.from_numpy(fy_fz), "alpha": a, "fz": torch.from_numpy(fz)[:, None]}
+            x = torch.cat([src[b.channel][partner] if b.partner else src[b.channel] for b in blocks], dim=1)
             if canon:
-                x = x * torch.where(a.sum(dim=1, keepdim=True) >= 0.0, 1.0, -1.0)
+                x = torch.where(odd, x * torch.where(a.sum(dim=1, keepdim=True) >= 0.0, 1.0, -1.0), x)
             return (torch.tanh(x @ tw1 + tb1) @ tw2 + b2n).numpy()
 
     return predict, {"torch": torch.__version__, "threads": torch.get_num_threads(), "dtype": "float64", "taps": T}
@@ -328,11 +335,12 @@ def measure_tdnn_torch(
         return None
     predict, about = made
     idx = _idx(data.n_windows, n_max)
-    fyfz, alpha = data.fy_fz, data.alpha
+    fyfz, alpha, fz_now = data.fy_fz, data.alpha, np.ascontiguousarray(data.fz[:, :, -1])
     diff = 0.0
     for i in idx[:: max(1, idx.size // 200)]:
-        diff = max(diff, float(np.max(np.abs(predict(fyfz[i], alpha[i]) - model.predict(fyfz[i], alpha[i])))))
-    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i]), predict, info=info)
+        ref = model.predict(fyfz[i], alpha[i], None, fz_now[i])
+        diff = max(diff, float(np.max(np.abs(predict(fyfz[i], alpha[i], fz_now[i]) - ref))))
+    ns = time_calls(idx.size, lambda i: (fyfz[i], alpha[i], fz_now[i]), predict, info=info)
     if info is not None:
         info.update(about, max_abs_diff_vs_numpy=diff)
     return percentiles_us(ns), ns

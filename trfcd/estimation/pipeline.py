@@ -37,7 +37,7 @@ from trfcd.estimation.arbiter import Arbiter, ArbiterParams
 from trfcd.estimation.lowpass import LowPass
 from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
 from trfcd.estimation.slip import SlipAngles
-from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, TdnnModel, canonical_sign
+from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, PARTNER, TdnnModel, canonical_sign
 from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, Estimate, Sample, Status
 from trfcd.params import VehicleParams
 
@@ -302,7 +302,9 @@ class Estimator:
                     ood = ood or not zlo <= zl[i] <= zhi
                 oods[i] = 0 if ood else oods[i] + 1
             in_domain = np.array([o >= T for o in oods])
-            raw = m.predict(wfz, wa, sign)
+            if m.uses_partner:  # the net also reads the axle partner's windows: both must be in the domain
+                in_domain &= in_domain[PARTNER]
+            raw = m.predict(wfz, wa, sign, fzf)
             self.mu_tdnn = np.where(act, raw, self.mu0)
         else:
             in_domain = np.zeros(4, dtype=bool)

@@ -8,16 +8,21 @@ layer of H tanh neurons (50), one linear output (mu):
     h = tanh(W1 z + b1)
     mu = (W2 h + b2) * y_std + y_mean
 
+A model may take more input blocks than the paper's two (the ``inputs`` key, `INPUT_BLOCKS`): the wheel's
+current load Fz, and the other wheel of the same axle ("partner": fl <-> fr, rl <-> rr), whose force the
+observer splits from the same axle total. x is then the blocks' values concatenated in the order of ``inputs``.
+
 Weights file (``.npz``, loaded with ``allow_pickle=False``), ``format_version`` 1, keys:
 
     format_version  int, 1
-    taps            int, delays per input channel (T)
-    W1 (H, 2T), b1 (H,), W2 (1, H), b2 (1,)     float64
-    x_mean (2T,), x_std (2T,)                   input normalisation (x_std > 0), same order as x above
+    taps            int, delays per window input (T)
+    inputs          optional str array, the input blocks in x order (default ["fy_fz", "alpha"], the paper's)
+    W1 (H, n_in), b1 (H,), W2 (1, H), b2 (1,)   float64; n_in = T per window block + 1 per current-value block
+    x_mean (n_in,), x_std (n_in,)               input normalisation (x_std > 0), same order as x above
     y_mean (), y_std ()                         output de-normalisation (y_std > 0)
-    sign_canonical  bool: if true, each wheel's two windows are multiplied by the sign of the window's mean
-                    alpha (+1 when it is 0) before the net, so left and right turns map onto one domain
-                    (mu is even in the mirror image)
+    sign_canonical  bool: if true, the sign-odd blocks (Fy/Fz, alpha, own and partner) are multiplied by the
+                    sign of the wheel's own mean window alpha (+1 when it is 0) before the net, so left and
+                    right turns map onto one domain (mu is even in the mirror image; Fz is even)
     domain_fyfz (2,), domain_alpha (2,)         [min, max] of the training inputs, after canonicalisation;
                                                 the arbiter falls back to NLS outside them
     domain_fz (2,)  optional [min, max] of the training loads (N)
@@ -37,6 +42,8 @@ import io
 import json
 import logging
 import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +56,63 @@ log = logging.getLogger(__name__)
 FORMAT_VERSION = 1
 DEFAULT_MODEL_FILE = Path(__file__).resolve().parent.parent / "models" / "tdnn.npz"
 _REQUIRED = ("format_version", "taps", "W1", "b1", "W2", "b2", "x_mean", "x_std", "y_mean", "y_std")
+
+
+@dataclass(frozen=True)
+class InputBlock:
+    """One input block of the net: a filtered signal of the wheel (or of its axle partner), windowed or current."""
+
+    channel: str  # "fy_fz" (-), "alpha" (rad) or "fz" (N): the estimator's filtered signals
+    window: bool  # True: the last T cycles, oldest first; False: the current cycle's value only
+    partner: bool  # True: the other wheel of the same axle
+    odd: bool  # changes sign in the mirror image (a left turn vs a right turn)
+
+
+INPUT_BLOCKS: dict[str, InputBlock] = {
+    "fy_fz": InputBlock("fy_fz", True, False, True),
+    "alpha": InputBlock("alpha", True, False, True),
+    "fz": InputBlock("fz", False, False, False),
+    "fy_fz_partner": InputBlock("fy_fz", True, True, True),
+    "alpha_partner": InputBlock("alpha", True, True, True),
+    "fz_partner": InputBlock("fz", False, True, False),
+}
+DEFAULT_INPUTS = ("fy_fz", "alpha")
+PARTNER = np.array([1, 0, 3, 2])  # fl <-> fr, rl <-> rr (WHEELS order)
+
+
+def input_layout(inputs: Sequence[str], taps: int) -> list[tuple[str, slice]]:
+    """(block name, columns of x) in x order. Raises ValueError on an unknown block or a missing alpha window."""
+    out, c = [], 0
+    for name in inputs:
+        if name not in INPUT_BLOCKS:
+            raise ValueError(f"unknown TDNN input block {name!r} (known: {', '.join(INPUT_BLOCKS)})")
+        n = taps if INPUT_BLOCKS[name].window else 1
+        out.append((name, slice(c, c + n)))
+        c += n
+    if "alpha" not in inputs or "fy_fz" not in inputs:
+        raise ValueError("TDNN inputs must include the 'fy_fz' and 'alpha' windows")
+    if len(set(inputs)) != len(inputs):
+        raise ValueError(f"TDNN inputs repeat a block: {list(inputs)}")
+    return out
+
+
+def odd_columns(inputs: Sequence[str], taps: int) -> np.ndarray:
+    """(n_in,) bool: the columns of x that change sign in the mirror image."""
+    layout = input_layout(inputs, taps)
+    mask = np.zeros(layout[-1][1].stop, dtype=bool)
+    for name, sl in layout:
+        mask[sl] = INPUT_BLOCKS[name].odd
+    return mask
+
+
+def build_inputs(windows: dict[str, np.ndarray], current: dict[str, np.ndarray], inputs: Sequence[str]) -> np.ndarray:
+    """x (W, n_in) for four wheels in WHEELS order: windows[channel] (4, T), current[channel] (4,)."""
+    cols = []
+    for name in inputs:
+        b = INPUT_BLOCKS[name]
+        v = windows[b.channel] if b.window else current[b.channel][:, None]
+        cols.append(v[PARTNER] if b.partner else v)
+    return np.concatenate(cols, axis=1)
 
 
 def card_path(path: str | Path) -> Path:
@@ -76,6 +140,7 @@ class TdnnModel:
         y_std: float,
         *,
         taps: int,
+        inputs: Sequence[str] = DEFAULT_INPUTS,
         sign_canonical: bool = False,
         domain_fyfz: tuple[float, float] | np.ndarray = (-np.inf, np.inf),
         domain_alpha: tuple[float, float] | np.ndarray = (-np.inf, np.inf),
@@ -93,14 +158,23 @@ class TdnnModel:
         self.b1 = _arr(b1, "b1", where, shape=(H,))
         self.W2 = _arr(W2, "W2", where, shape=(1, H))
         self.b2 = _arr(b2, "b2", where, shape=(1,))
-        self.x_mean = _arr(x_mean, "x_mean", where, shape=(2 * T,))
-        self.x_std = _arr(x_std, "x_std", where, shape=(2 * T,))
-        self.y_mean = float(_arr(y_mean, "y_mean", where, shape=()))
-        self.y_std = float(_arr(y_std, "y_std", where, shape=()))
         if T < 1:
             raise ConfigError(f"{where}: taps must be >= 1, got {T}")
-        if self.W1.shape != (H, 2 * T):
-            raise ConfigError(f"{where}: W1 has shape {self.W1.shape}, expected ({H}, {2 * T}) for taps={T}")
+        self.inputs = tuple(str(i) for i in inputs)
+        try:
+            layout = input_layout(self.inputs, T)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        n_in = layout[-1][1].stop
+        self.n_in = n_in
+        self.x_mean = _arr(x_mean, "x_mean", where, shape=(n_in,))
+        self.x_std = _arr(x_std, "x_std", where, shape=(n_in,))
+        self.y_mean = float(_arr(y_mean, "y_mean", where, shape=()))
+        self.y_std = float(_arr(y_std, "y_std", where, shape=()))
+        if self.W1.shape != (H, n_in):
+            raise ConfigError(
+                f"{where}: W1 has shape {self.W1.shape}, expected ({H}, {n_in}) for taps={T} and inputs {list(inputs)}"
+            )
         if not (np.all(self.x_std > 0) and self.y_std > 0):
             raise ConfigError(f"{where}: x_std and y_std must be > 0")
         self.sign_canonical = bool(sign_canonical)
@@ -110,11 +184,18 @@ class TdnnModel:
         self.card: dict[str, Any] = dict(card or {})
         self.path = path
         self.sha256 = sha256
-        # folded weights for the 100 Hz path: normalisation inside W1/b1 and W2/b2, W1 split per input channel
+        # folded weights for the 100 Hz path: normalisation inside W1/b1 and W2/b2, W1 split per input block
         w1n = self.W1 / self.x_std
         self._b1n = self.b1 - w1n @ self.x_mean
-        self._w1_fyfz = np.ascontiguousarray(w1n[:, :T].T)  # (T, H)
-        self._w1_alpha = np.ascontiguousarray(w1n[:, T:].T)
+        blocks = {name: np.ascontiguousarray(w1n[:, sl].T) for name, sl in layout}  # (len, H)
+        self._w1_fyfz = blocks.pop("fy_fz")
+        self._w1_alpha = blocks.pop("alpha")
+        # the other blocks: (channel, partner, odd, weights); fz blocks are (1, H) rows
+        self._extra = [(b.channel, b.partner, b.odd, blocks[n]) for n, b in ((n, INPUT_BLOCKS[n]) for n in blocks)]
+        self.uses_fz = any(c == "fz" for c, *_ in self._extra)
+        self.uses_partner = any(p for _, p, *_ in self._extra)
+        self._odd = odd_columns(self.inputs, T)
+        self._alpha_cols = dict(layout)["alpha"]
         self._w2n = np.ascontiguousarray(self.W2[0] * self.y_std)  # (H,)
         self._b2n = float(self.b2[0] * self.y_std + self.y_mean)
         self._bufs: tuple[np.ndarray, np.ndarray] | None = None
@@ -125,10 +206,18 @@ class TdnnModel:
         return int(self.sha256[:8], 16) if self.sha256 else 0
 
     # -- inference ---------------------------------------------------------------------------------------------
-    def predict(self, window_fyfz: np.ndarray, window_alpha: np.ndarray, sign: np.ndarray | None = None) -> np.ndarray:
+    def predict(
+        self,
+        window_fyfz: np.ndarray,
+        window_alpha: np.ndarray,
+        sign: np.ndarray | None = None,
+        fz: np.ndarray | None = None,
+    ) -> np.ndarray:
         """mu per wheel from (W, T) windows of Fy/Fz and alpha (rad), oldest first. Returns a new (W,) array.
 
-        sign: canonical_sign(window_alpha) when the caller has it already (the estimator: saves ~3 us)."""
+        sign: canonical_sign(window_alpha) when the caller has it already (the estimator: saves ~3 us).
+        fz: (W,) current filtered loads (N), needed when the model takes a "fz" block. A model with partner
+        blocks needs the four wheels in WHEELS order (W = 4)."""
         W = window_fyfz.shape[0]
         bufs = self._bufs
         if bufs is None or bufs[0].shape[0] != W:  # preallocated for the usual 4 wheels; batches reallocate
@@ -137,10 +226,27 @@ class TdnnModel:
         np.matmul(window_fyfz, self._w1_fyfz, out=h)
         np.matmul(window_alpha, self._w1_alpha, out=h2)
         h += h2
+        even = None
+        if self._extra:
+            if self.uses_fz and fz is None:
+                raise ValueError("this TDNN takes the current Fz: pass fz")
+            if self.uses_partner and W != 4:
+                raise ValueError("this TDNN takes the axle partner's inputs: pass the four wheels in WHEELS order")
+            src = {"fy_fz": window_fyfz, "alpha": window_alpha, "fz": None if fz is None else fz[:, None]}
+            for channel, partner, odd, w in self._extra:
+                v = src[channel]
+                if partner:
+                    v = v[PARTNER]
+                if odd:
+                    h += v @ w
+                else:
+                    even = v @ w if even is None else even + v @ w
         if self.sign_canonical:
             if sign is None:
                 sign = canonical_sign(window_alpha)
             h *= sign[:, None]  # (s x) W = s (x W): the sign is applied after the matmul
+        if even is not None:
+            h += even
         h += self._b1n
         np.tanh(h, out=h)
         out = h @ self._w2n
@@ -148,12 +254,26 @@ class TdnnModel:
         return out
 
     def predict_batch(self, windows_fyfz: np.ndarray, windows_alpha: np.ndarray, chunk: int = 16384) -> np.ndarray:
-        """mu for many windows: (M, T), (M, T) -> (M,). Same arithmetic as `predict` (for training/evaluation)."""
+        """mu for many windows of a paper-input model: (M, T), (M, T) -> (M,). Same arithmetic as `predict`."""
         windows_fyfz = np.asarray(windows_fyfz, dtype=float)
         windows_alpha = np.asarray(windows_alpha, dtype=float)
-        out = np.empty(windows_fyfz.shape[0])
+        T = self.taps
+        return self.predict_x(np.concatenate([windows_fyfz[:, :T], windows_alpha[:, :T]], axis=1), chunk)
+
+    def predict_x(self, x: np.ndarray, chunk: int = 16384) -> np.ndarray:
+        """mu for many raw input rows (M, n_in) in this model's ``inputs`` order (training/evaluation layout)."""
+        x = np.asarray(x, dtype=float)
+        if x.ndim != 2 or x.shape[1] != self.n_in:
+            raise ValueError(f"x must be (M, {self.n_in}) for inputs {list(self.inputs)}, got {x.shape}")
+        w1n = (self.W1 / self.x_std).T
+        out = np.empty(x.shape[0])
         for s in range(0, out.size, chunk):
-            out[s : s + chunk] = self.predict(windows_fyfz[s : s + chunk], windows_alpha[s : s + chunk])
+            xs = x[s : s + chunk]
+            if self.sign_canonical:
+                sg = canonical_sign(xs[:, self._alpha_cols])
+                xs = np.where(self._odd, xs * sg[:, None], xs)
+            h = np.tanh(xs @ w1n + self._b1n)
+            out[s : s + chunk] = h @ self._w2n + self._b2n
         return out
 
     def canonical(self, window_fyfz: np.ndarray, window_alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -214,6 +334,7 @@ class TdnnModel:
             data["y_mean"],
             data["y_std"],
             taps=taps,
+            inputs=_inputs(data, path),
             sign_canonical=bool(data["sign_canonical"]) if "sign_canonical" in data else False,
             domain_fyfz=data.get("domain_fyfz", (-np.inf, np.inf)),
             domain_alpha=data.get("domain_alpha", (-np.inf, np.inf)),
@@ -229,6 +350,7 @@ class TdnnModel:
         arrays: dict[str, Any] = {
             "format_version": np.int64(FORMAT_VERSION),
             "taps": np.int64(self.taps),
+            "inputs": np.array(self.inputs, dtype=np.str_),
             "W1": self.W1,
             "b1": self.b1,
             "W2": self.W2,
@@ -253,6 +375,15 @@ class TdnnModel:
         self.sha256 = hashlib.sha256(path.read_bytes()).hexdigest()
         self.card = card
         return path
+
+
+def _inputs(data: dict[str, np.ndarray], path: Path) -> tuple[str, ...]:
+    if "inputs" not in data:
+        return DEFAULT_INPUTS
+    a = data["inputs"]
+    if a.dtype.kind != "U" or a.ndim != 1:
+        raise ConfigError(f"{path}: inputs must be a 1-D string array, got dtype {a.dtype} shape {a.shape}")
+    return tuple(str(v) for v in a)
 
 
 def _json_default(obj: Any) -> Any:

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from trfcd.estimation.tdnn import INPUT_BLOCKS, PARTNER, input_layout, odd_columns
+
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent.parent
@@ -53,10 +55,14 @@ class DatasetRecipe:
     max_steer_rad: float = math.radians(26.0)
     perturb_vehicle: bool = True
     workers: int = 2
+    # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
+    # so they are not part of the cache key
+    inputs: tuple[str, ...] = ("fy_fz", "alpha", "fz", "fy_fz_partner", "fz_partner")
 
     def key(self) -> str:
         d = asdict(self)
         d.pop("workers")
+        d.pop("inputs")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -76,7 +82,8 @@ class ScenarioFeatures:
 
 @dataclass
 class Dataset:
-    """Windows ready for training. x: (n, 2*taps) = [Fy/Fz taps oldest..newest, alpha taps oldest..newest]."""
+    """Windows ready for training. x: (n, n_in), the recipe's input blocks in order (tdnn.input_layout), e.g.
+    [Fy/Fz taps oldest..newest, alpha taps oldest..newest, Fz now, ...]."""
 
     x: np.ndarray
     y: np.ndarray
@@ -117,10 +124,10 @@ class Dataset:
 
     def input_ranges(self) -> dict[str, list[float]]:
         """Training-domain box of the inputs (0.1 % and 99.9 % quantiles over the training windows)."""
-        taps = self.recipe.taps
+        cols = dict(input_layout(self.recipe.inputs, self.recipe.taps))
         tr = self.split == 0
-        fy = self.x[tr, :taps]
-        al = self.x[tr, taps:]
+        fy = self.x[tr, cols["fy_fz"]]
+        al = self.x[tr, cols["alpha"]]
         q = (0.001, 0.999)
         return {
             "fy_fz": [float(v) for v in np.quantile(fy, q)],
@@ -421,10 +428,25 @@ def window_indices(
     return ks[kk], ww
 
 
+def window_inputs(
+    f: ScenarioFeatures, k: np.ndarray, idx: np.ndarray, w: np.ndarray, inputs: Sequence[str]
+) -> np.ndarray:
+    """x (M, n_in) for the windows ending at cycles k (M,) of wheels w (M,), idx (M, T) their cycles: the
+    blocks of `inputs` in order, as the run time builds them (tdnn.build_inputs). Rows may hold nan."""
+    cols = []
+    for name in inputs:
+        b = INPUT_BLOCKS[name]
+        src = getattr(f, b.channel)  # (N, 4)
+        ww = PARTNER[w] if b.partner else w
+        cols.append(src[idx, ww[:, None]] if b.window else src[k, ww][:, None])
+    return np.concatenate(cols, axis=1)
+
+
 def windows_from_features(
     feats: Sequence[ScenarioFeatures], recipe: DatasetRecipe, scenario_splits: np.ndarray
 ) -> Dataset:
     taps = recipe.taps
+    odd = odd_columns(recipe.inputs, taps)
     xs, ys, sc, wh, mi, fzs, sats = [], [], [], [], [], [], []
     n_cycles = 0
     for i, f in enumerate(feats):
@@ -434,7 +456,9 @@ def windows_from_features(
             continue
         offs = np.arange(-taps + 1, 1)
         idx = k[:, None] + offs[None, :]
-        x = np.concatenate([f.fy_fz[idx, w[:, None]], f.alpha[idx, w[:, None]]], axis=1)
+        x = window_inputs(f, k, idx, w, recipe.inputs)
+        keep = np.isfinite(x).all(axis=1)  # a partner wheel's window may hold a cycle the own one does not
+        k, idx, w, x = k[keep], idx[keep], w[keep], x[keep]
         xs.append(x)
         ys.append(f.mu[k, w])
         sc.append(np.full(k.size, i))
@@ -443,8 +467,8 @@ def windows_from_features(
         fzs.append(f.fz[k, w])
         sat = f.sat_true[k, w] if f.sat_true is not None else np.full(k.size, np.nan)
         sats.append(sat)
-        if recipe.mirror:  # the mirror manoeuvre: both channels change sign, mu does not
-            xs.append(-x)
+        if recipe.mirror:  # the mirror manoeuvre: the odd blocks (Fy/Fz, alpha) change sign, Fz and mu do not
+            xs.append(np.where(odd, -x, x))
             ys.append(f.mu[k, w])
             sc.append(np.full(k.size, i))
             wh.append(w ^ 1)  # fl <-> fr, rl <-> rr

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from trfcd.errors import ConfigError
-from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, TdnnModel, card_path
+from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, TdnnModel, card_path, input_layout
 from trfcd.training.train import Network, canonicalise, predict_numpy
 
 DOMAIN_QUANTILES = (0.0005, 0.9995)  # the training-domain box: robust to a few observer glitches
@@ -35,12 +35,12 @@ def read_card(path: str | Path) -> dict[str, Any]:
 def training_domain(net: Network, data: Any) -> dict[str, list[float]]:
     """[min, max] of the training windows' inputs as the net sees them (after canonicalisation), and of Fz."""
     tr = data.split == 0
-    x = canonicalise(data.x[tr], net.sign_canonical)
-    T = net.taps
+    x = canonicalise(data.x[tr], net.sign_canonical, net.inputs)
+    cols = dict(input_layout(net.inputs, net.taps))
     q = DOMAIN_QUANTILES
     dom = {
-        "fyfz": [float(v) for v in np.quantile(x[:, :T], q)],
-        "alpha": [float(v) for v in np.quantile(x[:, T:], q)],
+        "fyfz": [float(v) for v in np.quantile(x[:, cols["fy_fz"]], q)],
+        "alpha": [float(v) for v in np.quantile(x[:, cols["alpha"]], q)],
     }
     fz = getattr(data, "fz", None)
     if fz is not None and np.size(fz):
@@ -60,6 +60,7 @@ def to_model(net: Network, domain: dict[str, list[float]], card: dict[str, Any] 
         net.norm.y_offset,
         net.norm.y_scale,
         taps=net.taps,
+        inputs=net.inputs,
         sign_canonical=net.sign_canonical,
         domain_fyfz=domain["fyfz"],
         domain_alpha=domain["alpha"],

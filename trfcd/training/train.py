@@ -1,7 +1,8 @@
 """``trfcd train``: generate the data set with the simulator, train the TDNN with torch, export .npz + model card.
 
 The network is the paper's (section 4): 2 inputs x 50 taps (Fy/Fz and alpha, filtered, from the estimator's own
-EKF chain), one hidden layer of 50 tanh neurons, a linear output. The paper trained with Levenberg-Marquardt in
+EKF chain), one hidden layer of 50 tanh neurons, a linear output; the recipe may add the current load and the
+axle partner's inputs (trfcd.estimation.tdnn.INPUT_BLOCKS). The paper trained with Levenberg-Marquardt in
 Matlab (1000 epochs, 7002 s). Full LM needs J^T J for 5051 weights over ~150k windows (~4e12 flop per step), far
 over the 10-minute budget on 2 cores, so this trainer uses full-batch L-BFGS in float64 (a quasi-Newton method
 that reaches the same kind of minimum), warm-started by a few epochs of Adam, with early stopping on the validation
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from trfcd.errors import TrfcdError
+from trfcd.estimation.tdnn import DEFAULT_INPUTS, INPUT_BLOCKS, input_layout, odd_columns
 
 log = logging.getLogger(__name__)
 
@@ -66,9 +68,10 @@ class Normalisation:
 class Network:
     """The trained TDNN as plain numpy arrays, exactly the fields of trfcd.estimation.tdnn.TdnnModel.
 
-    z = (x' - x_offset) / x_scale, h = tanh(w1 z + b1), mu = (w2 h + b2) * y_scale + y_offset, where x' = s x and
-    s = sign(sum of the alpha taps) (+1 for 0) if sign_canonical, else 1. x is (n_in,) = [Fy/Fz taps oldest..newest,
-    alpha taps oldest..newest].
+    z = (x' - x_offset) / x_scale, h = tanh(w1 z + b1), mu = (w2 h + b2) * y_scale + y_offset, where x' = s x on
+    the sign-odd columns and s = sign(sum of the own alpha taps) (+1 for 0) if sign_canonical, else 1. x is
+    (n_in,), the blocks of `inputs` in order (tdnn.input_layout): [Fy/Fz taps oldest..newest, alpha taps
+    oldest..newest, ...].
     """
 
     w1: np.ndarray  # (hidden, n_in)
@@ -77,33 +80,42 @@ class Network:
     b2: float
     norm: Normalisation
     sign_canonical: bool = False
+    inputs: tuple[str, ...] = DEFAULT_INPUTS
+    taps: int = 0  # 0: the paper's layout, n_in / 2
 
-    @property
-    def taps(self) -> int:
-        return self.w1.shape[1] // 2
+    def __post_init__(self) -> None:
+        if not self.taps:
+            self.taps = self.w1.shape[1] // 2
 
 
-def canonicalise(x: np.ndarray, enabled: bool = True) -> np.ndarray:
-    """Sign canonicalisation of windows (n, 2T): both channels times the sign of the window's alpha sum (+1 for 0),
-    the same rule as trfcd.estimation.tdnn.canonical_sign, so left and right turns share one domain."""
+def canonicalise(x: np.ndarray, enabled: bool = True, inputs: tuple[str, ...] = DEFAULT_INPUTS) -> np.ndarray:
+    """Sign canonicalisation of input rows (n, n_in): the sign-odd blocks times the sign of the own alpha window's
+    sum (+1 for 0), the same rule as trfcd.estimation.tdnn.canonical_sign, so left and right turns share one
+    domain. The taps follow from the row length and the blocks."""
     if not enabled:
         return x
-    taps = x.shape[1] // 2
-    s = np.where(np.sum(x[:, taps:], axis=1) >= 0.0, 1.0, -1.0)
-    return x * s[:, None]
+    taps = _taps(x.shape[1], inputs)
+    cols = dict(input_layout(inputs, taps))["alpha"]
+    s = np.where(np.sum(x[:, cols], axis=1) >= 0.0, 1.0, -1.0)
+    return np.where(odd_columns(inputs, taps), x * s[:, None], x)
 
 
-def fit_normalisation(x: np.ndarray, y: np.ndarray, n_channels: int = 2) -> Normalisation:
-    """Per-channel affine scaling (all taps of a channel share it, so the window's shape is kept): mean and
-    standard deviation of the channel over the training windows; output to [-1, 1] over the targets."""
+def _taps(n_in: int, inputs: tuple[str, ...]) -> int:
+    """Taps of a window block from the row length: n_in = T * (window blocks) + (current-value blocks)."""
+    windows = sum(INPUT_BLOCKS[n].window for n in inputs)
+    return (n_in - (len(inputs) - windows)) // windows
+
+
+def fit_normalisation(x: np.ndarray, y: np.ndarray, inputs: tuple[str, ...] = DEFAULT_INPUTS) -> Normalisation:
+    """Per-block affine scaling (all taps of a window share it, so the window's shape is kept): mean and
+    standard deviation of the block over the training windows; output to [-1, 1] over the targets."""
     n_in = x.shape[1]
-    taps = n_in // n_channels
     off = np.zeros(n_in)
     sc = np.ones(n_in)
-    for c in range(n_channels):
-        block = x[:, c * taps : (c + 1) * taps]
-        off[c * taps : (c + 1) * taps] = float(np.mean(block))
-        sc[c * taps : (c + 1) * taps] = max(float(np.std(block)), 1e-9)
+    for _, cols in input_layout(inputs, _taps(n_in, inputs)):
+        block = x[:, cols]
+        off[cols] = float(np.mean(block))
+        sc[cols] = max(float(np.std(block)), 1e-9)
     y_off = 0.5 * (float(y.max()) + float(y.min()))
     y_sc = max(0.5 * (float(y.max()) - float(y.min())), 1e-9)
     return Normalisation(off, sc, y_off, y_sc)
@@ -111,7 +123,7 @@ def fit_normalisation(x: np.ndarray, y: np.ndarray, n_channels: int = 2) -> Norm
 
 def predict_numpy(net: Network, x: np.ndarray) -> np.ndarray:
     """Reference numpy forward pass on raw windows, (n, n_in) -> (n,)."""
-    z = (canonicalise(x, net.sign_canonical) - net.norm.x_offset) / net.norm.x_scale
+    z = (canonicalise(x, net.sign_canonical, net.inputs) - net.norm.x_offset) / net.norm.x_scale
     return (np.tanh(z @ net.w1.T + net.b1) @ net.w2 + net.b2) * net.norm.y_scale + net.norm.y_offset
 
 
@@ -143,6 +155,7 @@ def train_network(
     sample_weight: np.ndarray | None = None,
     progress: bool = True,
     sign_canonical: bool = False,
+    inputs: tuple[str, ...] = DEFAULT_INPUTS,
 ) -> tuple[Network, dict[str, Any]]:
     """Train on rows with split == 0, early-stop on split == 1. Returns the network and the history.
 
@@ -160,8 +173,8 @@ def train_network(
     va = split == 1
     if not tr.any() or not va.any():
         raise TrfcdError("training needs non-empty training and validation splits")
-    x = canonicalise(x, sign_canonical)
-    norm = fit_normalisation(x[tr], y[tr])
+    x = canonicalise(x, sign_canonical, inputs)
+    norm = fit_normalisation(x[tr], y[tr], inputs)
     xn = (x - norm.x_offset) / norm.x_scale
     yn = (y - norm.y_offset) / norm.y_scale
     dt = torch.float64
@@ -268,7 +281,7 @@ def train_network(
     b1n = model[0].bias.detach().numpy().copy()
     w2n = model[2].weight.detach().numpy()[0].copy()
     b2n = float(model[2].bias.detach().numpy()[0])
-    net = Network(w1n, b1n, w2n, b2n, norm, sign_canonical)
+    net = Network(w1n, b1n, w2n, b2n, norm, sign_canonical, tuple(inputs), _taps(n_in, tuple(inputs)))
     history.update(
         best_iteration=int(best["iter"]),
         stop_reason=stop_reason,
@@ -292,12 +305,13 @@ def torch_module(net: Network) -> Any:
             self.out.weight, self.out.bias = f(net.w2[None, :]), f([net.b2])
             self.x_offset, self.x_scale = f(net.norm.x_offset), f(net.norm.x_scale)
             self.y_offset, self.y_scale = net.norm.y_offset, net.norm.y_scale
-            self.taps = net.taps
+            self.alpha_cols = dict(input_layout(net.inputs, net.taps))["alpha"]
+            self.odd = torch.from_numpy(odd_columns(net.inputs, net.taps))
 
         def forward(self, x: Any) -> Any:
             if net.sign_canonical:
-                s = torch.where(x[:, self.taps :].sum(dim=1) >= 0.0, 1.0, -1.0).to(x.dtype)
-                x = x * s[:, None]
+                s = torch.where(x[:, self.alpha_cols].sum(dim=1) >= 0.0, 1.0, -1.0).to(x.dtype)
+                x = torch.where(self.odd, x * s[:, None], x)
             z = (x - self.x_offset) / self.x_scale
             return self.out(torch.tanh(self.hidden(z))).squeeze(-1) * self.y_scale + self.y_offset
 
@@ -330,6 +344,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--reuse-stale-cache", action="store_true", help="use this recipe's newest cache even if the sources changed"
     )
+    parser.add_argument(
+        "--inputs",
+        type=_inputs_arg,
+        default=d.inputs,
+        metavar="BLOCK,...",
+        help=f"input blocks, in order (default {','.join(d.inputs)}; the paper's: fy_fz,alpha)",
+    )
     parser.add_argument("--hidden", type=int, default=c.hidden, help="hidden tanh neurons")
     parser.add_argument("--threads", type=int, default=c.threads, help="torch threads (fixed for determinism)")
     parser.add_argument("--workers", type=int, default=d.workers, help="processes for data generation")
@@ -342,13 +363,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-threshold", action="store_true", help="skip the disagreement-threshold search")
 
 
+def _inputs_arg(text: str) -> tuple[str, ...]:
+    blocks = tuple(b.strip() for b in text.split(",") if b.strip())
+    try:
+        input_layout(blocks, 1)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return blocks
+
+
 def run(args: argparse.Namespace) -> int:
     from trfcd.training import dataset as ds
     from trfcd.training.export import default_model_path, error_histogram, write_model
 
     t0 = time.perf_counter()
     recipe = ds.DatasetRecipe(
-        n_scenarios=args.scenarios, duration_s=args.duration, seed=args.seed, workers=args.workers
+        n_scenarios=args.scenarios, duration_s=args.duration, seed=args.seed, workers=args.workers, inputs=args.inputs
     )
     data = ds.build_dataset(
         recipe,
@@ -374,13 +404,27 @@ def run(args: argparse.Namespace) -> int:
         f"vehicle time ({t_data:.1f} s)"
     )
     net, history = train_network(
-        data.x, data.y, data.split, cfg, data.weight, progress=not args.no_progress, sign_canonical=canonical
+        data.x,
+        data.y,
+        data.split,
+        cfg,
+        data.weight,
+        progress=not args.no_progress,
+        sign_canonical=canonical,
+        inputs=recipe.inputs,
     )
     fit = evaluate_fit(net, data)
     out = Path(args.out) if args.out else default_model_path()
     card: dict[str, Any] = {
-        "model": "TDNN (paper section 4): Fy/Fz and alpha, 50 taps each, 1 hidden layer of tanh, linear output",
-        "architecture": {"taps": net.taps, "hidden": int(net.w1.shape[0]), "sign_canonical": canonical},
+        "model": "TDNN (paper section 4): Fy/Fz and alpha windows (+ the blocks of architecture.inputs), "
+        "1 hidden layer of tanh, linear output",
+        "architecture": {
+            "taps": net.taps,
+            "hidden": int(net.w1.shape[0]),
+            "sign_canonical": canonical,
+            "inputs": list(net.inputs),
+            "n_in": int(net.w1.shape[1]),
+        },
         "seed": args.seed,
         "data": data.card(),
         "training": {
