@@ -180,7 +180,6 @@ class Estimator:
             e.reset()
         self.arbiter.reset()
         self.mu_tdnn = np.full(4, self.mu0)
-        self._tdnn_active = [False] * 4  # the wheel's slip has exceeded alpha_thres (TDNN output published from then)
         self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
         self.cycles = 0
         self.pushed = False  # this cycle's values entered the windows
@@ -283,9 +282,6 @@ class Estimator:
         win = ring[:, :, p : p + T]
         wfz, wa = win[_FYFZ], win[_ALPHA]
         excited = np.array([a < T for a in ages])
-        act = self._tdnn_active
-        for i in range(4):
-            act[i] = act[i] or exc_now[i]
         m = self.model
         if m is not None:
             sign = canonical_sign(wa) if m.sign_canonical else None
@@ -305,7 +301,9 @@ class Estimator:
             if m.uses_partner:  # the net also reads the axle partner's windows: both must be in the domain
                 in_domain &= in_domain[PARTNER]
             raw = m.predict(wfz, wa, sign, fzf)
-            self.mu_tdnn = np.where(act, raw, self.mu0)
+            # as the NLS: a window without a sample over alpha_thres is outside the net's training data (and
+            # tells nothing about mu); the last estimate is held, mu0 before the first excitation
+            self.mu_tdnn = np.where(excited, raw, self.mu_tdnn)
         else:
             in_domain = np.zeros(4, dtype=bool)
             self.mu_tdnn = np.full(4, np.nan)
