@@ -99,6 +99,44 @@ def test_holds_mu0_then_estimates_after_alpha_thres():
     assert alpha[-1, 0] > 0 and out["fy"][-1, 0] < 0 and out["fy_fz"][-1, 0] < 0
 
 
+def test_tdnn_holds_its_estimate_once_excitation_is_lost():
+    # 2 s turn at -6 deg, then 3 s straight: after the last over-threshold sample leaves the 0.5 s window the
+    # TDNN output is held (as the NLS), never the net's output on a window it was not trained on
+    steer = np.r_[np.full(200, -np.deg2rad(6.0)), np.zeros(300)]
+    out = _est(_model(np.random.default_rng(0))).run(_samples(500, steer))
+    last = np.nonzero(np.abs(out["alpha"][:, 0]) > THR)[0].max()
+    held = slice(last + 50, 500)
+    assert out["mu_tdnn"][held, 0] == pytest.approx(out["mu_tdnn"][last + 49, 0], abs=0)
+    assert np.all(out["status"][held, 0] == Status.HOLD_LOW_EXCITATION)
+    assert np.ptp(out["mu_tdnn"][100:last, 0]) > 0  # while excited it moves
+
+
+def test_extended_input_model_reads_the_load_and_the_axle_partner():
+    """A model with the Fz and partner blocks gets exactly the ring's windows and the filtered loads."""
+    from trfcd.estimation.tdnn import build_inputs, input_layout
+
+    rng = np.random.default_rng(5)
+    T = 50
+    inputs = ("fy_fz", "alpha", "fz", "fy_fz_partner", "fz_partner")
+    n_in = input_layout(inputs, T)[-1][1].stop
+    x_std = np.r_[np.full(T, 0.5), np.full(T, 0.05), 500.0, np.full(T, 0.5), 500.0]
+    x_mean = np.r_[np.zeros(2 * T), 3000.0, np.zeros(T), 3000.0]
+    m = TdnnModel(
+        rng.normal(0, 0.2, (8, n_in)), rng.normal(0, 0.2, 8), rng.normal(0, 0.2, (1, 8)), np.zeros(1),
+        x_mean, x_std, 0.8, 0.2, taps=T, inputs=inputs, sign_canonical=True,
+        domain_fyfz=(-1.2, 1.2), domain_alpha=(-0.2, 0.2),
+    )  # fmt: skip
+    steer = -np.deg2rad(4.0) * np.sin(np.linspace(0, 3, 200))
+    est = _est(m, observer=TireObserver(fz=(2600.0, 3400.0, 2300.0, 3000.0)))
+    for smp in _samples(200, steer, seed=2):
+        e = est.step(smp)
+    w = est.windows()
+    x = build_inputs({"fy_fz": w[0], "alpha": w[1]}, {"fz": w[3][:, -1]}, inputs)
+    assert x[0, 2 * T] == pytest.approx(2600.0) and x[0, -1] == pytest.approx(3400.0)  # fl's load, then fr's
+    np.testing.assert_allclose(e.mu_tdnn[:2], m.predict_x(x)[:2], atol=1e-12)  # the (steered) front is excited
+    assert np.all(e.mu_tdnn[2:] == 0.5)  # the rear never was: mu0
+
+
 def test_nls_recovers_mu_through_the_chain():
     # steady cornering on a Dugoff tire, slow steer sweep so the window spans a range of slip angles
     steer = -np.deg2rad(5.0) - np.deg2rad(2.0) * np.sin(np.linspace(0, 6 * np.pi, 600))

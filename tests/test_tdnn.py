@@ -163,12 +163,15 @@ def test_bad_files_raise_config_error(tmp_path):
         "x_std": {**_good_arrays(rng), "x_std": np.zeros(8)},
         "format_version": {**_good_arrays(rng), "format_version": np.int64(99)},
         "domain_alpha": {**_good_arrays(rng), "domain_alpha": np.array([0.1, -0.1])},
+        "unknown TDNN input block": {**_good_arrays(rng), "inputs": np.array(["fy_fz", "alpha", "speed"])},
+        "inputs must be": {**_good_arrays(rng), "inputs": np.array([1, 2])},
+        "x_mean has shape": {**_good_arrays(rng), "inputs": np.array(["fy_fz", "alpha", "fz"])},  # 8 + 1 columns
     }
     for word, arrays in cases.items():
         p = _write(tmp_path / f"{word}.npz", **arrays)
         with pytest.raises(ConfigError) as e:
             TdnnModel.load(p)
-        assert word in _one_line_naming(e, p)
+        assert word in _one_line_naming(e, p).replace(str(p), "")  # in the cause, not just the file name
 
     badcard = _write(tmp_path / "card.npz", **_good_arrays(rng))
     card_path(badcard).write_text("{not json")

@@ -15,6 +15,7 @@ import argparse
 import contextlib
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -137,6 +138,12 @@ def metrics(y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
 
 
 def _setup_torch(seed: int, threads: int) -> Any:
+    # MKL picks its kernels and thread split at run time; on a loaded machine a dynamic split changed the
+    # summation order between two runs of the same seed. Fixed threads and a fixed code path (read when MKL
+    # loads, i.e. before the first torch import) make the float64 results reproducible on one machine.
+    if "torch" not in sys.modules:
+        os.environ.setdefault("MKL_DYNAMIC", "FALSE")
+        os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
     import torch
 
     torch.manual_seed(seed)
