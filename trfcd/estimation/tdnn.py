@@ -122,7 +122,7 @@ def card_path(path: str | Path) -> Path:
 
 def canonical_sign(window_alpha: np.ndarray) -> np.ndarray:
     """The sign-canonicalisation factor per window, (..., T) -> (...,): sign of the mean alpha, +1 for 0."""
-    return np.where(np.sum(window_alpha, axis=-1) >= 0.0, 1.0, -1.0)
+    return (np.sum(window_alpha, axis=-1) >= 0.0) * 2.0 - 1.0  # as np.where(... >= 0, 1, -1), 1.3 us cheaper
 
 
 class TdnnModel:
@@ -188,17 +188,20 @@ class TdnnModel:
         w1n = self.W1 / self.x_std
         self._b1n = self.b1 - w1n @ self.x_mean
         blocks = {name: np.ascontiguousarray(w1n[:, sl].T) for name, sl in layout}  # (len, H)
-        self._w1_fyfz = blocks.pop("fy_fz")
-        self._w1_alpha = blocks.pop("alpha")
-        # the other blocks: (channel, partner, odd, weights); fz blocks are (1, H) rows
-        self._extra = [(b.channel, b.partner, b.odd, blocks[n]) for n, b in ((n, INPUT_BLOCKS[n]) for n in blocks)]
-        self.uses_fz = any(c == "fz" for c, *_ in self._extra)
-        self.uses_partner = any(p for _, p, *_ in self._extra)
+        # A channel the axle partner also reads runs in pair form: the two wheels of an axle side by side,
+        # (W/2, 2 len) @ [[own, partner], [partner, own]] (2 len, 2H) -> (W/2, 2H) = (W, H), so one matmul
+        # serves both wheels and both blocks. Hand-written because the 4-wheel call is bound by numpy's
+        # per-call overhead (~1 us per operation): this keeps the extended net within the 20 us budget.
+        self._w_fyfz, self._pair_fyfz = _channel_weights(blocks.get("fy_fz"), blocks.get("fy_fz_partner"))
+        self._w_alpha, self._pair_alpha = _channel_weights(blocks.get("alpha"), blocks.get("alpha_partner"))
+        self._w_fz, self._pair_fz = _channel_weights(blocks.get("fz"), blocks.get("fz_partner"))
+        self.uses_fz = self._w_fz is not None
+        self.uses_partner = self._pair_fyfz or self._pair_alpha or self._pair_fz
         self._odd = odd_columns(self.inputs, T)
         self._alpha_cols = dict(layout)["alpha"]
         self._w2n = np.ascontiguousarray(self.W2[0] * self.y_std)  # (H,)
         self._b2n = float(self.b2[0] * self.y_std + self.y_mean)
-        self._bufs: tuple[np.ndarray, np.ndarray] | None = None
+        self._bufs: tuple[np.ndarray, ...] | None = None
 
     @property
     def model_id(self) -> int:
@@ -219,34 +222,35 @@ class TdnnModel:
         fz: (W,) current filtered loads (N), needed when the model takes a "fz" block. A model with partner
         blocks needs the four wheels in WHEELS order (W = 4)."""
         W = window_fyfz.shape[0]
+        H = self.hidden
         bufs = self._bufs
         if bufs is None or bufs[0].shape[0] != W:  # preallocated for the usual 4 wheels; batches reallocate
-            bufs = self._bufs = (np.empty((W, self.hidden)), np.empty((W, self.hidden)))
+            bufs = self._bufs = (np.empty((W, H)), np.empty((W, H)))
         h, h2 = bufs
-        np.matmul(window_fyfz, self._w1_fyfz, out=h)
-        np.matmul(window_alpha, self._w1_alpha, out=h2)
+        if self.uses_partner and W % 4:
+            raise ValueError("this TDNN takes the axle partner's inputs: pass whole cars (4 wheels, WHEELS order)")
+        half = W // 2
+        if self._pair_fyfz:
+            np.matmul(window_fyfz.reshape(half, -1), self._w_fyfz, out=h.reshape(half, 2 * H))
+        else:
+            np.matmul(window_fyfz, self._w_fyfz, out=h)
+        if self._pair_alpha:
+            np.matmul(window_alpha.reshape(half, -1), self._w_alpha, out=h2.reshape(half, 2 * H))
+        else:
+            np.matmul(window_alpha, self._w_alpha, out=h2)
         h += h2
-        even = None
-        if self._extra:
-            if self.uses_fz and fz is None:
-                raise ValueError("this TDNN takes the current Fz: pass fz")
-            if self.uses_partner and W != 4:
-                raise ValueError("this TDNN takes the axle partner's inputs: pass the four wheels in WHEELS order")
-            src = {"fy_fz": window_fyfz, "alpha": window_alpha, "fz": None if fz is None else fz[:, None]}
-            for channel, partner, odd, w in self._extra:
-                v = src[channel]
-                if partner:
-                    v = v[PARTNER]
-                if odd:
-                    h += v @ w
-                else:
-                    even = v @ w if even is None else even + v @ w
         if self.sign_canonical:
             if sign is None:
                 sign = canonical_sign(window_alpha)
             h *= sign[:, None]  # (s x) W = s (x W): the sign is applied after the matmul
-        if even is not None:
-            h += even
+        if self._w_fz is not None:  # the loads are even in the mirror image: added after the sign
+            if fz is None:
+                raise ValueError("this TDNN takes the current Fz: pass fz")
+            if self._pair_fz:
+                np.matmul(fz.reshape(half, 2), self._w_fz, out=h2.reshape(half, 2 * H))
+            else:
+                np.multiply.outer(fz, self._w_fz[0], out=h2)
+            h += h2
         h += self._b1n
         np.tanh(h, out=h)
         out = h @ self._w2n
@@ -375,6 +379,18 @@ class TdnnModel:
         self.sha256 = hashlib.sha256(path.read_bytes()).hexdigest()
         self.card = card
         return path
+
+
+def _channel_weights(own: np.ndarray | None, partner: np.ndarray | None) -> tuple[np.ndarray | None, bool]:
+    """The folded first-layer weights of one input channel and whether they are in pair form (see __init__).
+
+    own, partner: (len, H) or None. Pair form: [[own, partner], [partner, own]] (2 len, 2H), zeros for a
+    missing block: row block k is the input of wheel k of the pair, column block j the hidden layer of wheel j."""
+    if partner is None:
+        return own, False
+    if own is None:
+        own = np.zeros_like(partner)
+    return np.ascontiguousarray(np.block([[own, partner], [partner, own]])), True
 
 
 def _inputs(data: dict[str, np.ndarray], path: Path) -> tuple[str, ...]:
