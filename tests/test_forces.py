@@ -69,11 +69,11 @@ def steady_turn(ay: float = -4.0, u: float = 20.0) -> tuple[Sample, dict[str, np
     sus, tire, est = VEH.suspension, VEH.tire, VEH.estimator
     h = VEH.body.cg_height_m
     r = ay / u
-    ca = est.cornering_stiffness_front_n_rad
+    ca_f, ca_r = est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad
     fy_f, fy_r = M * ay * B / L, M * ay * A / L  # per axle
-    alpha_r = -fy_r / (2 * ca)
+    alpha_r = -fy_r / (2 * ca_r)
     v = u * alpha_r + B * r  # alpha_r = (v - b r) / u
-    alpha_f = -fy_f / (2 * ca)
+    alpha_f = -fy_f / (2 * ca_f)
     delta = (v + A * r) / u - alpha_f  # alpha_f = (v + a r) / u - delta
     # roll: hz_l = -c phi_s, hz_r = +c phi_s; per-axle load difference Fz_r - Fz_l = 2 c phi_s (k + 2 k_arb)
     kf = sus.spring_front_n_m + 2 * sus.antiroll_front_n_m

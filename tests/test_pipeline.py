@@ -16,7 +16,8 @@ from trfcd.params import load_vehicle
 
 VEHICLE = load_vehicle()
 B = VEHICLE.body
-C_ALPHA = np.array([45000.0, 45000.0, 45000.0, 45000.0])
+EST = VEHICLE.estimator  # the perfect observer below uses the estimator's own cornering stiffness
+C_ALPHA = np.array([EST.cornering_stiffness_front_n_rad] * 2 + [EST.cornering_stiffness_rear_n_rad] * 2)
 THR = np.deg2rad(1.0)
 
 
