@@ -66,7 +66,7 @@ which makes the x, y, yaw rows of the two front wheels almost collinear (the fro
 observable: for the paper's case-1 angles a 150 N left/right error moves the x balance by 6 N, below the
 accelerometer's noise and the drag/rolling-resistance model error). The splits come from the Dugoff prior and Q
 above; the axle sums from the accelerations. Measured on the simulator (paper scenarios, slalom): axle-sum RMS
-errors 30-50 N, front left-minus-right RMS error 130-160 N, i.e. the per-wheel Fy error is the prior's split.
+errors 30-45 N, front left-minus-right RMS error 95-140 N, i.e. the per-wheel Fy error is the prior's split.
 The reported fy_std / fz_std are conservative: on the simulator the RMS of error / std is 0.3-0.45.
 """
 
