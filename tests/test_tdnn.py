@@ -179,3 +179,38 @@ def test_bad_files_raise_config_error(tmp_path):
         TdnnModel.load(badcard)
     _one_line_naming(e, card_path(badcard))
     assert zipfile.is_zipfile(badcard)
+
+
+@pytest.mark.parametrize(
+    "inputs",
+    [
+        ("fy_fz", "alpha", "fz"),
+        ("fy_fz", "alpha", "alpha_partner"),
+        ("fy_fz", "alpha", "fz_partner"),
+        ("fy_fz", "alpha", "fz", "fy_fz_partner", "alpha_partner", "fz_partner"),
+    ],
+)
+def test_every_input_block_layout_equals_the_row_form(inputs):
+    """The 4-wheel path (weights per channel, partner in pair form) equals the plain row-by-row forward pass."""
+    from trfcd.estimation.tdnn import build_inputs, input_layout
+
+    rng = np.random.default_rng(len(inputs))
+    T, H = 6, 5
+    n_in = input_layout(inputs, T)[-1][1].stop
+    m = TdnnModel(
+        rng.normal(0, 0.3, (H, n_in)), rng.normal(0, 0.3, H), rng.normal(0, 0.3, (1, H)), np.zeros(1),
+        rng.normal(0, 0.1, n_in), rng.uniform(0.5, 2.0, n_in), 0.7, 0.2, taps=T, inputs=inputs, sign_canonical=True,
+    )  # fmt: skip
+    for _ in range(5):
+        wf, wa = rng.normal(0, 0.5, (4, T)), rng.normal(0, 0.05, (4, T))
+        fz = rng.uniform(1500, 4500, 4)
+        x = build_inputs({"fy_fz": wf, "alpha": wa}, {"fz": fz}, inputs)
+        np.testing.assert_allclose(m.predict(wf, wa, None, fz), m.predict_x(x), rtol=0, atol=1e-12)
+        # the mirror image (odd blocks negated, wheels swapped) gives the swapped mu
+        sw = [1, 0, 3, 2]
+        np.testing.assert_allclose(
+            m.predict(-wf[sw], -wa[sw], None, fz[sw]), m.predict(wf, wa, None, fz)[sw], atol=1e-12
+        )
+    if m.uses_partner:
+        with pytest.raises(ValueError, match="whole cars"):
+            m.predict(wf[:3], wa[:3], None, fz[:3])
