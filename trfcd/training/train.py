@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from trfcd.errors import TrfcdError
-from trfcd.estimation.tdnn import DEFAULT_INPUTS, INPUT_BLOCKS, input_layout, odd_columns
+from trfcd.estimation.tdnn import DEFAULT_INPUTS, INPUT_BLOCKS, canonical_sign, input_layout, odd_columns
 
 log = logging.getLogger(__name__)
 
@@ -91,13 +91,13 @@ class Network:
 
 def canonicalise(x: np.ndarray, enabled: bool = True, inputs: tuple[str, ...] = DEFAULT_INPUTS) -> np.ndarray:
     """Sign canonicalisation of input rows (n, n_in): the sign-odd blocks times the sign of the own alpha window's
-    sum (+1 for 0), the same rule as trfcd.estimation.tdnn.canonical_sign, so left and right turns share one
-    domain. The taps follow from the row length and the blocks."""
+    sum (+1 for 0; trfcd.estimation.tdnn.canonical_sign, the run time's rule), so left and right turns share
+    one domain. The taps follow from the row length and the blocks."""
     if not enabled:
         return x
     taps = _taps(x.shape[1], inputs)
     cols = dict(input_layout(inputs, taps))["alpha"]
-    s = np.where(np.sum(x[:, cols], axis=1) >= 0.0, 1.0, -1.0)
+    s = canonical_sign(x[:, cols])
     return np.where(odd_columns(inputs, taps), x * s[:, None], x)
 
 
