@@ -182,7 +182,7 @@ async def _demo(args: argparse.Namespace) -> int:
     # the drive's cycles (after it, the bus is silent and the daemon rightly reports STALE_INPUT)
     t, mu, status, nls = arrays([e for e in recorder.estimates if e.t <= t_truth[-1] + 1e-6])
     rms = rms_per_wheel(t, mu, status, t_truth, mu_truth)
-    rms_nls = rms_per_wheel(t, nls, np.where(np.isfinite(nls), int(Status.NLS_FALLBACK), 0), t_truth, mu_truth)
+    rms_nls = rms_per_wheel(t, nls, status, t_truth, mu_truth)  # from the same first active cycle (as evaluate)
     _out("RMS mu error from each wheel's first active cycle:")
     _out(f"  {'wheel':<6}{'published':>10}{'NLS':>10}")
     for w in WHEELS:
