@@ -75,8 +75,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg.lapack import dposv
 
+from trfcd.estimation.kalman import correct
 from trfcd.estimation.types import Input
 from trfcd.params import VehicleParams
 
@@ -503,19 +503,13 @@ class PlanarEKF:
         hx[7] = cth * sfx + g * sth
         hx[8] = cph * sfy + spst * sfx - g * sph * cth
 
-        # correction: S = H P H^T + R, K = P H^T S^-1 (S is SPD: Cholesky solve)
+        # correction (kalman.correct: Cholesky solve of S = H P H^T + R)
         R = self.R
         if stale & _WHEEL_SPEED_BIT:
             R = R.copy()
             R[self._diag_omega, self._diag_omega] = 1e6  # a held wheel speed carries no information
-        PHt = P @ H.T
-        S = H @ PHt + R
-        _c, X, info = dposv(S, PHt.T)
-        if info != 0:  # not positive definite: the covariance is broken, let the observer reset
+        updated = correct(x, P, H, R, z, hx)
+        if updated is None:  # S not positive definite: the covariance is broken, let the observer reset
             self.P = np.full((N_STATE, N_STATE), np.nan)
             return
-        K = X.T
-        self.K = K
-        x += K @ (z - hx)
-        P -= K @ PHt.T
-        self.P = 0.5 * (P + P.T)
+        self.K, self.P = updated

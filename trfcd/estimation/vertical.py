@@ -50,8 +50,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg.lapack import dposv
 
+from trfcd.estimation.kalman import correct
 from trfcd.params import VehicleParams
 
 N_STATE = 12
@@ -243,16 +243,10 @@ class VerticalEKF:
         R = self.R
         R[8, 8] = (MOMENT_REL * abs(z[8]) + MOMENT_ABS_N_M) ** 2
         R[9, 9] = (MOMENT_REL * abs(z[9]) + MOMENT_ABS_N_M) ** 2
-        # correct: S = H P H^T + R, K = P H^T S^-1 (Cholesky solve; S is SPD)
-        PHt = P @ H.T
-        S = H @ PHt + R
-        _c, X, info = dposv(S, PHt.T)
-        if info != 0:
+        # correction (kalman.correct: Cholesky solve of S = H P H^T + R)
+        updated = correct(x, P, H, R, z, hx)
+        if updated is None:
             self.P = np.full((N_STATE, N_STATE), np.nan)
             return
-        K = X.T
-        self.K = K
-        x += K @ (z - hx)
-        P -= K @ PHt.T
+        self.K, self.P = updated
         self.x = x
-        self.P = 0.5 * (P + P.T)
