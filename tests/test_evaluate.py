@@ -121,6 +121,7 @@ def test_evaluate_json_has_the_design_shape(tmp_path, tiny_model, capsys):
     assert sc["forces"]["fz_rms_pct"]["fl"] < 25.0  # the EKF's Fz is in the right place (static load ~2.7 kN)
     assert report["tdnn_fit"]["R"] == dict.fromkeys(("training", "validation", "test", "total"), 0.9)
     assert "bins" in report["confidence"]
+    assert list(report["tdnn_window_rms"]["short_left_turn"]) == list(WHEELS)  # the net before its fusion
     act = report["activation"]["short_left_turn"]["fl"]
     assert act["start_s"] is not None and act["alpha_est_cross_s"] is not None
     assert abs(act["start_s"] - act["alpha_est_cross_s"]) <= 0.55  # starts with the crossing (window fill)

@@ -323,3 +323,31 @@ def test_slow_car_is_not_excited():
     assert np.abs(out["alpha"][50:, 0]).max() > THR  # the raw signal does cross alpha_thres
     assert np.all(out["status"][49:] == Status.HOLD_LOW_EXCITATION)
     assert np.all(out["mu"] == 0.5)
+
+
+def test_model_card_sets_the_fusion_and_the_estimator_fuses_the_windows(tmp_path):
+    """The card's "fusion" table drives mu_tdnn; mu_window stays the net's own output on the latest window."""
+    from trfcd.estimation.fusion import MuFusion
+
+    rng = np.random.default_rng(13)
+    fusion = {"s_edges": [0.5, 0.95], "sd": [0.2, 0.1, 0.03], "q_per_s": 0.01, "selection": {"how": "test"}}
+    m = _model(rng)
+    path = m.save(tmp_path / "tdnn.npz", card={"fusion": fusion})
+    steer = -np.deg2rad(4.0) * np.sin(np.linspace(0, 3, 300))
+    samples = _samples(300, steer, seed=2)
+    est = Estimator(VEHICLE, model=path, observer=TireObserver())
+    assert est.fusion_params is not None and est.fusion_params.q_per_s == 0.01
+    raw = Estimator(VEHICLE, model=path, observer=TireObserver(), fusion_params=False)
+    ref = MuFusion(est.fusion_params)
+    for s in samples:
+        e, r = est.step(s), raw.step(s)
+        np.testing.assert_array_equal(e.mu_window, r.mu_tdnn)  # the raw path is the identity fusion
+        if est.fill == est.taps:
+            excited = np.array([a < est.taps for a in est._exc_age])
+            fresh = np.where(excited, e.mu_window, np.nan)  # the window estimate of this cycle where excited
+            np.testing.assert_allclose(e.mu_tdnn, ref.step(np.nan_to_num(fresh), e.fy_fz, excited), atol=1e-12)
+    assert np.any(np.abs(e.mu_tdnn - e.mu_window) > 1e-3)  # the fusion does something
+    assert np.all(np.isfinite(e.mu_tdnn_std[:2])) and np.all(e.mu_tdnn_std[:2] < 0.3)
+    bad = m.save(tmp_path / "bad.npz", card={"fusion": {**fusion, "q_per_s": 0.0}})
+    with pytest.raises(ConfigError, match=r"bad\.json: fusion\.q_per_s"):
+        Estimator(VEHICLE, model=bad, observer=TireObserver())

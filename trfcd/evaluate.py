@@ -293,7 +293,12 @@ def run_chain(
         name=scenario.name,
         t=t - t[0],
         mu_true=np.asarray(truth["mu"], dtype=float)[:n],
-        mu={"tdnn": rec["mu_tdnn"], "nls_dugoff": rec["mu_nls"], "nls_brush": rec["mu_nls_brush"]},
+        mu={
+            "tdnn": rec["mu_tdnn"],
+            "nls_dugoff": rec["mu_nls"],
+            "nls_brush": rec["mu_nls_brush"],
+            "tdnn_window": rec["mu_window"],  # the net on the latest window alone, before the fusion
+        },
         mu_published=rec["mu"],
         status=status,
         status_brush=status,  # one arbiter: both NLS variants start at the same alpha threshold crossing
@@ -336,6 +341,10 @@ def evaluate(
     ):
         runs.append(run_chain(sc, res, model, bus=bus, card=card))
     report: dict[str, Any] = {"scenarios": {r.name: scenario_report(r) for r in runs}}
+    # beside the contract: the TDNN on its latest window alone, without the fusion over time
+    report["tdnn_window_rms"] = {
+        r.name: dict(zip(WHEELS, rms_from_first_active(r.mu["tdnn_window"], r.mu_true, r.status))) for r in runs
+    }
     fit = card.get("fit", {})
     report["tdnn_fit"] = {
         "R": {k: fit.get(k, {}).get("R") for k in ("training", "validation", "test", "total")},
@@ -364,6 +373,9 @@ def format_tables(report: dict[str, Any]) -> str:
         for m in METHODS:
             vals = sc["rms"][m]
             lines.append(f"  {METHOD_TITLES[m]:<12}" + "".join(f"{_fmt(vals[w]):>9}" for w in WHEELS))
+        if name in report.get("tdnn_window_rms", {}):
+            vals = report["tdnn_window_rms"][name]
+            lines.append(f"  {'(window)':<12}" + "".join(f"{_fmt(vals[w]):>9}" for w in WHEELS))
         f = sc["forces"]
         lines.append(f"  {'Fy RMS %pk':<12}" + "".join(f"{_fmt(f['fy_rms_pct'][w], '.2f'):>9}" for w in WHEELS))
         lines.append(f"  {'Fz RMS %st':<12}" + "".join(f"{_fmt(f['fz_rms_pct'][w], '.2f'):>9}" for w in WHEELS))

@@ -5,6 +5,7 @@
            -> 5 Hz low-pass on Fy, Fz and alpha             trfcd.estimation.lowpass   (Fy/Fz = Fy_f / Fz_f)
            -> 50-tap windows (ring buffer)                  (Fy/Fz, alpha, Fy, Fz) per wheel
            -> TDNN (numpy)                                  trfcd.estimation.tdnn
+           -> fusion of the windows over time (Kalman)      trfcd.estimation.fusion
            -> NLS (Dugoff | Brush) + its residual           trfcd.estimation.nls       (warm-started per cycle)
            -> arbiter: published mu, status, confidence     trfcd.estimation.arbiter
 
@@ -34,6 +35,7 @@ import numpy as np
 
 from trfcd.errors import ConfigError
 from trfcd.estimation.arbiter import Arbiter, ArbiterParams
+from trfcd.estimation.fusion import FusionParams, MuFusion
 from trfcd.estimation.lowpass import LowPass
 from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
 from trfcd.estimation.slip import SlipAngles
@@ -77,7 +79,8 @@ class Estimator:
 
     model: a TdnnModel, a weights path, None (the shipped trfcd/models/tdnn.npz; NLS-only with a warning if none
     is shipped) or False (no TDNN: NLS only). arbiter_params: None = the model card's "arbiter" object, else
-    defaults. observer: the force observer (default trfcd.estimation.forces.ForceObserver(vehicle)); tests may pass
+    defaults. fusion_params: None = the card's "fusion" object (the identity if it has none), False = the
+    identity (the raw window estimate, held), or explicit FusionParams. observer: the force observer (default trfcd.estimation.forces.ForceObserver(vehicle)); tests may pass
     a stand-in with the same step/reset interface. extra_nls: further NLS models fitted on the same windows
     (their mu appears in `run()` as mu_nls_<model>).
     """
@@ -91,6 +94,7 @@ class Estimator:
         mu0: float = 0.5,
         *,
         arbiter_params: ArbiterParams | None = None,
+        fusion_params: FusionParams | bool | None = None,
         observer: Any = None,
         extra_nls: Sequence[NlsModel] = (),
         taps: int | None = None,
@@ -135,6 +139,17 @@ class Estimator:
             arbiter_params = load_dataclass(ArbiterParams, given, file=where, prefix="arbiter")
         self.arbiter_params = arbiter_params or ArbiterParams()
         self.arbiter = Arbiter(self.c_alpha, self.alpha_threshold_rad, self.mu0, self.arbiter_params)
+        if fusion_params is None and self.model is not None and isinstance(self.model.card.get("fusion"), dict):
+            # the card's fusion table, measured on validation scenarios (trfcd.training.fusion_select)
+            from trfcd.estimation.tdnn import card_path
+            from trfcd.tomlconfig import load_dataclass
+
+            where = card_path(self.model.path) if self.model.path else "<model card>"
+            known = {f.name for f in dataclasses.fields(FusionParams)}
+            given = {k: v for k, v in self.model.card["fusion"].items() if k in known}
+            fusion_params = load_dataclass(FusionParams, given, file=where, prefix="fusion")
+        self.fusion_params = fusion_params or None
+        self.fusion = MuFusion(self.fusion_params, self.mu0)
         T = self.taps
         self._ring = np.zeros((4, 4, 2 * T))  # (channel, wheel, 2T): each sample written twice -> views
         self._x12 = np.empty(12)
@@ -179,7 +194,9 @@ class Estimator:
         for e in self.extra_nls.values():
             e.reset()
         self.arbiter.reset()
+        self.fusion.reset()
         self.mu_tdnn = np.full(4, self.mu0)
+        self.mu_window = np.full(4, self.mu0)
         self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
         self.cycles = 0
         self.pushed = False  # this cycle's values entered the windows
@@ -303,10 +320,12 @@ class Estimator:
             raw = m.predict(wfz, wa, sign, fzf)
             # as the NLS: a window without a sample over alpha_thres is outside the net's training data (and
             # tells nothing about mu); the last estimate is held, mu0 before the first excitation
-            self.mu_tdnn = np.where(excited, raw, self.mu_tdnn)
+            self.mu_window = np.where(excited, raw, self.mu_window)
+            self.mu_tdnn = self.fusion.step(raw, fyfz, excited)
         else:
             in_domain = np.zeros(4, dtype=bool)
             self.mu_tdnn = np.full(4, np.nan)
+            self.mu_window = self.mu_tdnn
         wy, wz = win[_FY], win[_FZ]
         # the NLS warm start needs to know whether the windows moved on by one sample since its last call
         shifted = self._pushes == self._nls_pushes + 1
@@ -344,6 +363,8 @@ class Estimator:
             alpha=block[8],
             fy_fz=fy_fz,
             stale=int(stale),
+            mu_window=self.mu_window.copy(),
+            mu_tdnn_std=self.fusion.std,
         )
 
     # -- batch helpers -----------------------------------------------------------------------------------------
@@ -351,10 +372,14 @@ class Estimator:
         """Step through `samples` (from the current state) and stack every output.
 
         Returns (N,) `t` and (N, 4) arrays `mu`, `status`, `confidence`, `mu_tdnn`, `mu_nls`, `nls_residual`,
-        `fx`, `fy`, `fz`, `alpha`, `fy_fz`, plus `mu_nls_<model>` for each of `extra_nls`.
+        `fx`, `fy`, `fz`, `alpha`, `fy_fz`, `mu_window`, `mu_tdnn_std`, plus `mu_nls_<model>` for each of
+        `extra_nls`.
         """
         samples = list(samples)
-        keys = ("mu", "status", "confidence", "mu_tdnn", "mu_nls", "nls_residual", "fx", "fy", "fz", "alpha", "fy_fz")
+        keys = (
+            *("mu", "status", "confidence", "mu_tdnn", "mu_nls", "nls_residual", "fx", "fy", "fz", "alpha", "fy_fz"),
+            *("mu_window", "mu_tdnn_std"),
+        )
         n = len(samples)
         out: dict[str, np.ndarray] = {k: np.empty((n, 4)) for k in keys}
         out["status"] = np.empty((n, 4), dtype=np.int64)

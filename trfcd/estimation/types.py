@@ -50,6 +50,10 @@ def _zeros4() -> np.ndarray:
     return np.zeros(4)
 
 
+def _nan4() -> np.ndarray:
+    return np.full(4, np.nan)
+
+
 @dataclass(slots=True)
 class Sample:
     """The bus signals of one 10 ms cycle, in physical SI units (decoded from the DBC).
@@ -78,6 +82,8 @@ class Estimate:
 
     mu: the published friction coefficient (chosen by the arbiter), status: Status per wheel, confidence: 0..1.
     mu_tdnn / mu_nls: each method's own estimate; nls_residual: RMS residual of the NLS fit, N (nan if none).
+    mu_tdnn is the net's windows fused over time (trfcd.estimation.fusion), mu_tdnn_std its standard deviation
+    (nan without fusion), mu_window the net's output on the latest excited window.
     fx, fy, fz: tire forces from the EKF cascade, N (tire frame for fx/fy; fy signed as the paper's eq. 3).
     alpha: slip angles from eq. 1, rad, after the 5 Hz filter.
     """
@@ -95,3 +101,5 @@ class Estimate:
     alpha: np.ndarray
     fy_fz: np.ndarray
     stale: int = 0
+    mu_window: np.ndarray = field(default_factory=_nan4)
+    mu_tdnn_std: np.ndarray = field(default_factory=_nan4)

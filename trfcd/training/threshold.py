@@ -13,7 +13,7 @@ which the confidence ranks the published error best (section 6: confidence must 
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,52 +29,93 @@ ACTIVE = (int(Status.TDNN), int(Status.NLS_FALLBACK))
 
 
 class _Recorder:
-    """Wraps an Arbiter: forwards every call and keeps (method, args) for the replay."""
+    """Wraps an Arbiter (or the fusion): forwards every call and keeps (method, args) for the replay, and the
+    estimator cycle (0-based) of each call in `cycles` when given a `clock`."""
 
-    def __init__(self, arbiter: Any) -> None:
-        self._arb = arbiter
+    METHODS = ("step", "fault", "stale", "init")
+
+    def __init__(self, target: Any, clock: Any = None) -> None:
+        self._arb = target
+        self._clock = clock
         self.calls: list[tuple[str, tuple[Any, ...]]] = []
+        self.cycles: list[int] = []
 
     def __getattr__(self, name: str) -> Any:
         attr = getattr(self._arb, name)
-        if name in ("step", "fault", "stale", "init"):
+        if name in self.METHODS:
 
             def wrapped(*args: Any) -> Any:
                 self.calls.append((name, tuple(np.array(a, copy=True) for a in args)))
+                if self._clock is not None:
+                    self.cycles.append(int(self._clock()) - 1)
                 return attr(*args)
 
             return wrapped
         return attr
 
 
+@dataclass
+class ValidationRun:
+    """One validation scenario through the estimator, recorded with the fusion off (the raw window estimate).
+
+    calls: the arbiter's calls; mu_true (N, 4) per cycle; template: the arbiter (its parameters for the replay);
+    fusion_calls: the fusion's step(mu_window, fy_fz, excited) calls, fusion_cycles their cycle, one per arbiter
+    step call and in the same order (the estimator calls the fusion just before the arbiter on a TDNN cycle).
+    """
+
+    calls: list[tuple[str, tuple[Any, ...]]]
+    mu_true: np.ndarray
+    template: Any
+    fusion_calls: list[tuple[str, tuple[Any, ...]]] = field(default_factory=list)
+    fusion_cycles: list[int] = field(default_factory=list)
+
+
 def record_validation_runs(
     model_path: Path, plans: list[dict[str, Any]], progress: bool = False
-) -> list[tuple[list[tuple[str, tuple[Any, ...]]], np.ndarray, Any]]:
-    """Simulate the plans, run the full estimator, return (arbiter calls, true mu (N,4), estimator) per plan."""
+) -> list[ValidationRun]:
+    """Simulate the plans and run the full estimator (the card's fusion and arbiter tuning off: defaults)."""
     from tqdm import tqdm
 
     from sim_bridge.frames import samples
     from sim_bridge.scenario import scenario_from_dict
     from sim_bridge.simulate import simulate
+    from trfcd.estimation.arbiter import ArbiterParams
     from trfcd.estimation.pipeline import Estimator
     from trfcd.params import load_vehicle
     from trfcd.training.dataset import to_sim_dict, usable_cycles
 
     vehicle = load_vehicle()
     out = []
-    for plan in tqdm(plans, desc="threshold runs", unit="scenario", disable=not progress, leave=False):
+    for plan in tqdm(plans, desc="validation runs", unit="scenario", disable=not progress, leave=False):
         sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
         res = simulate(sc)
         n = usable_cycles(res.truth)
         if n < 100:
             continue
-        est = Estimator(vehicle, model=model_path, nls_model="dugoff")
+        est = Estimator(
+            vehicle, model=model_path, nls_model="dugoff", arbiter_params=ArbiterParams(), fusion_params=False
+        )
         rec = _Recorder(est.arbiter)
+        fus = _Recorder(est.fusion, clock=lambda est=est: est.cycles)
         est.arbiter = rec  # type: ignore[assignment]
+        est.fusion = fus  # type: ignore[assignment]
         for s in samples(res)[:n]:
             est.step(s)
-        out.append((rec.calls, np.asarray(res.truth["mu"][:n], dtype=float), rec._arb))
+        mu_true = np.asarray(res.truth["mu"][:n], dtype=float)
+        out.append(ValidationRun(rec.calls, mu_true, rec._arb, fus.calls, fus.cycles))
     return out
+
+
+def validation_runs(
+    model_path: Path, recipe: Any, progress: bool = False, max_scenarios: int = 24
+) -> list[ValidationRun]:
+    """The recipe's validation scenarios (never the test split, never the paper's) through the estimator."""
+    from trfcd.training.dataset import generate_plans, split_scenarios
+
+    plans = generate_plans(recipe)
+    splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
+    val = [p for p, s in zip(plans, splits) if s == 1][:max_scenarios]
+    return record_validation_runs(model_path, val, progress)
 
 
 def replay(
@@ -114,10 +155,10 @@ def choose_confidence_params(runs: list[Any], threshold: float) -> dict[str, Any
     for fs in FIT_STD_REFS:
         for ar in AGREE_REFS:
             errs, confs = [], []
-            for calls, mu_true, template in runs:
-                mu, status, conf = replay(calls, template, threshold, fit_std_ref=fs, agree_ref=ar)
+            for run in runs:
+                mu, status, conf = replay(run.calls, run.template, threshold, fit_std_ref=fs, agree_ref=ar)
                 act = np.isin(status, ACTIVE)
-                errs.append(np.abs(mu - mu_true[: len(calls)])[act])
+                errs.append(np.abs(mu - run.mu_true[: len(run.calls)])[act])
                 confs.append(conf[act])
             e, c = np.concatenate(errs), np.concatenate(confs)
             rho = float(spearmanr(c, e).statistic) if e.size > 10 and np.std(c) > 0 else 0.0
@@ -133,23 +174,16 @@ def choose_confidence_params(runs: list[Any], threshold: float) -> dict[str, Any
     }
 
 
-def choose_disagreement_threshold(
-    model_path: Path, recipe: Any, data: Any, progress: bool = False, max_scenarios: int = 24
-) -> dict[str, Any]:
-    """Search the threshold on the recipe's validation scenarios; returns the card's "arbiter" entry."""
-    from trfcd.training.dataset import generate_plans, split_scenarios
-
-    plans = generate_plans(recipe)
-    splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
-    val = [p for p, s in zip(plans, splits) if s == 1][:max_scenarios]
-    runs = record_validation_runs(model_path, val, progress)
+def choose_disagreement_threshold(runs: list[ValidationRun]) -> dict[str, Any]:
+    """Search the threshold on recorded validation runs (`validation_runs`, with the TDNN values the estimator
+    will feed its arbiter: trfcd.training.fusion_select.fused_runs); returns the card's "arbiter" entry."""
     if not runs:
         log.warning("no validation scenario for the threshold search: keeping the default")
         return {"disagree_threshold": None, "selection": "no validation scenarios"}
     table: dict[str, float] = {}
     fallback_share: dict[str, float] = {}
     diffs = []
-    for name, args in (c for calls, _, _ in runs for c in calls):
+    for name, args in (c for run in runs for c in run.calls):
         if name == "step":
             mu_tdnn, mu_nls, fresh = args[3], args[5], args[6]
             d = np.abs(mu_tdnn - mu_nls)[fresh & np.isfinite(mu_tdnn)]
@@ -157,10 +191,10 @@ def choose_disagreement_threshold(
     d_all = np.concatenate(diffs) if diffs else np.zeros(0)
     for thr in (*CANDIDATES, NEVER):
         se, n, n_fb = 0.0, 0, 0
-        for calls, mu_true, template in runs:
-            mu, status, _ = replay(calls, template, thr)
+        for run in runs:
+            mu, status, _ = replay(run.calls, run.template, thr)
             act = np.isin(status, ACTIVE)
-            e = (mu - mu_true[: len(calls)])[act]
+            e = (mu - run.mu_true[: len(run.calls)])[act]
             se += float(np.sum(e**2))
             n += int(e.size)
             n_fb += int(np.sum(status == int(Status.NLS_FALLBACK)))
@@ -172,7 +206,7 @@ def choose_disagreement_threshold(
         (k for k, v in table.items() if v <= 1.02 * best), key=lambda k: NEVER if k == "never" else float(k)
     )
     chosen = NEVER if chosen_key == "never" else float(chosen_key)
-    tmpl = runs[0][2]
+    tmpl = runs[0].template
     conf = choose_confidence_params(runs, chosen)
     return {
         "disagree_threshold": chosen,
@@ -188,7 +222,7 @@ def choose_disagreement_threshold(
             "method": "min RMS of the published mu over estimating cycles of the validation scenarios "
             "(largest threshold within 2 % of the best)",
             "scenarios": len(runs),
-            "cycles": int(sum(len(c) for c, _, _ in runs)),
+            "cycles": int(sum(len(run.calls) for run in runs)),
             "rms_by_threshold": table,
             "fallback_share_by_threshold": fallback_share,
             "abs_diff_tdnn_nls_quantiles": {

@@ -18,7 +18,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -367,7 +367,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--no-sign-canonical", action="store_true", help="the paper's plain input (mirror-trained)")
-    parser.add_argument("--no-threshold", action="store_true", help="skip the disagreement-threshold search")
+    parser.add_argument(
+        "--no-threshold", action="store_true", help="skip the run-time tuning (fusion, arbiter) on validation runs"
+    )
+    parser.add_argument(
+        "--select-only",
+        action="store_true",
+        help="keep the weights of --out (default: the shipped model); choose its fusion and arbiter tuning again",
+    )
 
 
 def _inputs_arg(text: str) -> tuple[str, ...]:
@@ -380,6 +387,8 @@ def _inputs_arg(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.select_only:
+        return run_select_only(args)
     from trfcd.training import dataset as ds
     from trfcd.training.export import default_model_path, error_histogram, write_model
 
@@ -445,11 +454,9 @@ def run(args: argparse.Namespace) -> int:
         "timing_s": {"data": t_data, "optimiser": history["train_seconds"]},
     }
     if not args.no_threshold:
-        from trfcd.training.threshold import choose_disagreement_threshold
-
-        write_model(out, net, data, card)  # the threshold search runs the estimator with this model
+        write_model(out, net, data, card)  # the selection runs the estimator with this model
         t1 = time.perf_counter()
-        card["arbiter"] = choose_disagreement_threshold(out, recipe, data, progress=not args.no_progress)
+        card.update(select_run_time_tuning(out, recipe, progress=not args.no_progress))
         card["timing_s"]["threshold"] = time.perf_counter() - t1
     card["timing_s"]["total"] = time.perf_counter() - t0
     card["training_seconds"] = card["timing_s"]["total"]
@@ -460,11 +467,55 @@ def run(args: argparse.Namespace) -> int:
         m = fit[split]
         _say(f"{split:<11} {m['R']:8.4f} {m['mse']:10.3e} {m['n']:8d}")
     if "arbiter" in card:
-        _say(f"disagreement threshold (validation scenarios): {card['arbiter']['disagree_threshold']:.3f}")
+        _say_tuning(card)
     t = card["timing_s"]
     _say(
         f"data {t['data']:.1f} s, optimiser {t['optimiser']:.1f} s ({history['stop_reason']}), total {t['total']:.1f} s"
     )
+    return 0
+
+
+def select_run_time_tuning(model_path: Path, recipe: Any, progress: bool = False) -> dict[str, Any]:
+    """The card's "fusion" and "arbiter" entries, chosen on the recipe's validation scenarios with this model: the
+    fusion's noise model first (trfcd.training.fusion_select), then the arbiter's threshold and confidence scales
+    on what the arbiter sees with that fusion (trfcd.training.threshold)."""
+    from trfcd.training.fusion_select import choose_fusion, fused_runs
+    from trfcd.training.threshold import choose_disagreement_threshold, validation_runs
+
+    runs = validation_runs(model_path, recipe, progress)
+    params, fusion = choose_fusion(runs)
+    return {"fusion": fusion, "arbiter": choose_disagreement_threshold(fused_runs(runs, params))}
+
+
+def _say_tuning(card: dict[str, Any]) -> None:
+    fusion = card.get("fusion", {})
+    if "q_per_s" in fusion:
+        q = fusion["q_per_s"]
+        sel = fusion["selection"]["rms_by_q"]
+        _say(f"fusion (validation scenarios): q {q:g} 1/s, RMS {sel[f'{q:g}']:.4f} against {sel['none']:.4f} without")
+    _say(f"disagreement threshold (validation scenarios): {card['arbiter']['disagree_threshold']:.3f}")
+
+
+def run_select_only(args: argparse.Namespace) -> int:
+    """`trfcd train --select-only`: choose the run-time tuning of an existing model again and rewrite its card."""
+    from trfcd.estimation.tdnn import TdnnModel, card_path
+    from trfcd.training import dataset as ds
+    from trfcd.training.export import default_model_path
+
+    out = Path(args.out) if args.out else default_model_path()
+    model = TdnnModel.load(out)
+    card = dict(model.card)
+    rec = card.get("data", {}).get("recipe")
+    if not isinstance(rec, dict):
+        raise TrfcdError(f"{card_path(out)}: the card has no data.recipe: train the model with `trfcd train`")
+    known = {f.name for f in fields(ds.DatasetRecipe)}
+    recipe = ds.DatasetRecipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in rec.items() if k in known})
+    t1 = time.perf_counter()
+    card.update(select_run_time_tuning(out, recipe, progress=not args.no_progress))
+    card.setdefault("timing_s", {})["threshold"] = time.perf_counter() - t1
+    model.save(out, card)
+    _say(f"rewrote {card_path(out)}")
+    _say_tuning(card)
     return 0
 
 

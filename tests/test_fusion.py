@@ -1,0 +1,139 @@
+"""The fusion of window estimates over time (trfcd.estimation.fusion) and its selection from data."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from trfcd.errors import ConfigError
+from trfcd.estimation.fusion import FusionParams, MuFusion
+from trfcd.estimation.types import CYCLE_S
+from trfcd.tomlconfig import load_dataclass
+from trfcd.training.fusion_select import choose_fusion, fused_runs, scored_rms
+from trfcd.training.threshold import ValidationRun
+
+# a window estimate at s >= 0.95 is good to 0.03, one in the linear region (s < 0.5) only to 0.2
+PARAMS = FusionParams(s_edges=(0.5, 0.95), sd=(0.2, 0.1, 0.03), q_per_s=0.01)
+ON = np.ones(4, dtype=bool)
+OFF = np.zeros(4, dtype=bool)
+
+
+def _steps(f: MuFusion, z: float, ratio: float, n: int, excited: np.ndarray = ON) -> np.ndarray:
+    out = None
+    for _ in range(n):
+        out = f.step(np.full(4, z), np.full(4, ratio), excited)
+    return out
+
+
+def test_identity_takes_excited_windows_and_holds_otherwise():
+    f = MuFusion(None, mu0=0.5)
+    assert np.all(f.step(np.full(4, 0.8), np.full(4, 0.3), np.array([1, 0, 1, 0], bool)) == [0.8, 0.5, 0.8, 0.5])
+    assert np.all(f.step(np.full(4, 0.2), np.full(4, 0.1), OFF) == [0.8, 0.5, 0.8, 0.5])
+    assert np.all(np.isnan(f.std))
+
+
+def test_a_saturated_window_moves_the_estimate_quickly_a_linear_one_slowly():
+    # at the limit (s = 0.7 / 0.7 = 1) the filter follows a new road within 0.1 s
+    sat = MuFusion(PARAMS, mu0=0.5)
+    _steps(sat, 1.0, 0.98, 300)  # settled on mu 1.0
+    out = _steps(sat, 0.7, 0.69, 10)
+    assert out[0] == pytest.approx(0.7, abs=0.03)
+    # in the linear region (s = 0.2 / 0.7 < 0.5) the same change of window estimate moves it far less
+    lin = MuFusion(PARAMS, mu0=0.5)
+    _steps(lin, 1.0, 0.98, 300)
+    out = _steps(lin, 0.7, 0.14, 10)
+    assert out[0] > 0.9
+
+
+def test_friction_circle_floor_raises_a_window_estimate_below_the_force_ratio():
+    f = MuFusion(PARAMS, mu0=0.5)
+    out = _steps(f, 0.6, 0.75, 300)  # |Fy/Fz| = 0.75: mu cannot be 0.6
+    assert out[0] == pytest.approx(0.75, abs=1e-3)
+    g = MuFusion(FusionParams(PARAMS.s_edges, PARAMS.sd, PARAMS.q_per_s, floor=False), mu0=0.5)
+    assert _steps(g, 0.6, 0.75, 300)[0] == pytest.approx(0.6, abs=1e-3)
+
+
+def test_variance_follows_the_scalar_riccati_equation():
+    """Constant R and q dt: the posterior variance converges to the fixed point of P = (P + Q) R / (P + Q + R)."""
+    f = MuFusion(PARAMS, mu0=0.5)
+    _steps(f, 0.8, 0.79, 2000)  # s ~ 0.99: R = 0.03^2
+    Q, R = PARAMS.q_per_s * CYCLE_S, 0.03**2
+    p_inf = (-Q + math.sqrt(Q * Q + 4 * Q * R)) / 2
+    assert f.std[0] ** 2 == pytest.approx(p_inf, rel=1e-9)
+    # while not excited the estimate holds and its variance grows by q dt per cycle
+    before_mu, before_p = f.mu.copy(), f.std**2
+    _steps(f, 0.3, 0.0, 100, excited=OFF)
+    assert np.all(f.mu == before_mu)
+    np.testing.assert_allclose(f.std**2, before_p + 100 * Q, rtol=1e-12)
+
+
+def test_non_finite_window_is_skipped_and_a_non_finite_state_resets():
+    f = MuFusion(PARAMS, mu0=0.5)
+    _steps(f, 0.9, 0.85, 50)
+    held = f.mu.copy()
+    out = f.step(np.full(4, np.nan), np.full(4, 0.85), ON)
+    assert np.all(out == held)
+    f.x[1] = math.inf
+    out = f.step(np.full(4, np.nan), np.full(4, 0.85), ON)
+    assert out[1] == 0.5 and f.std[1] ** 2 == PARAMS.p0
+    assert np.all(np.isfinite(out))
+
+
+@pytest.mark.parametrize(
+    ("table", "key"),
+    [
+        ({"s_edges": [0.5], "sd": [0.1], "q_per_s": 0.01}, "fusion.sd"),
+        ({"s_edges": [0.5, 0.4], "sd": [0.1, 0.1, 0.1], "q_per_s": 0.01}, "fusion.s_edges"),
+        ({"s_edges": [0.5], "sd": [0.1, 0.1], "q_per_s": -1.0}, "fusion.q_per_s"),
+        ({"s_edges": [0.5], "sd": [0.1, "x"], "q_per_s": 0.01}, "fusion.sd[1]"),
+    ],
+)
+def test_bad_fusion_table_names_the_key(table, key):
+    with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        load_dataclass(FusionParams, table, file="tdnn.json", prefix="fusion")
+
+
+def _synthetic_runs(n_runs: int = 6, n: int = 600, seed: int = 0) -> list[ValidationRun]:
+    """Runs whose window estimates are right to 0.02 at the limit and noisy (0.15) in the linear region; the
+    manoeuvre alternates between the two every second on a road of constant mu."""
+    rng = np.random.default_rng(seed)
+    runs = []
+    for j in range(n_runs):
+        mu = 0.4 + 0.1 * j
+        calls, fcalls = [], []
+        for k in range(n):
+            saturated = (k // 100) % 2 == 1
+            ratio = np.full(4, (0.97 if saturated else 0.3) * mu)
+            z = mu + rng.normal(0.0, 0.02 if saturated else 0.15, 4)
+            fcalls.append(("step", (z, ratio, ON.copy())))
+            calls.append(("step", (np.zeros(4), np.full(4, 3000.0), ON.copy(), z, ON.copy(), z, ON.copy(), z)))
+        runs.append(ValidationRun(calls, np.full((n, 4), mu), None, fcalls, list(range(n))))
+    return runs
+
+
+def test_selection_measures_the_noise_bands_and_beats_the_raw_windows():
+    runs = _synthetic_runs()
+    params, entry = choose_fusion(runs)
+    assert params is not None and entry["q_per_s"] == params.q_per_s
+    sd_sat = params.measurement_sd(0.97)
+    sd_lin = params.measurement_sd(0.3)
+    assert sd_sat == pytest.approx(0.02, rel=0.2)
+    # s is the net's own view (ratio / window estimate), so a band holds the windows whose estimate put them there:
+    # the linear windows' band is not the whole 0.15 spread, but it is several times the saturated one
+    assert 0.08 < sd_lin < 0.2 and sd_lin > 4 * sd_sat
+    assert scored_rms(runs, params) < 0.5 * scored_rms(runs, None)
+    assert entry["selection"]["rms_by_q"]["none"] == pytest.approx(scored_rms(runs, None))
+    # the arbiter then sees the fused values, one per step call
+    fused = fused_runs(runs, params)
+    from trfcd.training.fusion_select import fuse
+
+    np.testing.assert_array_equal(np.array([a[3] for _, a in fused[0].calls]), fuse(runs[0], params))
+
+
+def test_inconsistent_recording_is_an_error():
+    run = _synthetic_runs(1, 50)[0]
+    run.fusion_calls.pop()
+    with pytest.raises(RuntimeError, match="inconsistent"):
+        fused_runs([run], PARAMS)

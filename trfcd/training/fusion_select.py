@@ -1,0 +1,128 @@
+"""The fusion's noise model (trfcd.estimation.fusion), measured on the validation scenarios.
+
+The validation runs are recorded with the fusion off (threshold.validation_runs): every call the estimator makes
+into its fusion holds the net's raw window estimate, the filtered Fy/Fz and the excitation flag, and its cycle, so
+the true mu of the call is known. Then:
+
+1. measurement noise: the windows' estimates (raised to |Fy/Fz| by the friction-circle floor) are grouped by the
+   saturation proxy s = |Fy/Fz| / mu_window; each band's standard deviation is the RMS error of its windows against
+   the true mu (a band with fewer than MIN_BAND windows takes the RMS of all windows);
+2. process noise: the fusion is replayed over the recorded calls for each candidate q; the one with the lowest RMS
+   error of the fused mu over each wheel's cycles from its first excited window on (as `trfcd evaluate` scores)
+   wins, and of those within 1 % of the best the largest q (the quickest to follow a change of road). The raw
+   window estimate held between excitations (no fusion) is a candidate as well, so the search can decline.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, replace
+from typing import Any
+
+import numpy as np
+
+from trfcd.estimation.fusion import FusionParams, MuFusion
+
+log = logging.getLogger(__name__)
+
+S_EDGES = (0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
+Q_CANDIDATES = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)  # 1/s
+MIN_BAND = 200  # windows for a band's own standard deviation
+
+
+def _windows(runs: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Over all excited window calls: (floored window estimate, s, true mu), flattened over wheels."""
+    zs, ss, ys = [], [], []
+    for run in runs:
+        for (_, (z, r, exc)), k in zip(run.fusion_calls, run.fusion_cycles):
+            r = np.abs(r)
+            ok = np.asarray(exc, dtype=bool) & np.isfinite(z) & np.isfinite(r)
+            if not ok.any():
+                continue
+            zs.append(np.maximum(z, r)[ok])
+            ss.append((r / np.maximum(z, 0.05))[ok])
+            ys.append(run.mu_true[k][ok])
+    if not zs:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    return np.concatenate(zs), np.concatenate(ss), np.concatenate(ys)
+
+
+def fuse(run: Any, params: FusionParams | None, mu0: float = 0.5) -> np.ndarray:
+    """The fused mu (M, 4) of each recorded fusion call of `run` under `params` (None: the identity)."""
+    f = MuFusion(params, mu0)
+    out = np.empty((len(run.fusion_calls), f.n_wheels))
+    for i, (_, args) in enumerate(run.fusion_calls):
+        out[i] = f.step(*args)
+    return out
+
+
+def scored_rms(runs: list[Any], params: FusionParams | None) -> float:
+    """RMS error of the fused mu over each wheel's calls from its first excited window to the end."""
+    se, n = 0.0, 0
+    for run in runs:
+        if not run.fusion_calls:
+            continue
+        mu = fuse(run, params)
+        exc = np.array([np.asarray(a[2], dtype=bool) for _, a in run.fusion_calls])
+        truth = run.mu_true[np.asarray(run.fusion_cycles)]
+        started = np.cumsum(exc, axis=0) > 0
+        e = (mu - truth)[started]
+        se += float(np.sum(e**2))
+        n += int(e.size)
+    return float(np.sqrt(se / max(n, 1)))
+
+
+def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]:
+    """The fusion parameters (None: no fusion) and the card's "fusion" entry (the parameters and how they were
+    chosen)."""
+    z, s, y = _windows(runs)
+    if z.size < MIN_BAND:
+        log.warning("too few validation windows (%d) to measure the fusion's noise: no fusion", z.size)
+        return None, {"selection": f"too few validation windows ({z.size})"}
+    err = z - y
+    overall = float(np.sqrt(np.mean(err**2)))
+    band = np.searchsorted(np.asarray(S_EDGES), s, side="right")
+    sd, counts = [], []
+    for b in range(len(S_EDGES) + 1):
+        m = band == b
+        counts.append(int(m.sum()))
+        sd.append(float(np.sqrt(np.mean(err[m] ** 2))) if m.sum() >= MIN_BAND else overall)
+    base = FusionParams(s_edges=S_EDGES, sd=tuple(sd), q_per_s=Q_CANDIDATES[0])
+    table = {"none": scored_rms(runs, None)}
+    for q in Q_CANDIDATES:
+        table[f"{q:g}"] = scored_rms(runs, replace(base, q_per_s=q))
+    best = min(table.values())
+    within = [q for q in Q_CANDIDATES if table[f"{q:g}"] <= 1.01 * best]
+    selection = {
+        "method": "validation scenarios: sd per band of s = |Fy/Fz| / mu_window from the windows' RMS error; q of "
+        "the lowest RMS of the fused mu from each wheel's first excited window (largest q within 1 %)",
+        "scenarios": len(runs),
+        "windows": int(z.size),
+        "windows_per_band": counts,
+        "window_rms": overall,
+        "rms_by_q": table,
+    }
+    if not within:  # the raw, held window estimate is the best: no fusion
+        return None, {"selection": selection}
+    params = replace(base, q_per_s=max(within))
+    entry = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(params).items()}
+    return params, {**entry, "selection": selection}
+
+
+def fused_runs(runs: list[Any], params: FusionParams | None) -> list[Any]:
+    """The runs with each arbiter step's TDNN value replaced by the fusion's output under `params`: what the
+    arbiter sees at run time with this fusion (the arbiter's inputs do not depend on the fusion otherwise)."""
+    out = []
+    for run in runs:
+        mu = fuse(run, params)
+        steps = sum(1 for name, _ in run.calls if name == "step")
+        if steps != len(mu):
+            raise RuntimeError(f"{steps} arbiter steps against {len(mu)} fusion calls: the recording is inconsistent")
+        calls, i = [], 0
+        for name, args in run.calls:
+            if name == "step":
+                args = (*args[:3], mu[i].copy(), *args[4:])
+                i += 1
+            calls.append((name, args))
+        out.append(replace(run, calls=calls))
+    return out
