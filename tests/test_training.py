@@ -35,7 +35,7 @@ def _feature(name: str, n: int, mu: float, alpha_amp: float, rng: np.random.Gene
 
 
 PAPER = ("fy_fz", "alpha")
-EXTENDED = ds.DatasetRecipe().inputs  # the shipped model's blocks: + Fz now, the axle partner's Fy/Fz and Fz
+EXTENDED = ds.DatasetRecipe().inputs  # the shipped model's blocks: + Fz now, the axle partner's Fy/Fz, alpha, Fz
 
 
 def _tiny_dataset(n_scen: int = 20, seed: int = 0, inputs: tuple[str, ...] = PAPER) -> ds.Dataset:
@@ -82,10 +82,11 @@ def test_windows_follow_the_runtime_gate_and_mirror():
     ext = ds.windows_from_features([f], recipe, np.zeros(1, dtype=int))
     assert recipe.inputs == EXTENDED
     cols = dict(input_layout(recipe.inputs, recipe.taps))
-    assert ext.x.shape[1] == 3 * recipe.taps + 2 and ext.y.size == data.y.size
+    assert ext.x.shape[1] == 4 * recipe.taps + 2 and ext.y.size == data.y.size
     assert np.allclose(ext.x[:half, cols["fz"]][:, 0], f.fz[k, w])
     assert np.allclose(ext.x[:half, cols["fz_partner"]][:, 0], f.fz[k, w ^ 1])
     assert np.allclose(ext.x[:half, cols["fy_fz_partner"]][:, -1], f.fy_fz[k, w ^ 1])
+    assert np.allclose(ext.x[:half, cols["alpha_partner"]][:, -1], f.alpha[k, w ^ 1])
     odd = odd_columns(recipe.inputs, recipe.taps)
     assert np.allclose(ext.x[half:, odd], -ext.x[:half, odd]) and np.allclose(ext.x[half:, ~odd], ext.x[:half, ~odd])
     assert np.array_equal(ext.wheel[half:], ext.wheel[:half] ^ 1)
@@ -192,7 +193,7 @@ def test_export_roundtrip_through_the_npz(tmp_path):
     alpha = data.x[:, dict(input_layout(EXTENDED, T))["alpha"]]
     assert lo >= 0.0 - 1e-12 and hi <= np.abs(alpha).max() + 1e-12  # canonical: alpha windows are >= 0
     with np.load(path, allow_pickle=False) as z:  # plain arrays only
-        assert "W1" in z.files and z["W1"].shape == (net.w1.shape[0], 3 * T + 2)
+        assert "W1" in z.files and z["W1"].shape == (net.w1.shape[0], 4 * T + 2)
 
 
 def test_metrics():

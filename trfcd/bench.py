@@ -300,7 +300,7 @@ def torch_tdnn(model: Any) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarra
         import torch
     except ImportError:
         return None
-    torch.set_num_threads(1)  # 4 x 152 inputs: threads only add overhead (and the daemon has 2 cores)
+    torch.set_num_threads(1)  # 4 x 202 inputs: threads only add overhead (and the daemon has 2 cores)
     T = int(model.taps)
     w1n = np.asarray(model.W1, dtype=float) / np.asarray(model.x_std, dtype=float)
     b1n = np.asarray(model.b1, dtype=float) - w1n @ np.asarray(model.x_mean, dtype=float)

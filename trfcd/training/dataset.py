@@ -54,10 +54,11 @@ class DatasetRecipe:
     speed_range_m_s: tuple[float, float] = (6.0, 30.0)
     max_steer_rad: float = math.radians(26.0)
     perturb_vehicle: bool = True
+    near_limit_share: float = 0.85  # share of scenarios driven at or past the limit (demand ratio 0.6-1.6)
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
     # so they are not part of the cache key
-    inputs: tuple[str, ...] = ("fy_fz", "alpha", "fz", "fy_fz_partner", "fz_partner")
+    inputs: tuple[str, ...] = ("fy_fz", "alpha", "fz", "fy_fz_partner", "alpha_partner", "fz_partner")
 
     def key(self) -> str:
         d = asdict(self)
@@ -337,7 +338,7 @@ def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe)
     mid = min(max(16.0, lo), hi)  # most of the data where a stable car can be held at the limit
     speed = float(np.round(rng.uniform(lo, mid) if rng.random() < 0.6 else rng.uniform(mid, hi), 2))
     # demand ratio: mostly at or past the limit (where mu is observable), some moderate
-    rho = float(rng.uniform(0.6, 1.6) if rng.random() < 0.85 else rng.uniform(0.3, 0.6))
+    rho = float(rng.uniform(0.6, 1.6) if rng.random() < recipe.near_limit_share else rng.uniform(0.3, 0.6))
     if kind == "straight":
         rho = 0.0
     amp = min(_steer_demand(rng, mu_front, speed, 3.4, rho), recipe.max_steer_rad) if rho > 0 else 0.0
@@ -508,7 +509,7 @@ def windows_from_features(
 def source_fingerprint() -> str:
     """Hash of the code and data the features depend on (simulator, estimator chain, vehicle file)."""
     h = hashlib.sha256()
-    skip = {"tdnn.py", "nls.py", "arbiter.py"}  # do not change the TDNN inputs
+    skip = {"tdnn.py", "nls.py", "arbiter.py", "fusion.py"}  # do not change the TDNN inputs
     paths = sorted((REPO_ROOT / "sim_bridge").rglob("*.py")) + sorted(
         (REPO_ROOT / "trfcd" / "estimation").rglob("*.py")
     )

@@ -346,6 +346,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=c.seed, help="seed of data recipe and training")
     parser.add_argument("--scenarios", type=int, default=d.n_scenarios, help="number of generated scenarios")
     parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
+    parser.add_argument(
+        "--near-limit-share",
+        type=float,
+        default=d.near_limit_share,
+        help="share of scenarios driven at or past the limit (demand ratio 0.6-1.6; the rest 0.3-0.6)",
+    )
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE_DIR, help="dataset cache folder")
     parser.add_argument("--no-cache", action="store_true", help="regenerate the data set even if cached")
     parser.add_argument(
@@ -394,7 +400,12 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     recipe = ds.DatasetRecipe(
-        n_scenarios=args.scenarios, duration_s=args.duration, seed=args.seed, workers=args.workers, inputs=args.inputs
+        n_scenarios=args.scenarios,
+        duration_s=args.duration,
+        seed=args.seed,
+        workers=args.workers,
+        inputs=args.inputs,
+        near_limit_share=args.near_limit_share,
     )
     data = ds.build_dataset(
         recipe,

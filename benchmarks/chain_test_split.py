@@ -1,0 +1,88 @@
+# ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
+"""The whole estimator on the held-out test scenarios of the training recipe: the measure for a model change.
+
+    .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--json]
+
+The TDNN's R and mse are per window. What a driver sees is the published mu over a drive, after the hold and the
+fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
+trained on, never used to stop or tune) through `Estimator.run` for each model, and reports the mean over
+scenarios of the per-wheel RMS of mu from the wheel's first active cycle (as `trfcd evaluate` scores), for the
+fused TDNN (`mu_tdnn`) and the net's latest window alone (`mu_window`), overall and per manoeuvre. Models trained
+on another recipe share its scenarios: a recipe's knobs change how a scenario is driven, not which scenarios
+exist or how they are split, so the same held-out scenarios (driven either way, `--near-limit-share`) serve
+both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from collections import defaultdict
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import scenario_from_dict
+    from sim_bridge.simulate import simulate
+    from trfcd.estimation.pipeline import Estimator
+    from trfcd.evaluate import rms_from_first_active
+    from trfcd.params import load_vehicle
+    from trfcd.training import dataset as ds
+    from trfcd.training.export import default_model_path
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=str(default_model_path()), help="weights files, comma-separated")
+    ap.add_argument("--near-limit-share", type=float, default=ds.DatasetRecipe().near_limit_share)
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    args = ap.parse_args(argv)
+    models = [m for m in args.model.split(",") if m]
+    recipe = dataclasses.replace(ds.DatasetRecipe(), near_limit_share=args.near_limit_share)
+    plans = ds.generate_plans(recipe)
+    splits = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
+    test = [p for p, s in zip(plans, splits) if s == 2]
+    vehicle = load_vehicle()
+    rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
+    kinds: list[str] = []
+    for plan in test:
+        res = simulate(scenario_from_dict(ds.to_sim_dict(plan), name=plan["name"], source="benchmark"))
+        n = ds.usable_cycles(res.truth)
+        if n < 100:  # spun out at once: nothing to score
+            continue
+        smp = samples(res)[:n]
+        mu = np.asarray(res.truth["mu"][:n], dtype=float)
+        kinds.append(plan["kind"])
+        for m in models:
+            rec = Estimator(vehicle, model=m).run(smp)
+            for key in ("mu_tdnn", "mu_window"):
+                v = rms_from_first_active(rec[key], mu, rec["status"])
+                rms[m][key].append([np.nan if x is None else x for x in v])
+    kind_arr = np.array(kinds)
+    report: dict[str, object] = {"near_limit_share": args.near_limit_share, "scenarios": len(kinds), "models": {}}
+    for m in models:
+        fused, window = np.array(rms[m]["mu_tdnn"]), np.array(rms[m]["mu_window"])
+        per_kind = {
+            k: float(np.nanmean(fused[kind_arr == k][:, :2])) for k in sorted(set(kinds)) if (kind_arr == k).any()
+        }
+        report["models"][m] = {  # type: ignore[index]
+            "front_rms": float(np.nanmean(fused[:, :2])),
+            "all_rms": float(np.nanmean(fused)),
+            "front_rms_window": float(np.nanmean(window[:, :2])),
+            "front_rms_by_manoeuvre": per_kind,
+        }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"{len(kinds)} held-out test scenarios, near_limit_share {args.near_limit_share}")
+    print("| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre |")
+    print("|---|---|---|---|---|")
+    for m, r in report["models"].items():  # type: ignore[union-attr]
+        by = ", ".join(f"{k} {v:.3f} ({int(np.sum(kind_arr == k))})" for k, v in r["front_rms_by_manoeuvre"].items())
+        print(f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} | {by} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
