@@ -344,11 +344,26 @@ class Estimator:
         y = self._filtered
         if fy_fz is None:
             fy_fz = y[0:4] / np.maximum(y[4:8], FZ_MIN_N)
-        # the float outputs copied in one call (rows of one new (9, 4) block) rather than nine small copies
+        # the float outputs copied in one call (rows of one new (11, 4) block) rather than eleven small copies
         nls = self.nls
+        fus = self.fusion
         block = np.concatenate(
-            (arb.mu, arb.confidence, self.mu_tdnn, nls.mu, nls.residual_rms, fx, fy, fz, y[8:12]), dtype=float
-        ).reshape(9, 4)
+            (
+                arb.mu,
+                arb.confidence,
+                self.mu_tdnn,
+                nls.mu,
+                nls.residual_rms,
+                fx,
+                fy,
+                fz,
+                y[8:12],
+                self.mu_window,
+                fus.P,
+            ),
+            dtype=float,
+        ).reshape(11, 4)
+        np.sqrt(block[10], out=block[10])  # the fusion's variance -> standard deviation
         return Estimate(
             t=t,
             mu=block[0],
@@ -363,8 +378,8 @@ class Estimator:
             alpha=block[8],
             fy_fz=fy_fz,
             stale=int(stale),
-            mu_window=self.mu_window.copy(),
-            mu_tdnn_std=self.fusion.std,
+            mu_window=block[9],
+            mu_tdnn_std=block[10],
         )
 
     # -- batch helpers -----------------------------------------------------------------------------------------
