@@ -10,6 +10,7 @@ import pytest
 
 from trfcd.estimation.tdnn import input_layout, odd_columns
 from trfcd.training import dataset as ds
+from trfcd.training import fusion_select as fsel
 
 torch = pytest.importorskip("torch")
 from trfcd.training import train as tr  # noqa: E402
@@ -254,3 +255,34 @@ def test_threshold_replay_reproduces_the_estimator(tmp_path):
     _, status_low, _ = th.replay(rec.calls, rec._arb, threshold=0.01)
     fb = int(Status.NLS_FALLBACK)
     assert np.sum(status_low == fb) >= np.sum(status == fb)
+
+
+def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_path, capsys):
+    """`trfcd train --select-only`: validation runs of the card's recipe -> "fusion" and "arbiter" entries."""
+    import argparse
+    import json
+
+    from trfcd.estimation.tdnn import TdnnModel
+    from trfcd.training.export import default_model_path
+
+    shipped = TdnnModel.load(default_model_path())
+    card = json.loads(json.dumps(shipped.card))
+    card["data"]["recipe"]["n_scenarios"] = 40  # 6 validation scenarios: a short run
+    for key in ("fusion", "arbiter"):
+        card.pop(key)
+    path = tmp_path / "m.npz"
+    shipped.save(path, card)
+    weights = path.read_bytes()
+    parser = argparse.ArgumentParser()
+    tr.add_arguments(parser)
+    assert tr.run(parser.parse_args(["--select-only", "--out", str(path), "--no-progress"])) == 0
+    assert path.read_bytes() == weights
+    new = json.loads(path.with_suffix(".json").read_text())
+    fusion = new["fusion"]
+    assert len(fusion["sd"]) == len(fusion["s_edges"]) + 1 and fusion["q_per_s"] in fsel.Q_CANDIDATES
+    # near the limit a window says more about mu than in the linear region
+    assert fusion["sd"][-2] < fusion["sd"][0]
+    sel = fusion["selection"]["rms_by_q"]
+    assert sel[f"{fusion['q_per_s']:g}"] <= sel["none"]
+    assert new["arbiter"]["disagree_threshold"] > 0 and new["arbiter"]["selection"]["scenarios"] >= 3
+    assert "fusion (validation scenarios)" in capsys.readouterr().out
