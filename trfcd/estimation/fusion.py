@@ -92,22 +92,27 @@ class MuFusion:
         the window holds |alpha| > alpha_thres. Returns the fused mu (4,)."""
         p = self.params
         x, P = self.x, self.P
-        # python floats: four scalar filters cost less than a dozen numpy calls on (4,) arrays
-        for i, (z, r, exc) in enumerate(zip(mu_window.tolist(), fy_fz.tolist(), np.asarray(excited).tolist())):
-            if p is None:
-                if exc and math.isfinite(z):
-                    x[i] = z
-                continue
-            P[i] += p.q_per_s * CYCLE_S
-            if exc and math.isfinite(z) and math.isfinite(r):
+        zs, rs, es = mu_window.tolist(), fy_fz.tolist(), excited.tolist()
+        if p is None:
+            for i in range(self.n_wheels):
+                if es[i] and math.isfinite(zs[i]):
+                    x[i] = zs[i]
+            return np.array(x)
+        # python floats: four scalar filters cost less than a dozen numpy calls on (4,) arrays (~3 us per cycle)
+        q = p.q_per_s * CYCLE_S
+        edges, sd, floor, isfinite = p.s_edges, p.sd, p.floor, math.isfinite
+        for i in range(self.n_wheels):
+            P[i] += q
+            z, r = zs[i], rs[i]
+            if es[i] and isfinite(z) and isfinite(r):
                 r = abs(r)
-                s = r / max(z, 0.05)
-                if p.floor and z < r:
+                s = r / (z if z > 0.05 else 0.05)
+                if floor and z < r:
                     z = r
-                R = p.measurement_sd(s) ** 2
+                R = sd[bisect.bisect_right(edges, s)] ** 2
                 K = P[i] / (P[i] + R)
                 x[i] += K * (z - x[i])
                 P[i] *= 1.0 - K
-            if not (math.isfinite(x[i]) and math.isfinite(P[i])):
+            if not (isfinite(x[i]) and isfinite(P[i])):
                 x[i], P[i] = self.mu0, p.p0
         return np.array(x)
