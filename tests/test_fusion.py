@@ -21,8 +21,10 @@ OFF = np.zeros(4, dtype=bool)
 
 
 def _steps(f: MuFusion, z: float, ratio: float, n: int, excited: np.ndarray = ON) -> np.ndarray:
+    """n cycles of 10 ms, each with the same window estimate z and force ratio."""
     out = None
     for _ in range(n):
+        f.predict(CYCLE_S)
         out = f.step(np.full(4, z), np.full(4, ratio), excited)
     return out
 
@@ -67,6 +69,13 @@ def test_variance_follows_the_scalar_riccati_equation():
     _steps(f, 0.3, 0.0, 100, excited=OFF)
     assert np.all(f.mu == before_mu)
     np.testing.assert_allclose(f.std**2, before_p + 100 * Q, rtol=1e-12)
+    # a gap of a minute in bus time: the estimate is held, but it is no longer trusted
+    f.predict(60.0)
+    np.testing.assert_allclose(f.std**2, before_p + 100 * Q + PARAMS.q_per_s * 60.0, rtol=1e-12)
+    assert np.all(f.mu == before_mu)
+    f.predict(-1.0)  # a timestamp that jumps back: no time passes
+    f.predict(math.nan)
+    np.testing.assert_allclose(f.std**2, before_p + 100 * Q + PARAMS.q_per_s * 60.0, rtol=1e-12)
 
 
 def test_non_finite_window_is_skipped_and_a_non_finite_state_resets():
@@ -107,9 +116,11 @@ def _synthetic_runs(n_runs: int = 6, n: int = 600, seed: int = 0) -> list[Valida
             saturated = (k // 100) % 2 == 1
             ratio = np.full(4, (0.97 if saturated else 0.3) * mu)
             z = mu + rng.normal(0.0, 0.02 if saturated else 0.15, 4)
+            fcalls.append(("predict", (CYCLE_S,)))
             fcalls.append(("step", (z, ratio, ON.copy())))
             calls.append(("step", (np.zeros(4), np.full(4, 3000.0), ON.copy(), z, ON.copy(), z, ON.copy(), z)))
-        runs.append(ValidationRun(calls, np.full((n, 4), mu), None, fcalls, list(range(n))))
+        cycles = [k for k in range(n) for _ in range(2)]  # a predict and a step per cycle
+        runs.append(ValidationRun(calls, np.full((n, 4), mu), None, fcalls, cycles))
     return runs
 
 
@@ -134,6 +145,6 @@ def test_selection_measures_the_noise_bands_and_beats_the_raw_windows():
 
 def test_inconsistent_recording_is_an_error():
     run = _synthetic_runs(1, 50)[0]
-    run.fusion_calls.pop()
+    run.fusion_calls.pop()  # the last step
     with pytest.raises(RuntimeError, match="inconsistent"):
         fused_runs([run], PARAMS)

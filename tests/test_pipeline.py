@@ -339,8 +339,9 @@ def test_model_card_sets_the_fusion_and_the_estimator_fuses_the_windows(tmp_path
     assert est.fusion_params is not None and est.fusion_params.q_per_s == 0.01
     raw = Estimator(VEHICLE, model=path, observer=TireObserver(), fusion_params=False)
     ref = MuFusion(est.fusion_params)
-    for s in samples:
+    for k, s in enumerate(samples):
         e, r = est.step(s), raw.step(s)
+        ref.predict(CYCLE_S if k == 0 else s.t - samples[k - 1].t)  # the bus time, every cycle
         np.testing.assert_array_equal(e.mu_window, r.mu_tdnn)  # the raw path is the identity fusion
         if est.fill == est.taps:
             excited = np.array([a < est.taps for a in est._exc_age])
@@ -348,6 +349,13 @@ def test_model_card_sets_the_fusion_and_the_estimator_fuses_the_windows(tmp_path
             np.testing.assert_allclose(e.mu_tdnn, ref.step(np.nan_to_num(fresh), e.fy_fz, excited), atol=1e-12)
     assert np.any(np.abs(e.mu_tdnn - e.mu_window) > 1e-3)  # the fusion does something
     assert np.all(np.isfinite(e.mu_tdnn_std[:2])) and np.all(e.mu_tdnn_std[:2] < 0.3)
+    # 30 s of bus silence: the chain restarts and holds mu, and the fusion no longer trusts it as much
+    last = samples[-1]
+    after = est.step(
+        Sample(t=last.t + 30.0, accel=last.accel, gyro=last.gyro, velocity=last.velocity, delta=last.delta)
+    )
+    np.testing.assert_array_equal(after.mu_tdnn, e.mu_tdnn)
+    np.testing.assert_allclose(after.mu_tdnn_std**2, e.mu_tdnn_std**2 + 0.01 * 30.0, rtol=1e-9)
     bad = m.save(tmp_path / "bad.npz", card={"fusion": {**fusion, "q_per_s": 0.0}})
     with pytest.raises(ConfigError, match=r"bad\.json: fusion\.q_per_s"):
         Estimator(VEHICLE, model=bad, observer=TireObserver())

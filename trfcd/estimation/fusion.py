@@ -8,7 +8,8 @@ window by what it is worth, measured on validation scenarios (trfcd.training.fus
 between windows:
 
 - state ``x`` = mu of the wheel (-), variance ``P`` (-^2);
-- predict, every estimating cycle: ``P += q dt`` (the road changes; q in 1/s, dt = 10 ms);
+- predict, with the bus time: ``P += q dt`` (the road changes while time passes; q in 1/s), every cycle and
+  across gaps, stale inputs and chain restarts, so a long outage leaves an uncertain estimate;
 - measurement, on an excited window: ``z = max(mu_window, |Fy/Fz|)``. The friction circle bounds mu from below
   by the tire's current force ratio, so a window estimate below it is raised to it. Its variance
   ``R = sd(s)^2`` comes from a table over the saturation proxy ``s = |Fy/Fz| / mu_window`` (the net's own view of
@@ -26,8 +27,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from trfcd.estimation.types import CYCLE_S
 
 
 @dataclass(frozen=True)
@@ -87,9 +86,19 @@ class MuFusion:
         """The standard deviation of the fused mu (-); nan for the identity."""
         return np.sqrt(np.array(self.P))
 
+    def predict(self, dt_s: float) -> None:
+        """Let dt_s seconds of bus time pass: the variance grows by q dt_s (nothing without params)."""
+        p = self.params
+        if p is None or not (dt_s > 0.0 and math.isfinite(dt_s)):
+            return
+        dq = p.q_per_s * dt_s
+        P = self.P
+        for i in range(self.n_wheels):
+            P[i] += dq
+
     def step(self, mu_window: np.ndarray, fy_fz: np.ndarray, excited: np.ndarray) -> np.ndarray:
-        """One estimating cycle. mu_window: the net's output per wheel; fy_fz: the filtered Fy/Fz now; excited:
-        the window holds |alpha| > alpha_thres. Returns the fused mu (4,)."""
+        """One estimating cycle (after `predict` for its time). mu_window: the net's output per wheel; fy_fz: the
+        filtered Fy/Fz now; excited: the window holds |alpha| > alpha_thres. Returns the fused mu (4,)."""
         p = self.params
         x, P = self.x, self.P
         zs, rs, es = mu_window.tolist(), fy_fz.tolist(), excited.tolist()
@@ -99,10 +108,8 @@ class MuFusion:
                     x[i] = zs[i]
             return np.array(x)
         # python floats: four scalar filters cost less than a dozen numpy calls on (4,) arrays (~3 us per cycle)
-        q = p.q_per_s * CYCLE_S
         edges, sd, floor, isfinite = p.s_edges, p.sd, p.floor, math.isfinite
         for i in range(self.n_wheels):
-            P[i] += q
             z, r = zs[i], rs[i]
             if es[i] and isfinite(z) and isfinite(r):
                 r = abs(r)

@@ -236,7 +236,8 @@ class Estimator:
         dt = CYCLE_S if self._t_last is None else t - self._t_last
         if not (dt > 0.0 and math.isfinite(dt)):
             dt = CYCLE_S
-        elif dt > self.max_gap_s:
+        self.fusion.predict(dt)  # the bus time since the last stepped cycle, gaps and stale cycles included
+        if dt > self.max_gap_s:
             log.info("gap of %.3f s in bus time: restarting the signal chain", dt)
             self._reset_chain()
             dt = CYCLE_S

@@ -34,7 +34,10 @@ def _windows(runs: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Over all excited window calls: (floored window estimate, s, true mu), flattened over wheels."""
     zs, ss, ys = [], [], []
     for run in runs:
-        for (_, (z, r, exc)), k in zip(run.fusion_calls, run.fusion_cycles):
+        for (name, args), k in zip(run.fusion_calls, run.fusion_cycles):
+            if name != "step":
+                continue
+            z, r, exc = args
             r = np.abs(r)
             ok = np.asarray(exc, dtype=bool) & np.isfinite(z) & np.isfinite(r)
             if not ok.any():
@@ -47,24 +50,34 @@ def _windows(runs: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.concatenate(zs), np.concatenate(ss), np.concatenate(ys)
 
 
+def _steps(run: Any) -> list[tuple[tuple[Any, ...], int]]:
+    """The recorded fusion step calls of `run` with their cycles."""
+    return [(args, k) for (name, args), k in zip(run.fusion_calls, run.fusion_cycles) if name == "step"]
+
+
 def fuse(run: Any, params: FusionParams | None, mu0: float = 0.5) -> np.ndarray:
-    """The fused mu (M, 4) of each recorded fusion call of `run` under `params` (None: the identity)."""
+    """The fused mu (M, 4) after each recorded fusion step of `run` under `params` (None: the identity), the
+    recorded predict calls replayed between them."""
     f = MuFusion(params, mu0)
-    out = np.empty((len(run.fusion_calls), f.n_wheels))
-    for i, (_, args) in enumerate(run.fusion_calls):
-        out[i] = f.step(*args)
-    return out
+    out = []
+    for name, args in run.fusion_calls:
+        if name == "step":
+            out.append(f.step(*args))
+        else:
+            f.predict(*args)
+    return np.array(out).reshape(-1, f.n_wheels)
 
 
 def scored_rms(runs: list[Any], params: FusionParams | None) -> float:
     """RMS error of the fused mu over each wheel's calls from its first excited window to the end."""
     se, n = 0.0, 0
     for run in runs:
-        if not run.fusion_calls:
+        if not any(name == "step" for name, _ in run.fusion_calls):
             continue
         mu = fuse(run, params)
-        exc = np.array([np.asarray(a[2], dtype=bool) for _, a in run.fusion_calls])
-        truth = run.mu_true[np.asarray(run.fusion_cycles)]
+        steps = _steps(run)
+        exc = np.array([np.asarray(a[2], dtype=bool) for a, _ in steps])
+        truth = run.mu_true[np.asarray([k for _, k in steps])]
         started = np.cumsum(exc, axis=0) > 0
         e = (mu - truth)[started]
         se += float(np.sum(e**2))

@@ -34,15 +34,16 @@ class _Recorder:
 
     METHODS = ("step", "fault", "stale", "init")
 
-    def __init__(self, target: Any, clock: Any = None) -> None:
+    def __init__(self, target: Any, clock: Any = None, methods: tuple[str, ...] = METHODS) -> None:
         self._arb = target
         self._clock = clock
+        self._methods = methods
         self.calls: list[tuple[str, tuple[Any, ...]]] = []
         self.cycles: list[int] = []
 
     def __getattr__(self, name: str) -> Any:
         attr = getattr(self._arb, name)
-        if name in self.METHODS:
+        if name in self._methods:
 
             def wrapped(*args: Any) -> Any:
                 self.calls.append((name, tuple(np.array(a, copy=True) for a in args)))
@@ -59,8 +60,9 @@ class ValidationRun:
     """One validation scenario through the estimator, recorded with the fusion off (the raw window estimate).
 
     calls: the arbiter's calls; mu_true (N, 4) per cycle; template: the arbiter (its parameters for the replay);
-    fusion_calls: the fusion's step(mu_window, fy_fz, excited) calls, fusion_cycles their cycle, one per arbiter
-    step call and in the same order (the estimator calls the fusion just before the arbiter on a TDNN cycle).
+    fusion_calls: the fusion's predict(dt) and step(mu_window, fy_fz, excited) calls in order, fusion_cycles the
+    cycle of each; one step per arbiter step call and in the same order (the estimator calls the fusion just
+    before the arbiter on a TDNN cycle).
     """
 
     calls: list[tuple[str, tuple[Any, ...]]]
@@ -96,7 +98,7 @@ def record_validation_runs(
             vehicle, model=model_path, nls_model="dugoff", arbiter_params=ArbiterParams(), fusion_params=False
         )
         rec = _Recorder(est.arbiter)
-        fus = _Recorder(est.fusion, clock=lambda est=est: est.cycles)
+        fus = _Recorder(est.fusion, clock=lambda est=est: est.cycles, methods=("predict", "step"))
         est.arbiter = rec  # type: ignore[assignment]
         est.fusion = fus  # type: ignore[assignment]
         for s in samples(res)[:n]:
