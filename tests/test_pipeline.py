@@ -356,6 +356,9 @@ def test_model_card_sets_the_fusion_and_the_estimator_fuses_the_windows(tmp_path
     )
     np.testing.assert_array_equal(after.mu_tdnn, e.mu_tdnn)
     np.testing.assert_allclose(after.mu_tdnn_std**2, e.mu_tdnn_std**2 + 0.01 * 30.0, rtol=1e-9)
+    # a fusion the selection declined leaves only its notes in the card: the identity
+    declined = m.save(tmp_path / "declined.npz", card={"fusion": {"selection": {"rms_by_q": {"none": 0.1}}}})
+    assert Estimator(VEHICLE, model=declined, observer=TireObserver()).fusion_params is None
     bad = m.save(tmp_path / "bad.npz", card={"fusion": {**fusion, "q_per_s": 0.0}})
     with pytest.raises(ConfigError, match=r"bad\.json: fusion\.q_per_s"):
         Estimator(VEHICLE, model=bad, observer=TireObserver())

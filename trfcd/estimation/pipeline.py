@@ -29,7 +29,7 @@ import logging
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -44,6 +44,7 @@ from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, Estimate, Sample, S
 from trfcd.params import VehicleParams
 
 log = logging.getLogger(__name__)
+_P = TypeVar("_P")
 
 DEFAULT_TAPS = 50
 FZ_MIN_N = 100.0  # Fy/Fz uses at least this load (a lifted wheel must not blow the ratio up)
@@ -72,6 +73,24 @@ def resolve_model(model: TdnnModel | str | Path | bool | None) -> TdnnModel | No
             return None
         return TdnnModel.load(DEFAULT_MODEL_FILE)
     return TdnnModel.load(model)
+
+
+def _card_params(model: TdnnModel | None, key: str, cls: type[_P]) -> _P | None:
+    """The model card's `key` object as the frozen dataclass `cls`; None without one, or when it holds only notes
+    (e.g. a fusion the selection declined). Keys that are not fields of `cls` are the exporter's notes (how a
+    value was chosen)."""
+    entry = model.card.get(key) if model is not None else None
+    if not isinstance(entry, dict):
+        return None
+    known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    given = {k: v for k, v in entry.items() if k in known}
+    if not given:
+        return None
+    from trfcd.estimation.tdnn import card_path
+    from trfcd.tomlconfig import load_dataclass
+
+    where = card_path(model.path) if model.path else "<model card>"  # type: ignore[union-attr]
+    return load_dataclass(cls, given, file=where, prefix=key)
 
 
 class Estimator:
@@ -127,27 +146,13 @@ class Estimator:
         self.extra_nls = {
             m: NlsEstimator(NlsFitter(m, self.c_alpha), self.alpha_threshold_rad, self.mu0) for m in extra_nls
         }
-        if arbiter_params is None and self.model is not None and isinstance(self.model.card.get("arbiter"), dict):
-            # the trained model's card may carry the arbiter thresholds chosen from data (training engineer)
-            from trfcd.estimation.tdnn import card_path
-            from trfcd.tomlconfig import load_dataclass
-
-            where = card_path(self.model.path) if self.model.path else "<model card>"
-            # keys that are not ArbiterParams fields are the exporter's notes (e.g. how a threshold was chosen)
-            known = {f.name for f in dataclasses.fields(ArbiterParams)}
-            given = {k: v for k, v in self.model.card["arbiter"].items() if k in known}
-            arbiter_params = load_dataclass(ArbiterParams, given, file=where, prefix="arbiter")
+        # the trained model's card carries the arbiter's thresholds and the fusion's noise table, chosen from data
+        if arbiter_params is None:
+            arbiter_params = _card_params(self.model, "arbiter", ArbiterParams)
         self.arbiter_params = arbiter_params or ArbiterParams()
         self.arbiter = Arbiter(self.c_alpha, self.alpha_threshold_rad, self.mu0, self.arbiter_params)
-        if fusion_params is None and self.model is not None and isinstance(self.model.card.get("fusion"), dict):
-            # the card's fusion table, measured on validation scenarios (trfcd.training.fusion_select)
-            from trfcd.estimation.tdnn import card_path
-            from trfcd.tomlconfig import load_dataclass
-
-            where = card_path(self.model.path) if self.model.path else "<model card>"
-            known = {f.name for f in dataclasses.fields(FusionParams)}
-            given = {k: v for k, v in self.model.card["fusion"].items() if k in known}
-            fusion_params = load_dataclass(FusionParams, given, file=where, prefix="fusion")
+        if fusion_params is None:
+            fusion_params = _card_params(self.model, "fusion", FusionParams)
         self.fusion_params = fusion_params or None
         self.fusion = MuFusion(self.fusion_params, self.mu0)
         T = self.taps
