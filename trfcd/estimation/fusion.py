@@ -108,7 +108,7 @@ class MuFusion:
                     x[i] = zs[i]
             return np.array(x)
         # python floats: four scalar filters cost less than a dozen numpy calls on (4,) arrays (~3 us per cycle)
-        edges, sd, floor, isfinite = p.s_edges, p.sd, p.floor, math.isfinite
+        band_sd, floor, isfinite = p.measurement_sd, p.floor, math.isfinite
         for i in range(self.n_wheels):
             z, r = zs[i], rs[i]
             if es[i] and isfinite(z) and isfinite(r):
@@ -116,7 +116,7 @@ class MuFusion:
                 s = r / (z if z > 0.05 else 0.05)
                 if floor and z < r:
                     z = r
-                R = sd[bisect.bisect_right(edges, s)] ** 2
+                R = band_sd(s) ** 2
                 K = P[i] / (P[i] + R)
                 x[i] += K * (z - x[i])
                 P[i] *= 1.0 - K
