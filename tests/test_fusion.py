@@ -148,3 +148,19 @@ def test_inconsistent_recording_is_an_error():
     run.fusion_calls.pop()  # the last step
     with pytest.raises(RuntimeError, match="inconsistent"):
         fused_runs([run], PARAMS)
+
+
+def test_the_filter_step_uses_the_same_measurement_as_the_selection():
+    """MuFusion.step (python floats, per wheel) and window_measurement (the selection's arrays) are one rule."""
+    from trfcd.estimation.fusion import window_measurement
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        z = rng.uniform(-0.1, 1.3, 4)
+        r = rng.uniform(-1.2, 1.2, 4)
+        f = MuFusion(PARAMS, mu0=0.5)
+        x0, p0 = np.array(f.x), np.array(f.P)
+        out = f.step(z, r, ON)
+        zz, s = window_measurement(z, r)
+        R = np.array([PARAMS.measurement_sd(v) for v in s]) ** 2
+        np.testing.assert_allclose(out, x0 + p0 / (p0 + R) * (zz - x0), rtol=1e-12, atol=1e-15)

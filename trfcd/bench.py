@@ -291,10 +291,11 @@ def torch_tdnn(model: Any) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarra
     """The TdnnModel's forward pass in torch with the same weights (float64, one thread), or None without torch.
 
     Same arithmetic as ``TdnnModel.predict``: normalisation folded into the first layer, sign canonicalisation
-    of each wheel's windows when the model asks for it, the model's input blocks gathered in torch. Returns
-    (predict(fy_fz (4,T), alpha (4,T), fz (4,)) -> (4,), info).
+    of each wheel's windows when the model asks for it. The input rows come from tdnn.build_inputs (the block
+    rule of the run time and the training data). Returns (predict(fy_fz (4,T), alpha (4,T), fz (4,)) -> (4,),
+    info).
     """
-    from trfcd.estimation.tdnn import INPUT_BLOCKS, PARTNER, odd_columns
+    from trfcd.estimation.tdnn import build_inputs, odd_columns
 
     try:
         import torch
@@ -310,15 +311,13 @@ def torch_tdnn(model: Any) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarra
     tb1 = torch.from_numpy(b1n)
     tw2 = torch.from_numpy(w2n)
     canon = bool(getattr(model, "sign_canonical", False))
-    blocks = [INPUT_BLOCKS[n] for n in model.inputs]
-    odd = torch.from_numpy(odd_columns(model.inputs, T))
-    partner = torch.from_numpy(PARTNER)
+    inputs = tuple(model.inputs)
+    odd = torch.from_numpy(odd_columns(inputs, T))
 
     def predict(fy_fz: np.ndarray, alpha: np.ndarray, fz: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             a = torch.from_numpy(alpha)
-            src = {"fy_fz": torch.from_numpy(fy_fz), "alpha": a, "fz": torch.from_numpy(fz)[:, None]}
-            x = torch.cat([src[b.channel][partner] if b.partner else src[b.channel] for b in blocks], dim=1)
+            x = torch.from_numpy(build_inputs({"fy_fz": fy_fz, "alpha": alpha}, {"fz": fz}, inputs))
             if canon:
                 x = torch.where(odd, x * torch.where(a.sum(dim=1, keepdim=True) >= 0.0, 1.0, -1.0), x)
             return (torch.tanh(x @ tw1 + tb1) @ tw2 + b2n).numpy()

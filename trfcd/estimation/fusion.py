@@ -28,6 +28,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MU_WINDOW_MIN = 0.05  # the window estimate's floor in s = |Fy/Fz| / mu_window (a near-zero output must not blow s up)
+
+
+def window_measurement(mu_window: np.ndarray, fy_fz: np.ndarray, floor: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """What windows tell the filter, for arrays of any shape: (z, s). z = max(mu_window, |Fy/Fz|) with the floor,
+    else mu_window; s = |Fy/Fz| / max(mu_window, MU_WINDOW_MIN), the saturation proxy. `MuFusion.step` computes
+    the same per wheel in python floats (the 100 Hz path); the training's noise table uses this form."""
+    r = np.abs(fy_fz)
+    s = r / np.maximum(mu_window, MU_WINDOW_MIN)
+    return (np.maximum(mu_window, r) if floor else mu_window), s
+
 
 @dataclass(frozen=True)
 class FusionParams:
@@ -113,7 +124,7 @@ class MuFusion:
             z, r = zs[i], rs[i]
             if es[i] and isfinite(z) and isfinite(r):
                 r = abs(r)
-                s = r / (z if z > 0.05 else 0.05)
+                s = r / (z if z > MU_WINDOW_MIN else MU_WINDOW_MIN)  # window_measurement, per wheel
                 if floor and z < r:
                     z = r
                 R = band_sd(s) ** 2

@@ -39,9 +39,10 @@ from trfcd.estimation.fusion import FusionParams, MuFusion
 from trfcd.estimation.lowpass import LowPass
 from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
 from trfcd.estimation.slip import SlipAngles
-from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, PARTNER, TdnnModel, canonical_sign
+from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, PARTNER, TdnnModel, canonical_sign, card_path
 from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, Estimate, Sample, Status
 from trfcd.params import VehicleParams
+from trfcd.tomlconfig import load_dataclass
 
 log = logging.getLogger(__name__)
 _P = TypeVar("_P")
@@ -79,17 +80,13 @@ def _card_params(model: TdnnModel | None, key: str, cls: type[_P]) -> _P | None:
     """The model card's `key` object as the frozen dataclass `cls`; None without one, or when it holds only notes
     (e.g. a fusion the selection declined). Keys that are not fields of `cls` are the exporter's notes (how a
     value was chosen)."""
-    entry = model.card.get(key) if model is not None else None
-    if not isinstance(entry, dict):
+    if model is None or not isinstance(model.card.get(key), dict):
         return None
-    known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    given = {k: v for k, v in entry.items() if k in known}
+    known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]  (cls is a dataclass)
+    given = {k: v for k, v in model.card[key].items() if k in known}
     if not given:
         return None
-    from trfcd.estimation.tdnn import card_path
-    from trfcd.tomlconfig import load_dataclass
-
-    where = card_path(model.path) if model.path else "<model card>"  # type: ignore[union-attr]
+    where = card_path(model.path) if model.path else "<model card>"
     return load_dataclass(cls, given, file=where, prefix=key)
 
 
@@ -99,8 +96,8 @@ class Estimator:
     model: a TdnnModel, a weights path, None (the shipped trfcd/models/tdnn.npz; NLS-only with a warning if none
     is shipped) or False (no TDNN: NLS only). arbiter_params: None = the model card's "arbiter" object, else
     defaults. fusion_params: None = the card's "fusion" object (the identity if it has none), False = the
-    identity (the raw window estimate, held), or explicit FusionParams. observer: the force observer (default trfcd.estimation.forces.ForceObserver(vehicle)); tests may pass
-    a stand-in with the same step/reset interface. extra_nls: further NLS models fitted on the same windows
+    identity (the raw window estimate, held), or explicit FusionParams. observer: the force observer (default
+    trfcd.estimation.forces.ForceObserver(vehicle)); tests may pass a stand-in with the same step/reset interface. extra_nls: further NLS models fitted on the same windows
     (their mu appears in `run()` as mu_nls_<model>).
     """
 

@@ -125,6 +125,13 @@ def canonical_sign(window_alpha: np.ndarray) -> np.ndarray:
     return (np.sum(window_alpha, axis=-1) >= 0.0) * 2.0 - 1.0  # as np.where(... >= 0, 1, -1), 1.3 us cheaper
 
 
+def canonical_rows(x: np.ndarray, odd: np.ndarray, alpha_cols: slice) -> np.ndarray:
+    """Raw input rows (M, n_in) as a sign-canonical net sees them: the sign-odd columns `odd` (odd_columns) times
+    canonical_sign of the row's own alpha window (columns `alpha_cols`). Returns a new array."""
+    s = canonical_sign(x[:, alpha_cols])
+    return np.where(odd, x * s[:, None], x)
+
+
 class TdnnModel:
     """A loaded TDNN. ``predict(window_fyfz (W, T), window_alpha (W, T)) -> (W,) mu``; W is usually 4."""
 
@@ -274,8 +281,7 @@ class TdnnModel:
         for s in range(0, out.size, chunk):
             xs = x[s : s + chunk]
             if self.sign_canonical:
-                sg = canonical_sign(xs[:, self._alpha_cols])
-                xs = np.where(self._odd, xs * sg[:, None], xs)
+                xs = canonical_rows(xs, self._odd, self._alpha_cols)
             h = np.tanh(xs @ w1n + self._b1n)
             out[s : s + chunk] = h @ self._w2n + self._b2n
         return out

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from trfcd.estimation.fusion import FusionParams, MuFusion
+from trfcd.estimation.fusion import FusionParams, MuFusion, window_measurement
 
 log = logging.getLogger(__name__)
 
@@ -37,13 +37,13 @@ def _windows(runs: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         for (name, args), k in zip(run.fusion_calls, run.fusion_cycles):
             if name != "step":
                 continue
-            z, r, exc = args
-            r = np.abs(r)
-            ok = np.asarray(exc, dtype=bool) & np.isfinite(z) & np.isfinite(r)
+            mu_window, fy_fz, exc = args
+            ok = np.asarray(exc, dtype=bool) & np.isfinite(mu_window) & np.isfinite(fy_fz)
             if not ok.any():
                 continue
-            zs.append(np.maximum(z, r)[ok])
-            ss.append((r / np.maximum(z, 0.05))[ok])
+            z, s = window_measurement(mu_window, fy_fz)
+            zs.append(z[ok])
+            ss.append(s[ok])
             ys.append(run.mu_true[k][ok])
     if not zs:
         return np.zeros(0), np.zeros(0), np.zeros(0)
@@ -72,10 +72,10 @@ def scored_rms(runs: list[Any], params: FusionParams | None) -> float:
     """RMS error of the fused mu over each wheel's calls from its first excited window to the end."""
     se, n = 0.0, 0
     for run in runs:
-        if not any(name == "step" for name, _ in run.fusion_calls):
+        steps = _steps(run)
+        if not steps:
             continue
         mu = fuse(run, params)
-        steps = _steps(run)
         exc = np.array([np.asarray(a[2], dtype=bool) for a, _ in steps])
         truth = run.mu_true[np.asarray([k for _, k in steps])]
         started = np.cumsum(exc, axis=0) > 0

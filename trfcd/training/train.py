@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from trfcd.errors import TrfcdError
-from trfcd.estimation.tdnn import DEFAULT_INPUTS, INPUT_BLOCKS, canonical_sign, input_layout, odd_columns
+from trfcd.estimation.tdnn import DEFAULT_INPUTS, INPUT_BLOCKS, canonical_rows, input_layout, odd_columns
 
 log = logging.getLogger(__name__)
 
@@ -96,9 +96,7 @@ def canonicalise(x: np.ndarray, enabled: bool = True, inputs: tuple[str, ...] = 
     if not enabled:
         return x
     taps = _taps(x.shape[1], inputs)
-    cols = dict(input_layout(inputs, taps))["alpha"]
-    s = canonical_sign(x[:, cols])
-    return np.where(odd_columns(inputs, taps), x * s[:, None], x)
+    return canonical_rows(x, odd_columns(inputs, taps), dict(input_layout(inputs, taps))["alpha"])
 
 
 def _taps(n_in: int, inputs: tuple[str, ...]) -> int:
