@@ -320,7 +320,11 @@ class NlsFitter:
         jc = self._peval(pc[rows, piece], cpos, pmin)
         jc[~inrange] = np.inf
         self.grid_j = jc[:, N:]
-        ib = jc.argmin(axis=1)[:, None]
+        # ties (to the rounding of the expanded polynomials, ~1e-10 of the scale sum y^2) go to the smallest mu: in a
+        # flat region (no sample saturated: J does not depend on mu) that is the smallest mu consistent with the
+        # data, the largest breakpoint, which is also what the warm start's flat rule gives (refine_sums)
+        tol = 1e-10 * (y * y).sum(axis=1, keepdims=True)
+        ib = np.where(jc <= jc.min(axis=1, keepdims=True) + tol, cand, np.inf).argmin(axis=1)[:, None]
         cstar = cand[rows, ib]  # (W, 1)
         jstar = jc[rows, ib]
         left = np.where(inrange & (cand < cstar), cand, -np.inf).max(axis=1, keepdims=True)
@@ -356,9 +360,7 @@ class NlsFitter:
         ).reshape(W, 2)
         jx = self._peval(c, x, pmin)
         k = jx.argmin(axis=1)[:, None]
-        # ties (to the rounding of the expanded polynomials, ~1e-10 of the scale sum y^2) keep the candidate:
-        # in a flat region that is the smallest mu consistent with the data
-        tol = 1e-10 * (y * y).sum(axis=1, keepdims=True)
+        # ties keep the candidate (see above)
         better = jx[rows, k] < jstar - tol
         mu = np.where(better, x[rows, k], cstar)[:, 0]
         return self._finish(mu, w, y, fzs, ct, bp, q)
@@ -408,16 +410,17 @@ class NlsFitter:
 
     def refine(
         self, samples, mu_start: list[float], need: list[bool]
-    ) -> tuple[NlsFit, list[float], list[float]] | None:
+    ) -> tuple[NlsFit, list[float], list[float], list[bool]] | None:
         """Warm start: Newton on J from mu_start (W,), the previous cycle's minimiser, on the polynomial piece of
         J that contains it (samples: from `prepare`). Returns the fit, J at its mu per wheel (nan where not
-        needed) and sum y^2 per wheel, or None: the caller then runs `fit`, the global search (the reference and the fallback). Whether
-        the local minimum is the global one is the caller's check (NlsEstimator: against J on a grid).
+        needed), sum y^2 per wheel and the wheels fitted by the flat rule (`refine_sums`), or None: the caller then
+        runs `fit`, the global search (the reference and the fallback). Whether the local minimum is the global
+        one is the caller's check (NlsEstimator: against J on a grid).
 
         None unless, for every wheel with need[i]: Newton converged (|step| < tol_mu) to a strict interior minimum
         (J'' > 0, mu_min < mu < mu_max) within WARM_MAX_JUMP of mu_start, in the piece of its own saturation set
-        (re-pieced at most once). Dugoff only (None for Brush), and only for windows where every sample is usable.
-        Wheels without need[i] get mu = nan.
+        (re-pieced at most once), or the flat rule applies within WARM_MAX_JUMP of mu_start. Dugoff only (None for
+        Brush), and only for windows where every sample is usable. Wheels without need[i] get mu = nan.
         """
         if self.model != "dugoff":
             return None
@@ -440,23 +443,47 @@ class NlsFitter:
 
     def refine_sums(
         self, prod: np.ndarray, bp: np.ndarray, mu_start: list[float], need: list[bool]
-    ) -> tuple[NlsFit, list[float], list[float]] | None:
+    ) -> tuple[NlsFit, list[float], list[float], list[bool]] | None:
         """`refine` from the per-sample products (W, N, 7, see `products`) and breakpoints (W, N) of the window's
-        samples, in any order (only their sums enter)."""
+        samples, in any order (only their sums enter). Returns the fit, J at its mu, sum y^2 and, per wheel, whether
+        its mu is the flat rule's (below).
+
+        Flat rule: a wheel with no sample saturated at mu_start has J = sum (C t - y)^2 for every mu from its
+        largest breakpoint up (the data cannot tell mu there). Its fit is that breakpoint (the smallest mu
+        consistent with the data, as `fit` breaks ties), or mu_min when every breakpoint lies below it, if J rises
+        to the left of it: the last sample to saturate lies above its linear force, J'' = 4 q (y - C t) > 0."""
         W, N = bp.shape
         mu_lo, mu_hi, tol = self.mu_min, self.mu_max, self.tol_mu
         x = list(mu_start)
         jx = [math.nan] * W
+        flat = [False] * W
         todo = [i for i in range(W) if need[i]]
         sel = np.empty((W, 2, N))
+
+        def flat_rule(i: int, ci: list[list[float]]) -> bool:
+            k = int(bp[i].argmax())
+            top = float(bp[i, k])
+            if top > mu_lo and not prod[i, k, 1] > 0.5 * prod[i, k, 2] * top:  # y > C t = Fz bp / 2
+                return False
+            xi = max(top, mu_lo)
+            if not abs(xi - mu_start[i]) < WARM_MAX_JUMP:
+                return False
+            x[i], jx[i], flat[i] = xi, ci[0][6] + ci[1][6], True  # every sample linear there
+            return True
+
         for _pass in range(2):
             sat = bp > np.array(x)[:, None]  # saturated at x (mu < bp): the piece of J containing x
             sel[:, 0] = sat
             np.logical_not(sat, out=sel[:, 1])
             coef = np.matmul(sel, prod).tolist()  # (W, 2, 7): [saturated sums, linear sums]
+            nsat = sat.sum(axis=1).tolist() if _pass == 0 else None
             left = []
             for i in todo:
                 (k0, s_zy, s_zz, s_qy, s_zq, k4, _), l0 = coef[i][0], coef[i][1][6]
+                if nsat is not None and nsat[i] == 0:  # the flat rule (docstring); in its own piece
+                    if not flat_rule(i, coef[i]):
+                        return None
+                    continue
                 k1, k2, k3 = -2.0 * s_zy, s_zz + 2.0 * s_qy, -2.0 * s_zq
                 xi = x0 = x[i]
                 ok = False
@@ -471,6 +498,8 @@ class NlsFitter:
                         ok = mu_lo < xi < mu_hi and abs(xi - mu_start[i]) < WARM_MAX_JUMP
                         break
                 if not ok:
+                    if flat_rule(i, coef[i]):  # e.g. a sample just entered saturation at a flat wheel's mu
+                        continue
                     return None
                 x[i] = xi
                 jx[i] = l0 + k0 + xi * (k1 + xi * (k2 + xi * (k3 + xi * k4)))
@@ -499,12 +528,13 @@ class NlsFitter:
             (_, _, s_zz, _, s_zq, s_qq, _) = coef[i][0]
             xi = x[i]
             j = max(jx[i], 0.0)
-            info = s_zz + xi * (-4.0 * s_zq + 4.0 * s_qq * xi)  # sum over saturated samples of (Fz - 2 q mu)^2
+            # sum over saturated samples of (Fz - 2 q mu)^2 (none at a flat wheel's mu)
+            info = 0.0 if flat[i] else s_zz + xi * (-4.0 * s_zq + 4.0 * s_qq * xi)
             mu_l[i] = xi
             rms_l[i] = math.sqrt(j / nf)
             std_l[i] = math.sqrt(j / max(nf - 1.0, 1.0) / info) if info > 0.0 else math.inf
         fit = NlsFit(mu=np.array(mu_l), residual_rms=np.array(rms_l), n=self._full_n(W, N), mu_std=np.array(std_l))
-        return fit, jx, [c[0][0] + c[1][0] for c in coef]
+        return fit, jx, [c[0][0] + c[1][0] for c in coef], flat
 
 
 class NlsEstimator:
@@ -641,12 +671,14 @@ class NlsEstimator:
         got = fitter.refine_sums(self._ring_prod, ring_q[3], self.mu.tolist(), need)
         if got is None:
             return None
-        f, jx, ysq = got
+        f, jx, ysq, flat = got
         jmin = jg.min(axis=1).tolist()
         for i, nd in enumerate(need):
             # better than every grid point by more than fit's tie tolerance (1e-10 sum y^2, the rounding of the
-            # expanded polynomials): otherwise the global search may prefer a candidate (its flat-J rule)
-            if nd and not jx[i] < jmin[i] - 1e-10 * ysq[i]:
+            # expanded polynomials): otherwise the global search may prefer a candidate; a flat wheel's J ties with
+            # the grid points above its breakpoint, so there no grid point may be better beyond that tolerance
+            tie = 1e-10 * ysq[i]
+            if nd and not (jx[i] <= jmin[i] + tie if flat[i] else jx[i] < jmin[i] - tie):
                 return None
         return f
 
