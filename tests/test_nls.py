@@ -141,3 +141,38 @@ def test_estimator_latches_at_alpha_thres_and_holds():
     assert not est.fitted.any()
     est.reset()
     assert np.all(est.mu == 0.5) and not est.active.any()
+
+
+def test_warm_start_follows_the_global_search_on_a_sliding_window():
+    """Per cycle the window moves on by one sample; the warm start must give the global search's mu: in the
+    saturated region (mu identifiable) and in the flat one (no sample saturated: J does not depend on mu above
+    the largest breakpoint, and both take that breakpoint, the smallest mu consistent with the data)."""
+    rng = np.random.default_rng(3)
+    n, N = 400, 50
+    fitter = NlsFitter("dugoff", C)
+    est = NlsEstimator(NlsFitter("dugoff", C), np.deg2rad(1.0), mu0=0.5)
+    # first 200 samples: 6-8 deg of slip on a mu = 0.7 road (saturated); then 1.5-2 deg with the force 3 %
+    # above the linear tire (no sample saturates at any mu: the flat case)
+    t = np.arange(n)
+    alpha = np.where(t < 200, np.deg2rad(7.0 + np.sin(t / 15.0)), np.deg2rad(1.75 + 0.25 * np.sin(t / 10.0)))
+    alpha = np.tile(alpha, (4, 1)) + rng.normal(0.0, 2e-4, (4, n))
+    fz = 3500.0 + rng.normal(0.0, 30.0, (4, n))
+    fy = np.where(t < 200, dugoff_fy(alpha, fz, 0.7, C[:, None]), 1.03 * -C[:, None] * np.tan(alpha))
+    fy = fy + rng.normal(0.0, 20.0, (4, n))
+    flat_warm = 0
+    for k in range(N, n + 1):
+        aw, yw, zw = alpha[:, k - N : k], fy[:, k - N : k], fz[:, k - N : k]
+        warm_before = est.warm_fits
+        out = est.step(aw, yw, zw, aw[:, -1], shifted=k > N)
+        ref = fitter.fit(aw, yw, zw)
+        ident = ref.mu_std < 0.05
+        assert out.mu[ident] == pytest.approx(ref.mu[ident], abs=1e-6)
+        # where the window cannot tell mu, the global search may still find a basin of J narrower than its grid
+        # (a few 1e-4 in mu, mu_std ~ 80 here) that the warm start's grid check does not see
+        assert out.mu == pytest.approx(ref.mu, abs=1e-3)
+        if k - N >= 200:  # the window holds only the flat phase
+            assert np.all(np.isinf(out.mu_std))
+            top = (2.0 * C[:, None] * np.abs(np.tan(aw)) / zw).max(axis=1)
+            assert out.mu == pytest.approx(top, rel=1e-12)
+            flat_warm += est.warm_fits - warm_before
+    assert flat_warm > 0.8 * (n + 1 - N - 200)  # the flat windows mostly need no global search
