@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from trfcd.estimation.forces import ForceObserver, Forces
-from trfcd.estimation.planar import dugoff_combined
+from trfcd.estimation.planar import BY, dugoff_combined
 from trfcd.estimation.tires import dugoff_dfy_dmu, dugoff_fy
 from trfcd.estimation.types import CYCLE_S, Input, Sample
 from trfcd.params import load_vehicle
@@ -132,9 +132,27 @@ def test_steady_turn_matches_hand_computed_forces():
     np.testing.assert_allclose(f.fy[2:].sum(), truth["fy"][2:].sum(), rtol=0.02)
     np.testing.assert_allclose(f.fy, truth["fy"], rtol=0.06)
     np.testing.assert_allclose(f.fx, truth["fx"], atol=25.0)
-    # filtered u, v, r: v within 0.01 m/s (a tenth of the GNSS noise; the hand case's tires are linear, Dugoff's
-    # at mu 0.8 start to saturate, so the filter trades a little v for consistent forces)
-    np.testing.assert_allclose(f.velocity, [sample.velocity[0], sample.velocity[1], sample.gyro[2]], atol=1e-2)
+    # filtered u, v, r. v within 0.025 m/s (half the GNSS/INS velocity error): the hand case's tires are linear,
+    # Dugoff's at mu 0.8 start to saturate, and with GNSS weighted for its correlated error the filter trades a
+    # little v (0.06 degree of slip at 20 m/s) for forces consistent with the prior
+    np.testing.assert_allclose(f.velocity[[0, 2]], [sample.velocity[0], sample.gyro[2]], atol=1e-2)
+    assert abs(f.velocity[1] - sample.velocity[1]) < 0.025
+
+
+def test_banked_road_is_taken_up_by_the_specific_force_offset():
+    """A road banked by 2 % (0.2 m/s^2 of gravity on the lateral accelerometer that no force explains), taken in
+    over 2 s: the offset state b_y takes it up, and v and the axle forces return to their flat-road values."""
+    sample, truth = steady_turn()
+    obs = ForceObserver(VEH)
+    flat = run(obs, [sample] * 500)[-1]
+    v_flat = obs.planar.x[1]
+    for k in range(2000):
+        bank = 0.2 * min(k / 200.0, 1.0)
+        f = obs.step(dataclasses.replace(sample, accel=sample.accel + np.array([0.0, bank, 0.0])), 0.01)
+    assert obs.planar.x[BY] == pytest.approx(0.2, abs=0.02)
+    assert abs(obs.planar.x[1] - v_flat) < 0.01
+    np.testing.assert_allclose(f.fy[:2].sum(), flat.fy[:2].sum(), rtol=0.01)
+    np.testing.assert_allclose(f.fy[2:].sum(), flat.fy[2:].sum(), rtol=0.01)
 
 
 def test_mirrored_turn_gives_mirrored_forces():

@@ -283,6 +283,6 @@ def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_pat
     # near the limit a window says more about mu than in the linear region
     assert fusion["sd"][-2] < fusion["sd"][0]
     sel = fusion["selection"]["rms_by_q"]
-    assert sel[f"{fusion['q_per_s']:g}"] <= sel["none"]
+    assert sel[f"{fusion['q_per_s']:g}"] <= 1.01 * min(sel.values())  # the rule: largest q within 1 % of the best
     assert new["arbiter"]["disagree_threshold"] > 0 and new["arbiter"]["selection"]["scenarios"] >= 3
     assert "fusion (validation scenarios)" in capsys.readouterr().out

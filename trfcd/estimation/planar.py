@@ -10,13 +10,15 @@ one filter over the union of the states, plus the four wheel spin rates:
   so one filter is also cheaper than two.
 - the wheel spins make Fx observable per wheel: I_w domega/dt = T - R Fx - M_roll, with T on the bus.
 
-State vector x (15)                      | unit  | meaning
+State vector x (17)                      | unit  | meaning
 -----------------------------------------|-------|-------------------------------------------------------------
 x[0] u, x[1] v                           | m/s   | CG velocity, body x (forward) and y (right)
 x[2] r                                   | rad/s | yaw rate (SAE, < 0 in a left turn)
 x[3:7] omega_fl..rr                      | rad/s | wheel spin rates
 x[7:11] Fx_fl..rr                        | N     | longitudinal tire force, wheel frame, + forward
 x[11:15] Fy_fl..rr                       | N     | lateral tire force, wheel frame, paper eq. 3 sign (< 0 for alpha > 0)
+x[15] b_x, x[16] b_y                     | m/s^2 | specific-force offsets the model does not explain: gravity
+                                         |       | through road grade and bank, accelerometer bias and mounting
 
 Prediction model (dt = 10 ms):
 - u, v, r: planar rigid body, total mass m, yaw inertia Izz, aero drag 0.5 rho CdA u|u|;
@@ -34,9 +36,9 @@ Prediction model (dt = 10 ms):
 
 Process noise Q (per step)      | value                                    | reason
 --------------------------------|------------------------------------------|-----------------------------------------
-u, v                            | 3e-3 m/s                                 | the accelerometer pins the kinematics;
-                                |                                          | left: road bank/grade (1 % = 0.1 m/s^2),
-                                |                                          | which GNSS then corrects in ~0.3 s
+u, v                            | 3e-4 m/s                                 | the accelerometer pins the kinematics
+                                |                                          | (4e-3 m/s^2 white: 4e-5 m/s per step);
+                                |                                          | left: model error of the force sums
 r                               | 1e-3 rad/s                               | unmodelled aligning moments
 omega_i                         | 0.05 rad/s                               | wheel bearing/brake drag, radius change
 Fx_i                            | 40 N + 5 % of the torque force           | motor torque error (1 %), rolling resist.
@@ -44,6 +46,14 @@ Fy_i                            | |dFy/dmu| 0.3 (+) |C dFy/dC| 0.25 (+)    | the
                                 | 30 N, scaled to a stationary spread;     | mu (0.3..1.2 around 0.8) and C_alpha
                                 | the mu part correlated 0.8 between       | (load dependence, tire spread); both
                                 | wheels (one road surface)                | sensitivities are analytic
+b_x, b_y                        | 1e-3 m/s^2 (0.01 m/s^2 per sqrt(s))      | a road's bank or grade changes over
+                                |                                          | seconds (2 % = 0.2 m/s^2)
+
+Slip angles need v to a few cm/s (0.05 m/s at 10 m/s is 0.3 degree), so v comes from integrating the
+accelerometer, with GNSS correcting it over seconds, and b_y takes up what the accelerometer says that the force
+model cannot (a banked road). Measured (5 paper-type scenarios, benchmarks/velocity_accuracy.py [--legacy]
+[--bank 0.2]): v RMS error 0.012 m/s, against 0.050 m/s with GNSS as white noise of 0.1 m/s and no offset states;
+with a 0.2 m/s^2 bank taken in over 2 s, 0.026 against 0.067 m/s.
 
 Because the force uncertainty is the Dugoff model's sensitivity to mu and C_alpha, an acceleration innovation is
 shared between wheels in proportion to how much each wheel's force can actually differ from the model: a wheel in
@@ -51,8 +61,10 @@ its linear range barely moves, saturated wheels share in proportion to their loa
 
 Measurement noise R          | sigma        | reason
 -----------------------------|--------------|-------------------------------------------------------------------
-u, v (GNSS/INS, body frame)  | 0.1 m/s      | 0.07 m/s Gauss-Markov (tau 1 s) + 0.01 white; inflated for the
-                             |              | correlation
+u, v (GNSS/INS, body frame)  | 0.7 m/s      | 0.05 m/s Gauss-Markov error with tau = 1 s, taken as white noise
+                             |              | at dt = 10 ms: sigma sqrt(2 tau / dt) = 0.05 x 14 (without the
+                             |              | factor the filter counts 100 correlated samples a second as 100
+                             |              | independent ones and follows the GNSS error: 4x the v error)
 r (gyro)                     | 2e-3 rad/s   | 1.2e-3 rad/s white at 100 Hz + bias wander
 omega_i (encoder)            | 0.12 rad/s   | 2048 counts/rev over 10 ms: quantum 0.31 rad/s, sigma q/sqrt(12)
 f_x, f_y (accelerometer)     | 0.04 m/s^2   | 4e-3 white + 3e-3 bias + gravity through a 2-3 mrad attitude error
@@ -80,11 +92,12 @@ from trfcd.estimation.kalman import correct
 from trfcd.estimation.types import Input
 from trfcd.params import VehicleParams
 
-N_STATE = 15
+N_STATE = 17
 U, V, R_ = 0, 1, 2
 OMEGA = slice(3, 7)
 FX = slice(7, 11)
 FY = slice(11, 15)
+BX, BY = 15, 16
 N_MEAS = 9  # u, v, r, omega x4, f_x, f_y
 
 _TORQUE_BIT = int(Input.TORQUE)  # plain ints: IntFlag arithmetic costs ~3 us per operation
@@ -94,7 +107,7 @@ V_MIN_M_S = 1.0  # slip kinematics use at least this speed (standstill has no sl
 KAPPA_MAX = 0.9
 
 # Process noise (1 sigma per step), see the table above.
-SIGMA_UV_M_S = 0.003
+SIGMA_UV_M_S = 3e-4
 SIGMA_R_RAD_S = 1e-3
 SIGMA_OMEGA_RAD_S = 0.05
 SIGMA_FX_N = 40.0
@@ -105,13 +118,14 @@ SIGMA_MU = 0.3
 MU_CORRELATION = 0.8  # mu errors are mostly common to the four wheels (one road)
 SIGMA_C_REL = 0.25
 SIGMA_FY_FLOOR_N = 30.0
+SIGMA_BIAS_M_S2 = 1e-3  # specific-force offsets b_x, b_y (road bank/grade, accelerometer bias): random walk
 # Measurement noise (1 sigma).
-SIGMA_GNSS_M_S = 0.1
+SIGMA_GNSS_M_S = 0.7
 SIGMA_GYRO_RAD_S = 2e-3
 SIGMA_WHEEL_RAD_S = 0.12
 SIGMA_ACCEL_M_S2 = 0.04
 # Initial covariance (1 sigma).
-P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4)
+P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
 
 
 def dugoff_combined(
@@ -171,6 +185,8 @@ class PlanarEKF:
         self.H[2, R_] = 1.0
         for i in range(4):
             self.H[3 + i, 3 + i] = 1.0
+        self.H[7, BX] = 1.0
+        self.H[8, BY] = 1.0
         self.R = np.diag(
             [SIGMA_GNSS_M_S**2] * 2 + [SIGMA_GYRO_RAD_S**2] + [SIGMA_WHEEL_RAD_S**2] * 4 + [SIGMA_ACCEL_M_S2**2] * 2
         )
@@ -190,6 +206,7 @@ class PlanarEKF:
         self._qdiag[U] = self._qdiag[V] = SIGMA_UV_M_S**2
         self._qdiag[R_] = SIGMA_R_RAD_S**2
         self._qdiag[OMEGA] = SIGMA_OMEGA_RAD_S**2
+        self._qdiag[BX] = self._qdiag[BY] = SIGMA_BIAS_M_S2**2
         self._dt = -1.0
         self._torque_stale = False
         drive = vehicle.drivetrain.driven
@@ -289,6 +306,7 @@ class PlanarEKF:
         F = self.F
         F[:] = 0.0
         F[np.arange(7), np.arange(7)] = 1.0  # u, v, r, omega (variable entries are overwritten each step)
+        F[BX, BX] = F[BY, BY] = 1.0  # specific-force offsets: random walks
         # I_w domega/dt = T - R Fx - M_roll (no coupling on driven wheels while their torque is unknown)
         unknown = self._driven_arr if self._torque_stale else np.zeros(4)
         F[np.arange(3, 7), self._diag_fx] = (1.0 - unknown) * (-dt * self.rw / self.iw)
@@ -450,7 +468,7 @@ class PlanarEKF:
         if torque_stale:
             self._equal_share(fxs, fx_new)
         # state prediction x = f(x)
-        x[:] = [
+        x[0:15] = [
             u + dt * (v * r + sfx / m),
             v + dt * (-u * r + sfy / m),
             r + dt * mz / izz,
@@ -500,8 +518,8 @@ class PlanarEKF:
         hx = self.hx
         hx[0:7] = x[0:7]
         # specific force in body axes from the yaw-frame acceleration: gravity enters through roll and pitch
-        hx[7] = cth * sfx + g * sth
-        hx[8] = cph * sfy + spst * sfx - g * sph * cth
+        hx[7] = cth * sfx + g * sth + x[BX]
+        hx[8] = cph * sfy + spst * sfx - g * sph * cth + x[BY]
 
         # correction (kalman.correct: Cholesky solve of S = H P H^T + R)
         R = self.R
