@@ -142,7 +142,7 @@ def test_steady_turn_matches_hand_computed_forces():
 def test_banked_road_is_taken_up_by_the_specific_force_offset():
     """A road banked by 2 % (0.2 m/s^2 of gravity on the lateral accelerometer that no force explains), taken in
     over 2 s: the offset state b_y takes it up, and v and the axle forces return to their flat-road values."""
-    sample, truth = steady_turn()
+    sample, _ = steady_turn()
     obs = ForceObserver(VEH)
     flat = run(obs, [sample] * 500)[-1]
     v_flat = obs.planar.x[1]
