@@ -4,18 +4,22 @@
     .venv/bin/python benchmarks/velocity_accuracy.py                      # five paper-type scenarios
     .venv/bin/python benchmarks/velocity_accuracy.py --bank 0.2           # + a banked road from t = 5 s
     .venv/bin/python benchmarks/velocity_accuracy.py --legacy [--bank 0.2] # the tuning before the offset states
+    .venv/bin/python benchmarks/velocity_accuracy.py --gnss-sigma 0.1 --gnss-tau 0.01   # another GNSS error
 
 Slip angles (eq. 1) take v / u: 0.05 m/s of v error at 10 m/s is 0.3 degree of slip, so v is what limits the
 slip angle and, through it, the TDNN's inputs. `--bank A` adds A m/s^2 to the lateral accelerometer from t = 5 s
 (taken in over 2 s), what a road banked by A / g rad does to a car that does not know the bank (0.2 m/s^2 = 2 %).
 `--legacy` runs the filter as it was tuned before (GNSS velocity as white noise of 0.1 m/s, u and v process noise
 3e-3 m/s per step, no specific-force offset states) for comparison. Only bus signals (sim_bridge.frames.samples)
-enter the estimator; truth scores. The first second is left out (initialisation).
+enter the estimator; truth scores. The first second is left out (initialisation). `--gnss-sigma` / `--gnss-tau`
+replace the simulated GNSS/INS velocity error (Gauss-Markov sigma per axis, m/s, and correlation time, s; the
+heading part is left as it is): the filter's tuning assumes 0.05 m/s over 1 s, a real receiver may differ.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 
@@ -41,6 +45,8 @@ def main() -> None:
     ap.add_argument("scenarios", nargs="*", default=list(SCENARIOS))
     ap.add_argument("--bank", type=float, default=0.0, help="lateral specific-force offset from t = 5 s, m/s^2")
     ap.add_argument("--legacy", action="store_true", help="the tuning before the specific-force offset states")
+    ap.add_argument("--gnss-sigma", type=float, default=None, help="GNSS velocity Gauss-Markov sigma, m/s")
+    ap.add_argument("--gnss-tau", type=float, default=None, help="GNSS velocity error correlation time, s")
     args = ap.parse_args()
     if args.legacy:
         planar.P0_SIGMA[planar.BX] = planar.P0_SIGMA[planar.BY] = 0.0
@@ -48,7 +54,15 @@ def main() -> None:
     v_rms = []
     print(f"{'scenario':28s} {'v RMS m/s':>10s} {'v max':>7s} {'u RMS m/s':>10s} {'b_y end':>8s}")
     for name in args.scenarios:
-        res = simulate(load_scenario(name))
+        sc = load_scenario(name)
+        changes = {}
+        if args.gnss_sigma is not None:
+            changes["gnss_velocity_sigma_m_s"] = args.gnss_sigma
+        if args.gnss_tau is not None:
+            changes["gnss_velocity_tau_s"] = args.gnss_tau
+        if changes:
+            sc = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, **changes))
+        res = simulate(sc)
         truth = res.truth
         if args.bank:
             t = np.arange(len(res.signals["ay"])) * 0.01
