@@ -26,7 +26,7 @@ from trfcd.estimation.fusion import FusionParams, MuFusion, window_measurement
 log = logging.getLogger(__name__)
 
 S_EDGES = (0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
-Q_CANDIDATES = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)  # 1/s
+Q_CANDIDATES = (0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)  # 1/s
 MIN_BAND = 200  # windows for a band's own standard deviation
 
 
