@@ -64,7 +64,7 @@ Measurement noise R          | sigma        | reason
 u, v (GNSS/INS, body frame)  | 0.7 m/s      | 0.05 m/s Gauss-Markov error with tau = 1 s, taken as white noise
                              |              | at dt = 10 ms: sigma sqrt(2 tau / dt) = 0.05 x 14 (without the
                              |              | factor the filter counts 100 correlated samples a second as 100
-                             |              | independent ones and follows the GNSS error: 4x the v error)
+                             |              | independent ones and follows the GNSS error)
 r (gyro)                     | 2e-3 rad/s   | 1.2e-3 rad/s white at 100 Hz + bias wander
 omega_i (encoder)            | 0.12 rad/s   | 2048 counts/rev over 10 ms: quantum 0.31 rad/s, sigma q/sqrt(12)
 f_x, f_y (accelerometer)     | 0.04 m/s^2   | 4e-3 white + 3e-3 bias + gravity through a 2-3 mrad attitude error
