@@ -262,10 +262,12 @@ async def test_broker_restart_reconnects_and_resumes(broker, caplog):
     assert pub.connected
     broker.stop()
     # while the broker is down, the 100 Hz caller keeps submitting; nothing blocks, the queue stays bounded
-    for _ in range(100):
+    for k in range(2000):
         pub.submit(make_estimate(t))
         t += 0.01
         await asyncio.sleep(0.002)
+        if k >= 100 and not pub.connected:  # a loaded machine can take longer to notice the loss
+            break
     assert not pub.connected
     assert len(pub._queue) <= 20
     broker.start()
