@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/velocity_accuracy.py --bank 0.2           # + a banked road from t = 5 s
     .venv/bin/python benchmarks/velocity_accuracy.py --legacy [--bank 0.2] # the tuning before the offset states
     .venv/bin/python benchmarks/velocity_accuracy.py --gnss-sigma 0.1 --gnss-tau 0.01   # another GNSS error
+    .venv/bin/python benchmarks/velocity_accuracy.py --vehicle '{"body": {"mass_kg": 1300.0}}'  # another car
 
 Slip angles (eq. 1) take v / u: 0.05 m/s of v error at 10 m/s is 0.3 degree of slip, so v is what limits the
 slip angle and, through it, the TDNN's inputs. `--bank A` adds A m/s^2 to the lateral accelerometer from t = 5 s
@@ -14,12 +15,15 @@ slip angle and, through it, the TDNN's inputs. `--bank A` adds A m/s^2 to the la
 enter the estimator; truth scores. The first second is left out (initialisation). `--gnss-sigma` / `--gnss-tau`
 replace the simulated GNSS/INS velocity error (Gauss-Markov sigma per axis, m/s, and correlation time, s; the
 heading part is left as it is): the filter's tuning assumes 0.05 m/s over 1 s, a real receiver may differ.
+`--vehicle JSON` simulates a car that differs from the data sheet the estimator knows (scenario [vehicle]
+overrides, e.g. `{"tire": {"lateral": {"C": 1.45, "E": -0.2, "stiffness_c1": 13.0, "stiffness_c2": 1.3}}}`).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 
 import numpy as np
 
@@ -47,6 +51,7 @@ def main() -> None:
     ap.add_argument("--legacy", action="store_true", help="the tuning before the specific-force offset states")
     ap.add_argument("--gnss-sigma", type=float, default=None, help="GNSS velocity Gauss-Markov sigma, m/s")
     ap.add_argument("--gnss-tau", type=float, default=None, help="GNSS velocity error correlation time, s")
+    ap.add_argument("--vehicle", type=json.loads, default=None, help="simulated car's overrides (JSON)")
     args = ap.parse_args()
     if args.legacy:
         planar.P0_SIGMA[planar.BX] = planar.P0_SIGMA[planar.BY] = 0.0
@@ -62,6 +67,8 @@ def main() -> None:
             changes["gnss_velocity_tau_s"] = args.gnss_tau
         if changes:
             sc = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, **changes))
+        if args.vehicle:
+            sc = dataclasses.replace(sc, vehicle_overrides=args.vehicle)
         res = simulate(sc)
         truth = res.truth
         if args.bank:
