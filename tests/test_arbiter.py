@@ -122,3 +122,21 @@ def test_params_validation():
         "disagree_cycles",
         "hold_tau_s",
     }
+
+
+def test_car_outside_the_training_range_scales_the_tdnn_confidence():
+    ref = _step(_arb(), mu_tdnn=0.8, mu_nls=0.82)
+    arb = _arb()
+    arb.step(
+        np.full(4, 0.06),
+        FZ,
+        np.ones(4, bool),
+        np.full(4, 0.8),
+        np.ones(4, bool),
+        np.full(4, 0.82),
+        np.ones(4, bool),
+        np.full(4, 0.01),
+        car_in_domain=False,
+    )
+    assert np.all(arb.status == Status.TDNN) and np.all(arb.mu == ref.mu)
+    np.testing.assert_allclose(arb.confidence, arb.params.fallback_factor * ref.confidence, rtol=1e-12)

@@ -362,3 +362,45 @@ def test_model_card_sets_the_fusion_and_the_estimator_fuses_the_windows(tmp_path
     bad = m.save(tmp_path / "bad.npz", card={"fusion": {**fusion, "q_per_s": 0.0}})
     with pytest.raises(ConfigError, match=r"bad\.json: fusion\.q_per_s"):
         Estimator(VEHICLE, model=bad, observer=TireObserver())
+
+
+def test_a_car_outside_the_trained_mass_range_lowers_the_tdnn_confidence(caplog):
+    """The shipped card's input_ranges.mass_scale: a car the observer weighs 18 % above the data sheet (trained:
+    x0.88-1.15) keeps its TDNN estimates, at fallback_factor of their confidence; logged once."""
+    import logging
+
+    sim = pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples as sim_samples
+    from sim_bridge.scenario import scenario_from_dict
+    from trfcd.training.export import default_model_path
+
+    def drive(mass_kg):
+        d = {
+            "duration_s": 6.0,
+            "speed_m_s": 10.0,
+            "seed": 3,
+            "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -12.0},
+            "mu": {"all": 0.6},
+            "vehicle": {"body": {"mass_kg": mass_kg}},
+        }
+        return sim_samples(sim.simulate(scenario_from_dict(d, name="turn")))
+
+    model = TdnnModel.load(default_model_path())
+    assert model.card["input_ranges"]["mass_scale"] == [0.88, 1.15]
+    heavy = drive(1300.0)
+    caplog.set_level(logging.INFO, logger="trfcd.estimation.pipeline")
+    est = Estimator(VEHICLE, model=model)
+    out = est.run(heavy)
+    warned = [r for r in caplog.records if "outside the TDNN's training range" in r.getMessage()]
+    assert len(warned) == 1 and "1300 kg" in warned[0].getMessage()
+    unchecked = Estimator(VEHICLE, model=model)
+    unchecked._dom_mass_kg = None  # the same estimator without the check
+    ref = unchecked.run(heavy)
+    np.testing.assert_array_equal(out["mu"], ref["mu"])
+    tdnn = (out["status"] == Status.TDNN) & (ref["confidence"] > 0)
+    assert tdnn[-100:].all()
+    f = est.arbiter_params.fallback_factor
+    np.testing.assert_allclose(out["confidence"][tdnn], f * ref["confidence"][tdnn], rtol=1e-12)
+    caplog.clear()
+    Estimator(VEHICLE, model=model).run(drive(1100.0))  # the data-sheet car: no warning
+    assert not [r for r in caplog.records if "training range" in r.getMessage()]

@@ -23,7 +23,10 @@ Confidence (0..1) of a fresh estimate is the product of three factors, each in (
 - identifiability: 1 / (1 + (mu_std / fit_std_ref)^2), mu_std being the NLS standard error of mu from the
   window's residual and curvature (large when the window holds no saturated samples or the fit is poor);
 - agreement (TDNN published): 1 / (1 + (|mu_tdnn - mu_nls| / agree_ref)^2); in NLS_FALLBACK a fixed factor
-  `fallback_factor` (the NLS carries its tire model's bias).
+  `fallback_factor` (the NLS carries its tire model's bias). A TDNN estimate for a car outside the net's training
+  range (the mass the observer weighs, against the model card's `input_ranges.mass_scale`) gets
+  `fallback_factor` on top: the net and the NLS then read the same forces of a car unlike the data sheet's, and
+  can agree and be wrong together.
 
 While a value is held, confidence = (confidence when it was last estimated) * exp(-age_s / hold_tau_s).
 """
@@ -123,13 +126,15 @@ class Arbiter:
         mu_nls: np.ndarray,
         nls_fresh: np.ndarray,
         nls_mu_std: np.ndarray,
+        car_in_domain: bool = True,
     ) -> None:
         """One estimating cycle (windows full, forces valid). Updates .mu, .status, .confidence in place.
 
         alpha_now, fz_now: filtered current slip (rad) and load (N); excited: the window holds |alpha| >
         alpha_thres; mu_tdnn: the net's output (nan if none); tdnn_in_domain: the whole window lies inside the
         training domain; mu_nls / nls_fresh / nls_mu_std: the NLS value, whether it was fitted this cycle, and its
-        standard error.
+        standard error; car_in_domain: the car the observer weighs is one the net was trained on (else a TDNN
+        estimate's confidence is scaled by fallback_factor, as an NLS_FALLBACK one's).
         """
         # Per wheel in python floats: four wheels of scalar logic cost less than ~40 numpy calls on (4,) arrays.
         p = self.params
@@ -185,6 +190,8 @@ class Arbiter:
             c_fit = 1.0 / (1.0 + (std / p.fit_std_ref) ** 2) if nls_ok and math.isfinite(std) else 0.0
             if status == Status.TDNN:
                 c_agree = 1.0 / (1.0 + (diff / p.agree_ref) ** 2) if nls_ok else 0.0
+                if not car_in_domain:
+                    c_agree *= p.fallback_factor
             else:
                 c_agree = p.fallback_factor
             conf = c_exc * c_fit * c_agree

@@ -45,6 +45,8 @@ from trfcd.params import VehicleParams
 from trfcd.tomlconfig import load_dataclass
 
 log = logging.getLogger(__name__)
+
+MASS_TOLERANCE = 0.02  # of the data-sheet mass: the weighing's own spread beyond the trained mass range
 _P = TypeVar("_P")
 
 DEFAULT_TAPS = 50
@@ -164,6 +166,13 @@ class Estimator:
             self._dom_fyfz_t = tuple(self._dom_fyfz.tolist())
             self._dom_alpha_t = tuple(self._dom_alpha.tolist())
             self._dom_fz_t = None if self._dom_fz is None else tuple(self._dom_fz.tolist())
+        # the cars the net was trained on, as mass over the data sheet's (the card; older cards: no check)
+        ms = ((m.card or {}).get("input_ranges") or {}).get("mass_scale") if m is not None else None
+        m_nom = vehicle.body.mass_kg
+        self._dom_mass_kg = (
+            None if not ms else (m_nom * (float(ms[0]) - MASS_TOLERANCE), m_nom * (float(ms[1]) + MASS_TOLERANCE))
+        )
+        self._car_in_domain = True
         self.features_only = False  # True: skip TDNN/NLS/arbiter (the training feature path)
         self.reset()
 
@@ -336,8 +345,32 @@ class Estimator:
         nfit = self.nls.step(wa, wy, wz, af, excited, shifted=shifted)
         for e in self.extra_nls.values():
             e.step(wa, wy, wz, af, excited, shifted=shifted)
-        arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nfit.mu, self.nls.fitted, nfit.mu_std)
+        arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nfit.mu, self.nls.fitted, nfit.mu_std, self._car_check())
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
+
+    def _car_check(self) -> bool:
+        """Whether the mass the observer weighs lies in the net's training range; logged when that changes."""
+        dom = self._dom_mass_kg
+        if dom is None:
+            return True
+        mass = getattr(self.observer, "mass_kg", None)  # (a stand-in observer may not weigh the car)
+        if mass is None:
+            return True
+        ok = dom[0] <= mass <= dom[1]
+        if ok != self._car_in_domain:
+            self._car_in_domain = ok
+            if ok:
+                log.info("weighed mass %.0f kg is back inside the TDNN's training range", mass)
+            else:
+                log.warning(
+                    "weighed mass %.0f kg is outside the TDNN's training range %.0f-%.0f kg: its confidence is scaled"
+                    " by %.2f",
+                    mass,
+                    dom[0],
+                    dom[1],
+                    self.arbiter_params.fallback_factor,
+                )
+        return ok
 
     def _estimate(
         self, t: float, stale: int, fx: np.ndarray, fy: np.ndarray, fz: np.ndarray, fy_fz: np.ndarray | None = None

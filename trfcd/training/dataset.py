@@ -298,6 +298,8 @@ def _monotone(pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
     return out
 
 
+MASS_SCALE_RANGE = (0.88, 1.15)  # the simulated cars' mass over the data sheet's (_vehicle_overrides)
+
 MANOEUVRES = ("constant", "ramp", "ramp_down", "sine", "slalom", "lane_change", "steps", "straight")
 MANOEUVRE_P = (0.40, 0.14, 0.03, 0.10, 0.07, 0.07, 0.16, 0.03)
 
@@ -314,7 +316,7 @@ def _vehicle_overrides(rng: np.random.Generator) -> dict[str, Any]:
 
     out: dict[str, Any] = {
         "body": {
-            "mass_kg": 1100.0 * f(0.88, 1.15),
+            "mass_kg": 1100.0 * f(*MASS_SCALE_RANGE),
             "cg_height_m": 0.5 * f(0.85, 1.2),
             "izz_kg_m2": 1350.0 * f(0.85, 1.15),
             "ixx_kg_m2": 337.5 * f(0.85, 1.15),

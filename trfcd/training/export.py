@@ -10,6 +10,7 @@ import numpy as np
 
 from trfcd.errors import ConfigError
 from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, TdnnModel, card_path, input_layout
+from trfcd.training.dataset import MASS_SCALE_RANGE
 from trfcd.training.train import Network, canonicalise, predict_numpy
 
 DOMAIN_QUANTILES = (0.0005, 0.9995)  # the training-domain box: robust to a few observer glitches
@@ -84,6 +85,8 @@ def write_model(path: str | Path, net: Network, data: Any, card: dict[str, Any])
     domain = training_domain(net, data)
     card = dict(card)
     card["input_ranges"] = {"fy_fz": domain["fyfz"], "alpha_rad": domain["alpha"], "fz_n": domain.get("fz")}
+    perturbed = card.get("data", {}).get("recipe", {}).get("perturb_vehicle", False)
+    card["input_ranges"]["mass_scale"] = list(MASS_SCALE_RANGE) if perturbed else [1.0, 1.0]
     model = to_model(net, domain, card)
     model.save(path, card)
     return model
