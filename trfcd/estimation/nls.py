@@ -52,6 +52,7 @@ MODELS: tuple[str, ...] = ("dugoff", "brush")
 MU_MIN = 0.05
 MU_MAX = 2.0
 _CT_FLOOR = 1e-9  # N: floor of C|tan a| so alpha = 0 gives no division by zero (its force is 0 either way)
+J_TIE_REL = 1e-10  # J values closer than this times sum y^2 tie: the rounding of the expanded polynomials
 WARM_MAX_JUMP = 0.05  # a warm-started minimiser further than this from the previous one: global search instead
 GLOBAL_EVERY = 20  # cycles: the global search runs at least this often even while warm starts succeed
 _PROD_I = np.array([0, 1, 1, 2, 1, 2, 3])  # refine: products V[i] V[j] of (y, Fz, q, C t - y)
@@ -320,10 +321,10 @@ class NlsFitter:
         jc = self._peval(pc[rows, piece], cpos, pmin)
         jc[~inrange] = np.inf
         self.grid_j = jc[:, N:]
-        # ties (to the rounding of the expanded polynomials, ~1e-10 of the scale sum y^2) go to the smallest mu: in a
-        # flat region (no sample saturated: J does not depend on mu) that is the smallest mu consistent with the
-        # data, the largest breakpoint, which is also what the warm start's flat rule gives (refine_sums)
-        tol = 1e-10 * (y * y).sum(axis=1, keepdims=True)
+        # ties (J_TIE_REL) go to the smallest mu: in a flat region (no sample saturated: J does not depend on mu)
+        # that is the smallest mu consistent with the data, the largest breakpoint, which is also what the warm
+        # start's flat rule gives (_flat_mu)
+        tol = J_TIE_REL * (y * y).sum(axis=1, keepdims=True)
         ib = np.where(jc <= jc.min(axis=1, keepdims=True) + tol, cand, np.inf).argmin(axis=1)[:, None]
         cstar = cand[rows, ib]  # (W, 1)
         jstar = jc[rows, ib]
@@ -459,18 +460,6 @@ class NlsFitter:
         flat = [False] * W
         todo = [i for i in range(W) if need[i]]
         sel = np.empty((W, 2, N))
-
-        def flat_rule(i: int, ci: list[list[float]]) -> bool:
-            k = int(bp[i].argmax())
-            top = float(bp[i, k])
-            if top > mu_lo and not prod[i, k, 1] > 0.5 * prod[i, k, 2] * top:  # y > C t = Fz bp / 2
-                return False
-            xi = max(top, mu_lo)
-            if not abs(xi - mu_start[i]) < WARM_MAX_JUMP:
-                return False
-            x[i], jx[i], flat[i] = xi, ci[0][6] + ci[1][6], True  # every sample linear there
-            return True
-
         for _pass in range(2):
             sat = bp > np.array(x)[:, None]  # saturated at x (mu < bp): the piece of J containing x
             sel[:, 0] = sat
@@ -481,8 +470,10 @@ class NlsFitter:
             for i in todo:
                 (k0, s_zy, s_zz, s_qy, s_zq, k4, _), l0 = coef[i][0], coef[i][1][6]
                 if nsat is not None and nsat[i] == 0:  # the flat rule (docstring); in its own piece
-                    if not flat_rule(i, coef[i]):
+                    xf = self._flat_mu(prod[i], bp[i], mu_start[i])
+                    if xf is None:
                         return None
+                    x[i], jx[i], flat[i] = xf, coef[i][0][6] + coef[i][1][6], True  # every sample linear there
                     continue
                 k1, k2, k3 = -2.0 * s_zy, s_zz + 2.0 * s_qy, -2.0 * s_zq
                 xi = x0 = x[i]
@@ -498,9 +489,11 @@ class NlsFitter:
                         ok = mu_lo < xi < mu_hi and abs(xi - mu_start[i]) < WARM_MAX_JUMP
                         break
                 if not ok:
-                    if flat_rule(i, coef[i]):  # e.g. a sample just entered saturation at a flat wheel's mu
-                        continue
-                    return None
+                    xf = self._flat_mu(prod[i], bp[i], mu_start[i])  # e.g. a sample just saturated at a flat mu
+                    if xf is None:
+                        return None
+                    x[i], jx[i], flat[i] = xf, coef[i][0][6] + coef[i][1][6], True
+                    continue
                 x[i] = xi
                 jx[i] = l0 + k0 + xi * (k1 + xi * (k2 + xi * (k3 + xi * k4)))
                 if xi != x0:
@@ -535,6 +528,16 @@ class NlsFitter:
             std_l[i] = math.sqrt(j / max(nf - 1.0, 1.0) / info) if info > 0.0 else math.inf
         fit = NlsFit(mu=np.array(mu_l), residual_rms=np.array(rms_l), n=self._full_n(W, N), mu_std=np.array(std_l))
         return fit, jx, [c[0][0] + c[1][0] for c in coef], flat
+
+    def _flat_mu(self, prod: np.ndarray, bp: np.ndarray, mu_start: float) -> float | None:
+        """The flat rule's mu for one wheel (prod (N, 7), bp (N,); see `refine_sums`), or None where it does not
+        apply: J falls to the left of the largest breakpoint, or the result is WARM_MAX_JUMP or more from mu_start."""
+        k = int(bp.argmax())
+        top = float(bp[k])
+        if top > self.mu_min and not prod[k, 1] > 0.5 * prod[k, 2] * top:  # y > C t = Fz bp / 2 (Fz y vs Fz^2 bp/2)
+            return None
+        xi = max(top, self.mu_min)
+        return xi if abs(xi - mu_start) < WARM_MAX_JUMP else None
 
 
 class NlsEstimator:
@@ -674,10 +677,10 @@ class NlsEstimator:
         f, jx, ysq, flat = got
         jmin = jg.min(axis=1).tolist()
         for i, nd in enumerate(need):
-            # better than every grid point by more than fit's tie tolerance (1e-10 sum y^2, the rounding of the
-            # expanded polynomials): otherwise the global search may prefer a candidate; a flat wheel's J ties with
-            # the grid points above its breakpoint, so there no grid point may be better beyond that tolerance
-            tie = 1e-10 * ysq[i]
+            # better than every grid point by more than fit's tie tolerance (J_TIE_REL): otherwise the global search
+            # may prefer a candidate; a flat wheel's J ties with the grid points above its breakpoint, so there no
+            # grid point may be better beyond that tolerance
+            tie = J_TIE_REL * ysq[i]
             if nd and not (jx[i] <= jmin[i] + tie if flat[i] else jx[i] < jmin[i] - tie):
                 return None
         return f

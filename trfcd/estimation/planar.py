@@ -468,7 +468,7 @@ class PlanarEKF:
         if torque_stale:
             self._equal_share(fxs, fx_new)
         # state prediction x = f(x)
-        x[0:15] = [
+        x[:BX] = [  # the offsets b_x, b_y are random walks: unchanged
             u + dt * (v * r + sfx / m),
             v + dt * (-u * r + sfy / m),
             r + dt * mz / izz,
