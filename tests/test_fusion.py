@@ -90,6 +90,83 @@ def test_non_finite_window_is_skipped_and_a_non_finite_state_resets():
     assert np.all(np.isfinite(out))
 
 
+# one road: the common part of mu (sd 0.28) dominates each wheel's own part (sd 0.1)
+ROAD = FusionParams(
+    s_edges=(0.5, 0.95), sd=(0.2, 0.1, 0.03), q_per_s=1e-5, p0=0.01, q_common_per_s=0.003, p0_common=0.08
+)
+
+
+def _kalman_reference(params: FusionParams, z: np.ndarray, r: np.ndarray, excited: np.ndarray, n: int):
+    """The same filter written with numpy matrices: P0, Q, and one scalar update per excited wheel."""
+    one = np.ones((4, 4))
+    x = np.full(4, 0.5)
+    P = params.p0_common * one + params.p0 * np.eye(4)
+    Q = (params.q_common_per_s * one + params.q_per_s * np.eye(4)) * CYCLE_S
+    for _ in range(n):
+        P = P + Q
+        for i in np.flatnonzero(excited):
+            zz = max(z[i], abs(r[i]))
+            R = params.measurement_sd(abs(r[i]) / max(z[i], 0.05)) ** 2
+            K = P[:, i] / (P[i, i] + R)
+            x = x + K * (zz - x[i])
+            P = P - np.outer(K, P[i, :])
+    return x, P
+
+
+def test_wheels_on_one_road_follow_the_textbook_kalman_filter():
+    rng = np.random.default_rng(8)
+    z = rng.uniform(0.6, 1.0, 4)
+    r = rng.uniform(0.2, 0.9, 4)
+    excited = np.array([True, False, True, True])
+    f = MuFusion(ROAD, mu0=0.5)
+    for _ in range(30):
+        f.predict(CYCLE_S)
+        out = f.step(z, r, excited)
+    x, P = _kalman_reference(ROAD, z, r, excited, 30)
+    np.testing.assert_allclose(out, x, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(f.covariance(), P, rtol=1e-10, atol=1e-16)
+    np.testing.assert_allclose(f.std, np.sqrt(np.diag(P)), rtol=1e-10)
+
+
+def test_a_wheel_near_its_limit_informs_the_others_on_one_road():
+    """The outer front wheel of a steady turn hardly works (s ~ 0.2, its windows good to 0.2) while the others are
+    at their limit (0.03): on one road their estimate carries over to it; filtered independently it does not."""
+    rng = np.random.default_rng(3)
+    r = np.array([0.87, 0.2, 0.87, 0.87])
+    road, alone = MuFusion(ROAD, mu0=0.5), MuFusion(PARAMS, mu0=0.5)
+    err_road, err_alone = [], []
+    for k in range(400):
+        z = 0.9 + np.array([0.03, 0.2, 0.03, 0.03]) * rng.standard_normal(4)
+        for f in (road, alone):
+            f.predict(CYCLE_S)
+            f.step(z, r, ON)
+        if k >= 200:
+            err_road.append(road.mu[1] - 0.9)
+            err_alone.append(alone.mu[1] - 0.9)
+    rms = [float(np.sqrt(np.mean(np.square(e)))) for e in (err_road, err_alone)]
+    assert rms[0] < 0.5 * rms[1]
+    assert road.std[1] < alone.std[1]
+    # a split road is still told apart where every wheel is near its limit: the own parts are learnt
+    split = MuFusion(ROAD, mu0=0.5)
+    _ = [
+        (split.predict(CYCLE_S), split.step(np.array([0.9, 0.7, 0.9, 0.7]), np.array([0.88, 0.68] * 2), ON))
+        for _ in range(300)
+    ]
+    np.testing.assert_allclose(split.mu, [0.9, 0.7, 0.9, 0.7], atol=0.01)
+
+
+def test_without_a_common_part_the_wheels_are_independent():
+    f = MuFusion(PARAMS, mu0=0.5)
+    _steps(f, 0.8, 0.79, 100)
+    P = f.covariance()
+    assert np.all(P[~np.eye(4, dtype=bool)] == 0.0)
+    g = MuFusion(PARAMS, mu0=0.5)
+    for _ in range(100):
+        g.predict(CYCLE_S)
+        g.step(np.array([0.8, 0.3, 0.3, 0.3]), np.array([0.79, 0.1, 0.1, 0.1]), np.array([True, False, False, False]))
+    assert g.mu[0] == pytest.approx(f.mu[0], abs=1e-15) and np.all(g.mu[1:] == 0.5)
+
+
 @pytest.mark.parametrize(
     ("table", "key"),
     [
@@ -97,6 +174,8 @@ def test_non_finite_window_is_skipped_and_a_non_finite_state_resets():
         ({"s_edges": [0.5, 0.4], "sd": [0.1, 0.1, 0.1], "q_per_s": 0.01}, "fusion.s_edges"),
         ({"s_edges": [0.5], "sd": [0.1, 0.1], "q_per_s": -1.0}, "fusion.q_per_s"),
         ({"s_edges": [0.5], "sd": [0.1, "x"], "q_per_s": 0.01}, "fusion.sd[1]"),
+        ({"s_edges": [0.5], "sd": [0.1, 0.1], "q_per_s": 0.01, "p0_common": -0.1}, "fusion.p0_common"),
+        ({"s_edges": [0.5], "sd": [0.1, 0.1], "q_per_s": 0.01, "q_common_per_s": math.nan}, "fusion.q_common_per_s"),
     ],
 )
 def test_bad_fusion_table_names_the_key(table, key):
@@ -159,7 +238,7 @@ def test_the_filter_step_uses_the_same_measurement_as_the_selection():
         z = rng.uniform(-0.1, 1.3, 4)
         r = rng.uniform(-1.2, 1.2, 4)
         f = MuFusion(PARAMS, mu0=0.5)
-        x0, p0 = np.array(f.x), np.array(f.P)
+        x0, p0 = np.array(f.x), f.std**2
         out = f.step(z, r, ON)
         zz, s = window_measurement(z, r)
         R = np.array([PARAMS.measurement_sd(v) for v in s]) ** 2

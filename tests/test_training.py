@@ -279,10 +279,12 @@ def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_pat
     assert path.read_bytes() == weights
     new = json.loads(path.with_suffix(".json").read_text())
     fusion = new["fusion"]
-    assert len(fusion["sd"]) == len(fusion["s_edges"]) + 1 and fusion["q_per_s"] in fsel.Q_CANDIDATES
+    assert len(fusion["sd"]) == len(fusion["s_edges"]) + 1
+    assert fusion["q_per_s"] in fsel.Q_CANDIDATES + fsel.Q_OWN
     # near the limit a window says more about mu than in the linear region
     assert fusion["sd"][-2] < fusion["sd"][0]
     sel = fusion["selection"]["rms_by_q"]
-    assert sel[f"{fusion['q_per_s']:g}"] <= 1.01 * min(sel.values())  # the rule: largest q within 1 % of the best
+    assert sel[fusion["selection"]["chosen"]] <= 1.01 * min(sel.values())  # the rule: the quickest within 1 %
+    assert fusion["p0"] + fusion["p0_common"] == pytest.approx(fsel.P0_TOTAL)
     assert new["arbiter"]["disagree_threshold"] > 0 and new["arbiter"]["selection"]["scenarios"] >= 3
     assert "fusion (validation scenarios)" in capsys.readouterr().out

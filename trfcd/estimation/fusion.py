@@ -1,4 +1,4 @@
-"""Temporal fusion of the TDNN's per-window mu: one scalar Kalman filter per wheel, mu as a random walk.
+"""Temporal fusion of the TDNN's per-window mu: one Kalman filter over the four wheels, mu as a random walk.
 
 The net sees one 0.5 s window at a time. How much a window says about mu depends on how close to its limit the tire
 works: near saturation the curve's shape fixes mu, in the linear region it hardly shows (the cornering stiffness
@@ -7,17 +7,24 @@ the excitation fades, usually the least informative one, is the value that gets 
 window by what it is worth, measured on validation scenarios (trfcd.training.fusion_select), and carries mu
 between windows:
 
-- state ``x`` = mu of the wheel (-), variance ``P`` (-^2);
-- predict, with the bus time: ``P += q dt`` (the road changes while time passes; q in 1/s), every cycle and
-  across gaps, stale inputs and chain restarts, so a long outage leaves an uncertain estimate;
-- measurement, on an excited window: ``z = max(mu_window, |Fy/Fz|)``. The friction circle bounds mu from below
-  by the tire's current force ratio, so a window estimate below it is raised to it. Its variance
+- state ``x`` (4,) = mu of each wheel (-), covariance ``P`` (4, 4) (-^2). The four wheels are on one road, so mu
+  is modelled as ``mu_i = m + d_i``: ``m`` common to the four wheels (variance ``p0_common`` at the start, random
+  walk ``q_common_per_s``) and ``d_i`` the wheel's own part, a split-mu road or a worn tire (``p0``,
+  ``q_per_s``). So ``P0 = p0_common 1 1^T + p0 I``. With the common part zero this is four independent scalar
+  filters;
+- predict, with the bus time: ``P += (q_common 1 1^T + q I) dt`` (the road changes while time passes; q in 1/s),
+  every cycle and across gaps, stale inputs and chain restarts, so a long outage leaves an uncertain estimate;
+- measurement, on each excited wheel's window: ``z_i = max(mu_window_i, |Fy/Fz|_i)``. The friction circle bounds
+  mu from below by the tire's current force ratio, so a window estimate below it is raised to it. Its variance
   ``R = sd(s)^2`` comes from a table over the saturation proxy ``s = |Fy/Fz| / mu_window`` (the net's own view of
   how close to the limit the tire is): the RMS error of the net on validation windows in that band of s;
-- update: ``K = P / (P + R)``, ``x += K (z - x)``, ``P = (1 - K) P``.
+- update, one scalar measurement per excited wheel in turn (exact for independent measurement errors):
+  ``K = P e_i / (P_ii + R)``, ``x += K (z_i - x_i)``, ``P -= K (P e_i)^T``. Through the common part a wheel near its
+  limit also informs the others, for instance the lightly used outer front wheel of a steady turn from the inner
+  one.
 
 Without params the fusion is the identity the estimator used before it existed: the window estimate on excited
-windows, the last one held otherwise. A non-finite state or variance resets that wheel to (mu0, p0).
+windows, the last one held otherwise. A non-finite state or covariance resets the filter to (mu0, P0).
 """
 
 from __future__ import annotations
@@ -29,6 +36,15 @@ from dataclasses import dataclass
 import numpy as np
 
 MU_WINDOW_MIN = 0.05  # the window estimate's floor in s = |Fy/Fz| / mu_window (a near-zero output must not blow s up)
+
+
+def _upper(n: int) -> tuple[tuple[tuple[int, int], ...], tuple[tuple[int, ...], ...]]:
+    """The packed upper triangle of a symmetric n x n matrix: its (row, column) pairs, and for each row the
+    positions of that row's n elements in the packed list."""
+    pairs = tuple((i, j) for i in range(n) for j in range(i, n))
+    where = {p: k for k, p in enumerate(pairs)}
+    rows = tuple(tuple(where[(min(i, j), max(i, j))] for j in range(n)) for i in range(n))
+    return pairs, rows
 
 
 def window_measurement(mu_window: np.ndarray, fy_fz: np.ndarray, floor: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -45,8 +61,10 @@ class FusionParams:
     """The measurement-noise table and the process noise, chosen from validation data (model card "fusion").
 
     s_edges: ascending upper edges of the bands of s = |Fy/Fz| / mu_window (-); sd: the window estimate's standard
-    deviation (-) per band, one more than s_edges (the last band is open); q_per_s: random-walk variance rate of mu
-    (1/s); p0: the variance before the first window (-^2); floor: raise a window estimate to |Fy/Fz|.
+    deviation (-) per band, one more than s_edges (the last band is open); q_per_s: random-walk variance rate of
+    each wheel's own part of mu (1/s); p0: its variance before the first window (-^2); floor: raise a window
+    estimate to |Fy/Fz|; q_common_per_s, p0_common: the same for the part of mu common to the four wheels (0: the
+    wheels are filtered independently).
     """
 
     s_edges: tuple[float, ...]
@@ -54,6 +72,8 @@ class FusionParams:
     q_per_s: float
     p0: float = 0.09
     floor: bool = True
+    q_common_per_s: float = 0.0
+    p0_common: float = 0.0
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -67,6 +87,10 @@ class FusionParams:
             out.append(("q_per_s", f"must be finite and > 0, got {self.q_per_s!r}"))
         if not (self.p0 > 0 and math.isfinite(self.p0)):
             out.append(("p0", f"must be finite and > 0, got {self.p0!r}"))
+        for name in ("q_common_per_s", "p0_common"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                out.append((name, f"must be finite and >= 0, got {v!r}"))
         return out
 
     def measurement_sd(self, s: float) -> float:
@@ -75,62 +99,85 @@ class FusionParams:
 
 
 class MuFusion:
-    """Per-wheel state (explicit, reset()-able). `params` None: the identity (hold the last window estimate)."""
+    """The filter's state (explicit, reset()-able). `params` None: the identity (hold the last window estimate)."""
 
     def __init__(self, params: FusionParams | None, mu0: float = 0.5, n_wheels: int = 4) -> None:
         self.params = params
         self.mu0 = float(mu0)
         self.n_wheels = int(n_wheels)
+        self._pairs, self._rows = _upper(self.n_wheels)
+        self._diag = [self._rows[i][i] for i in range(self.n_wheels)]
+        self._on_diag = [i == j for i, j in self._pairs]
         self.reset()
 
     def reset(self) -> None:
-        w = self.n_wheels
+        w, p = self.n_wheels, self.params
         self.x = [self.mu0] * w
-        self.P = [self.params.p0 if self.params else math.nan] * w
+        # P is kept packed: its upper triangle, row by row (a symmetric update in one short list comprehension)
+        if p is None:
+            self.P = [math.nan] * len(self._pairs)
+        else:
+            self.P = [p.p0_common + (p.p0 if i == j else 0.0) for i, j in self._pairs]
+
+    def covariance(self) -> np.ndarray:
+        """P (n_wheels, n_wheels) of the fused mu (-^2)."""
+        P = self.P
+        return np.array([[P[k] for k in row] for row in self._rows])
 
     @property
     def mu(self) -> np.ndarray:
         return np.array(self.x)
 
     @property
+    def variance(self) -> list[float]:
+        """The variance of each wheel's fused mu (-^2), the diagonal of P; nan for the identity."""
+        P = self.P
+        return [P[k] for k in self._diag]
+
+    @property
     def std(self) -> np.ndarray:
-        """The standard deviation of the fused mu (-); nan for the identity."""
-        return np.sqrt(np.array(self.P))
+        """The standard deviation of each wheel's fused mu (-); nan for the identity."""
+        return np.sqrt(np.array(self.variance))
 
     def predict(self, dt_s: float) -> None:
-        """Let dt_s seconds of bus time pass: the variance grows by q dt_s (nothing without params)."""
+        """Let dt_s seconds of bus time pass: P grows by (q_common 1 1^T + q I) dt_s (nothing without params)."""
         p = self.params
         if p is None or not (dt_s > 0.0 and math.isfinite(dt_s)):
             return
-        dq = p.q_per_s * dt_s
-        P = self.P
-        for i in range(self.n_wheels):
-            P[i] += dq
+        dq, dc = p.q_per_s * dt_s, p.q_common_per_s * dt_s
+        self.P = [v + dc + dq if d else v + dc for v, d in zip(self.P, self._on_diag)]
 
     def step(self, mu_window: np.ndarray, fy_fz: np.ndarray, excited: np.ndarray) -> np.ndarray:
         """One estimating cycle (after `predict` for its time). mu_window: the net's output per wheel; fy_fz: the
         filtered Fy/Fz now; excited: the window holds |alpha| > alpha_thres. Returns the fused mu (4,)."""
         p = self.params
-        x, P = self.x, self.P
+        x, P, w = self.x, self.P, self.n_wheels
         zs, rs, es = mu_window.tolist(), fy_fz.tolist(), excited.tolist()
         if p is None:
-            for i in range(self.n_wheels):
+            for i in range(w):
                 if es[i] and math.isfinite(zs[i]):
                     x[i] = zs[i]
             return np.array(x)
-        # python floats: four scalar filters cost less than a dozen numpy calls on (4,) arrays (~3 us per cycle)
+        # python floats: a 4 x 4 filter costs less in scalars than in a dozen numpy calls on tiny arrays
         band_sd, floor, isfinite = p.measurement_sd, p.floor, math.isfinite
-        for i in range(self.n_wheels):
+        pairs, rows = self._pairs, self._rows
+        ok = True
+        for i in range(w):
             z, r = zs[i], rs[i]
-            if es[i] and isfinite(z) and isfinite(r):
-                r = abs(r)
-                s = r / (z if z > MU_WINDOW_MIN else MU_WINDOW_MIN)  # window_measurement, per wheel
-                if floor and z < r:
-                    z = r
-                R = band_sd(s) ** 2
-                K = P[i] / (P[i] + R)
-                x[i] += K * (z - x[i])
-                P[i] *= 1.0 - K
-            if not (isfinite(x[i]) and isfinite(P[i])):
-                x[i], P[i] = self.mu0, p.p0
-        return np.array(x)
+            if not (es[i] and isfinite(z) and isfinite(r)):
+                continue
+            r = abs(r)
+            s = r / (z if z > MU_WINDOW_MIN else MU_WINDOW_MIN)  # window_measurement, per wheel
+            if floor and z < r:
+                z = r
+            col = [P[k] for k in rows[i]]  # P e_i
+            S = col[i] + band_sd(s) ** 2
+            g = [c / S for c in col]  # the gain K
+            innov = z - x[i]
+            x = [xj + gj * innov for xj, gj in zip(x, g)]
+            P = [v - g[a] * col[b] for v, (a, b) in zip(P, pairs)]  # P -= K (P e_i)^T, upper triangle
+            ok = ok and isfinite(x[i]) and isfinite(P[rows[i][i]])
+        self.x, self.P = x, P
+        if not ok or not all(isfinite(v) for v in x):
+            self.reset()
+        return np.array(self.x)

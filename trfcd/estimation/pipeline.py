@@ -395,7 +395,7 @@ class Estimator:
                 fz,
                 y[8:12],
                 self.mu_window,
-                fus.P,
+                fus.variance,
             ),
             dtype=float,
         ).reshape(11, 4)

@@ -7,10 +7,13 @@ the true mu of the call is known. Then:
 1. measurement noise: the windows' estimates (raised to |Fy/Fz| by the friction-circle floor) are grouped by the
    saturation proxy s = |Fy/Fz| / mu_window; each band's standard deviation is the RMS error of its windows against
    the true mu (a band with fewer than MIN_BAND windows takes the RMS of all windows);
-2. process noise: the fusion is replayed over the recorded calls for each candidate q; the one with the lowest RMS
+2. process noise: the fusion is replayed over the recorded calls for each candidate; the one with the lowest RMS
    error of the fused mu over each wheel's cycles from its first excited window on (as `trfcd evaluate` scores)
-   wins, and of those within 1 % of the best the largest q (the quickest to follow a change of road). The raw
-   window estimate held between excitations (no fusion) is a candidate as well, so the search can decline.
+   wins, and of those within 1 % of the best the quickest to follow a change of road (the largest q_per_s +
+   q_common_per_s, then the largest p0). The candidates: four independent wheels (q_per_s from Q_CANDIDATES,
+   p0 = P0_TOTAL), and wheels on one road (mu_i = m + d_i: q_common_per_s from Q_CANDIDATES[:5], the wheel's own
+   part d_i with a prior sd from SD_OWN and a rate from Q_OWN, p0_common = P0_TOTAL - sd^2). The raw window
+   estimate held between excitations (no fusion) is a candidate as well, so the search can decline.
 """
 
 from __future__ import annotations
@@ -27,6 +30,9 @@ log = logging.getLogger(__name__)
 
 S_EDGES = (0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
 Q_CANDIDATES = (0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)  # 1/s
+SD_OWN = (0.05, 0.1, 0.2)  # prior sd of a wheel's own part of mu, d_i (-): split-mu roads differ by 0.1-0.3
+Q_OWN = (1e-6, 1e-5, 1e-4)  # random-walk rate of d_i (1/s)
+P0_TOTAL = 0.09  # the prior variance of a wheel's mu before its first window: sd 0.3 around mu0
 MIN_BAND = 200  # windows for a band's own standard deviation
 
 
@@ -100,15 +106,24 @@ def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]
         m = band == b
         counts.append(int(m.sum()))
         sd.append(float(np.sqrt(np.mean(err[m] ** 2))) if m.sum() >= MIN_BAND else overall)
-    base = FusionParams(s_edges=S_EDGES, sd=tuple(sd), q_per_s=Q_CANDIDATES[0])
+    base = FusionParams(s_edges=S_EDGES, sd=tuple(sd), q_per_s=Q_CANDIDATES[0], p0=P0_TOTAL)
+    candidates = {f"{q:g}": replace(base, q_per_s=q) for q in Q_CANDIDATES}
+    for qc in Q_CANDIDATES[:5]:
+        for sd_own in SD_OWN:
+            for q_own in Q_OWN:
+                candidates[f"common {qc:g}, own sd {sd_own:g} q {q_own:g}"] = replace(
+                    base, q_per_s=q_own, p0=sd_own**2, q_common_per_s=qc, p0_common=P0_TOTAL - sd_own**2
+                )
     table = {"none": scored_rms(runs, None)}
-    for q in Q_CANDIDATES:
-        table[f"{q:g}"] = scored_rms(runs, replace(base, q_per_s=q))
+    for key, cand in candidates.items():
+        table[key] = scored_rms(runs, cand)
     best = min(table.values())
-    within = [q for q in Q_CANDIDATES if table[f"{q:g}"] <= 1.01 * best]
+    within = [key for key in candidates if table[key] <= 1.01 * best]
     selection = {
-        "method": "validation scenarios: sd per band of s = |Fy/Fz| / mu_window from the windows' RMS error; q of "
-        "the lowest RMS of the fused mu from each wheel's first excited window (largest q within 1 %)",
+        "method": "validation scenarios: sd per band of s = |Fy/Fz| / mu_window from the windows' RMS error; the "
+        "process noise (independent wheels, or wheels on one road: a common part and each wheel's own) of the "
+        "lowest RMS of the fused mu from each wheel's first excited window (of those within 1 %, the quickest: "
+        "largest q_per_s + q_common_per_s, then largest p0)",
         "scenarios": len(runs),
         "windows": int(z.size),
         "windows_per_band": counts,
@@ -117,7 +132,9 @@ def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]
     }
     if not within:  # the raw, held window estimate is the best: no fusion
         return None, {"selection": selection}
-    params = replace(base, q_per_s=max(within))
+    chosen = max(within, key=lambda k: (candidates[k].q_per_s + candidates[k].q_common_per_s, candidates[k].p0))
+    params = candidates[chosen]
+    selection["chosen"] = chosen
     entry = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(params).items()}
     return params, {**entry, "selection": selection}
 

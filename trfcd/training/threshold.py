@@ -109,7 +109,7 @@ def record_validation_runs(
 
 
 def validation_runs(
-    model_path: Path, recipe: Any, progress: bool = False, max_scenarios: int = 24
+    model_path: Path, recipe: Any, progress: bool = False, max_scenarios: int = 60
 ) -> list[ValidationRun]:
     """The recipe's validation scenarios (never the test split, never the paper's) through the estimator."""
     from trfcd.training.dataset import generate_plans, split_scenarios

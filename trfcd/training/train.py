@@ -499,9 +499,10 @@ def select_run_time_tuning(model_path: Path, recipe: Any, progress: bool = False
 def _say_tuning(card: dict[str, Any]) -> None:
     fusion = card.get("fusion", {})
     if "q_per_s" in fusion:
-        q = fusion["q_per_s"]
-        sel = fusion["selection"]["rms_by_q"]
-        _say(f"fusion (validation scenarios): q {q:g} 1/s, RMS {sel[f'{q:g}']:.4f} against {sel['none']:.4f} without")
+        sel = fusion["selection"]
+        chosen = sel.get("chosen", f"{fusion['q_per_s']:g}")
+        rms = sel["rms_by_q"]
+        _say(f"fusion (validation scenarios): {chosen}, RMS {rms[chosen]:.4f} against {rms['none']:.4f} without")
     _say(f"disagreement threshold (validation scenarios): {card['arbiter']['disagree_threshold']:.3f}")
 
 
