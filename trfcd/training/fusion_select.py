@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 S_EDGES = (0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
 Q_CANDIDATES = (0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)  # 1/s
 SD_OWN = (0.05, 0.1, 0.2)  # prior sd of a wheel's own part of mu, d_i (-): split-mu roads differ by 0.1-0.3
-Q_OWN = (1e-6, 1e-5, 1e-4)  # random-walk rate of d_i (1/s)
+Q_OWN = (1e-5, 1e-4)  # random-walk rate of d_i (1/s)
 P0_TOTAL = 0.09  # the prior variance of a wheel's mu before its first window: sd 0.3 around mu0
 MIN_BAND = 200  # windows for a band's own standard deviation
 
