@@ -32,6 +32,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 
@@ -108,6 +109,10 @@ class MuFusion:
         self._pairs, self._rows = _upper(self.n_wheels)
         self._diag = [self._rows[i][i] for i in range(self.n_wheels)]
         self._on_diag = [i == j for i, j in self._pairs]
+        # C-level gathers for the update: column i of the packed P, and the (row, column) factors of each entry
+        self._col = [itemgetter(*r) for r in self._rows]
+        self._first = itemgetter(*(a for a, _ in self._pairs))
+        self._second = itemgetter(*(b for _, b in self._pairs))
         self.reset()
 
     def reset(self) -> None:
@@ -160,7 +165,7 @@ class MuFusion:
             return np.array(x)
         # python floats: a 4 x 4 filter costs less in scalars than in a dozen numpy calls on tiny arrays
         band_sd, floor, isfinite = p.measurement_sd, p.floor, math.isfinite
-        pairs, rows = self._pairs, self._rows
+        get_col, first, second, diag = self._col, self._first, self._second, self._diag
         ok = True
         for i in range(w):
             z, r = zs[i], rs[i]
@@ -170,13 +175,12 @@ class MuFusion:
             s = r / (z if z > MU_WINDOW_MIN else MU_WINDOW_MIN)  # window_measurement, per wheel
             if floor and z < r:
                 z = r
-            col = [P[k] for k in rows[i]]  # P e_i
-            S = col[i] + band_sd(s) ** 2
-            g = [c / S for c in col]  # the gain K
-            innov = z - x[i]
-            x = [xj + gj * innov for xj, gj in zip(x, g)]
-            P = [v - g[a] * col[b] for v, (a, b) in zip(P, pairs)]  # P -= K (P e_i)^T, upper triangle
-            ok = ok and isfinite(x[i]) and isfinite(P[rows[i][i]])
+            col = get_col[i](P)  # P e_i
+            inv = 1.0 / (col[i] + band_sd(s) ** 2)
+            innov = (z - x[i]) * inv
+            x = [xj + c * innov for xj, c in zip(x, col)]  # x += K (z - x_i), K = P e_i / (P_ii + R)
+            P = [v - a * b * inv for v, a, b in zip(P, first(col), second(col))]  # P -= K (P e_i)^T, packed
+            ok = ok and isfinite(x[i]) and isfinite(P[diag[i]])
         self.x, self.P = x, P
         if not ok or not all(isfinite(v) for v in x):
             self.reset()
