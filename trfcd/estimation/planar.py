@@ -42,10 +42,11 @@ u, v                            | 3e-4 m/s                                 | the
 r                               | 1e-3 rad/s                               | unmodelled aligning moments
 omega_i                         | 0.05 rad/s                               | wheel bearing/brake drag, radius change
 Fx_i                            | 40 N + 5 % of the torque force           | motor torque error (1 %), rolling resist.
-Fy_i                            | |dFy/dmu| 0.3 (+) |C dFy/dC| 0.25 (+)    | the Dugoff prior is only as good as its
-                                | 30 N, scaled to a stationary spread;     | mu (0.3..1.2 around 0.8) and C_alpha
-                                | the mu part correlated 0.8 between       | (load dependence, tire spread); both
-                                | wheels (one road surface)                | sensitivities are analytic
+Fy_i                            | Fy(0.8) - Fy(0.3) (+) |C dFy/dC| 0.25    | the Dugoff prior is only as good as its
+                                | (+) 30 N, scaled to a stationary spread; | mu (0.3..1.2 around 0.8) and C_alpha
+                                | the mu part correlated 0.8 between       | (load dependence, tire spread); the mu
+                                | wheels (one road surface)                | part is the spread down to mu = 0.3, not
+                                |                                          | the slope at 0.8 (see below)
 b_x, b_y                        | 1e-3 m/s^2 (0.01 m/s^2 per sqrt(s))      | a road's bank or grade changes over
                                 |                                          | seconds (2 % = 0.2 m/s^2)
 
@@ -55,9 +56,15 @@ model cannot (a banked road). Measured (5 paper-type scenarios, benchmarks/veloc
 [--bank 0.2]): v RMS error 0.012 m/s, against 0.050 m/s with GNSS as white noise of 0.1 m/s and no offset states;
 with a 0.2 m/s^2 bank taken in over 2 s, 0.026 against 0.067 m/s.
 
-Because the force uncertainty is the Dugoff model's sensitivity to mu and C_alpha, an acceleration innovation is
-shared between wheels in proportion to how much each wheel's force can actually differ from the model: a wheel in
-its linear range barely moves, saturated wheels share in proportion to their load.
+Because the force uncertainty is the Dugoff model's spread over mu and its sensitivity to C_alpha, an acceleration
+innovation is shared between wheels in proportion to how much each wheel's force can actually differ from the
+model: a wheel at a slip angle where even a mu = 0.3 road would not saturate it barely moves, the others share in
+proportion to their load. The mu part is the spread Fy(mu = 0.8) - Fy(mu = 0.3), not the slope dFy/dmu at 0.8:
+the slope is zero wherever the prior's tire is linear, though a lower mu would already saturate there, and then
+the filter put a low-mu road's missing force into v and b_y instead of the forces. Measured against the slope
+(the 80 held-out test scenarios of the training recipe, front wheels, |alpha| error of the filtered slip angle):
+0.343 -> 0.164 degree RMS (mu < 0.5: 0.496 -> 0.139; mu > 0.8: 0.224 -> 0.141), with the front Fy error over
+18 scenarios 3.48 -> 3.56 % of peak (benchmarks/forces_accuracy.py).
 
 Measurement noise R          | sigma        | reason
 -----------------------------|--------------|-------------------------------------------------------------------
@@ -114,7 +121,7 @@ SIGMA_FX_N = 40.0
 SIGMA_FX_REL = 0.05
 SIGMA_FX_STALE_N = 100.0  # common drive-force change per step while the torque signal is held
 BETA_EQUAL_SHARE = 0.1  # per step: driven wheels' Fx pulled to their mean while the torque is unknown
-SIGMA_MU = 0.3
+MU_LOW = 0.3  # the lowest road mu the estimator is specified for (the paper's range: 0.3-1.2)
 MU_CORRELATION = 0.8  # mu errors are mostly common to the four wheels (one road)
 SIGMA_C_REL = 0.25
 SIGMA_FY_FLOOR_N = 30.0
@@ -347,6 +354,7 @@ class PlanarEKF:
         x = self.x
         m, izz, rw, iw, g = self.m, self.izz, self.rw, self.iw, self.g
         mu, c_sig, sig_y, sig_x = self.mu, self.c_sigma, self.sigma_y, self.sigma_x
+        mu_low_ratio = MU_LOW / mu
         xs = x.tolist()
         u, v, r = xs[0], xs[1], xs[2]
         oms, fxs, fys = xs[3:7], xs[7:11], xs[11:15]
@@ -408,14 +416,15 @@ class PlanarEKF:
                 fdug = (2.0 - lam) * lam
                 dlam_dta = -lam * ca * cat / max(s2, 1e-18)
                 dfy_dta = (-ca / om1) * fdug + lin * (2.0 - 2.0 * lam) * dlam_dta
-                dfy_dmu = lin * (2.0 - 2.0 * lam) * lam / mu
                 dfy_dc = lin * lam * lam
             else:
                 fdug = 1.0
                 dfy_dta = -ca / om1
-                dfy_dmu = 0.0
                 dfy_dc = lin
             fy_dug = lin * fdug
+            # the prior's spread over the roads it may be wrong about: Dugoff at MU_LOW, which saturates sooner
+            lam_lo = lam * mu_low_ratio
+            fy_lo = lin * ((2.0 - lam_lo) * lam_lo if lam_lo < 1.0 else 1.0)
             # relaxation (first-order lag in distance) of Fy and of Fx
             beta_y = 1.0 - math.exp(-dt * vxg / sig_y)
             beta_x = 1.0 - math.exp(-dt / (iw * vxg / (rw * rw * c_sig) + sig_x / vxg))
@@ -456,7 +465,7 @@ class PlanarEKF:
             fvals[k + 10] = bd * drho_dr * dta
             # process noise: Dugoff-prior uncertainty (mu part correlated across wheels), stationary scaling
             w2 = 1.0 - (1.0 - beta_y) ** 2
-            smu[i] = SIGMA_MU * math.sqrt(w2) * dfy_dmu
+            smu[i] = math.sqrt(w2) * (fy_dug - fy_lo)
             qfy[i] = ((SIGMA_C_REL * dfy_dc) ** 2 + SIGMA_FY_FLOOR_N**2) * w2 + smu[i] * smu[i]
             if unknown:
                 qfx[i] = SIGMA_FX_N**2 * (1.0 - (1.0 - BETA_EQUAL_SHARE) ** 2)
