@@ -53,8 +53,8 @@ b_x, b_y                        | 1e-3 m/s^2 (0.01 m/s^2 per sqrt(s))      | a r
 Slip angles need v to a few cm/s (0.05 m/s at 10 m/s is 0.3 degree), so v comes from integrating the
 accelerometer, with GNSS correcting it over seconds, and b_y takes up what the accelerometer says that the force
 model cannot (a banked road). Measured (5 paper-type scenarios, benchmarks/velocity_accuracy.py [--legacy]
-[--bank 0.2]): v RMS error 0.012 m/s, against 0.050 m/s with GNSS as white noise of 0.1 m/s and no offset states;
-with a 0.2 m/s^2 bank taken in over 2 s, 0.026 against 0.067 m/s.
+[--bank 0.2]): v RMS error 0.011 m/s, against 0.050 m/s with GNSS as white noise of 0.1 m/s and no offset states;
+with a 0.2 m/s^2 bank taken in over 2 s, 0.027 against 0.067 m/s.
 
 Because the force uncertainty is the Dugoff model's spread over mu and its sensitivity to C_alpha, an acceleration
 innovation is shared between wheels in proportion to how much each wheel's force can actually differ from the
