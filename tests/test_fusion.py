@@ -176,6 +176,7 @@ def test_without_a_common_part_the_wheels_are_independent():
         ({"s_edges": [0.5], "sd": [0.1, "x"], "q_per_s": 0.01}, "fusion.sd[1]"),
         ({"s_edges": [0.5], "sd": [0.1, 0.1], "q_per_s": 0.01, "p0_common": -0.1}, "fusion.p0_common"),
         ({"s_edges": [0.5], "sd": [0.1, 0.1], "q_per_s": 0.01, "q_common_per_s": math.nan}, "fusion.q_common_per_s"),
+        ({"s_edges": [0.5], "sd": [0.1, 0.1], "q_per_s": 0.01, "std_scale": 0.0}, "fusion.std_scale"),
     ],
 )
 def test_bad_fusion_table_names_the_key(table, key):
@@ -214,6 +215,20 @@ def test_selection_measures_the_noise_bands_and_beats_the_raw_windows():
     # the linear windows' band is not the whole 0.15 spread, but it is several times the saturated one
     assert 0.08 < sd_lin < 0.2 and sd_lin > 4 * sd_sat
     assert scored_rms(runs, params) < 0.5 * scored_rms(runs, None)
+    # the reported std is calibrated on the same runs: error / std has an RMS of 1 with it, not without it
+    from dataclasses import replace
+
+    from trfcd.training.fusion_select import std_ratio
+
+    assert params.std_scale == pytest.approx(std_ratio(runs, params))
+    assert std_ratio(runs, replace(params, std_scale=1.0)) == pytest.approx(params.std_scale)
+    f = MuFusion(params)
+    g = MuFusion(replace(params, std_scale=1.0))
+    for fc in (f, g):
+        _steps(fc, 0.8, 0.79, 50)
+    np.testing.assert_allclose(f.std, params.std_scale * g.std, rtol=1e-12)
+    np.testing.assert_allclose(f.covariance(), g.covariance(), rtol=0)  # the filter itself is unchanged
+    np.testing.assert_array_equal(f.mu, g.mu)
     assert entry["selection"]["rms_by_q"]["none"] == pytest.approx(scored_rms(runs, None))
     # the arbiter then sees the fused values, one per step call
     fused = fused_runs(runs, params)

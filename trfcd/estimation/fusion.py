@@ -65,7 +65,9 @@ class FusionParams:
     deviation (-) per band, one more than s_edges (the last band is open); q_per_s: random-walk variance rate of
     each wheel's own part of mu (1/s); p0: its variance before the first window (-^2); floor: raise a window
     estimate to |Fy/Fz|; q_common_per_s, p0_common: the same for the part of mu common to the four wheels (0: the
-    wheels are filtered independently).
+    wheels are filtered independently); std_scale: the factor from the filter's standard deviation to the one it
+    reports (-), measured on validation data (the filter counts a hundred overlapping windows a second as
+    independent measurements, so its own P is too small).
     """
 
     s_edges: tuple[float, ...]
@@ -75,6 +77,7 @@ class FusionParams:
     floor: bool = True
     q_common_per_s: float = 0.0
     p0_common: float = 0.0
+    std_scale: float = 1.0
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -88,6 +91,8 @@ class FusionParams:
             out.append(("q_per_s", f"must be finite and > 0, got {self.q_per_s!r}"))
         if not (self.p0 > 0 and math.isfinite(self.p0)):
             out.append(("p0", f"must be finite and > 0, got {self.p0!r}"))
+        if not (self.std_scale > 0 and math.isfinite(self.std_scale)):
+            out.append(("std_scale", f"must be finite and > 0, got {self.std_scale!r}"))
         for name in ("q_common_per_s", "p0_common"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
@@ -135,13 +140,15 @@ class MuFusion:
 
     @property
     def variance(self) -> list[float]:
-        """The variance of each wheel's fused mu (-^2), the diagonal of P; nan for the identity."""
+        """The reported variance of each wheel's fused mu (-^2): the diagonal of P times std_scale^2; nan for the
+        identity. P itself is `covariance()`."""
         P = self.P
-        return [P[k] for k in self._diag]
+        s2 = self.params.std_scale**2 if self.params else 1.0
+        return [P[k] * s2 for k in self._diag]
 
     @property
     def std(self) -> np.ndarray:
-        """The standard deviation of each wheel's fused mu (-); nan for the identity."""
+        """The reported standard deviation of each wheel's fused mu (-); nan for the identity."""
         return np.sqrt(np.array(self.variance))
 
     def predict(self, dt_s: float) -> None:

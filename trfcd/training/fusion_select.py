@@ -13,7 +13,10 @@ the true mu of the call is known. Then:
    q_common_per_s, then the largest p0). The candidates: four independent wheels (q_per_s from Q_CANDIDATES,
    p0 = P0_TOTAL), and wheels on one road (mu_i = m + d_i: q_common_per_s from Q_CANDIDATES[:5], the wheel's own
    part d_i with a prior sd from SD_OWN and a rate from Q_OWN, p0_common = P0_TOTAL - sd^2). The raw window
-   estimate held between excitations (no fusion) is a candidate as well, so the search can decline.
+   estimate held between excitations (no fusion) is a candidate as well, so the search can decline;
+3. the reported standard deviation: std_scale is the RMS of (fused mu - true mu) / (the filter's std) over the
+   same cycles, so that the reported std is right on average (the filter's own P treats overlapping windows as
+   independent and is several times too small).
 """
 
 from __future__ import annotations
@@ -91,6 +94,32 @@ def scored_rms(runs: list[Any], params: FusionParams | None) -> float:
     return float(np.sqrt(se / max(n, 1)))
 
 
+def std_ratio(runs: list[Any], params: FusionParams) -> float:
+    """RMS of (fused mu - true mu) / (the filter's own std) over the cycles `scored_rms` scores: the factor that
+    calibrates the reported std (FusionParams.std_scale)."""
+    raw = replace(params, std_scale=1.0)
+    ss, n = 0.0, 0
+    for run in runs:
+        f = MuFusion(raw)
+        mu, sd, k_steps = [], [], []
+        for (name, args), k in zip(run.fusion_calls, run.fusion_cycles):
+            if name == "step":
+                mu.append(f.step(*args))
+                sd.append(f.std)
+                k_steps.append((np.asarray(args[2], dtype=bool), k))
+            else:
+                f.predict(*args)
+        if not mu:
+            continue
+        exc = np.array([e for e, _ in k_steps])
+        truth = run.mu_true[np.asarray([k for _, k in k_steps])]
+        started = np.cumsum(exc, axis=0) > 0
+        r = ((np.array(mu) - truth) / np.array(sd))[started]
+        ss += float(np.sum(r**2))
+        n += int(r.size)
+    return float(np.sqrt(ss / max(n, 1)))
+
+
 def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]:
     """The fusion parameters (None: no fusion) and the card's "fusion" entry (the parameters and how they were
     chosen)."""
@@ -134,6 +163,7 @@ def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]
         return None, {"selection": selection}
     chosen = max(within, key=lambda k: (candidates[k].q_per_s + candidates[k].q_common_per_s, candidates[k].p0))
     params = candidates[chosen]
+    params = replace(params, std_scale=std_ratio(runs, params))
     selection["chosen"] = chosen
     entry = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(params).items()}
     return params, {**entry, "selection": selection}
