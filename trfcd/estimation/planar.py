@@ -59,12 +59,14 @@ with a 0.2 m/s^2 bank taken in over 2 s, 0.027 against 0.067 m/s.
 Because the force uncertainty is the Dugoff model's spread over mu and its sensitivity to C_alpha, an acceleration
 innovation is shared between wheels in proportion to how much each wheel's force can actually differ from the
 model: a wheel at a slip angle where even a mu = 0.3 road would not saturate it barely moves, the others share in
-proportion to their load. The mu part is the spread Fy(mu = 0.8) - Fy(mu = 0.3), not the slope dFy/dmu at 0.8:
-the slope is zero wherever the prior's tire is linear, though a lower mu would already saturate there, and then
-the filter put a low-mu road's missing force into v and b_y instead of the forces. Measured against the slope
-(the 80 held-out test scenarios of the training recipe, front wheels, |alpha| error of the filtered slip angle):
-0.343 -> 0.164 degree RMS (mu < 0.5: 0.496 -> 0.139; mu > 0.8: 0.224 -> 0.141), with the front Fy error over
-18 scenarios 3.48 -> 3.56 % of peak (benchmarks/forces_accuracy.py).
+proportion to their load. The mu part is the spread Fy(mu = 0.8) - Fy(mu = 0.3), not the slope dFy/dmu at 0.8
+times 0.3: the slope is zero wherever the prior's tire is linear and small where it starts to saturate
+(lambda near 1), though a lower mu saturates the real tire there. Measured against the slope (the 80 held-out
+test scenarios of the training recipe, front wheels, error of the filtered slip angle): 0.343 -> 0.164 degree RMS
+(mu < 0.5: 0.496 -> 0.139; mu > 0.8: 0.224 -> 0.141), the gain mostly on steady turns at the limit; front Fy error over 18 scenarios 3.48 -> 3.56 % of peak (benchmarks/forces_accuracy.py). What it does
+not fix: in a noise-free steady turn on mu 0.35 at 1.3 degree (an experiment on the hand-computed turn of
+tests/test_forces.py) v settles 0.04 m/s off either way, since the prior's relaxation keeps pulling the slip
+angle towards a force the tire does not give.
 
 Measurement noise R          | sigma        | reason
 -----------------------------|--------------|-------------------------------------------------------------------
