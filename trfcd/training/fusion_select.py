@@ -64,60 +64,59 @@ def _steps(run: Any) -> list[tuple[tuple[Any, ...], int]]:
     return [(args, k) for (name, args), k in zip(run.fusion_calls, run.fusion_cycles) if name == "step"]
 
 
+def _replay(
+    run: Any, params: FusionParams | None, mu0: float = 0.5, with_std: bool = False
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The recorded predict and step calls of `run` replayed under `params`: after each step, the fused mu (M, 4),
+    the reported std (M, 4) if with_std, and whether that wheel had had an excited window by then (M, 4)."""
+    f = MuFusion(params, mu0)
+    mu, sd, exc = [], [], []
+    for name, args in run.fusion_calls:
+        if name == "step":
+            mu.append(f.step(*args))
+            exc.append(np.asarray(args[2], dtype=bool))
+            if with_std:
+                sd.append(f.std)
+        else:
+            f.predict(*args)
+    w = f.n_wheels
+    started = np.cumsum(np.array(exc).reshape(-1, w), axis=0) > 0
+    return np.array(mu).reshape(-1, w), (np.array(sd).reshape(-1, w) if with_std else None), started
+
+
 def fuse(run: Any, params: FusionParams | None, mu0: float = 0.5) -> np.ndarray:
     """The fused mu (M, 4) after each recorded fusion step of `run` under `params` (None: the identity), the
     recorded predict calls replayed between them."""
-    f = MuFusion(params, mu0)
-    out = []
-    for name, args in run.fusion_calls:
-        if name == "step":
-            out.append(f.step(*args))
-        else:
-            f.predict(*args)
-    return np.array(out).reshape(-1, f.n_wheels)
+    return _replay(run, params, mu0)[0]
 
 
-def scored_rms(runs: list[Any], params: FusionParams | None) -> float:
-    """RMS error of the fused mu over each wheel's calls from its first excited window to the end."""
-    se, n = 0.0, 0
+def _scored(runs: list[Any], params: FusionParams | None, with_std: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Over all runs, each wheel's steps from its first excited window to the end (as `trfcd evaluate` scores):
+    the fused mu's error against the truth, and the reported std (empty unless with_std)."""
+    errs, sds = [np.zeros(0)], [np.zeros(0)]
     for run in runs:
         steps = _steps(run)
         if not steps:
             continue
-        mu = fuse(run, params)
-        exc = np.array([np.asarray(a[2], dtype=bool) for a, _ in steps])
+        mu, sd, started = _replay(run, params, with_std=with_std)
         truth = run.mu_true[np.asarray([k for _, k in steps])]
-        started = np.cumsum(exc, axis=0) > 0
-        e = (mu - truth)[started]
-        se += float(np.sum(e**2))
-        n += int(e.size)
-    return float(np.sqrt(se / max(n, 1)))
+        errs.append((mu - truth)[started])
+        if sd is not None:
+            sds.append(sd[started])
+    return np.concatenate(errs), np.concatenate(sds)
+
+
+def scored_rms(runs: list[Any], params: FusionParams | None) -> float:
+    """RMS error of the fused mu over each wheel's calls from its first excited window to the end."""
+    e, _ = _scored(runs, params)
+    return float(np.sqrt(np.mean(e**2))) if e.size else 0.0
 
 
 def std_ratio(runs: list[Any], params: FusionParams) -> float:
     """RMS of (fused mu - true mu) / (the filter's own std) over the cycles `scored_rms` scores: the factor that
     calibrates the reported std (FusionParams.std_scale)."""
-    raw = replace(params, std_scale=1.0)
-    ss, n = 0.0, 0
-    for run in runs:
-        f = MuFusion(raw)
-        mu, sd, k_steps = [], [], []
-        for (name, args), k in zip(run.fusion_calls, run.fusion_cycles):
-            if name == "step":
-                mu.append(f.step(*args))
-                sd.append(f.std)
-                k_steps.append((np.asarray(args[2], dtype=bool), k))
-            else:
-                f.predict(*args)
-        if not mu:
-            continue
-        exc = np.array([e for e, _ in k_steps])
-        truth = run.mu_true[np.asarray([k for _, k in k_steps])]
-        started = np.cumsum(exc, axis=0) > 0
-        r = ((np.array(mu) - truth) / np.array(sd))[started]
-        ss += float(np.sum(r**2))
-        n += int(r.size)
-    return float(np.sqrt(ss / max(n, 1)))
+    e, sd = _scored(runs, replace(params, std_scale=1.0), with_std=True)
+    return float(np.sqrt(np.mean((e / sd) ** 2))) if e.size else 1.0
 
 
 def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]:
