@@ -173,7 +173,6 @@ class MuFusion:
         # python floats: a 4 x 4 filter costs less in scalars than in a dozen numpy calls on tiny arrays
         band_sd, floor, isfinite = p.measurement_sd, p.floor, math.isfinite
         get_col, first, second, diag = self._col, self._first, self._second, self._diag
-        ok = True
         for i in range(w):
             z, r = zs[i], rs[i]
             if not (es[i] and isfinite(z) and isfinite(r)):
@@ -187,8 +186,7 @@ class MuFusion:
             innov = (z - x[i]) * inv
             x = [xj + c * innov for xj, c in zip(x, col)]  # x += K (z - x_i), K = P e_i / (P_ii + R)
             P = [v - a * b * inv for v, a, b in zip(P, first(col), second(col))]  # P -= K (P e_i)^T, packed
-            ok = ok and isfinite(x[i]) and isfinite(P[diag[i]])
         self.x, self.P = x, P
-        if not ok or not all(isfinite(v) for v in x):
+        if not (all(isfinite(v) for v in x) and all(isfinite(P[k]) for k in diag)):
             self.reset()
         return np.array(self.x)
