@@ -561,6 +561,7 @@ STAGES: tuple[tuple[str, str], ...] = (
     ("slip", "step"),  # eq. 1
     ("lowpass", "step"),  # 5 Hz filter
     ("model", "predict"),  # TDNN
+    ("fusion", "step"),  # the windows fused over time (predict: in "other")
     ("nls", "step"),  # NLS checker (fit when excited)
     ("arbiter", "step"),
 )
