@@ -118,6 +118,7 @@ class MuFusion:
         self._col = [itemgetter(*r) for r in self._rows]
         self._first = itemgetter(*(a for a, _ in self._pairs))
         self._second = itemgetter(*(b for _, b in self._pairs))
+        self._var = [v * v for v in params.sd] if params else []  # measurement variance per band of s
         self.reset()
 
     def reset(self) -> None:
@@ -171,7 +172,7 @@ class MuFusion:
                     x[i] = zs[i]
             return np.array(x)
         # python floats: a 4 x 4 filter costs less in scalars than in a dozen numpy calls on tiny arrays
-        band_sd, floor, isfinite = p.measurement_sd, p.floor, math.isfinite
+        edges, var, floor, isfinite = p.s_edges, self._var, p.floor, math.isfinite
         get_col, first, second, diag = self._col, self._first, self._second, self._diag
         for i in range(w):
             z, r = zs[i], rs[i]
@@ -182,11 +183,11 @@ class MuFusion:
             if floor and z < r:
                 z = r
             col = get_col[i](P)  # P e_i
-            inv = 1.0 / (col[i] + band_sd(s) ** 2)
+            inv = 1.0 / (col[i] + var[bisect.bisect_right(edges, s)])  # R = measurement_sd(s)^2
             innov = (z - x[i]) * inv
             x = [xj + c * innov for xj, c in zip(x, col)]  # x += K (z - x_i), K = P e_i / (P_ii + R)
             P = [v - a * b * inv for v, a, b in zip(P, first(col), second(col))]  # P -= K (P e_i)^T, packed
         self.x, self.P = x, P
-        if not (all(isfinite(v) for v in x) and all(isfinite(P[k]) for k in diag)):
+        if not isfinite(sum(x) + sum([P[k] for k in diag])):  # a nan or inf anywhere in x or on P's diagonal
             self.reset()
         return np.array(self.x)
