@@ -11,7 +11,7 @@ the true mu of the call is known. Then:
    error of the fused mu over each wheel's cycles from its first excited window on (as `trfcd evaluate` scores)
    wins, and of those within 1 % of the best the quickest to follow a change of road (the largest q_per_s +
    q_common_per_s, then the largest p0). The candidates: four independent wheels (q_per_s from Q_CANDIDATES,
-   p0 = P0_TOTAL), and wheels on one road (mu_i = m + d_i: q_common_per_s from Q_CANDIDATES[:5], the wheel's own
+   p0 = P0_TOTAL), and wheels on one road (mu_i = m + d_i: q_common_per_s from Q_COMMON, the wheel's own
    part d_i with a prior sd from SD_OWN and a rate from Q_OWN, p0_common = P0_TOTAL - sd^2). The raw window
    estimate held between excitations (no fusion) is a candidate as well, so the search can decline;
 3. the reported standard deviation: std_scale is the RMS of (fused mu - true mu) / (the filter's std) over the
@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 
 S_EDGES = (0.2, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0)
 Q_CANDIDATES = (0.0001, 0.0003, 0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)  # 1/s
-SD_OWN = (0.05, 0.1, 0.2)  # prior sd of a wheel's own part of mu, d_i (-): split-mu roads differ by 0.1-0.3
+SD_OWN = (0.05, 0.2)  # prior sd of a wheel's own part of mu, d_i (-): split-mu roads differ by 0.1-0.3
+Q_COMMON = Q_CANDIDATES[:4]  # random-walk rate of the common part m (1/s); 0.01 and above never came close
 Q_OWN = (1e-5, 1e-4)  # random-walk rate of d_i (1/s)
 P0_TOTAL = 0.09  # the prior variance of a wheel's mu before its first window: sd 0.3 around mu0
 MIN_BAND = 200  # windows for a band's own standard deviation
@@ -136,7 +137,7 @@ def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]
         sd.append(float(np.sqrt(np.mean(err[m] ** 2))) if m.sum() >= MIN_BAND else overall)
     base = FusionParams(s_edges=S_EDGES, sd=tuple(sd), q_per_s=Q_CANDIDATES[0], p0=P0_TOTAL)
     candidates = {f"{q:g}": replace(base, q_per_s=q) for q in Q_CANDIDATES}
-    for qc in Q_CANDIDATES[:5]:
+    for qc in Q_COMMON:
         for sd_own in SD_OWN:
             for q_own in Q_OWN:
                 candidates[f"common {qc:g}, own sd {sd_own:g} q {q_own:g}"] = replace(
