@@ -8,7 +8,8 @@ Two stages run every 10 ms cycle, in cascade:
    that the planar stage needs to take gravity out of the IMU's specific force. The loads also weigh the car:
    the mass both stages use is sum(Fz) / g and the CG position a = L Fz_rear / sum(Fz) (a payload compresses the
    springs from their design position).
-2. `trfcd.estimation.planar.PlanarEKF` (15 states): u, v, r, the four wheel spins and the per-wheel Fx and Fy.
+2. `trfcd.estimation.planar.PlanarEKF` (17 states): u, v, r, the four wheel spins, the per-wheel Fx and Fy, and two
+   specific-force offsets (road bank and grade, accelerometer bias).
    Prediction: planar rigid body + wheel spin dynamics + the Dugoff tire at the fixed mu = 0.8 (paper);
    correction: IMU specific force (gravity removed through roll/pitch), yaw rate, GNSS velocity, wheel speeds.
 

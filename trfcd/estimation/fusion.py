@@ -23,6 +23,11 @@ between windows:
   limit also informs the others, for instance the lightly used outer front wheel of a steady turn from the inner
   one.
 
+The reported standard deviation (``variance``, ``std``; ``Estimate.mu_tdnn_std``) is ``sqrt(P_ii) std_scale``:
+the filter takes a hundred overlapping windows a second for independent measurements, so its own P is too small,
+and ``std_scale`` (the RMS of error / own std on the validation scenarios) calibrates it; ``covariance()`` is the
+filter's own P.
+
 Without params the fusion is the identity the estimator used before it existed: the window estimate on excited
 windows, the last one held otherwise. A non-finite state or covariance resets the filter to (mu0, P0).
 """

@@ -1,4 +1,4 @@
-"""Planar stage of the force-observer cascade: a 15-state EKF for the per-wheel longitudinal and lateral forces.
+"""Planar stage of the force-observer cascade: a 17-state EKF for the per-wheel longitudinal and lateral forces.
 
 The paper (section 4, after Cordeiro et al.) uses the planar vehicle model in two 7-state EKFs, one per force
 direction, both carrying the body velocities (u, v, r) and four forces. This module keeps that model but runs it as
@@ -6,7 +6,7 @@ one filter over the union of the states, plus the four wheel spin rates:
 
 - the two 7-state filters share u, v and r, and the steered front wheels couple Fx and Fy (a front Fy enters the
   vehicle-x balance through -Fy sin(delta)); one filter carries that coupling in its covariance instead of passing
-  a one-step-old estimate between two filters. With ~15 states the cost is the numpy call overhead, not the flops,
+  a one-step-old estimate between two filters. With ~17 states the cost is the numpy call overhead, not the flops,
   so one filter is also cheaper than two.
 - the wheel spins make Fx observable per wheel: I_w domega/dt = T - R Fx - M_roll, with T on the bus.
 
@@ -61,10 +61,10 @@ innovation is shared between wheels in proportion to how much each wheel's force
 model: a wheel at a slip angle where even a mu = 0.3 road would not saturate it barely moves, the others share in
 proportion to their load. The mu part is the spread Fy(mu = 0.8) - Fy(mu = 0.3), not the slope dFy/dmu at 0.8
 times 0.3: the slope is zero wherever the prior's tire is linear and small where it starts to saturate
-(lambda near 1), though a lower mu saturates the real tire there. Measured against the slope (the 80 held-out
-test scenarios of the training recipe, front wheels, error of the filtered slip angle): 0.343 -> 0.164 degree RMS
-(mu < 0.5: 0.496 -> 0.139; mu > 0.8: 0.224 -> 0.141), the gain mostly on steady turns at the limit; front Fy error over 18 scenarios 3.48 -> 3.56 % of peak (benchmarks/forces_accuracy.py). What it does
-not fix: in a noise-free steady turn on mu 0.35 at 1.3 degree (an experiment on the hand-computed turn of
+(lambda near 1), though a lower mu saturates the real tire there. Measured against the slope (77 held-out
+test scenarios of the training recipe, front wheels, error of the filtered slip angle, benchmarks/slip_accuracy.py): 0.343 -> 0.164 degree RMS
+(mu < 0.5: 0.496 -> 0.139; mu > 0.8: 0.224 -> 0.141), the gain mostly on steady turns at the limit; front Fy
+error over 18 scenarios 3.48 -> 3.56 % of peak (benchmarks/forces_accuracy.py). What it does not fix: in a noise-free steady turn on mu 0.35 at 1.3 degree (an experiment on the hand-computed turn of
 tests/test_forces.py) v settles 0.04 m/s off either way, since the prior's relaxation keeps pulling the slip
 angle towards a force the tire does not give.
 
@@ -144,7 +144,8 @@ def dugoff_combined(
 
     lambda = mu Fz (1 - |kappa|) / (2 sqrt((C_s kappa)^2 + (C_a tan a)^2)), f = (2 - lambda) lambda if lambda < 1
     else 1; Fy = -C_a tan(a) f / (1 - |kappa|). Returns (Fy, f, dFy/dmu, C_a dFy/dC_a) (N), broadcasting over
-    any shape. The sensitivities are those of the pure-lateral model (kappa enters only through 1 - |kappa|).
+    any shape. The sensitivities are those of the pure-lateral model (kappa enters only through 1 - |kappa|); the
+    filter's own loop uses C dFy/dC, and for mu the spread down to MU_LOW instead of dFy/dmu (module docstring).
     With l = min(lambda, 1) the two branches are one expression: f = (2 - l) l, dFy/dmu = Fy_lin (2 - 2 l) l / mu,
     C dFy/dC = Fy_lin l^2.
     """
@@ -158,7 +159,8 @@ def dugoff_combined(
 
 
 class PlanarEKF:
-    """15-state EKF over u, v, r, the wheel spins and the per-wheel Fx, Fy (see the module docstring).
+    """17-state EKF over u, v, r, the wheel spins, the per-wheel Fx, Fy and two specific-force offsets (see the
+    module docstring).
 
     Textbook names: x, P, F, Q, H, R, K. Inputs per step: road-wheel angles, wheel torques, wheel loads and
     attitude from the vertical stage, and the measured specific force.
