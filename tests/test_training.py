@@ -143,6 +143,35 @@ def test_tiny_training_is_deterministic_and_learns():
     assert h1["stop_reason"] in ("iterations", "validation patience", "time budget")
 
 
+def test_full_batch_loss_equals_autograd():
+    """The hand-written L-BFGS loss and gradient equal autograd's on the same weighted, decayed loss."""
+    torch = pytest.importorskip("torch")
+    gen = torch.Generator().manual_seed(2)
+    n, n_in, hidden, lam = 300, 12, 7, 1e-3
+    x = torch.randn(n, n_in, dtype=torch.float64, generator=gen)
+    y = torch.randn(n, dtype=torch.float64, generator=gen)
+    w = torch.rand(n, dtype=torch.float64, generator=gen) + 0.5
+    model = torch.nn.Sequential(
+        torch.nn.Linear(n_in, hidden, dtype=torch.float64),
+        torch.nn.Tanh(),
+        torch.nn.Linear(hidden, 1, dtype=torch.float64),
+    )
+    out = model(x).squeeze(-1)
+    ref = torch.sum(w * (out - y) ** 2) / torch.sum(w) + lam * (
+        model[0].weight.pow(2).sum() + model[2].weight.pow(2).sum()
+    )
+    ref.backward()
+    ref_grads = [p.grad.clone() for p in model.parameters()]
+    for p in model.parameters():
+        p.grad = None
+    loss = tr.FullBatchLoss(model, x, y, w, lam)()
+    assert abs(float(loss) - float(ref)) < 1e-12
+    for p, g in zip(model.parameters(), ref_grads):
+        assert p.grad.shape == p.shape
+        assert torch.max(torch.abs(p.grad - g)) < 1e-12
+    assert float(torch.max(torch.abs(ref_grads[0]))) > 1e-3  # a real gradient, not a vanishing one
+
+
 @pytest.mark.parametrize("inputs", [PAPER, EXTENDED], ids=["paper", "extended"])
 @pytest.mark.parametrize("canonical", [False, True])
 def test_runtime_numpy_equals_torch(canonical, inputs):

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from trfcd.estimation.fusion import FusionParams, MuFusion, window_measurement
+from trfcd.training.parallel import fork_map
 
 log = logging.getLogger(__name__)
 
@@ -120,9 +121,9 @@ def std_ratio(runs: list[Any], params: FusionParams) -> float:
     return float(np.sqrt(np.mean((e / sd) ** 2))) if e.size else 1.0
 
 
-def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]:
+def choose_fusion(runs: list[Any], workers: int = 1) -> tuple[FusionParams | None, dict[str, Any]]:
     """The fusion parameters (None: no fusion) and the card's "fusion" entry (the parameters and how they were
-    chosen)."""
+    chosen); the candidates are replayed over `workers` processes."""
     z, s, y = _windows(runs)
     if z.size < MIN_BAND:
         log.warning("too few validation windows (%d) to measure the fusion's noise: no fusion", z.size)
@@ -143,9 +144,9 @@ def choose_fusion(runs: list[Any]) -> tuple[FusionParams | None, dict[str, Any]]
                 candidates[f"common {qc:g}, own sd {sd_own:g} q {q_own:g}"] = replace(
                     base, q_per_s=q_own, p0=sd_own**2, q_common_per_s=qc, p0_common=P0_TOTAL - sd_own**2
                 )
-    table = {"none": scored_rms(runs, None)}
-    for key, cand in candidates.items():
-        table[key] = scored_rms(runs, cand)
+    keys = ["none", *candidates]
+    rms = fork_map(lambda key: scored_rms(runs, candidates.get(key)), keys, workers)
+    table = dict(zip(keys, rms))
     best = min(table.values())
     within = [key for key in candidates if table[key] <= 1.01 * best]
     selection = {

@@ -73,39 +73,43 @@ class ValidationRun:
 
 
 def record_validation_runs(
-    model_path: Path, plans: list[dict[str, Any]], progress: bool = False
+    model_path: Path, plans: list[dict[str, Any]], progress: bool = False, workers: int = 1
 ) -> list[ValidationRun]:
-    """Simulate the plans and run the full estimator (the card's fusion and arbiter tuning off: defaults)."""
-    from tqdm import tqdm
+    """Simulate the plans and run the full estimator (the card's fusion and arbiter tuning off: defaults), over
+    `workers` processes; the runs come back in the plans' order."""
+    from trfcd.params import load_vehicle
+    from trfcd.training.parallel import fork_map
 
+    vehicle = load_vehicle()
+    runs = fork_map(
+        lambda plan: _record(model_path, plan, vehicle), plans, workers, "validation runs" if progress else None
+    )
+    return [r for r in runs if r is not None]
+
+
+def _record(model_path: Path, plan: dict[str, Any], vehicle: Any) -> ValidationRun | None:
+    """One plan simulated and run through the estimator, its arbiter and fusion calls recorded (None: too short)."""
     from sim_bridge.frames import samples
     from sim_bridge.scenario import scenario_from_dict
     from sim_bridge.simulate import simulate
     from trfcd.estimation.arbiter import ArbiterParams
     from trfcd.estimation.pipeline import Estimator
-    from trfcd.params import load_vehicle
     from trfcd.training.dataset import to_sim_dict, usable_cycles
 
-    vehicle = load_vehicle()
-    out = []
-    for plan in tqdm(plans, desc="validation runs", unit="scenario", disable=not progress, leave=False):
-        sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
-        res = simulate(sc)
-        n = usable_cycles(res.truth)
-        if n < 100:
-            continue
-        est = Estimator(
-            vehicle, model=model_path, nls_model="dugoff", arbiter_params=ArbiterParams(), fusion_params=False
-        )
-        rec = _Recorder(est.arbiter)
-        fus = _Recorder(est.fusion, clock=lambda est=est: est.cycles, methods=("predict", "step"))
-        est.arbiter = rec  # type: ignore[assignment]
-        est.fusion = fus  # type: ignore[assignment]
-        for s in samples(res)[:n]:
-            est.step(s)
-        mu_true = np.asarray(res.truth["mu"][:n], dtype=float)
-        out.append(ValidationRun(rec.calls, mu_true, rec._arb, fus.calls, fus.cycles))
-    return out
+    sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
+    res = simulate(sc)
+    n = usable_cycles(res.truth)
+    if n < 100:
+        return None
+    est = Estimator(vehicle, model=model_path, nls_model="dugoff", arbiter_params=ArbiterParams(), fusion_params=False)
+    rec = _Recorder(est.arbiter)
+    fus = _Recorder(est.fusion, clock=lambda est=est: est.cycles, methods=("predict", "step"))
+    est.arbiter = rec  # type: ignore[assignment]
+    est.fusion = fus  # type: ignore[assignment]
+    for s in samples(res)[:n]:
+        est.step(s)
+    mu_true = np.asarray(res.truth["mu"][:n], dtype=float)
+    return ValidationRun(rec.calls, mu_true, rec._arb, fus.calls, fus.cycles)
 
 
 def validation_runs(
@@ -117,7 +121,7 @@ def validation_runs(
     plans = generate_plans(recipe)
     splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
     val = [p for p, s in zip(plans, splits) if s == 1][:max_scenarios]
-    return record_validation_runs(model_path, val, progress)
+    return record_validation_runs(model_path, val, progress, workers=recipe.workers)
 
 
 def replay(
@@ -147,26 +151,19 @@ FIT_STD_REFS = (0.02, 0.05, 0.1, 0.2, 0.4)
 AGREE_REFS = (0.05, 0.1, 0.2, 0.4)
 
 
-def choose_confidence_params(runs: list[Any], threshold: float) -> dict[str, Any]:
+def choose_confidence_params(runs: list[Any], threshold: float, workers: int = 1) -> dict[str, Any]:
     """The confidence scales (fit_std_ref, agree_ref) that make confidence rank the published error best on the
     validation runs: the largest Spearman anti-correlation of confidence and |mu error| over estimating cycles."""
-    from scipy.stats import spearmanr
+    from trfcd.training.parallel import fork_map
 
+    grid = [(fs, ar) for fs in FIT_STD_REFS for ar in AGREE_REFS]
+    rhos = fork_map(lambda p: _confidence_rank(runs, threshold, *p), grid, workers)
     table: dict[str, float] = {}
     best: tuple[float, float, float] | None = None
-    for fs in FIT_STD_REFS:
-        for ar in AGREE_REFS:
-            errs, confs = [], []
-            for run in runs:
-                mu, status, conf = replay(run.calls, run.template, threshold, fit_std_ref=fs, agree_ref=ar)
-                act = np.isin(status, ACTIVE)
-                errs.append(np.abs(mu - run.mu_true[: len(run.calls)])[act])
-                confs.append(conf[act])
-            e, c = np.concatenate(errs), np.concatenate(confs)
-            rho = float(spearmanr(c, e).statistic) if e.size > 10 and np.std(c) > 0 else 0.0
-            table[f"fit_std_ref={fs:g},agree_ref={ar:g}"] = rho
-            if best is None or rho < best[0]:
-                best = (rho, fs, ar)
+    for (fs, ar), rho in zip(grid, rhos):
+        table[f"fit_std_ref={fs:g},agree_ref={ar:g}"] = rho
+        if best is None or rho < best[0]:
+            best = (rho, fs, ar)
     assert best is not None
     return {
         "fit_std_ref": best[1],
@@ -176,9 +173,39 @@ def choose_confidence_params(runs: list[Any], threshold: float) -> dict[str, Any
     }
 
 
-def choose_disagreement_threshold(runs: list[ValidationRun]) -> dict[str, Any]:
+def _confidence_rank(runs: list[Any], threshold: float, fit_std_ref: float, agree_ref: float) -> float:
+    """Spearman's rho of confidence against |published mu error| over the estimating cycles of the runs."""
+    from scipy.stats import spearmanr
+
+    errs, confs = [], []
+    for run in runs:
+        mu, status, conf = replay(run.calls, run.template, threshold, fit_std_ref=fit_std_ref, agree_ref=agree_ref)
+        act = np.isin(status, ACTIVE)
+        errs.append(np.abs(mu - run.mu_true[: len(run.calls)])[act])
+        confs.append(conf[act])
+    e, c = np.concatenate(errs), np.concatenate(confs)
+    return float(spearmanr(c, e).statistic) if e.size > 10 and np.std(c) > 0 else 0.0
+
+
+def _threshold_score(runs: list[Any], threshold: float) -> tuple[float, int, int]:
+    """(sum of squared published-mu errors, estimating cycles, NLS_FALLBACK wheel-cycles) under `threshold`."""
+    se, n, n_fb = 0.0, 0, 0
+    for run in runs:
+        mu, status, _ = replay(run.calls, run.template, threshold)
+        act = np.isin(status, ACTIVE)
+        e = (mu - run.mu_true[: len(run.calls)])[act]
+        se += float(np.sum(e**2))
+        n += int(e.size)
+        n_fb += int(np.sum(status == int(Status.NLS_FALLBACK)))
+    return se, n, n_fb
+
+
+def choose_disagreement_threshold(runs: list[ValidationRun], workers: int = 1) -> dict[str, Any]:
     """Search the threshold on recorded validation runs (`validation_runs`, with the TDNN values the estimator
-    will feed its arbiter: trfcd.training.fusion_select.fused_runs); returns the card's "arbiter" entry."""
+    will feed its arbiter: trfcd.training.fusion_select.fused_runs), over `workers` processes; returns the card's
+    "arbiter" entry."""
+    from trfcd.training.parallel import fork_map
+
     if not runs:
         log.warning("no validation scenario for the threshold search: keeping the default")
         return {"disagree_threshold": None, "selection": "no validation scenarios"}
@@ -191,15 +218,9 @@ def choose_disagreement_threshold(runs: list[ValidationRun]) -> dict[str, Any]:
             d = np.abs(mu_tdnn - mu_nls)[fresh & np.isfinite(mu_tdnn)]
             diffs.append(d)
     d_all = np.concatenate(diffs) if diffs else np.zeros(0)
-    for thr in (*CANDIDATES, NEVER):
-        se, n, n_fb = 0.0, 0, 0
-        for run in runs:
-            mu, status, _ = replay(run.calls, run.template, thr)
-            act = np.isin(status, ACTIVE)
-            e = (mu - run.mu_true[: len(run.calls)])[act]
-            se += float(np.sum(e**2))
-            n += int(e.size)
-            n_fb += int(np.sum(status == int(Status.NLS_FALLBACK)))
+    thresholds = (*CANDIDATES, NEVER)
+    scores = fork_map(lambda thr: _threshold_score(runs, thr), thresholds, workers)
+    for thr, (se, n, n_fb) in zip(thresholds, scores):
         key = "never" if thr == NEVER else f"{thr:g}"
         table[key] = float(np.sqrt(se / max(n, 1)))
         fallback_share[key] = n_fb / max(n, 1)
@@ -209,7 +230,7 @@ def choose_disagreement_threshold(runs: list[ValidationRun]) -> dict[str, Any]:
     )
     chosen = NEVER if chosen_key == "never" else float(chosen_key)
     tmpl = runs[0].template
-    conf = choose_confidence_params(runs, chosen)
+    conf = choose_confidence_params(runs, chosen, workers)
     return {
         "disagree_threshold": chosen,
         "disagree_cycles": int(tmpl.params.disagree_cycles),

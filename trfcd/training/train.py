@@ -135,6 +135,44 @@ def metrics(y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
     return {"R": r, "mse": float(np.mean((y - yhat) ** 2)) if y.size else float("nan"), "n": int(y.size)}
 
 
+class FullBatchLoss:
+    """The training loss (train_network's loss_fn) over the whole split, its gradient written to the parameters' .grad.
+
+    Hand-written rather than autograd: the L-BFGS closure is nearly all of the training time, and autograd keeps
+    and walks a separate (n, hidden) buffer for each op (addmm, tanh, the output layer, the residual). This does
+    the same arithmetic in place on one (n, hidden) buffer: 0.13 s per call against 0.19 s for 185k windows x 202
+    inputs x 50 hidden on this machine, float64, 2 threads. It equals autograd's loss and gradient to rounding
+    (tests/test_training.py).
+
+    Model: Sequential(Linear(n_in, hidden), Tanh(), Linear(hidden, 1)); x (n, n_in), y (n,), w (n,) weights.
+    Loss: sum(w (out - y)^2) / sum(w) + weight_decay (|W1|^2 + |W2|^2), the biases not decayed.
+    """
+
+    def __init__(self, model: Any, x: Any, y: Any, w: Any, weight_decay: float) -> None:
+        self.w1, self.b1 = model[0].weight, model[0].bias
+        self.w2, self.b2 = model[2].weight, model[2].bias
+        self.x, self.y, self.w = x, y, w
+        self.w_sum = float(w.sum())
+        self.weight_decay = float(weight_decay)
+
+    def __call__(self) -> Any:
+        import torch
+
+        w1, b1, w2, b2, lam = self.w1, self.b1, self.w2, self.b2, self.weight_decay
+        with torch.no_grad():
+            a = torch.addmm(b1, self.x, w1.T).tanh_()  # hidden activations (n, hidden)
+            r = torch.addmv(b2, a, w2[0]).sub_(self.y)  # residual (n,)
+            wr = r * self.w
+            loss = torch.dot(wr, r) / self.w_sum + lam * (w1.pow(2).sum() + w2.pow(2).sum())
+            g = wr.mul_(2.0 / self.w_sum)  # d loss / d out
+            w2.grad = torch.mv(a.T, g).unsqueeze(0).add_(w2, alpha=2.0 * lam)
+            b2.grad = g.sum().reshape(1)
+            dh = a.mul_(a).neg_().add_(1.0).mul_(g.unsqueeze(1)).mul_(w2)  # d loss / d (W1 x + b1), in place of a
+            w1.grad = torch.mm(dh.T, self.x).add_(w1, alpha=2.0 * lam)
+            b1.grad = dh.sum(0)
+        return loss
+
+
 def _setup_torch(seed: int, threads: int) -> Any:
     # MKL picks its kernels and thread split at run time; on a loaded machine a dynamic split changed the
     # summation order between two runs of the same seed. Fixed threads and a fixed code path (read when MKL
@@ -255,11 +293,10 @@ def train_network(
         tolerance_change=1e-15,
     )
 
+    full_batch = FullBatchLoss(model, xt, yt, wt, cfg.weight_decay)
+
     def closure() -> Any:
-        lbfgs.zero_grad()
-        loss = loss_fn(xt, yt, wt)
-        loss.backward()
-        return loss
+        return full_batch()
 
     stale = 0
     stop_reason = "iterations"
@@ -364,7 +401,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--hidden", type=int, default=c.hidden, help="hidden tanh neurons")
     parser.add_argument("--threads", type=int, default=c.threads, help="torch threads (fixed for determinism)")
-    parser.add_argument("--workers", type=int, default=d.workers, help="processes for data generation")
+    parser.add_argument("--workers", type=int, default=d.workers, help="processes for data generation and the run-time tuning searches")
     parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
     parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
     parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
@@ -492,8 +529,8 @@ def select_run_time_tuning(model_path: Path, recipe: Any, progress: bool = False
     from trfcd.training.threshold import choose_disagreement_threshold, validation_runs
 
     runs = validation_runs(model_path, recipe, progress)
-    params, fusion = choose_fusion(runs)
-    return {"fusion": fusion, "arbiter": choose_disagreement_threshold(fused_runs(runs, params))}
+    params, fusion = choose_fusion(runs, recipe.workers)
+    return {"fusion": fusion, "arbiter": choose_disagreement_threshold(fused_runs(runs, params), recipe.workers)}
 
 
 def _say_tuning(card: dict[str, Any]) -> None:
