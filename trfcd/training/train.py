@@ -401,7 +401,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--hidden", type=int, default=c.hidden, help="hidden tanh neurons")
     parser.add_argument("--threads", type=int, default=c.threads, help="torch threads (fixed for determinism)")
-    parser.add_argument("--workers", type=int, default=d.workers, help="processes for data generation and the run-time tuning searches")
+    parser.add_argument(
+        "--workers", type=int, default=d.workers, help="processes for data generation and the run-time tuning searches"
+    )
     parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
     parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
     parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
