@@ -174,6 +174,38 @@ def test_step_windows_equal_feature_windows_and_tdnn_inputs():
     np.testing.assert_allclose(feats["alpha"], LowPass(4).filter_batch(a_raw), atol=1e-15)
 
 
+def test_the_nls_checker_runs_after_the_estimate_on_the_same_windows():
+    """The arbiter of cycle k uses the NLS fit of cycle k-1's windows; running it early (run_checker, as the daemon
+    does once a cycle's frames are out) or late (at the next step) gives the same cycles."""
+    from trfcd.estimation.nls import NlsEstimator, NlsFitter
+
+    steer = -np.deg2rad(5.0) - np.deg2rad(2.0) * np.sin(np.linspace(0, 6 * np.pi, 300))
+    samples = _samples(300, steer, seed=5)
+    mus = [0.4, 0.6, 0.8, 1.0]
+    lazy = _est(_model(np.random.default_rng(4)), observer=TireObserver(mu=mus))
+    eager = _est(_model(np.random.default_rng(4)), observer=TireObserver(mu=mus))
+    ref = NlsEstimator(NlsFitter("dugoff", C_ALPHA), THR, 0.5)
+    ref_mu = []  # the reference NLS on each estimating cycle's windows, in the estimator's order
+    checked = 0
+    for s in samples:
+        a = lazy.step(s)
+        b = eager.step(s)
+        for k in ("mu", "confidence", "mu_nls", "mu_tdnn", "fy"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+        np.testing.assert_array_equal(a.status, b.status)
+        if ref_mu:  # this cycle's Estimate carries the fit of the previous estimating cycle's windows
+            np.testing.assert_allclose(a.mu_nls, ref_mu[-1], atol=1e-12)
+            checked += 1
+        if eager.fill == eager.taps and eager._checker_due is not None:
+            win = eager.windows()
+            excited = np.max(np.abs(win[1]), axis=1) > THR
+            ref_mu.append(ref.step(win[1], win[2], win[3], eager._filtered[8:12], excited).mu.copy())
+        eager.run_checker()
+        assert eager._checker_due is None
+    assert checked > 200
+    assert lazy.nls.mu[:2] == pytest.approx(mus[:2], abs=0.02)  # the front tires saturate: the NLS finds mu
+
+
 def test_deterministic():
     steer = -np.deg2rad(5.0) * np.ones(200)
     a = _est(_model(np.random.default_rng(3))).run(_samples(200, steer, seed=4))

@@ -165,7 +165,7 @@ def test_full_batch_loss_equals_autograd():
     for p in model.parameters():
         p.grad = None
     loss = tr.FullBatchLoss(model, x, y, w, lam)()
-    assert abs(float(loss) - float(ref)) < 1e-12
+    assert abs(float(loss) - float(ref.detach())) < 1e-12
     for p, g in zip(model.parameters(), ref_grads):
         assert p.grad.shape == p.shape
         assert torch.max(torch.abs(p.grad - g)) < 1e-12

@@ -282,6 +282,7 @@ class Daemon:
                         health.dropped_cycles += 1
                     if latencies is not None:
                         latencies.append(lat_us)
+                    pipeline.run_checker()  # the NLS fit for the next cycle, now that this one's frames are out
                 n += 1
                 if n % 256 == 0:
                     await asyncio.sleep(0)  # a burst must not starve the timer / watchdog

@@ -6,8 +6,8 @@
            -> 50-tap windows (ring buffer)                  (Fy/Fz, alpha, Fy, Fz) per wheel
            -> TDNN (numpy)                                  trfcd.estimation.tdnn
            -> fusion of the windows over time (Kalman)      trfcd.estimation.fusion
-           -> NLS (Dugoff | Brush) + its residual           trfcd.estimation.nls       (warm-started per cycle)
            -> arbiter: published mu, status, confidence     trfcd.estimation.arbiter
+           -> NLS (Dugoff | Brush) + its residual           trfcd.estimation.nls       (warm-started per cycle)
 
 Pure: no I/O (beyond loading the weights once), no clock, no asyncio; the state (observer, filter, ring,
 counters, arbiter) is explicit and `reset()` clears it. `step` never raises on bad input values: a non-finite
@@ -16,6 +16,12 @@ input is a STALE_INPUT cycle (the chain does not step and resumes by itself), an
 `max_gap_s` restarts the signal chain (observer, filter, windows; the arbiter keeps its held values). Below
 `min_speed_m_s` no slip angle counts as lateral excitation (eq. 1 divides by ~u: velocity noise would look like
 slip), so a slow or standing car holds.
+
+The NLS, the arbiter's checker, is fitted after the cycle's Estimate is made, on the cycle's windows, and the
+arbiter of the next cycle uses that fit: the published mu never waits for the NLS. A live caller runs the fit
+with `run_checker()` once the cycle's frames are out (the daemon does), off the latency path; otherwise `step`
+runs it first thing in the next cycle. Either way the results are the same. The NLS value the arbiter compares
+with is one cycle (10 ms, one of the window's 50 samples) older than the TDNN's.
 
 Batch helpers for training and evaluation run exactly this chain: `Estimator.run(samples)` (every output, per
 cycle) and `Estimator.features(samples)` + `feature_windows(...)` (the TDNN inputs, through the same observer,
@@ -213,11 +219,13 @@ class Estimator:
         self.pushed = False  # this cycle's values entered the windows
         self._pushes = 0  # cycles that entered the windows so far
         self._nls_pushes = -2  # _pushes at the last NLS call
+        self._checker_due: tuple[int, np.ndarray, np.ndarray, bool] | None = None  # see run_checker
 
     def _reset_chain(self) -> None:
         """Restart the signal chain (observer, filter, windows) but keep what was estimated."""
         self.observer.reset()
         self.lowpass.reset()
+        self._checker_due = None  # its windows are gone
         self.nls.cold_start()
         for e in self.extra_nls.values():
             e.cold_start()
@@ -237,6 +245,8 @@ class Estimator:
     # -- the cycle ---------------------------------------------------------------------------------------------
     def step(self, sample: Sample) -> Estimate:
         """One 10 ms cycle. Never raises on bad values (see the module doc)."""
+        if self._checker_due is not None:
+            self.run_checker()
         self.cycles += 1
         self.pushed = False
         arb = self.arbiter
@@ -338,15 +348,28 @@ class Estimator:
             in_domain = np.zeros(4, dtype=bool)
             self.mu_tdnn = np.full(4, np.nan)
             self.mu_window = self.mu_tdnn
-        wy, wz = win[_FY], win[_FZ]
+        nls = self.nls  # its fit of the last estimating cycle's windows (run_checker)
+        arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nls.mu, nls.fitted, nls.mu_std, self._car_check())
         # the NLS warm start needs to know whether the windows moved on by one sample since its last call
         shifted = self._pushes == self._nls_pushes + 1
         self._nls_pushes = self._pushes
-        nfit = self.nls.step(wa, wy, wz, af, excited, shifted=shifted)
+        self._checker_due = (p, af.copy(), excited, shifted)
+        return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
+
+    def run_checker(self) -> None:
+        """The NLS fits (and those of `extra_nls`) of the last estimating cycle's windows, for the next cycle's
+        arbiter; nothing if they are done. step() defers them past its Estimate, so that a live caller can run
+        them after the cycle's frames are sent, and runs them itself at the start of the next cycle otherwise."""
+        due = self._checker_due
+        if due is None:
+            return
+        self._checker_due = None
+        p, af, excited, shifted = due
+        win = self._ring[:, :, p : p + self.taps]
+        wa, wy, wz = win[_ALPHA], win[_FY], win[_FZ]
+        self.nls.step(wa, wy, wz, af, excited, shifted=shifted)
         for e in self.extra_nls.values():
             e.step(wa, wy, wz, af, excited, shifted=shifted)
-        arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nfit.mu, self.nls.fitted, nfit.mu_std, self._car_check())
-        return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 
     def _car_check(self) -> bool:
         """Whether the mass the observer weighs lies in the net's training range; logged when that changes."""

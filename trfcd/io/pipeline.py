@@ -95,16 +95,32 @@ class Pipeline:
             self._step(sample)
         return len(samples)
 
+    def run_checker(self) -> None:
+        """The estimator's deferred checker fit of the last cycle (Estimator.run_checker), for a live caller to run
+        once the cycle's frames are out. Without it the next step runs it; the results are the same."""
+        run = getattr(self.estimator, "run_checker", None)
+        if run is None:
+            return
+        try:
+            run()
+        except Exception as exc:  # as a failed step: the next cycle starts from a reset estimator
+            self.health.dropped_cycles += 1
+            self._log("estimator_error", "Estimator.run_checker failed: %r; estimator reset", exc)
+            self._reset_estimator()
+
+    def _reset_estimator(self) -> None:
+        try:
+            self.estimator.reset()
+        except Exception:
+            log.exception("Estimator.reset failed")
+
     def _step(self, sample: Sample) -> None:
         try:
             est = self.estimator.step(sample)
         except Exception as exc:  # the estimator is pure; a bug there must not stop the daemon
             self.health.dropped_cycles += 1
             self._log("estimator_error", "Estimator.step failed: %r; estimator reset, cycle sent as FAULT", exc)
-            try:
-                self.estimator.reset()
-            except Exception:
-                log.exception("Estimator.reset failed")
+            self._reset_estimator()
             est = fault_estimate(sample)
         self.last_estimate = est
         for sink in self.sinks:
