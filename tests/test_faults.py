@@ -144,3 +144,39 @@ def test_full_transmit_queue_is_counted_retried_and_never_blocks():
     assert sender.pending == 0 and health.frames_out == 3 + 4
     tx.shutdown()
     slow.shutdown()
+
+
+def test_a_failing_checker_is_counted_logged_and_resets_the_estimator(drive, caplog):
+    """Pipeline.run_checker (the deferred NLS fit the daemon runs after a cycle's frames) handles a failure as a
+    failed step: counted in dropped_cycles, logged with its cause, the estimator reset, the next cycles go on."""
+    comps = components()
+    health = Health()
+    pipe = Pipeline(comps.assembler(health), comps.estimator, [])
+    out = []
+    pipe.on_cycle = lambda est, sample: out.append(est)
+    frames = list(iter_frames(drive))
+    for m in frames[:700]:
+        if pipe.feed(m):
+            pipe.run_checker()
+    k = 700
+    while not pipe.feed(frames[k]):  # one more cycle, its checker not run yet
+        k += 1
+    n0 = len(out)
+    assert n0 > 50 and health.dropped_cycles == 0
+    est = comps.estimator
+    real = est.nls.step
+    est.nls.step = lambda *a, **k: (_ for _ in ()).throw(FloatingPointError("checker broke"))
+    assert est._checker_due is not None  # the last cycle's fit is pending
+    resets = []
+    est_reset = est.reset
+    est.reset = lambda: (resets.append(1), est_reset())[1]
+    with caplog.at_level("WARNING"):
+        pipe.run_checker()
+    assert health.dropped_cycles == 1 and resets == [1]
+    assert "checker broke" in caplog.text and "run_checker" in caplog.text
+    est.nls.step = real
+    for m in frames[k + 1 :]:
+        if pipe.feed(m):
+            pipe.run_checker()
+    assert len(out) > n0 + 50 and health.dropped_cycles == 1
+    assert np.isfinite(out[-1].mu).all()

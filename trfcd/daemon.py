@@ -46,6 +46,11 @@ TIMER_PERIOD_S = 0.01
 STATUS_FALLBACK_S = 0.25  # send TRFC_Status from the timer when no cycle sent one for this long
 LATE_US = 10_000.0  # a cycle whose frames went out more than one cycle after its closing frame is late
 SWITCH_INTERVAL_S = 0.0005  # GIL switch interval while running (see Daemon.run)
+# The NLS checker of a cycle runs this long after the cycle's frames are out (Daemon._consume): the loop idles
+# meanwhile, so the cycle's other outputs (the MQTT task) and the process's other threads (python-can's Notifier,
+# an in-process receiver) take their turn before its 0.1-0.7 ms of work. The next cycle's step runs it first if a
+# cycle closes earlier (a burst), with the same results.
+CHECKER_DELAY_S = 0.0005
 
 
 def _quiet_notifier_thread_errors() -> None:
@@ -117,6 +122,7 @@ class Daemon:
             collections.deque(maxlen=200_000) if record_latency else None
         )
         self._stop = asyncio.Event()
+        self._checker_due = False  # a run of the pipeline's checker is scheduled (see CHECKER_DELAY_S)
         self.link: BusLink | None = None
         self.pipeline: Pipeline | None = None
         self.can_out: CanOutput | None = None
@@ -282,10 +288,17 @@ class Daemon:
                         health.dropped_cycles += 1
                     if latencies is not None:
                         latencies.append(lat_us)
-                    pipeline.run_checker()  # the NLS fit for the next cycle, now that this one's frames are out
+                    if not self._checker_due:  # the NLS fit for the next cycle, now that this one's frames are out
+                        self._checker_due = True
+                        asyncio.get_running_loop().call_later(CHECKER_DELAY_S, self._run_checker)
                 n += 1
                 if n % 256 == 0:
                     await asyncio.sleep(0)  # a burst must not starve the timer / watchdog
+
+    def _run_checker(self) -> None:
+        self._checker_due = False
+        if self.pipeline is not None:
+            self.pipeline.run_checker()
 
     async def _timer(self) -> None:
         """Wall-clock liveness: silent-bus cycles, status without traffic, watchdog, STATUS= lines."""
