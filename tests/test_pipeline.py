@@ -257,6 +257,10 @@ def test_long_gap_restarts_chain_and_refills():
     assert np.all(out["status"][150:199] == Status.INIT)
     np.testing.assert_array_equal(out["mu"][150], out["mu"][149])  # the held value survives the restart
     assert np.all(np.isin(out["status"][199:, :2], [Status.TDNN, Status.NLS_FALLBACK]))
+    # the first cycle after the refill has no NLS fit of its windows' predecessor (that was before the restart):
+    # no confidence from the checker; the next one has
+    assert np.all(out["confidence"][199, :2] == 0.0) and np.all(out["confidence"][200, :2] > 0.0)
+    assert np.all(out["confidence"][148, :2] > 0.0)
     feats = _est(_model(np.random.default_rng(7))).features(samples)
     _, idx = feature_windows(feats)
     assert len(idx) == 2 * (150 - 49)  # no window spans the restart

@@ -140,6 +140,7 @@ class Estimator:
         self.max_gap_s = float(max_gap_s)
         self.min_speed_m_s = float(min_speed_m_s)
         self._zeros4 = np.zeros(4)
+        self._no_wheels = np.zeros(4, dtype=bool)
         body = vehicle.body
         est = vehicle.estimator
         cf, cr = est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad
@@ -219,7 +220,8 @@ class Estimator:
         self.pushed = False  # this cycle's values entered the windows
         self._pushes = 0  # cycles that entered the windows so far
         self._nls_pushes = -2  # _pushes at the last NLS call
-        self._checker_due: tuple[int, np.ndarray, np.ndarray, bool] | None = None  # see run_checker
+        self._checker_due: tuple[int, np.ndarray, np.ndarray, bool, int] | None = None  # see run_checker
+        self._checked_push = -2  # _pushes of the windows the NLS last fitted
 
     def _reset_chain(self) -> None:
         """Restart the signal chain (observer, filter, windows) but keep what was estimated."""
@@ -349,11 +351,13 @@ class Estimator:
             self.mu_tdnn = np.full(4, np.nan)
             self.mu_window = self.mu_tdnn
         nls = self.nls  # its fit of the last estimating cycle's windows (run_checker)
-        arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nls.mu, nls.fitted, nls.mu_std, self._car_check())
+        # fresh only if those were the windows one sample before these (not before a chain restart)
+        fresh = nls.fitted if self._checked_push == self._pushes - 1 else self._no_wheels
+        arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nls.mu, fresh, nls.mu_std, self._car_check())
         # the NLS warm start needs to know whether the windows moved on by one sample since its last call
         shifted = self._pushes == self._nls_pushes + 1
         self._nls_pushes = self._pushes
-        self._checker_due = (p, af.copy(), excited, shifted)
+        self._checker_due = (p, af.copy(), excited, shifted, self._pushes)
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 
     def run_checker(self) -> None:
@@ -364,7 +368,7 @@ class Estimator:
         if due is None:
             return
         self._checker_due = None
-        p, af, excited, shifted = due
+        p, af, excited, shifted, self._checked_push = due
         win = self._ring[:, :, p : p + self.taps]
         wa, wy, wz = win[_ALPHA], win[_FY], win[_FZ]
         self.nls.step(wa, wy, wz, af, excited, shifted=shifted)
