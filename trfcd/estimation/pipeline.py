@@ -451,7 +451,8 @@ class Estimator:
 
         Returns (N,) `t` and (N, 4) arrays `mu`, `status`, `confidence`, `mu_tdnn`, `mu_nls`, `nls_residual`,
         `fx`, `fy`, `fz`, `alpha`, `fy_fz`, `mu_window`, `mu_tdnn_std`, plus `mu_nls_<model>` for each of
-        `extra_nls`.
+        `extra_nls`. `mu_nls` (and `nls_residual`, `mu_nls_<model>`) is each cycle's NLS fit of its own windows,
+        the NLS method as the paper runs it; the Estimate's is the previous cycle's, which the arbiter used.
         """
         samples = list(samples)
         keys = (
@@ -470,9 +471,14 @@ class Estimator:
             it = tqdm(it, total=n, unit="cycle", desc="estimator")
         for i, s in it:
             e = self.step(s)
+            self.run_checker()  # as the daemon does once the cycle's frames are out (the same results)
             t[i] = e.t
             for k in keys:
                 out[k][i] = getattr(e, k)
+            # the NLS method's own estimate at this cycle: its fit of this cycle's windows (the Estimate carries
+            # the one the arbiter used, a cycle older)
+            out["mu_nls"][i] = self.nls.mu
+            out["nls_residual"][i] = self.nls.residual_rms
             for m, est in self.extra_nls.items():
                 extra[f"mu_nls_{m}"][i] = est.mu
         out.update(extra)
