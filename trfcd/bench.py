@@ -529,6 +529,35 @@ def measure_step(
     return percentiles_us(ns), ns
 
 
+def measure_step_split(data: BenchData, model: Any, n_max: int | None = None) -> dict[str, Any]:
+    """The step as the daemon runs it: ``Estimator.step`` (the cycle's frames wait for it) and then
+    ``Estimator.run_checker`` (the cycle's NLS fit, after the frames are out), each timed, over the cycles of
+    `measure_step` (a fresh estimator per scenario, GC off)."""
+    from trfcd.estimation.pipeline import Estimator
+
+    clock = time.perf_counter_ns
+    step_ns, check_ns = [], []
+    left = n_max if n_max is not None else data.cycles
+    with gc_off():
+        for smp in data.samples:
+            if left <= 0:
+                break
+            est = Estimator(data.vehicle, model=model)
+            for s in smp[:left]:
+                t0 = clock()
+                est.step(s)
+                t1 = clock()
+                est.run_checker()
+                step_ns.append(t1 - t0)
+                check_ns.append(clock() - t1)
+            left -= len(smp)
+    return {
+        "what": "Estimator.step, then Estimator.run_checker (the NLS fit), timed apart, as the daemon runs them",
+        "step_us": percentiles_us(np.asarray(step_ns)),
+        "run_checker_us": percentiles_us(np.asarray(check_ns)),
+    }
+
+
 class _Timed:
     """Stands in for one stage object of the Estimator: its `method` is timed (ns summed), the rest passes through."""
 
@@ -1393,6 +1422,9 @@ def run_bench(
             if r:
                 report["step_us"], raw["step"] = r
                 detail["step"] = {"n": int(r[1].size), "tdnn_model": model is not None, **info}
+                split = _try(report, errors, "step_split", lambda: measure_step_split(data, model, plan.step_n))
+                if split:
+                    detail["step"]["daemon_split"] = split
             r = _try(
                 report, errors, "step_breakdown", lambda: step_breakdown(data, model, 2000 if plan.quick else 5000)
             )
@@ -1575,6 +1607,13 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append(
             f"NLS agreement on {ns.get('wheel_fits_compared')} wheel fits: |mu trfcd - mu scipy| < 1e-3 in "
             f"{_pct(ns.get('within_1e-3'))}, trfcd cost <= scipy's in {_pct(ns.get('trfcd_cost_not_worse'))}"
+        )
+    sp = (det.get("step") or {}).get("daemon_split") or {}
+    if sp:
+        a, c = sp["step_us"], sp["run_checker_us"]
+        lines.append(
+            f"as the daemon runs it: Estimator.step p50 {a['p50']} / p99 {a['p99']} us before the frames go out, "
+            f"then Estimator.run_checker (the NLS) p50 {c['p50']} / p99 {c['p99']} us"
         )
     bd = det.get("step_breakdown_mean_us") or {}
     if bd:
