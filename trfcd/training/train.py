@@ -561,7 +561,8 @@ def run_select_only(args: argparse.Namespace) -> int:
     recipe = ds.DatasetRecipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in rec.items() if k in known})
     t1 = time.perf_counter()
     card.update(select_run_time_tuning(out, recipe, progress=not args.no_progress))
-    card.setdefault("timing_s", {})["threshold"] = time.perf_counter() - t1
+    # the training run's own timing stays as it was measured; the re-selection's time is kept beside it
+    card.setdefault("timing_s", {})["select_only"] = time.perf_counter() - t1
     model.save(out, card)
     _say(f"rewrote {card_path(out)}")
     _say_tuning(card)
