@@ -368,12 +368,13 @@ class Estimator:
         if due is None:
             return
         self._checker_due = None
-        p, af, excited, shifted, self._checked_push = due
+        p, af, excited, shifted, push = due
         win = self._ring[:, :, p : p + self.taps]
         wa, wy, wz = win[_ALPHA], win[_FY], win[_FZ]
         self.nls.step(wa, wy, wz, af, excited, shifted=shifted)
         for e in self.extra_nls.values():
             e.step(wa, wy, wz, af, excited, shifted=shifted)
+        self._checked_push = push
 
     def _car_check(self) -> bool:
         """Whether the mass the observer weighs lies in the net's training range; logged when that changes."""
