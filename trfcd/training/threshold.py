@@ -81,9 +81,15 @@ def record_validation_runs(
     from trfcd.training.parallel import fork_map
 
     vehicle = load_vehicle()
-    runs = fork_map(
-        lambda plan: _record(model_path, plan, vehicle), plans, workers, "validation runs" if progress else None
-    )
+    sim_log = logging.getLogger("sim_bridge.simulate")
+    level = sim_log.level
+    sim_log.setLevel(logging.WARNING)  # spin-outs are expected in generated runs and cut (as in the data set)
+    try:
+        runs = fork_map(
+            lambda plan: _record(model_path, plan, vehicle), plans, workers, "validation runs" if progress else None
+        )
+    finally:
+        sim_log.setLevel(level)
     return [r for r in runs if r is not None]
 
 
