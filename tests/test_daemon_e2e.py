@@ -4,6 +4,7 @@ decodes the TRFC frames with cantools: mu against truth, counters, CRC, cycle ti
 from __future__ import annotations
 
 import itertools
+import os
 import subprocess
 import sys
 
@@ -94,6 +95,28 @@ def test_unopenable_interface_is_one_line_with_a_hint():
     assert len(lines) == 1 and "Traceback" not in proc.stderr  # (log lines, e.g. "no TDNN model", may precede)
     assert lines[0].startswith("trfcd: cannot open CAN interface socketcan channel vcantrfcdnone")
     assert "ip link add dev vcantrfcdnone type vcan" in lines[0]
+
+
+def test_channel_alone_means_socketcan_when_python_can_names_no_interface(tmp_path, monkeypatch):
+    """`trfcd --channel vcan0`, as on a car: with no interface anywhere (no --interface, no [bus], no CAN_INTERFACE,
+    no python-can config file) the interface is socketcan on Linux, not python-can's "Unknown interface"."""
+    from trfcd.io.bus import default_interface
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    env["HOME"] = str(tmp_path)  # no ~/.canrc or ~/can.conf
+    proc = subprocess.run(
+        [sys.executable, "-m", "trfcd", "--channel", "vcantrfcdnone"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+        cwd=tmp_path,  # no can.ini
+    )
+    assert proc.returncode == 1
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("trfcd:")]
+    assert len(lines) == 1 and lines[0].startswith("trfcd: cannot open CAN interface socketcan channel vcantrfcdnone")
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")  # python-can's own setting still wins
+    assert default_interface() == ""
 
 
 def test_settings_precedence_cli_then_config_then_python_can(monkeypatch):

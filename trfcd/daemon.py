@@ -33,7 +33,7 @@ from typing import Any
 import can
 
 from trfcd.config import DEFAULT_CONFIG_FILE, Config, load_config
-from trfcd.io.bus import BusLink, BusSender, open_bus
+from trfcd.io.bus import BusLink, BusSender, default_interface, open_bus
 from trfcd.io.health import DaemonState, Health
 from trfcd.io.outputs import CanOutput, MqttSink
 from trfcd.io.pipeline import Components, Pipeline, build_components
@@ -231,7 +231,7 @@ class Daemon:
         sys.setswitchinterval(min(switch_interval, SWITCH_INTERVAL_S))
         log.info(
             "trfcd running on %s:%s (%d input frames, model id %d)",
-            self.interface or "(python-can default)",
+            self.interface or default_interface() or "(python-can default)",
             self.channel or "(python-can default)",
             len(self.components.decoder.frames),
             self.components.model_id,

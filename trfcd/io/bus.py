@@ -1,7 +1,8 @@
 """Opening the CAN bus through python-can, non-blocking sending, and the bounded asyncio reader.
 
 ``open_bus`` passes only what was given to ``can.Bus(...)``: python-can resolves the rest from its own config
-file and the CAN_INTERFACE / CAN_CHANNEL environment variables. A bus that cannot be opened raises a one-line
+file and the CAN_INTERFACE / CAN_CHANNEL environment variables. When neither names an interface, it is socketcan
+on Linux, so that ``trfcd --channel can0`` works as on a car. A bus that cannot be opened raises a one-line
 InterfaceError that says what to do (exit 1, no traceback).
 """
 
@@ -12,6 +13,7 @@ import collections
 import contextlib
 import errno
 import logging
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -50,6 +52,17 @@ def _hint(interface: str, channel: str, exc: BaseException) -> str:
     return f"cannot open CAN interface {iface} channel {chan}: {text}; {todo}"
 
 
+def default_interface() -> str:
+    """The interface when none is given: "" (python-can resolves it) if python-can's own configuration
+    (CAN_INTERFACE, its config files) names one, else "socketcan" on Linux ("" elsewhere)."""
+    try:
+        if can.util.load_config().get("interface"):
+            return ""
+    except can.CanInterfaceNotImplementedError:  # python-can names none (or one it does not know: it says so)
+        pass
+    return "socketcan" if sys.platform.startswith("linux") else ""
+
+
 def open_bus(
     interface: str = "",
     channel: str = "",
@@ -57,7 +70,9 @@ def open_bus(
     can_filters: list[dict[str, Any]] | None = None,
     **kwargs: Any,
 ) -> can.BusABC:
-    """``can.Bus(interface=..., channel=..., bitrate=..., can_filters=...)`` with only the given arguments."""
+    """``can.Bus(interface=..., channel=..., bitrate=..., can_filters=...)`` with only the given arguments (the
+    interface `default_interface()` if none is given)."""
+    interface = interface or default_interface()
     args: dict[str, Any] = dict(kwargs)
     if interface:
         args["interface"] = interface
