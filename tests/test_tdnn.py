@@ -138,7 +138,7 @@ def test_bad_files_raise_config_error(tmp_path):
     garbage.write_bytes(b"\x00\x01 not a zip at all")
     with pytest.raises(ConfigError) as e:
         TdnnModel.load(garbage)
-    _one_line_naming(e, garbage)
+    assert "not an .npz (zip) archive" in _one_line_naming(e, garbage)  # not numpy's guess at a pickle
 
     truncated = tmp_path / "trunc.npz"
     good = _write(tmp_path / "good.npz", **_good_arrays(rng))

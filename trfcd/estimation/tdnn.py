@@ -304,6 +304,8 @@ class TdnnModel:
             raise ConfigError(f"{path}: TDNN weights file not found") from None
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read TDNN weights: {exc.strerror or exc}") from None
+        if not zipfile.is_zipfile(io.BytesIO(raw)):  # (numpy would guess at a pickle and say so)
+            raise ConfigError(f"{path}: not a valid TDNN weights file: not an .npz (zip) archive")
         try:
             with np.load(io.BytesIO(raw), allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
