@@ -70,7 +70,12 @@ def _quiet_notifier_thread_errors() -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--interface", default=None, help="python-can interface (socketcan, virtual, slcan, ...)")
+    parser.add_argument(
+        "--interface",
+        default=None,
+        help="python-can interface (socketcan, virtual, slcan, ...); default: [bus] interface, then python-can's "
+        "own config, then socketcan",
+    )
     parser.add_argument("--channel", default=None, help="python-can channel (vcan0, can0, ...)")
     parser.add_argument("--bitrate", type=int, default=None, help="bit/s (only for interfaces that set it)")
     parser.add_argument("--config", default=None, help="daemon config TOML (default configs/trfcd.toml)")
