@@ -529,10 +529,11 @@ def measure_step(
     return percentiles_us(ns), ns
 
 
-def measure_step_split(data: BenchData, model: Any, n_max: int | None = None) -> dict[str, Any]:
+def measure_step_split(data: BenchData, model: Any, n_max: int | None = None, period_s: float = 0.0) -> dict[str, Any]:
     """The step as the daemon runs it: ``Estimator.step`` (the cycle's frames wait for it) and then
     ``Estimator.run_checker`` (the cycle's NLS fit, after the frames are out), each timed, over the cycles of
-    `measure_step` (a fresh estimator per scenario, GC off)."""
+    `measure_step` (a fresh estimator per scenario, GC off). period_s > 0: one cycle per period, sleeping in
+    between, as at the bus cadence (benchmarks/step_cadence.py)."""
     from trfcd.estimation.pipeline import Estimator
 
     clock = time.perf_counter_ns
@@ -548,8 +549,11 @@ def measure_step_split(data: BenchData, model: Any, n_max: int | None = None) ->
                 est.step(s)
                 t1 = clock()
                 est.run_checker()
+                t2 = clock()
                 step_ns.append(t1 - t0)
-                check_ns.append(clock() - t1)
+                check_ns.append(t2 - t1)
+                if period_s > 0.0:
+                    time.sleep(max(period_s - (t2 - t0) * 1e-9, 0.0))
             left -= len(smp)
     return {
         "what": "Estimator.step, then Estimator.run_checker (the NLS fit), timed apart, as the daemon runs them",

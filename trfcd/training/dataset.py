@@ -13,13 +13,14 @@ The split is by scenario (70/15/15), so no window (and no overlapping neighbour)
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import logging
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -667,60 +668,56 @@ def _placeholder_model(taps: int) -> Any:
     )
 
 
-def _simulate_chunk(plans: list[dict[str, Any]], progress: bool) -> list[ScenarioFeatures]:
+@contextlib.contextmanager
+def quiet_spin_outs() -> Iterator[None]:
+    """The simulator's spin-out notes (INFO) held back while generated runs are simulated: a generated run may spin
+    out (the generator has no driver to catch a slide), and the run is cut there (`usable_cycles`)."""
+    sim_log = logging.getLogger("sim_bridge.simulate")
+    level = sim_log.level
+    sim_log.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        sim_log.setLevel(level)
+
+
+def _simulate_one(plan: dict[str, Any], vehicle: Any) -> ScenarioFeatures:
+    """One plan simulated and run through the estimator chain (`chain_features`); cut at a spin-out."""
     from sim_bridge.frames import samples
     from sim_bridge.scenario import scenario_from_dict
     from sim_bridge.simulate import simulate
-    from trfcd.params import load_vehicle
 
-    vehicle = load_vehicle()  # the estimator's data sheet (the simulated car is perturbed by the scenario)
-    logging.getLogger("sim_bridge.simulate").setLevel(logging.WARNING)  # spin-outs are expected and cut here
-    out = []
-    from tqdm import tqdm
-
-    for plan in tqdm(plans, desc="simulate+chain", unit="scenario", disable=not progress, leave=False):
-        sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
-        res = simulate(sc)
-        n = usable_cycles(res.truth)
-        smp = samples(res)[:n]
-        if n < 60:
-            f = {k: np.zeros((0, 4)) for k in ("fy_fz", "alpha", "fz")}
-            f["valid"] = np.zeros(0, dtype=bool)
-            f["segment"] = np.zeros(0, dtype=np.int64)
-            n = 0
-        else:
-            f = chain_features(smp, vehicle)
-        out.append(
-            ScenarioFeatures(
-                name=plan["name"],
-                fy_fz=np.asarray(f["fy_fz"], dtype=float),
-                alpha=np.asarray(f["alpha"], dtype=float),
-                mu=np.asarray(res.truth["mu"][:n], dtype=float),
-                fz=np.asarray(f["fz"], dtype=float),
-                valid=np.asarray(f["valid"], dtype=bool),
-                segment=np.asarray(f["segment"], dtype=np.int64),
-                sat_true=np.abs(res.truth["fy"][:n]) / np.maximum(res.truth["mu"][:n] * res.truth["fz"][:n], 1.0),
-            )
-        )
-    return out
+    sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
+    res = simulate(sc)
+    n = usable_cycles(res.truth)
+    smp = samples(res)[:n]
+    if n < 60:
+        f = {k: np.zeros((0, 4)) for k in ("fy_fz", "alpha", "fz")}
+        f["valid"] = np.zeros(0, dtype=bool)
+        f["segment"] = np.zeros(0, dtype=np.int64)
+        n = 0
+    else:
+        f = chain_features(smp, vehicle)
+    return ScenarioFeatures(
+        name=plan["name"],
+        fy_fz=np.asarray(f["fy_fz"], dtype=float),
+        alpha=np.asarray(f["alpha"], dtype=float),
+        mu=np.asarray(res.truth["mu"][:n], dtype=float),
+        fz=np.asarray(f["fz"], dtype=float),
+        valid=np.asarray(f["valid"], dtype=bool),
+        segment=np.asarray(f["segment"], dtype=np.int64),
+        sat_true=np.abs(res.truth["fy"][:n]) / np.maximum(res.truth["mu"][:n] * res.truth["fz"][:n], 1.0),
+    )
 
 
 def simulate_features(plans: list[dict[str, Any]], progress: bool = True, workers: int = 1) -> list[ScenarioFeatures]:
-    """Simulate the plans (the simulator's compiled model) and run the estimator chain on their bus signals."""
-    if workers <= 1 or len(plans) < 2 * workers:
-        return _simulate_chunk(plans, progress)
-    import multiprocessing as mp
+    """Simulate the plans (the simulator's compiled model) and run the estimator chain on their bus signals, over
+    `workers` processes (trfcd.training.parallel.fork_map); the features come back in the plans' order."""
+    from trfcd.params import load_vehicle
+    from trfcd.training.parallel import fork_map
 
-    chunks = [plans[i::workers] for i in range(workers)]
-    ctx = mp.get_context("fork")
-    with ctx.Pool(workers) as pool:
-        parts = pool.map(_simulate_chunk_star, [(c, progress and i == 0) for i, c in enumerate(chunks)])
-    out: list[ScenarioFeatures | None] = [None] * len(plans)
-    for i, part in enumerate(parts):
-        for j, f in enumerate(part):
-            out[i + j * workers] = f
-    return [f for f in out if f is not None]
-
-
-def _simulate_chunk_star(args: tuple[list[dict[str, Any]], bool]) -> list[ScenarioFeatures]:
-    return _simulate_chunk(*args)
+    vehicle = load_vehicle()  # the estimator's data sheet (the simulated car is perturbed by the scenario)
+    with quiet_spin_outs():
+        return fork_map(
+            lambda plan: _simulate_one(plan, vehicle), plans, workers, "simulate+chain" if progress else None
+        )

@@ -78,18 +78,14 @@ def record_validation_runs(
     """Simulate the plans and run the full estimator (the card's fusion and arbiter tuning off: defaults), over
     `workers` processes; the runs come back in the plans' order."""
     from trfcd.params import load_vehicle
+    from trfcd.training.dataset import quiet_spin_outs
     from trfcd.training.parallel import fork_map
 
     vehicle = load_vehicle()
-    sim_log = logging.getLogger("sim_bridge.simulate")
-    level = sim_log.level
-    sim_log.setLevel(logging.WARNING)  # spin-outs are expected in generated runs and cut (as in the data set)
-    try:
+    with quiet_spin_outs():
         runs = fork_map(
             lambda plan: _record(model_path, plan, vehicle), plans, workers, "validation runs" if progress else None
         )
-    finally:
-        sim_log.setLevel(level)
     return [r for r in runs if r is not None]
 
 

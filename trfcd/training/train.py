@@ -140,8 +140,8 @@ class FullBatchLoss:
 
     Hand-written rather than autograd: the L-BFGS closure is nearly all of the training time, and autograd keeps
     and walks a separate (n, hidden) buffer for each op (addmm, tanh, the output layer, the residual). This does
-    the same arithmetic in place on one (n, hidden) buffer: 0.13 s per call against 0.19 s for 185k windows x 202
-    inputs x 50 hidden on this machine, float64, 2 threads. It equals autograd's loss and gradient to rounding
+    the same arithmetic in place on one (n, hidden) buffer: 0.13-0.14 s per call against 0.19-0.20 s for 185k
+    windows x 202 inputs x 50 hidden on this machine, float64, 2 threads (benchmarks/lbfgs_closure.py). It equals autograd's loss and gradient to rounding
     (tests/test_training.py).
 
     Model: Sequential(Linear(n_in, hidden), Tanh(), Linear(hidden, 1)); x (n, n_in), y (n,), w (n,) weights.

@@ -1,0 +1,64 @@
+"""The L-BFGS closure of `trfcd train`: the hand-written full-batch loss and gradient (train.FullBatchLoss) against
+the same loss through autograd, on the default recipe's training windows, per call.
+
+    .venv/bin/python benchmarks/lbfgs_closure.py [--calls 5] [--threads 2]
+
+Uses the recipe's cached features (out/cache; any entry of the recipe, the features do not depend on the NLS,
+the TDNN or the arbiter), simulated first if there is none (about 70 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calls", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    from trfcd.training import dataset as ds
+    from trfcd.training import train as tr
+
+    torch = tr._setup_torch(0, args.threads)
+    recipe = ds.DatasetRecipe()
+    data = ds.build_dataset(recipe, progress=False, reuse_stale_cache=True)
+    data = data.subset(~data.mirrored)
+    tr_rows = data.split == 0
+    x = tr.canonicalise(data.x, True, recipe.inputs)
+    norm = tr.fit_normalisation(x[tr_rows], data.y[tr_rows], recipe.inputs)
+    xt = torch.from_numpy(np.ascontiguousarray(((x - norm.x_offset) / norm.x_scale)[tr_rows]))
+    yt = torch.from_numpy(np.ascontiguousarray(((data.y - norm.y_offset) / norm.y_scale)[tr_rows]))
+    w = np.asarray(data.weight, dtype=float)[tr_rows]
+    wt = torch.from_numpy(w / w.mean())
+    cfg = tr.TrainConfig()
+    dt = torch.float64
+    model = torch.nn.Sequential(
+        torch.nn.Linear(xt.shape[1], cfg.hidden, dtype=dt), torch.nn.Tanh(), torch.nn.Linear(cfg.hidden, 1, dtype=dt)
+    )
+
+    def autograd() -> None:
+        model.zero_grad()
+        out = model(xt).squeeze(-1)
+        loss = torch.sum(wt * (out - yt) ** 2) / torch.sum(wt)
+        loss = loss + cfg.weight_decay * (model[0].weight.pow(2).sum() + model[2].weight.pow(2).sum())
+        loss.backward()
+
+    by_hand = tr.FullBatchLoss(model, xt, yt, wt, cfg.weight_decay)
+    sys.stdout.write(f"{xt.shape[0]} training windows x {xt.shape[1]} inputs, {cfg.hidden} hidden, float64, ")
+    sys.stdout.write(f"{args.threads} threads\n")
+    for name, fn in (("autograd", autograd), ("FullBatchLoss", by_hand), ("autograd", autograd)):
+        fn()  # warm-up
+        t0 = time.perf_counter()
+        for _ in range(args.calls):
+            fn()
+        sys.stdout.write(f"  {name:>14}: {(time.perf_counter() - t0) / args.calls:.3f} s per call\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
