@@ -36,10 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(default_model_path()), help="weights files, comma-separated")
     ap.add_argument("--near-limit-share", type=float, default=ds.DatasetRecipe().near_limit_share)
+    ap.add_argument("--tire-spread", type=float, default=ds.DatasetRecipe().tire_spread)
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
-    recipe = dataclasses.replace(ds.DatasetRecipe(), near_limit_share=args.near_limit_share)
+    recipe = dataclasses.replace(
+        ds.DatasetRecipe(), near_limit_share=args.near_limit_share, tire_spread=args.tire_spread
+    )
     plans = ds.generate_plans(recipe)
     splits = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
     test = [p for p, s in zip(plans, splits) if s == 2]

@@ -114,6 +114,33 @@ def test_generator_is_deterministic_and_never_uses_the_paper_scenarios():
     assert {-1.0, 1.0} <= signs
 
 
+def test_tire_spread_widens_the_same_tires_and_keeps_the_default_recipe():
+    base = ds.DatasetRecipe(n_scenarios=40, seed=3)
+    wide = ds.DatasetRecipe(n_scenarios=40, seed=3, tire_spread=2.0)
+    assert base.key() == ds.DatasetRecipe(n_scenarios=40, seed=3, tire_spread=1.0).key()
+    assert wide.key() != base.key()
+    a, b = ds.generate_plans(base), ds.generate_plans(wide)
+    nominal = {"C": 1.30, "E": -0.5, "stiffness_c1": 15.0}
+    relative = {"C": True, "E": False, "stiffness_c1": True}
+    n_tires = 0
+    for pa, pb in zip(a, b):
+        # the same scenario (manoeuvre, speed, road, body), only the tire's departure from the data sheet doubled
+        for key in ("kind", "speed_m_s", "steer_table", "mu", "seed"):
+            assert pa[key] == pb[key]
+        assert pa["vehicle"]["body"] == pb["vehicle"]["body"]
+        assert ("tire" in pa["vehicle"]) == ("tire" in pb["vehicle"])
+        if "tire" not in pa["vehicle"]:
+            continue
+        n_tires += 1
+        for name, nom in nominal.items():
+            da, db = pa["vehicle"]["tire"]["lateral"][name] - nom, pb["vehicle"]["tire"]["lateral"][name] - nom
+            tol = 2e-4 * (nom if relative[name] else 1.0)  # each factor is rounded to 4 decimals
+            assert db == pytest.approx(2.0 * da, abs=tol)
+            half = ds.TIRE_SPREAD[name] * 2.0 * (abs(nom) if relative[name] else 1.0)
+            assert abs(db) <= half + tol
+    assert n_tires >= 10
+
+
 def test_generated_scenarios_are_valid_simulator_input():
     scenario = pytest.importorskip("sim_bridge.scenario")
     for seed in (0, 2, 3):

@@ -56,6 +56,7 @@ class DatasetRecipe:
     max_steer_rad: float = math.radians(26.0)
     perturb_vehicle: bool = True
     near_limit_share: float = 0.85  # share of scenarios driven at or past the limit (demand ratio 0.6-1.6)
+    tire_spread: float = 1.0  # width of the simulated tires' perturbation, in units of TIRE_SPREAD (_vehicle_overrides)
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
     # so they are not part of the cache key
@@ -65,6 +66,8 @@ class DatasetRecipe:
         d = asdict(self)
         d.pop("workers")
         d.pop("inputs")
+        if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
+            d.pop("tire_spread")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -305,11 +308,16 @@ MANOEUVRES = ("constant", "ramp", "ramp_down", "sine", "slalom", "lane_change", 
 MANOEUVRE_P = (0.40, 0.14, 0.03, 0.10, 0.07, 0.07, 0.16, 0.03)
 
 
-def _vehicle_overrides(rng: np.random.Generator) -> dict[str, Any]:
+TIRE_SPREAD = {"C": 0.05, "E": 0.25, "stiffness_c1": 0.08}  # half-widths at tire_spread 1: C, c1 relative; E absolute
+
+
+def _vehicle_overrides(rng: np.random.Generator, tire_spread: float = 1.0) -> dict[str, Any]:
     """Perturb the simulated car away from the data sheet the estimator uses (nested vehicle.toml keys).
 
     Body (mass, CG height, inertias) always; the tire's Magic Formula shape (C, E, cornering stiffness c1) in half
-    the scenarios, by amounts a real tire differs from its data sheet (wear, pressure, temperature).
+    the scenarios, by amounts a real tire differs from its data sheet (wear, pressure, temperature): TIRE_SPREAD
+    times `tire_spread`. The random draws do not depend on `tire_spread`, so two spreads give the same scenarios
+    with their tires further from or closer to the data sheet.
     """
 
     def f(lo: float, hi: float) -> float:
@@ -325,8 +333,13 @@ def _vehicle_overrides(rng: np.random.Generator) -> dict[str, Any]:
         },
     }
     if rng.random() < 0.5:
+        c, e, k = (TIRE_SPREAD[n] * tire_spread for n in ("C", "E", "stiffness_c1"))
         out["tire"] = {
-            "lateral": {"C": 1.30 * f(0.95, 1.05), "E": -0.5 + f(-0.25, 0.25), "stiffness_c1": 15.0 * f(0.92, 1.08)}
+            "lateral": {
+                "C": 1.30 * f(1.0 - c, 1.0 + c),
+                "E": -0.5 + f(-e, e),
+                "stiffness_c1": 15.0 * f(1.0 - k, 1.0 + k),
+            }
         }
     return out
 
@@ -355,7 +368,7 @@ def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe)
         "mu": mu_wheels,
         "seed": int(rng.integers(0, 2**31 - 1)),
         "noise_scale": float(np.round(rng.uniform(0.7, 1.5), 3)),
-        "vehicle": _vehicle_overrides(rng) if recipe.perturb_vehicle else {},
+        "vehicle": _vehicle_overrides(rng, recipe.tire_spread) if recipe.perturb_vehicle else {},
         "kind": kind,
         "mu_mode": mu_mode,
         "rho": rho,

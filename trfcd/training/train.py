@@ -18,6 +18,7 @@ import logging
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -383,9 +384,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
     parser.add_argument(
         "--near-limit-share",
-        type=float,
+        type=_bounded(0.0, 1.0),
         default=d.near_limit_share,
         help="share of scenarios driven at or past the limit (demand ratio 0.6-1.6; the rest 0.3-0.6)",
+    )
+    parser.add_argument(
+        "--tire-spread",
+        type=_bounded(0.0, 4.0),
+        default=d.tire_spread,
+        help="width of the simulated tires' departure from the data sheet (1: C +-5 %%, E +-0.25, c1 +-8 %%)",
     )
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE_DIR, help="dataset cache folder")
     parser.add_argument("--no-cache", action="store_true", help="regenerate the data set even if cached")
@@ -420,6 +427,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _bounded(lo: float, hi: float) -> Callable[[str], float]:
+    """An argparse type: a number in [lo, hi]."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}], got {text}")
+        return v
+
+    return parse
+
+
 def _inputs_arg(text: str) -> tuple[str, ...]:
     blocks = tuple(b.strip() for b in text.split(",") if b.strip())
     try:
@@ -443,6 +465,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         inputs=args.inputs,
         near_limit_share=args.near_limit_share,
+        tire_spread=args.tire_spread,
     )
     data = ds.build_dataset(
         recipe,
