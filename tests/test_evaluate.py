@@ -149,3 +149,23 @@ def test_bus_path_gives_the_same_estimates_as_samples(tmp_path, tiny_model):
     assert np.allclose(a.fz, b.fz, atol=1e-6) and np.allclose(a.alpha, b.alpha, atol=1e-9, equal_nan=True)
     assert np.allclose(a.mu["tdnn"], b.mu["tdnn"], atol=1e-9, equal_nan=True)
     assert np.array_equal(a.status, b.status)
+
+
+@pytest.mark.slow
+def test_evaluate_drives_and_configures_the_car_of_the_vehicle_file(tmp_path, tiny_model):
+    from trfcd.params import DEFAULT_VEHICLE_FILE
+
+    scen = tmp_path / "short_left_turn.toml"
+    scen.write_text(SHORT)
+    text = DEFAULT_VEHICLE_FILE.read_text()
+    assert "mass_kg = 1100.0" in text
+    car = tmp_path / "heavy.toml"
+    car.write_text(text.replace("mass_kg = 1100.0", "mass_kg = 1400.0"))
+    loads = {}
+    for label, vehicle in (("default", None), ("heavy", car)):
+        _, runs, _ = ev.evaluate([str(scen)], model_path=tiny_model, progress=False, vehicle_file=vehicle)
+        fz = runs[0].fz[50:100].sum(axis=1)  # the observer's four loads add up to the car's weight
+        loads[label] = float(np.nanmean(fz))
+    g = 9.81
+    assert loads["default"] == pytest.approx(1100 * g, rel=0.03)
+    assert loads["heavy"] == pytest.approx(1400 * g, rel=0.03)  # the file's car was simulated

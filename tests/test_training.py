@@ -114,6 +114,39 @@ def test_generator_is_deterministic_and_never_uses_the_paper_scenarios():
     assert {-1.0, 1.0} <= signs
 
 
+def test_a_recipe_for_another_car_perturbs_that_car(tmp_path):
+    from trfcd.params import DEFAULT_VEHICLE_FILE
+
+    text = DEFAULT_VEHICLE_FILE.read_text()
+    assert "mass_kg = 1100.0" in text and "stiffness_c1 = 15.0" in text and "b_m = 1.9" in text
+    car = tmp_path / "car.toml"
+    car.write_text(
+        text.replace("mass_kg = 1100.0", "mass_kg = 1500.0")
+        .replace("stiffness_c1 = 15.0", "stiffness_c1 = 18.0")
+        .replace("b_m = 1.9", "b_m = 2.4")
+    )
+    default = ds.generate_plans(ds.DatasetRecipe(n_scenarios=30, seed=2))
+    other = ds.generate_plans(ds.DatasetRecipe(n_scenarios=30, seed=2, vehicle_file=str(car)))
+    n_tires, steer = 0, []
+    for pd, po in zip(default, other):
+        assert pd["kind"] == po["kind"] and pd["mu"] == po["mu"]  # the same draws
+        assert po["vehicle"]["body"]["mass_kg"] == pytest.approx(pd["vehicle"]["body"]["mass_kg"] * 1500 / 1100)
+        if "tire" in po["vehicle"]:
+            n_tires += 1
+            k = po["vehicle"]["tire"]["lateral"]["stiffness_c1"] / pd["vehicle"]["tire"]["lateral"]["stiffness_c1"]
+            assert k == pytest.approx(18.0 / 15.0)
+        if pd["kind"] == "constant":
+            steer.append([max(abs(d) for _, d in p["steer_table"]) for p in (pd, po)])
+    steer = np.array(steer)  # the same lateral demand needs more steer on the longer wheelbase (up to the cap)
+    assert (steer[:, 1] >= steer[:, 0]).all() and (steer[:, 1] > steer[:, 0]).sum() >= 3
+    assert n_tires >= 5
+    # the cache entry is named by the car's parameters, not by where its file lies
+    moved = tmp_path / "moved.toml"
+    moved.write_bytes(car.read_bytes())
+    key = ds.DatasetRecipe(vehicle_file=str(car)).key()
+    assert key == ds.DatasetRecipe(vehicle_file=str(moved)).key() != ds.DatasetRecipe().key()
+
+
 def test_tire_spread_widens_the_same_tires_and_keeps_the_default_recipe():
     base = ds.DatasetRecipe(n_scenarios=40, seed=3)
     wide = ds.DatasetRecipe(n_scenarios=40, seed=3, tire_spread=2.0)

@@ -262,14 +262,22 @@ def _samples_from_bus(result: Any) -> list[Any]:
 
 
 def run_chain(
-    scenario: Any, result: Any, model: Any, bus: bool = False, card: dict[str, Any] | None = None
+    scenario: Any,
+    result: Any,
+    model: Any,
+    bus: bool = False,
+    card: dict[str, Any] | None = None,
+    vehicle: Any = None,
 ) -> ChainRun:
-    """The full estimator (TDNN + Dugoff NLS, with a Brush NLS beside it) over one simulated scenario."""
+    """The full estimator (TDNN + Dugoff NLS, with a Brush NLS beside it) over one simulated scenario.
+
+    vehicle: the estimator's data sheet (default configs/vehicle.toml); never the scenario's overrides."""
     from sim_bridge.frames import samples
     from trfcd.estimation.pipeline import Estimator
     from trfcd.params import load_vehicle
 
-    vehicle = load_vehicle()  # the estimator knows only the data sheet, never the scenario's overrides
+    if vehicle is None:
+        vehicle = load_vehicle()
     sim_vehicle = result.vehicle
     smp = _samples_from_bus(result) if bus else samples(result)
     spin_s = (getattr(result, "meta", None) or {}).get("spin_s")
@@ -320,8 +328,12 @@ def evaluate(
     generalisation: bool = False,
     bus: bool = False,
     progress: bool = True,
+    vehicle_file: Path | None = None,
 ) -> tuple[dict[str, Any], list[ChainRun], dict[str, Any]]:
-    """Simulate, run, score. Returns (the DESIGN.md report + extras, the runs, the model card)."""
+    """Simulate, run, score. Returns (the DESIGN.md report + extras, the runs, the model card).
+
+    vehicle_file: the car's data sheet (default configs/vehicle.toml): the estimator's parameters, and the car
+    each scenario's [vehicle] overrides apply to."""
     from sim_bridge.simulate import simulate_batch
     from trfcd.estimation.tdnn import TdnnModel
     from trfcd.training.export import default_model_path, read_card
@@ -331,15 +343,18 @@ def evaluate(
         raise TrfcdError(f"{path}: model file not found (train one with `trfcd train`)")
     model = TdnnModel.load(path)
     card = read_card(path)
+    from trfcd.params import load_vehicle
+
+    vehicle = load_vehicle(vehicle_file)
     scenarios = _load_scenarios(scenario_names, generalisation)
-    results = simulate_batch(scenarios, progress=progress)
+    results = simulate_batch(scenarios, vehicle, progress=progress)
     runs = []
     from tqdm import tqdm
 
     for sc, res in tqdm(
         list(zip(scenarios, results)), desc="evaluate", unit="scenario", disable=not progress, leave=False
     ):
-        runs.append(run_chain(sc, res, model, bus=bus, card=card))
+        runs.append(run_chain(sc, res, model, bus=bus, card=card, vehicle=vehicle))
     report: dict[str, Any] = {"scenarios": {r.name: scenario_report(r) for r in runs}}
     # beside the contract: the TDNN on its latest window alone, without the fusion over time
     report["tdnn_window_rms"] = {
@@ -474,6 +489,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--generalisation", action="store_true", help="add unseen manoeuvres, speeds, seeds, mu and vehicle"
     )
     parser.add_argument("--only", action="store_true", help="evaluate only the SCENARIOs given (not the paper's)")
+    parser.add_argument(
+        "--vehicle",
+        type=Path,
+        metavar="FILE",
+        help="the car's data sheet (default configs/vehicle.toml): the estimator's, and the car the scenarios drive",
+    )
     parser.add_argument("--bus", action="store_true", help="go through DBC-encoded CAN frames and the decoder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -489,6 +510,7 @@ def run(args: argparse.Namespace) -> int:
         generalisation=args.generalisation,
         bus=args.bus,
         progress=not args.no_progress and not args.json,
+        vehicle_file=args.vehicle,
     )
     if args.plots:
         paths = write_plots(Path(args.plots), runs, card, report)

@@ -23,11 +23,14 @@ import os
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from trfcd.estimation.tdnn import INPUT_BLOCKS, PARTNER, input_layout, odd_columns
+
+if TYPE_CHECKING:
+    from trfcd.params import VehicleParams
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +60,7 @@ class DatasetRecipe:
     perturb_vehicle: bool = True
     near_limit_share: float = 0.85  # share of scenarios driven at or past the limit (demand ratio 0.6-1.6)
     tire_spread: float = 1.0  # width of the simulated tires' perturbation, in units of TIRE_SPREAD (_vehicle_overrides)
+    vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
     # so they are not part of the cache key
@@ -68,6 +72,10 @@ class DatasetRecipe:
         d.pop("inputs")
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
+        if d["vehicle_file"]:  # the car, by its parameters (the file may move)
+            d["vehicle_file"] = hashlib.sha256(Path(d["vehicle_file"]).read_bytes()).hexdigest()[:16]
+        else:
+            d.pop("vehicle_file")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -311,8 +319,15 @@ MANOEUVRE_P = (0.40, 0.14, 0.03, 0.10, 0.07, 0.07, 0.16, 0.03)
 TIRE_SPREAD = {"C": 0.05, "E": 0.25, "stiffness_c1": 0.08}  # half-widths at tire_spread 1: C, c1 relative; E absolute
 
 
-def _vehicle_overrides(rng: np.random.Generator, tire_spread: float = 1.0) -> dict[str, Any]:
-    """Perturb the simulated car away from the data sheet the estimator uses (nested vehicle.toml keys).
+def recipe_vehicle(recipe: DatasetRecipe) -> VehicleParams:
+    """The data sheet of the recipe's car: the estimator's parameters, and the nominal car the scenarios perturb."""
+    from trfcd.params import load_vehicle
+
+    return load_vehicle(recipe.vehicle_file or None)
+
+
+def _vehicle_overrides(rng: np.random.Generator, base: VehicleParams, tire_spread: float = 1.0) -> dict[str, Any]:
+    """Perturb the simulated car away from the data sheet `base` the estimator uses (nested vehicle.toml keys).
 
     Body (mass, CG height, inertias) always; the tire's Magic Formula shape (C, E, cornering stiffness c1) in half
     the scenarios, by amounts a real tire differs from its data sheet (wear, pressure, temperature): TIRE_SPREAD
@@ -323,29 +338,33 @@ def _vehicle_overrides(rng: np.random.Generator, tire_spread: float = 1.0) -> di
     def f(lo: float, hi: float) -> float:
         return float(np.round(rng.uniform(lo, hi), 4))
 
+    body, lat = base.body, base.tire.lateral
     out: dict[str, Any] = {
         "body": {
-            "mass_kg": 1100.0 * f(*MASS_SCALE_RANGE),
-            "cg_height_m": 0.5 * f(0.85, 1.2),
-            "izz_kg_m2": 1350.0 * f(0.85, 1.15),
-            "ixx_kg_m2": 337.5 * f(0.85, 1.15),
-            "iyy_kg_m2": 1350.0 * f(0.85, 1.15),
+            "mass_kg": body.mass_kg * f(*MASS_SCALE_RANGE),
+            "cg_height_m": body.cg_height_m * f(0.85, 1.2),
+            "izz_kg_m2": body.izz_kg_m2 * f(0.85, 1.15),
+            "ixx_kg_m2": body.ixx_kg_m2 * f(0.85, 1.15),
+            "iyy_kg_m2": body.iyy_kg_m2 * f(0.85, 1.15),
         },
     }
     if rng.random() < 0.5:
         c, e, k = (TIRE_SPREAD[n] * tire_spread for n in ("C", "E", "stiffness_c1"))
         out["tire"] = {
             "lateral": {
-                "C": 1.30 * f(1.0 - c, 1.0 + c),
-                "E": -0.5 + f(-e, e),
-                "stiffness_c1": 15.0 * f(1.0 - k, 1.0 + k),
+                "C": lat.C * f(1.0 - c, 1.0 + c),
+                "E": lat.E + f(-e, e),
+                "stiffness_c1": lat.stiffness_c1 * f(1.0 - k, 1.0 + k),
             }
         }
     return out
 
 
-def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe) -> tuple[dict[str, Any], str]:
-    """One random training scenario as a plain description (converted to the simulator's format by to_sim_dict)."""
+def random_scenario(
+    rng: np.random.Generator, index: int, recipe: DatasetRecipe, base: VehicleParams
+) -> tuple[dict[str, Any], str]:
+    """One random training scenario of the car `base` as a plain description (converted to the simulator's format
+    by to_sim_dict)."""
     T = recipe.duration_s
     kind = str(rng.choice(MANOEUVRES, p=MANOEUVRE_P))
     mu_wheels, mu_mode = _mu_profile(rng, T)
@@ -357,7 +376,8 @@ def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe)
     rho = float(rng.uniform(0.6, 1.6) if rng.random() < recipe.near_limit_share else rng.uniform(0.3, 0.6))
     if kind == "straight":
         rho = 0.0
-    amp = min(_steer_demand(rng, mu_front, speed, 3.4, rho), recipe.max_steer_rad) if rho > 0 else 0.0
+    wheelbase = base.body.wheelbase_m
+    amp = min(_steer_demand(rng, mu_front, speed, wheelbase, rho), recipe.max_steer_rad) if rho > 0 else 0.0
     table = _steer_table(rng, kind, T, amp)
     turn = -1.0 if rng.random() < 0.5 else 1.0  # negative steer = left turn
     plan = {
@@ -368,7 +388,7 @@ def random_scenario(rng: np.random.Generator, index: int, recipe: DatasetRecipe)
         "mu": mu_wheels,
         "seed": int(rng.integers(0, 2**31 - 1)),
         "noise_scale": float(np.round(rng.uniform(0.7, 1.5), 3)),
-        "vehicle": _vehicle_overrides(rng, recipe.tire_spread) if recipe.perturb_vehicle else {},
+        "vehicle": _vehicle_overrides(rng, base, recipe.tire_spread) if recipe.perturb_vehicle else {},
         "kind": kind,
         "mu_mode": mu_mode,
         "rho": rho,
@@ -401,7 +421,8 @@ def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
 def generate_plans(recipe: DatasetRecipe) -> list[dict[str, Any]]:
     """The recipe's scenarios, deterministic for its seed."""
     rng = np.random.default_rng(recipe.seed)
-    return [random_scenario(rng, i, recipe)[0] for i in range(recipe.n_scenarios)]
+    base = recipe_vehicle(recipe)
+    return [random_scenario(rng, i, recipe, base)[0] for i in range(recipe.n_scenarios)]
 
 
 def split_scenarios(n: int, fractions: Sequence[float], seed: int) -> np.ndarray:
@@ -570,7 +591,7 @@ def build_dataset(
         if simulate_fn is not None:
             feats = simulate_fn(plans, progress)
         else:
-            feats = simulate_features(plans, progress, workers=recipe.workers)
+            feats = simulate_features(plans, progress, workers=recipe.workers, vehicle=recipe_vehicle(recipe))
         if cache_file is not None:
             save_features(cache_file, feats)
     data = windows_from_features(feats, recipe, splits)
@@ -701,7 +722,7 @@ def _simulate_one(plan: dict[str, Any], vehicle: Any) -> ScenarioFeatures:
     from sim_bridge.simulate import simulate
 
     sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
-    res = simulate(sc)
+    res = simulate(sc, vehicle)
     n = usable_cycles(res.truth)
     smp = samples(res)[:n]
     if n < 60:
@@ -723,13 +744,19 @@ def _simulate_one(plan: dict[str, Any], vehicle: Any) -> ScenarioFeatures:
     )
 
 
-def simulate_features(plans: list[dict[str, Any]], progress: bool = True, workers: int = 1) -> list[ScenarioFeatures]:
+def simulate_features(
+    plans: list[dict[str, Any]], progress: bool = True, workers: int = 1, vehicle: VehicleParams | None = None
+) -> list[ScenarioFeatures]:
     """Simulate the plans (the simulator's compiled model) and run the estimator chain on their bus signals, over
-    `workers` processes (trfcd.training.parallel.fork_map); the features come back in the plans' order."""
+    `workers` processes (trfcd.training.parallel.fork_map); the features come back in the plans' order.
+
+    vehicle: the car's data sheet (default configs/vehicle.toml): the estimator's parameters, and the nominal car
+    that each plan's [vehicle] overrides perturb."""
     from trfcd.params import load_vehicle
     from trfcd.training.parallel import fork_map
 
-    vehicle = load_vehicle()  # the estimator's data sheet (the simulated car is perturbed by the scenario)
+    if vehicle is None:
+        vehicle = load_vehicle()
     with quiet_spin_outs():
         return fork_map(
             lambda plan: _simulate_one(plan, vehicle), plans, workers, "simulate+chain" if progress else None

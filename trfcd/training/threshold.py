@@ -73,15 +73,17 @@ class ValidationRun:
 
 
 def record_validation_runs(
-    model_path: Path, plans: list[dict[str, Any]], progress: bool = False, workers: int = 1
+    model_path: Path, plans: list[dict[str, Any]], progress: bool = False, workers: int = 1, vehicle: Any = None
 ) -> list[ValidationRun]:
     """Simulate the plans and run the full estimator (the card's fusion and arbiter tuning off: defaults), over
-    `workers` processes; the runs come back in the plans' order."""
+    `workers` processes; the runs come back in the plans' order. vehicle: the car's data sheet (default
+    configs/vehicle.toml), the estimator's parameters and the nominal car of the plans."""
     from trfcd.params import load_vehicle
     from trfcd.training.dataset import quiet_spin_outs
     from trfcd.training.parallel import fork_map
 
-    vehicle = load_vehicle()
+    if vehicle is None:
+        vehicle = load_vehicle()
     with quiet_spin_outs():
         runs = fork_map(
             lambda plan: _record(model_path, plan, vehicle), plans, workers, "validation runs" if progress else None
@@ -99,7 +101,7 @@ def _record(model_path: Path, plan: dict[str, Any], vehicle: Any) -> ValidationR
     from trfcd.training.dataset import to_sim_dict, usable_cycles
 
     sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
-    res = simulate(sc)
+    res = simulate(sc, vehicle)
     n = usable_cycles(res.truth)
     if n < 100:
         return None
@@ -118,12 +120,12 @@ def validation_runs(
     model_path: Path, recipe: Any, progress: bool = False, max_scenarios: int = 60
 ) -> list[ValidationRun]:
     """The recipe's validation scenarios (never the test split, never the paper's) through the estimator."""
-    from trfcd.training.dataset import generate_plans, split_scenarios
+    from trfcd.training.dataset import generate_plans, recipe_vehicle, split_scenarios
 
     plans = generate_plans(recipe)
     splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
     val = [p for p, s in zip(plans, splits) if s == 1][:max_scenarios]
-    return record_validation_runs(model_path, val, progress, workers=recipe.workers)
+    return record_validation_runs(model_path, val, progress, workers=recipe.workers, vehicle=recipe_vehicle(recipe))
 
 
 def replay(

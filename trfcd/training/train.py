@@ -394,6 +394,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=d.tire_spread,
         help="width of the simulated tires' departure from the data sheet (1: C +-5 %%, E +-0.25, c1 +-8 %%)",
     )
+    parser.add_argument(
+        "--vehicle",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the car's data sheet, vehicle.toml format (default configs/vehicle.toml): the estimator's parameters "
+        "and the nominal car the training scenarios perturb",
+    )
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE_DIR, help="dataset cache folder")
     parser.add_argument("--no-cache", action="store_true", help="regenerate the data set even if cached")
     parser.add_argument(
@@ -413,6 +421,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
     parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
+    parser.add_argument(
+        "--patience", type=int, default=c.patience, help="L-BFGS steps without a better validation mse before stopping"
+    )
     parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
     parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -466,7 +477,9 @@ def run(args: argparse.Namespace) -> int:
         inputs=args.inputs,
         near_limit_share=args.near_limit_share,
         tire_spread=args.tire_spread,
+        vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
+    ds.recipe_vehicle(recipe)  # a bad vehicle file fails here, in one line, before any simulation
     data = ds.build_dataset(
         recipe,
         cache_dir=None if args.no_cache else args.cache,
@@ -480,6 +493,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         adam_epochs=args.adam_epochs,
         lbfgs_iters=args.lbfgs_iters,
+        patience=args.patience,
         time_budget_s=args.time_budget,
         weight_decay=args.weight_decay,
     )
