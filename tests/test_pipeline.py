@@ -440,3 +440,45 @@ def test_a_car_outside_the_trained_mass_range_lowers_the_tdnn_confidence(caplog)
     caplog.clear()
     Estimator(VEHICLE, model=model).run(drive(1100.0))  # the data-sheet car: no warning
     assert not [r for r in caplog.records if "training range" in r.getMessage()]
+
+
+def test_a_net_trained_for_another_car_lowers_the_tdnn_confidence(caplog, tmp_path):
+    """The card's data.vehicle.digest names the data sheet the net was trained for: configured for another car,
+    the estimator logs it once and keeps the TDNN's estimates at fallback_factor of their confidence."""
+    import json
+    import logging
+    import shutil
+
+    sim = pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples as sim_samples
+    from sim_bridge.scenario import scenario_from_dict
+    from trfcd.params import vehicle_digest
+    from trfcd.training.export import default_model_path
+
+    shipped = default_model_path()
+    assert json.loads(shipped.with_suffix(".json").read_text())["data"]["vehicle"]["digest"] == vehicle_digest(VEHICLE)
+    other = tmp_path / "other.npz"
+    shutil.copy(shipped, other)
+    card = json.loads(shipped.with_suffix(".json").read_text())
+    card["data"]["vehicle"]["digest"] = "0123456789abcdef"
+    other.with_suffix(".json").write_text(json.dumps(card))
+    d = {
+        "duration_s": 5.0,
+        "speed_m_s": 10.0,
+        "seed": 4,
+        "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -12.0},
+        "mu": {"all": 0.6},
+    }
+    smp = sim_samples(sim.simulate(scenario_from_dict(d, name="turn")))
+    caplog.set_level(logging.WARNING, logger="trfcd.estimation.pipeline")
+    ref = Estimator(VEHICLE, model=shipped).run(smp)
+    assert not caplog.records
+    est = Estimator(VEHICLE, model=other)
+    out = est.run(smp)
+    warned = [r.getMessage() for r in caplog.records]
+    assert len(warned) == 1 and "trained for another car" in warned[0] and "0123456789abcdef" in warned[0]
+    np.testing.assert_array_equal(out["mu"], ref["mu"])
+    tdnn = (out["status"] == Status.TDNN) & (ref["confidence"] > 0)
+    assert tdnn[-100:].all()
+    f = est.arbiter_params.fallback_factor
+    np.testing.assert_allclose(out["confidence"][tdnn], f * ref["confidence"][tdnn], rtol=1e-12)

@@ -6,6 +6,9 @@ it, optionally with a scenario's overrides (so the simulated car can differ from
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -183,6 +186,12 @@ class VehicleParams:
 
 def vehicle_from_dict(data: dict[str, Any], *, file: str | Path = "<vehicle>") -> VehicleParams:
     return load_dataclass(VehicleParams, data, file=file)
+
+
+def vehicle_digest(vehicle: VehicleParams) -> str:
+    """A short hash of every parameter of a car's data sheet: a TDNN's card names the car it was trained for."""
+    text = json.dumps(dataclasses.asdict(vehicle), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def load_vehicle(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> VehicleParams:

@@ -24,9 +24,9 @@ Confidence (0..1) of a fresh estimate is the product of three factors, each in (
   window's residual and curvature (large when the window holds no saturated samples or the fit is poor);
 - agreement (TDNN published): 1 / (1 + (|mu_tdnn - mu_nls| / agree_ref)^2); in NLS_FALLBACK a fixed factor
   `fallback_factor` (the NLS carries its tire model's bias). A TDNN estimate for a car outside the net's training
-  range (the mass the observer weighs, against the model card's `input_ranges.mass_scale`) gets
-  `fallback_factor` on top: the net and the NLS then read the same forces of a car unlike the data sheet's, and
-  can agree and be wrong together.
+  range (the mass the observer weighs, against the model card's `input_ranges.mass_scale`), or from a net trained
+  for another car's data sheet (the card's `data.vehicle.digest`), gets `fallback_factor` on top: the net and the
+  NLS then read the same forces of a car unlike the one the net learned, and can agree and be wrong together.
 
 While a value is held, confidence = (confidence when it was last estimated) * exp(-age_s / hold_tau_s).
 """

@@ -47,7 +47,7 @@ from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
 from trfcd.estimation.slip import SlipAngles
 from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, PARTNER, TdnnModel, canonical_sign, card_path
 from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, Estimate, Sample, Status
-from trfcd.params import VehicleParams
+from trfcd.params import VehicleParams, vehicle_digest
 from trfcd.tomlconfig import load_dataclass
 
 log = logging.getLogger(__name__)
@@ -180,6 +180,7 @@ class Estimator:
             None if not ms else (m_nom * (float(ms[0]) - MASS_TOLERANCE), m_nom * (float(ms[1]) + MASS_TOLERANCE))
         )
         self._car_in_domain = True
+        self._same_car = self._trained_for(vehicle)
         self.features_only = False  # True: skip TDNN/NLS/arbiter (the training feature path)
         self.reset()
 
@@ -376,11 +377,33 @@ class Estimator:
             e.step(wa, wy, wz, af, excited, shifted=shifted)
         self._checked_push = push
 
-    def _car_check(self) -> bool:
-        """Whether the mass the observer weighs lies in the net's training range; logged when that changes."""
-        dom = self._dom_mass_kg
-        if dom is None:
+    def _trained_for(self, vehicle: VehicleParams) -> bool:
+        """Whether the net was trained for this car's data sheet (the card's data.vehicle digest; cards without
+        one: not checked). A net for another car is logged here, once; its confidence is scaled as for a car
+        outside its mass range (arbiter.py)."""
+        m = self.model
+        want = (((m.card or {}).get("data") or {}).get("vehicle") or {}).get("digest") if m is not None else None
+        if not want:
             return True
+        have = vehicle_digest(vehicle)
+        if have == want:
+            return True
+        log.warning(
+            "%s was trained for another car (data sheet %s) than the one configured (%s): its confidence is scaled "
+            "by %.2f; train a TDNN for this car with `trfcd train --vehicle FILE`",
+            m.path,
+            want,
+            have,
+            self.arbiter_params.fallback_factor,
+        )
+        return False
+
+    def _car_check(self) -> bool:
+        """Whether the net was trained for this car and the mass the observer weighs lies in its training range;
+        the mass is logged when that changes."""
+        dom = self._dom_mass_kg
+        if dom is None or not self._same_car:
+            return self._same_car
         mass = getattr(self.observer, "mass_kg", None)  # (a stand-in observer may not weigh the car)
         if mass is None:
             return True

@@ -182,6 +182,7 @@ class Dataset:
             "inputs": "estimator chain (EKF forces -> Fy/Fz, eq. 1 alpha -> 5 Hz low-pass), never simulator truth",
             "excluded_scenarios": list(EVALUATION_SCENARIOS),
             "source": self.source,
+            "vehicle": vehicle_card(self.recipe),
         }
 
 
@@ -324,6 +325,14 @@ def recipe_vehicle(recipe: DatasetRecipe) -> VehicleParams:
     from trfcd.params import load_vehicle
 
     return load_vehicle(recipe.vehicle_file or None)
+
+
+def vehicle_card(recipe: DatasetRecipe) -> dict[str, str]:
+    """The card's record of the car a net is trained for: its data sheet's file and parameter digest (the
+    estimator compares the digest with the car it is configured for)."""
+    from trfcd.params import vehicle_digest
+
+    return {"file": recipe.vehicle_file or "configs/vehicle.toml", "digest": vehicle_digest(recipe_vehicle(recipe))}
 
 
 def _vehicle_overrides(rng: np.random.Generator, base: VehicleParams, tire_spread: float = 1.0) -> dict[str, Any]:

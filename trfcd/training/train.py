@@ -598,6 +598,7 @@ def run_select_only(args: argparse.Namespace) -> int:
     recipe = ds.DatasetRecipe(**{k: tuple(v) if isinstance(v, list) else v for k, v in rec.items() if k in known})
     t1 = time.perf_counter()
     card.update(select_run_time_tuning(out, recipe, progress=not args.no_progress))
+    card["data"]["vehicle"] = ds.vehicle_card(recipe)  # cards older than the record get it
     # the training run's own timing stays as it was measured; the re-selection's time is kept beside it
     card.setdefault("timing_s", {})["select_only"] = time.perf_counter() - t1
     model.save(out, card)
