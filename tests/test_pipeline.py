@@ -400,26 +400,34 @@ def test_model_card_sets_the_fusion_and_the_estimator_fuses_the_windows(tmp_path
         Estimator(VEHICLE, model=bad, observer=TireObserver())
 
 
+def _steady_turn(duration_s: float, seed: int, vehicle: dict | None = None) -> list:
+    """The bus samples of a simulated 12 deg left turn at 10 m/s on mu 0.6 (the car: `vehicle` overrides)."""
+    sim = pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples as sim_samples
+    from sim_bridge.scenario import scenario_from_dict
+
+    d = {
+        "duration_s": duration_s,
+        "speed_m_s": 10.0,
+        "seed": seed,
+        "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -12.0},
+        "mu": {"all": 0.6},
+    }
+    if vehicle:
+        d["vehicle"] = vehicle
+    return sim_samples(sim.simulate(scenario_from_dict(d, name="turn")))
+
+
 def test_a_car_outside_the_trained_mass_range_lowers_the_tdnn_confidence(caplog):
     """The shipped card's input_ranges.mass_scale: a car the observer weighs 18 % above the data sheet (trained:
     x0.88-1.15) keeps its TDNN estimates, at fallback_factor of their confidence; logged once."""
     import logging
 
-    sim = pytest.importorskip("sim_bridge.simulate")
-    from sim_bridge.frames import samples as sim_samples
-    from sim_bridge.scenario import scenario_from_dict
+    pytest.importorskip("sim_bridge.simulate")
     from trfcd.training.export import default_model_path
 
     def drive(mass_kg):
-        d = {
-            "duration_s": 6.0,
-            "speed_m_s": 10.0,
-            "seed": 3,
-            "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -12.0},
-            "mu": {"all": 0.6},
-            "vehicle": {"body": {"mass_kg": mass_kg}},
-        }
-        return sim_samples(sim.simulate(scenario_from_dict(d, name="turn")))
+        return _steady_turn(6.0, 3, {"body": {"mass_kg": mass_kg}})
 
     model = TdnnModel.load(default_model_path())
     assert model.card["input_ranges"]["mass_scale"] == [0.88, 1.15]
@@ -449,9 +457,7 @@ def test_a_net_trained_for_another_car_lowers_the_tdnn_confidence(caplog, tmp_pa
     import logging
     import shutil
 
-    sim = pytest.importorskip("sim_bridge.simulate")
-    from sim_bridge.frames import samples as sim_samples
-    from sim_bridge.scenario import scenario_from_dict
+    pytest.importorskip("sim_bridge.simulate")
     from trfcd.params import vehicle_digest
     from trfcd.training.export import default_model_path
 
@@ -462,14 +468,7 @@ def test_a_net_trained_for_another_car_lowers_the_tdnn_confidence(caplog, tmp_pa
     card = json.loads(shipped.with_suffix(".json").read_text())
     card["data"]["vehicle"]["digest"] = "0123456789abcdef"
     other.with_suffix(".json").write_text(json.dumps(card))
-    d = {
-        "duration_s": 5.0,
-        "speed_m_s": 10.0,
-        "seed": 4,
-        "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -12.0},
-        "mu": {"all": 0.6},
-    }
-    smp = sim_samples(sim.simulate(scenario_from_dict(d, name="turn")))
+    smp = _steady_turn(5.0, 4)
     caplog.set_level(logging.WARNING, logger="trfcd.estimation.pipeline")
     ref = Estimator(VEHICLE, model=shipped).run(smp)
     assert not caplog.records
