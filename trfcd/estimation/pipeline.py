@@ -98,6 +98,9 @@ def _card_params(model: TdnnModel | None, key: str, cls: type[_P]) -> _P | None:
     return load_dataclass(cls, given, file=where, prefix=key)
 
 
+_WARNED_CARS: set[tuple[Any, str]] = set()  # (model path, configured car's digest) already logged
+
+
 class Estimator:
     """The per-cycle friction estimator for one vehicle (see the module doc).
 
@@ -379,8 +382,8 @@ class Estimator:
 
     def _trained_for(self, vehicle: VehicleParams) -> bool:
         """Whether the net was trained for this car's data sheet (the card's data.vehicle digest; cards without
-        one: not checked). A net for another car is logged here, once; its confidence is scaled as for a car
-        outside its mass range (arbiter.py)."""
+        one: not checked). A net for another car is logged here, once per process and car; its confidence is
+        scaled as for a car outside its mass range (arbiter.py)."""
         m = self.model
         want = (((m.card or {}).get("data") or {}).get("vehicle") or {}).get("digest") if m is not None else None
         if not want:
@@ -388,6 +391,9 @@ class Estimator:
         have = vehicle_digest(vehicle)
         if have == want:
             return True
+        if (m.path, have) in _WARNED_CARS:  # once per process: evaluation builds an estimator per scenario
+            return False
+        _WARNED_CARS.add((m.path, have))
         log.warning(
             "%s was trained for another car (data sheet %s) than the one configured (%s): its confidence is scaled "
             "by %.2f; train a TDNN for this car with `trfcd train --vehicle FILE`",
