@@ -481,3 +481,7 @@ def test_a_net_trained_for_another_car_lowers_the_tdnn_confidence(caplog, tmp_pa
     assert tdnn[-100:].all()
     f = est.arbiter_params.fallback_factor
     np.testing.assert_allclose(out["confidence"][tdnn], f * ref["confidence"][tdnn], rtol=1e-12)
+    caplog.clear()  # a second estimator for the same pair (evaluate builds one per scenario): not logged again
+    again = Estimator(VEHICLE, model=other).run(smp)
+    assert not caplog.records
+    np.testing.assert_array_equal(again["confidence"], out["confidence"])
