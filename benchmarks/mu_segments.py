@@ -4,7 +4,9 @@ Each segment runs from 1 s after a change of the true mu on the front wheels to 
 prints the true mu, the RMS error and the bias of the published TDNN estimate on fl and fr, and how close to
 its limit each front tire works there (truth |Fy| / (mu Fz), mean over the segment).
 
-    .venv/bin/python benchmarks/mu_segments.py [SCENARIO] [--model M.npz] [--settle 1.0]
+    .venv/bin/python benchmarks/mu_segments.py [SCENARIO] [--model M.npz] [--settle 1.0] [--vehicle CAR.toml]
+
+--vehicle: the car's data sheet, as `trfcd evaluate --vehicle` (the car driven and the estimator's parameters).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from sim_bridge.scenario import load_scenario
 from sim_bridge.simulate import simulate
 from trfcd.estimation.tdnn import TdnnModel
 from trfcd.evaluate import run_chain
+from trfcd.params import load_vehicle
 from trfcd.training.export import default_model_path
 
 
@@ -27,10 +30,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("scenario", nargs="?", default="constant_steer_case1")
     ap.add_argument("--model", default=str(default_model_path()))
     ap.add_argument("--settle", type=float, default=1.0, help="seconds skipped after each change of mu")
+    ap.add_argument("--vehicle", help="the car's data sheet (default configs/vehicle.toml)")
     args = ap.parse_args(argv)
+    vehicle = load_vehicle(args.vehicle)
     sc = load_scenario(args.scenario)
-    res = simulate(sc)
-    run = run_chain(sc, res, TdnnModel.load(args.model))
+    res = simulate(sc, vehicle)
+    run = run_chain(sc, res, TdnnModel.load(args.model), vehicle=vehicle)
     n = run.t.size
     t, mu, truth = run.t, run.mu["tdnn"][:, :2], run.mu_true[:, :2]
     fy = np.abs(np.asarray(res.truth["fy"], dtype=float)[:n, :2])
