@@ -140,9 +140,9 @@ def test_a_recipe_for_another_car_perturbs_that_car(tmp_path):
     steer = np.array(steer)  # the same lateral demand needs more steer on the longer wheelbase (up to the cap)
     assert (steer[:, 1] >= steer[:, 0]).all() and (steer[:, 1] > steer[:, 0]).sum() >= 3
     assert n_tires >= 5
-    # the cache entry is named by the car's parameters, not by where its file lies
+    # the cache entry is named by the car's parameters, not by where its file lies or what its comments say
     moved = tmp_path / "moved.toml"
-    moved.write_bytes(car.read_bytes())
+    moved.write_text("# the same car, another file, one more comment\n" + car.read_text())
     key = ds.DatasetRecipe(vehicle_file=str(car)).key()
     assert key == ds.DatasetRecipe(vehicle_file=str(moved)).key() != ds.DatasetRecipe().key()
 

@@ -336,6 +336,7 @@ def evaluate(
     each scenario's [vehicle] overrides apply to."""
     from sim_bridge.simulate import simulate_batch
     from trfcd.estimation.tdnn import TdnnModel
+    from trfcd.params import load_vehicle
     from trfcd.training.export import default_model_path, read_card
 
     path = Path(model_path) if model_path else default_model_path()
@@ -343,8 +344,6 @@ def evaluate(
         raise TrfcdError(f"{path}: model file not found (train one with `trfcd train`)")
     model = TdnnModel.load(path)
     card = read_card(path)
-    from trfcd.params import load_vehicle
-
     vehicle = load_vehicle(vehicle_file)
     scenarios = _load_scenarios(scenario_names, generalisation)
     results = simulate_batch(scenarios, vehicle, progress=progress)

@@ -72,8 +72,10 @@ class DatasetRecipe:
         d.pop("inputs")
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
-        if d["vehicle_file"]:  # the car, by its parameters (the file may move)
-            d["vehicle_file"] = hashlib.sha256(Path(d["vehicle_file"]).read_bytes()).hexdigest()[:16]
+        if d["vehicle_file"]:  # the car by its parameters: the file may move, or its comments change
+            from trfcd.params import vehicle_digest
+
+            d["vehicle_file"] = vehicle_digest(recipe_vehicle(self))
         else:
             d.pop("vehicle_file")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
