@@ -377,3 +377,18 @@ def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_pat
     assert fusion["p0"] + fusion["p0_common"] == pytest.approx(fsel.P0_TOTAL)
     assert new["arbiter"]["disagree_threshold"] > 0 and new["arbiter"]["selection"]["scenarios"] >= 3
     assert "fusion (validation scenarios)" in capsys.readouterr().out
+
+
+def test_a_data_sheets_c_alpha_is_checked_against_its_own_tire(tmp_path):
+    from trfcd.params import load_vehicle, stiffness_mismatch, tire_cornering_stiffness_n_rad
+
+    root = ds.REPO_ROOT
+    for f in (None, root / "benchmarks/cars/stiff_tire.toml", root / "benchmarks/cars/suv.toml"):
+        v = load_vehicle(f)
+        assert stiffness_mismatch(v) == []
+        kf, kr = tire_cornering_stiffness_n_rad(v)
+        assert v.estimator.cornering_stiffness_front_n_rad == pytest.approx(kf, rel=1e-3)
+        assert v.estimator.cornering_stiffness_rear_n_rad == pytest.approx(kr, rel=1e-3)
+    bad = load_vehicle(None, {"estimator": {"cornering_stiffness_rear_n_rad": 45000.0}})
+    (msg,) = stiffness_mismatch(bad)
+    assert "cornering_stiffness_rear_n_rad = 45000" in msg and "35822" in msg and "+26 %" in msg

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -186,6 +187,31 @@ class VehicleParams:
 
 def vehicle_from_dict(data: dict[str, Any], *, file: str | Path = "<vehicle>") -> VehicleParams:
     return load_dataclass(VehicleParams, data, file=file)
+
+
+def tire_cornering_stiffness_n_rad(vehicle: VehicleParams) -> tuple[float, float]:
+    """The Magic Formula tire's cornering stiffness K(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))) (N/rad) at the static
+    load of a front and of a rear wheel (m g b / 2L, m g a / 2L): what the estimator's C_alpha should be for this
+    tire ([estimator] cornering_stiffness_*), so that the observer's Dugoff prior and the NLS share the tire."""
+    body, lat, fz0 = vehicle.body, vehicle.tire.lateral, vehicle.tire.nominal_load_n
+    weight = body.mass_kg * body.gravity_m_s2
+    loads = (weight * body.b_m / (2 * body.wheelbase_m), weight * body.a_m / (2 * body.wheelbase_m))
+    k = [lat.stiffness_c1 * fz0 * math.sin(2 * math.atan(fz / (lat.stiffness_c2 * fz0))) for fz in loads]
+    return k[0], k[1]
+
+
+def stiffness_mismatch(vehicle: VehicleParams, tolerance: float = 0.10) -> list[str]:
+    """What is wrong with a data sheet whose estimator C_alpha is more than `tolerance` (relative) away from its
+    own tire's K(Fz) at the static loads (tire_cornering_stiffness_n_rad); [] when they agree."""
+    out = []
+    for axle, k in zip(("front", "rear"), tire_cornering_stiffness_n_rad(vehicle)):
+        c = getattr(vehicle.estimator, f"cornering_stiffness_{axle}_n_rad")
+        if abs(c / k - 1.0) > tolerance:
+            out.append(
+                f"estimator.cornering_stiffness_{axle}_n_rad = {c:.0f}, but the tire's K(Fz) at the static "
+                f"{axle} load is {k:.0f} N/rad ({100 * (c / k - 1):+.0f} %)"
+            )
+    return out
 
 
 def vehicle_digest(vehicle: VehicleParams) -> str:

@@ -27,6 +27,7 @@ import numpy as np
 
 from trfcd.errors import TrfcdError
 from trfcd.estimation.tdnn import DEFAULT_INPUTS, INPUT_BLOCKS, canonical_rows, input_layout, odd_columns
+from trfcd.params import stiffness_mismatch
 
 log = logging.getLogger(__name__)
 
@@ -479,7 +480,9 @@ def run(args: argparse.Namespace) -> int:
         tire_spread=args.tire_spread,
         vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
-    ds.recipe_vehicle(recipe)  # a bad vehicle file fails here, in one line, before any simulation
+    vehicle = ds.recipe_vehicle(recipe)  # a bad vehicle file fails here, in one line, before any simulation
+    for problem in stiffness_mismatch(vehicle):  # the simulated tire and the estimator's prior would disagree
+        log.warning("%s: %s", args.vehicle or "configs/vehicle.toml", problem)
     data = ds.build_dataset(
         recipe,
         cache_dir=None if args.no_cache else args.cache,
