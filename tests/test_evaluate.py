@@ -153,7 +153,7 @@ def test_bus_path_gives_the_same_estimates_as_samples(tmp_path, tiny_model):
 
 @pytest.mark.slow
 def test_evaluate_drives_and_configures_the_car_of_the_vehicle_file(tmp_path, tiny_model):
-    from trfcd.params import DEFAULT_VEHICLE_FILE
+    from trfcd.params import DEFAULT_VEHICLE_FILE, load_vehicle, vehicle_digest
 
     scen = tmp_path / "short_left_turn.toml"
     scen.write_text(SHORT)
@@ -163,9 +163,10 @@ def test_evaluate_drives_and_configures_the_car_of_the_vehicle_file(tmp_path, ti
     car.write_text(text.replace("mass_kg = 1100.0", "mass_kg = 1400.0"))
     loads = {}
     for label, vehicle in (("default", None), ("heavy", car)):
-        _, runs, _ = ev.evaluate([str(scen)], model_path=tiny_model, progress=False, vehicle_file=vehicle)
+        report, runs, _ = ev.evaluate([str(scen)], model_path=tiny_model, progress=False, vehicle_file=vehicle)
         fz = runs[0].fz[50:100].sum(axis=1)  # the observer's four loads add up to the car's weight
         loads[label] = float(np.nanmean(fz))
+        assert report["estimator"]["vehicle"]["digest"] == vehicle_digest(load_vehicle(vehicle))
     g = 9.81
     assert loads["default"] == pytest.approx(1100 * g, rel=0.03)
     assert loads["heavy"] == pytest.approx(1400 * g, rel=0.03)  # the file's car was simulated

@@ -336,7 +336,7 @@ def evaluate(
     each scenario's [vehicle] overrides apply to."""
     from sim_bridge.simulate import simulate_batch
     from trfcd.estimation.tdnn import TdnnModel
-    from trfcd.params import load_vehicle
+    from trfcd.params import load_vehicle, vehicle_digest
     from trfcd.training.export import default_model_path, read_card
 
     path = Path(model_path) if model_path else default_model_path()
@@ -368,6 +368,11 @@ def evaluate(
     report["activation"] = {r.name: activation(r, thr) for r in runs}
     report["confidence"] = confidence_analysis(runs)
     report["confidence"]["by_scenario"] = {r.name: confidence_split(r) for r in runs}
+    # beside the contract: which car and net were scored (the car's parameter digest, as the model card's)
+    report["estimator"] = {
+        "vehicle": {"file": str(vehicle_file or "configs/vehicle.toml"), "digest": vehicle_digest(vehicle)},
+        "model": {"file": str(path), "trained_for": ((card.get("data") or {}).get("vehicle") or {}).get("digest")},
+    }
     return report, runs, card
 
 
