@@ -336,7 +336,7 @@ def evaluate(
     each scenario's [vehicle] overrides apply to."""
     from sim_bridge.simulate import simulate_batch
     from trfcd.estimation.tdnn import TdnnModel
-    from trfcd.params import load_vehicle, vehicle_digest
+    from trfcd.params import load_vehicle, vehicle_record
     from trfcd.training.export import default_model_path, read_card
 
     path = Path(model_path) if model_path else default_model_path()
@@ -370,7 +370,7 @@ def evaluate(
     report["confidence"]["by_scenario"] = {r.name: confidence_split(r) for r in runs}
     # beside the contract: which car and net were scored (the car's parameter digest, as the model card's)
     report["estimator"] = {
-        "vehicle": {"file": str(vehicle_file or "configs/vehicle.toml"), "digest": vehicle_digest(vehicle)},
+        "vehicle": vehicle_record(vehicle_file, vehicle),
         "model": {"file": str(path), "trained_for": ((card.get("data") or {}).get("vehicle") or {}).get("digest")},
     }
     return report, runs, card

@@ -220,6 +220,12 @@ def vehicle_digest(vehicle: VehicleParams) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def vehicle_record(path: str | Path | None, vehicle: VehicleParams) -> dict[str, str]:
+    """Which car: the data sheet's file (configs/vehicle.toml when None or "") and its parameter digest, as the
+    model card (data.vehicle) and `trfcd evaluate --json` (estimator.vehicle) record it."""
+    return {"file": str(path) if path else "configs/vehicle.toml", "digest": vehicle_digest(vehicle)}
+
+
 def load_vehicle(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> VehicleParams:
     """Load vehicle parameters from TOML (default configs/vehicle.toml), with optional nested overrides."""
     path = Path(path) if path is not None else DEFAULT_VEHICLE_FILE

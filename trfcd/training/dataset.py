@@ -332,9 +332,9 @@ def recipe_vehicle(recipe: DatasetRecipe) -> VehicleParams:
 def vehicle_card(recipe: DatasetRecipe) -> dict[str, str]:
     """The card's record of the car a net is trained for: its data sheet's file and parameter digest (the
     estimator compares the digest with the car it is configured for)."""
-    from trfcd.params import vehicle_digest
+    from trfcd.params import vehicle_record
 
-    return {"file": recipe.vehicle_file or "configs/vehicle.toml", "digest": vehicle_digest(recipe_vehicle(recipe))}
+    return vehicle_record(recipe.vehicle_file, recipe_vehicle(recipe))
 
 
 def _vehicle_overrides(rng: np.random.Generator, base: VehicleParams, tire_spread: float = 1.0) -> dict[str, Any]:

@@ -423,7 +423,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
     parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
     parser.add_argument(
-        "--patience", type=int, default=c.patience, help="L-BFGS steps without a better validation mse before stopping"
+        "--patience",
+        type=_positive_int,
+        default=c.patience,
+        help="L-BFGS steps without a better validation mse before stopping",
     )
     parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
     parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
@@ -454,6 +457,17 @@ def _bounded(lo: float, hi: float) -> Callable[[str], float]:
     return parse
 
 
+def _positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return v
+
+
 def _inputs_arg(text: str) -> tuple[str, ...]:
     blocks = tuple(b.strip() for b in text.split(",") if b.strip())
     try:
@@ -482,7 +496,7 @@ def run(args: argparse.Namespace) -> int:
     )
     vehicle = ds.recipe_vehicle(recipe)  # a bad vehicle file fails here, in one line, before any simulation
     for problem in stiffness_mismatch(vehicle):  # the simulated tire and the estimator's prior would disagree
-        log.warning("%s: %s", args.vehicle or "configs/vehicle.toml", problem)
+        log.warning("%s: %s", recipe.vehicle_file or "configs/vehicle.toml", problem)
     data = ds.build_dataset(
         recipe,
         cache_dir=None if args.no_cache else args.cache,
