@@ -1,7 +1,8 @@
 # ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
 """The whole estimator on the held-out test scenarios of the training recipe: the measure for a model change.
 
-    .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--json]
+    .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--speed-change-share S]
+        [--json]
 
 The TDNN's R and mse are per window. What a driver sees is the published mu over a drive, after the hold and the
 fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
@@ -37,11 +38,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default=str(default_model_path()), help="weights files, comma-separated")
     ap.add_argument("--near-limit-share", type=float, default=ds.DatasetRecipe().near_limit_share)
     ap.add_argument("--tire-spread", type=float, default=ds.DatasetRecipe().tire_spread)
+    ap.add_argument("--speed-change-share", type=float, default=ds.DatasetRecipe().speed_change_share)
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
     recipe = dataclasses.replace(
-        ds.DatasetRecipe(), near_limit_share=args.near_limit_share, tire_spread=args.tire_spread
+        ds.DatasetRecipe(),
+        near_limit_share=args.near_limit_share,
+        tire_spread=args.tire_spread,
+        speed_change_share=args.speed_change_share,
     )
     plans = ds.generate_plans(recipe)
     splits = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
@@ -49,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     kinds: list[str] = []
+    changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
     for plan in test:
         res = simulate(scenario_from_dict(ds.to_sim_dict(plan), name=plan["name"], source="benchmark"))
         n = ds.usable_cycles(res.truth)
@@ -57,13 +63,19 @@ def main(argv: list[str] | None = None) -> int:
         smp = samples(res)[:n]
         mu = np.asarray(res.truth["mu"][:n], dtype=float)
         kinds.append(plan["kind"])
+        changes.append(plan.get("speed_change") or "steady")
         for m in models:
             rec = Estimator(vehicle, model=m).run(smp)
             for key in ("mu_tdnn", "mu_window"):
                 v = rms_from_first_active(rec[key], mu, rec["status"])
                 rms[m][key].append([np.nan if x is None else x for x in v])
-    kind_arr = np.array(kinds)
-    report: dict[str, object] = {"near_limit_share": args.near_limit_share, "scenarios": len(kinds), "models": {}}
+    kind_arr, change_arr = np.array(kinds), np.array(changes)
+    report: dict[str, object] = {
+        "near_limit_share": args.near_limit_share,
+        "speed_change_share": args.speed_change_share,
+        "scenarios": len(kinds),
+        "models": {},
+    }
     for m in models:
         fused, window = np.array(rms[m]["mu_tdnn"]), np.array(rms[m]["mu_window"])
         per_kind = {
@@ -74,16 +86,23 @@ def main(argv: list[str] | None = None) -> int:
             "all_rms": float(np.nanmean(fused)),
             "front_rms_window": float(np.nanmean(window[:, :2])),
             "front_rms_by_manoeuvre": per_kind,
+            "front_rms_by_speed": {
+                k: float(np.nanmean(fused[change_arr == k][:, :2])) for k in sorted(set(changes))
+            },
         }
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"{len(kinds)} held-out test scenarios, near_limit_share {args.near_limit_share}")
-    print("| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre |")
-    print("|---|---|---|---|---|")
+    print(
+        f"{len(kinds)} held-out test scenarios, near_limit_share {args.near_limit_share},"
+        f" speed_change_share {args.speed_change_share}"
+    )
+    print("| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre | front by speed |")
+    print("|---|---|---|---|---|---|")
     for m, r in report["models"].items():  # type: ignore[union-attr]
         by = ", ".join(f"{k} {v:.3f} ({int(np.sum(kind_arr == k))})" for k, v in r["front_rms_by_manoeuvre"].items())
-        print(f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} | {by} |")
+        sp = ", ".join(f"{k} {v:.3f} ({int(np.sum(change_arr == k))})" for k, v in r["front_rms_by_speed"].items())
+        print(f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} | {by} | {sp} |")
     return 0
 
 

@@ -174,6 +174,35 @@ def test_tire_spread_widens_the_same_tires_and_keeps_the_default_recipe():
     assert n_tires >= 10
 
 
+def test_speed_changes_keep_the_scenarios_and_the_default_recipe():
+    scenario = pytest.importorskip("sim_bridge.scenario")
+    base = ds.DatasetRecipe(n_scenarios=60, seed=4)
+    assert base.key() == ds.DatasetRecipe(n_scenarios=60, seed=4, speed_change_share=0.0).key()
+    changed = ds.DatasetRecipe(n_scenarios=60, seed=4, speed_change_share=0.5)
+    assert changed.key() != base.key()
+    a, b = ds.generate_plans(base), ds.generate_plans(changed)
+    kinds = {"brake": 0, "accelerate": 0}
+    for pa, pb in zip(a, b):
+        assert "speed_table" not in pa  # the default drives at one set speed, as before the knob
+        assert {k: v for k, v in pb.items() if k not in ("speed_table", "speed_change")} == pa
+        if "speed_table" not in pb:
+            continue
+        kinds[pb["speed_change"]] += 1
+        pts = np.array(pb["speed_table"])
+        v0, v1 = pts[0, 1], pts[-1, 1]
+        assert pts[0, 0] == 0.0 and v0 == pa["speed_m_s"] and pts[-1, 0] <= pb["duration_s"]
+        if pb["speed_change"] == "brake":
+            assert 0.45 * v0 - 0.01 <= v1 < v0
+        else:
+            assert v0 < v1 <= min(1.5 * v0, base.speed_range_m_s[1]) + 0.01
+        rate = abs(v1 - v0) / (pts[2, 0] - pts[1, 0])
+        assert 0.9 <= rate <= 4.1  # m/s^2, up to the rounding of the times
+        s = scenario.scenario_from_dict(ds.to_sim_dict(pb), name=pb["name"])
+        assert s.set_speed_at(np.array([0.0, pb["duration_s"]])).tolist() == pytest.approx([v0, v1], abs=1e-9)
+    # about half change speed, most of them braking
+    assert 18 <= kinds["brake"] + kinds["accelerate"] <= 42 and kinds["brake"] > kinds["accelerate"] > 0
+
+
 def test_generated_scenarios_are_valid_simulator_input():
     scenario = pytest.importorskip("sim_bridge.scenario")
     for seed in (0, 2, 3):

@@ -60,6 +60,7 @@ class DatasetRecipe:
     perturb_vehicle: bool = True
     near_limit_share: float = 0.85  # share of scenarios driven at or past the limit (demand ratio 0.6-1.6)
     tire_spread: float = 1.0  # width of the simulated tires' perturbation, in units of TIRE_SPREAD (_vehicle_overrides)
+    speed_change_share: float = 0.0  # share of scenarios that brake or accelerate once mid-run (_speed_change)
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -72,6 +73,8 @@ class DatasetRecipe:
         d.pop("inputs")
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
+        if d["speed_change_share"] == 0.0:  # likewise
+            d.pop("speed_change_share")
         if d["vehicle_file"]:  # the car by its parameters: the file may move, or its comments change
             from trfcd.params import vehicle_digest
 
@@ -371,6 +374,46 @@ def _vehicle_overrides(rng: np.random.Generator, base: VehicleParams, tire_sprea
     return out
 
 
+SPEED_CHANGE_BRAKE_P = 0.65  # of the speed changes, the share that brake (the rest accelerate)
+
+
+def _speed_change(
+    rng: np.random.Generator, speed_m_s: float, recipe: DatasetRecipe
+) -> tuple[list[tuple[float, float]] | None, str]:
+    """One mid-run change of the cruise set speed in `recipe.speed_change_share` of the scenarios, else None.
+
+    Returns the set speed over time [(t_s, v_m_s), ...] (held, changed linearly, held) and "brake" / "accelerate"
+    / "". Braking takes the speed to 0.45-0.85 of its start at 1-4 m/s^2 (the friction circle then leaves the
+    tires less lateral force at the same mu: combined slip); accelerating to 1.15-1.5 of it (bounded by the
+    recipe's top speed), as far as the rear motors can. `rng` is the scenario's own stream for this draw
+    (random_scenario), so the share changes only which scenarios change speed, never the other draws.
+    """
+    r, t_start, frac_brake, frac_accel, rate, brake = (
+        rng.random(),
+        rng.uniform(0.5, 0.55 * recipe.duration_s),
+        rng.uniform(0.45, 0.85),
+        rng.uniform(1.15, 1.5),
+        rng.uniform(1.0, 4.0),
+        rng.random() < SPEED_CHANGE_BRAKE_P,
+    )
+    if not r < recipe.speed_change_share:
+        return None, ""
+    v0 = speed_m_s
+    v1 = v0 * frac_brake if brake else min(v0 * frac_accel, recipe.speed_range_m_s[1])
+    if abs(v1 - v0) < 0.5:  # already at the top speed: nothing to accelerate to
+        return None, ""
+    t0 = round(float(t_start), 2)
+    t1 = round(min(t0 + abs(v1 - v0) / float(rate), recipe.duration_s), 2)
+    if t1 <= t0 + 0.1:
+        return None, ""
+    # the set speed actually reached at t1 if the duration cut the change short
+    v1 = v0 + (v1 - v0) * min(1.0, (t1 - t0) * float(rate) / abs(v1 - v0))
+    pts = [(0.0, v0), (t0, v0), (t1, round(float(v1), 2))]
+    if t1 < recipe.duration_s:
+        pts.append((recipe.duration_s, round(float(v1), 2)))
+    return pts, "brake" if brake else "accelerate"
+
+
 def random_scenario(
     rng: np.random.Generator, index: int, recipe: DatasetRecipe, base: VehicleParams
 ) -> tuple[dict[str, Any], str]:
@@ -404,6 +447,12 @@ def random_scenario(
         "mu_mode": mu_mode,
         "rho": rho,
     }
+    # its own stream (seeded from the main one's seed for the scenario, drawn above): the default recipe's plans
+    # are those from before the knob existed, and a share only decides which scenarios change speed
+    speed_table, change = _speed_change(np.random.default_rng([plan["seed"], 0x5BEED]), speed, recipe)
+    if speed_table is not None:
+        plan["speed_table"] = speed_table
+        plan["speed_change"] = change
     return plan, kind
 
 
@@ -411,7 +460,8 @@ def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
     """The plan in the simulator's scenario format (sim_bridge.scenario.scenario_from_dict, TOML-shaped)."""
     d: dict[str, Any] = {
         "name": plan["name"],
-        "description": f"generated training scenario ({plan['kind']}, mu {plan['mu_mode']}, rho {plan['rho']:.2f})",
+        "description": f"generated training scenario ({plan['kind']}{' + ' + plan['speed_change'] if plan.get('speed_change') else ''}"
+        f", mu {plan['mu_mode']}, rho {plan['rho']:.2f})",
         "duration_s": plan["duration_s"],
         "speed_m_s": plan["speed_m_s"],
         "seed": plan["seed"],
@@ -424,6 +474,8 @@ def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
         },
         "mu": {w: [[float(t), float(m)] for t, m in sched] for w, sched in zip(("fl", "fr", "rl", "rr"), plan["mu"])},
     }
+    if plan.get("speed_table"):
+        d["speed_profile"] = {"type": "table", "points": [[float(t), float(v)] for t, v in plan["speed_table"]]}
     if plan["vehicle"]:
         d["vehicle"] = plan["vehicle"]
     return d
@@ -610,6 +662,9 @@ def build_dataset(
     kinds: dict[str, int] = {}
     for p in plans:
         kinds[p["kind"]] = kinds.get(p["kind"], 0) + 1
+        if p.get("speed_change"):  # counted on top of the steer manoeuvres
+            k = "speed_" + p["speed_change"]
+            kinds[k] = kinds.get(k, 0) + 1
     data.scenario_kinds = kinds
     return data
 

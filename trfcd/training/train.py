@@ -396,6 +396,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="width of the simulated tires' departure from the data sheet (1: C +-5 %%, E +-0.25, c1 +-8 %%)",
     )
     parser.add_argument(
+        "--speed-change-share",
+        type=_bounded(0.0, 1.0),
+        default=d.speed_change_share,
+        help="share of scenarios that brake (1-4 m/s^2, to 0.45-0.85 of their speed) or accelerate once mid-run",
+    )
+    parser.add_argument(
         "--vehicle",
         type=Path,
         default=None,
@@ -492,6 +498,7 @@ def run(args: argparse.Namespace) -> int:
         inputs=args.inputs,
         near_limit_share=args.near_limit_share,
         tire_spread=args.tire_spread,
+        speed_change_share=args.speed_change_share,
         vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
     vehicle = ds.recipe_vehicle(recipe)  # a bad vehicle file fails here, in one line, before any simulation
