@@ -86,9 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             "all_rms": float(np.nanmean(fused)),
             "front_rms_window": float(np.nanmean(window[:, :2])),
             "front_rms_by_manoeuvre": per_kind,
-            "front_rms_by_speed": {
-                k: float(np.nanmean(fused[change_arr == k][:, :2])) for k in sorted(set(changes))
-            },
+            "front_rms_by_speed": {k: float(np.nanmean(fused[change_arr == k][:, :2])) for k in sorted(set(changes))},
         }
     if args.json:
         print(json.dumps(report, indent=2))
