@@ -32,13 +32,11 @@ def _feature(name: str, n: int, mu: float, alpha_amp: float, rng: np.random.Gene
         + 400.0 * np.array([-1.0, 1.0, -0.5, 0.5]) * a / max(alpha_amp, 1e-9)
         + 20 * rng.standard_normal(a.shape),
         valid=np.ones(n, dtype=bool),
-        fx_fz=-0.3 * np.linspace(0.0, 1.0, n)[:, None] * np.array([1.0, 1.0, 0.7, 0.7]),  # (no draw: rng untouched)
     )
 
 
 PAPER = ("fy_fz", "alpha")
 EXTENDED = ds.DatasetRecipe().inputs  # the shipped model's blocks: + Fz now, the axle partner's Fy/Fz, alpha, Fz
-WITH_FX = (*EXTENDED, "fx_fz")  # + the wheel's Fx/Fz now
 
 
 def _tiny_dataset(n_scen: int = 20, seed: int = 0, inputs: tuple[str, ...] = PAPER) -> ds.Dataset:
@@ -263,7 +261,7 @@ def test_full_batch_loss_equals_autograd():
     assert float(torch.max(torch.abs(ref_grads[0]))) > 1e-3  # a real gradient, not a vanishing one
 
 
-@pytest.mark.parametrize("inputs", [PAPER, EXTENDED, WITH_FX], ids=["paper", "extended", "with_fx"])
+@pytest.mark.parametrize("inputs", [PAPER, EXTENDED], ids=["paper", "extended"])
 @pytest.mark.parametrize("canonical", [False, True])
 def test_runtime_numpy_equals_torch(canonical, inputs):
     """The exported TdnnModel (the daemon's numpy path) equals the torch network to 1e-6 on real-shaped windows."""
@@ -288,7 +286,7 @@ def test_runtime_numpy_equals_torch(canonical, inputs):
     k = np.full(4, 55)
     idx = k[:, None] + np.arange(-T + 1, 1)[None, :]
     x4 = ds.window_inputs(f, k, idx, np.arange(4), inputs)
-    got = model.predict(f.fy_fz[idx[0]].T.copy(), f.alpha[idx[0]].T.copy(), None, f.fz[55].copy(), f.fx_fz[55].copy())
+    got = model.predict(f.fy_fz[idx[0]].T.copy(), f.alpha[idx[0]].T.copy(), None, f.fz[55].copy())
     assert np.max(np.abs(got - tr.torch_predict(net, x4))) < 1e-6
     if canonical:  # a mirrored window gives the same mu
         odd = odd_columns(inputs, T)

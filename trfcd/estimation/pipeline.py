@@ -149,7 +149,7 @@ class Estimator:
         cf, cr = est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad
         self.c_alpha = np.array([cf, cf, cr, cr])
         self.slip = SlipAngles(body.a_m, body.b_m, body.half_track_m)
-        self.lowpass = LowPass(16)  # Fy, Fz, alpha, Fx per wheel
+        self.lowpass = LowPass(12)
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
@@ -166,7 +166,7 @@ class Estimator:
         self.fusion = MuFusion(self.fusion_params, self.mu0)
         T = self.taps
         self._ring = np.zeros((4, 4, 2 * T))  # (channel, wheel, 2T): each sample written twice -> views
-        self._x16 = np.empty(16)
+        self._x12 = np.empty(12)
         m = self.model
         if m is not None:
             margin = self.arbiter_params.domain_margin
@@ -242,7 +242,7 @@ class Estimator:
         T = self.taps
         self._exc_age = [T] * 4  # cycles since |alpha| > alpha_thres, per wheel
         self._ood_age = [T] * 4  # cycles since an input left the training domain, per wheel
-        self._filtered = np.full(16, np.nan)
+        self._filtered = np.full(12, np.nan)
 
     def windows(self) -> np.ndarray:
         """The current windows (channel, wheel, taps) as a view, oldest first: Fy/Fz, alpha, Fy, Fz."""
@@ -277,11 +277,10 @@ class Estimator:
         if not (forces.valid and math.isfinite(u + v + r)):
             u, v, r = float(sample.velocity[0]), float(sample.velocity[1]), float(sample.gyro[2])
         alpha = self.slip.step(u, v, r, sample.delta)
-        x = self._x16
+        x = self._x12
         x[0:4] = fy
         x[4:8] = fz
         x[8:12] = alpha
-        x[12:16] = fx
         finite = math.isfinite(x.sum())
         if not (forces.valid and finite):
             if finite and self.fill == 0:
@@ -296,8 +295,7 @@ class Estimator:
         fyf = y[0:4]
         fzf = y[4:8]
         af = y[8:12]
-        fzm = np.maximum(fzf, FZ_MIN_N)
-        fyfz = fyf / fzm
+        fyfz = fyf / np.maximum(fzf, FZ_MIN_N)
         # ring: write at pos and pos + T, so ring[..., pos+1 : pos+1+T] is the window, oldest first
         T = self.taps
         p = self._pos
@@ -347,7 +345,7 @@ class Estimator:
             in_domain = np.array([o >= T for o in oods])
             if m.uses_partner:  # the net also reads the axle partner's windows: both must be in the domain
                 in_domain &= in_domain[PARTNER]
-            raw = m.predict(wfz, wa, sign, fzf, y[12:16] / fzm if m.uses_fx_fz else None)
+            raw = m.predict(wfz, wa, sign, fzf)
             # as the NLS: a window without a sample over alpha_thres is outside the net's training data (and
             # tells nothing about mu); the last estimate is held, mu0 before the first excitation
             self.mu_window = np.where(excited, raw, self.mu_window)
@@ -521,13 +519,12 @@ class Estimator:
         """The TDNN inputs through the run-time chain (observer, slip, filter, ring), TDNN/NLS skipped.
 
         Returns (N,) `t`, `pushed` (the cycle entered the windows), `segment` (chain restarts: windows never
-        span two segments), and (N, 4) filtered `fy_fz`, `alpha`, `fy`, `fz`, `fx_fz` (nan where not pushed) and raw EKF
+        span two segments), and (N, 4) filtered `fy_fz`, `alpha`, `fy`, `fz` (nan where not pushed) and raw EKF
         `fx_raw`, `fy_raw`, `fz_raw`. Continue with `feature_windows`.
         """
         samples = list(samples)
         n = len(samples)
-        keys = ("fy_fz", "alpha", "fy", "fz", "fx_fz", "fx_raw", "fy_raw", "fz_raw")
-        res = {k: np.full((n, 4), np.nan) for k in keys}
+        res = {k: np.full((n, 4), np.nan) for k in ("fy_fz", "alpha", "fy", "fz", "fx_raw", "fy_raw", "fz_raw")}
         pushed = np.zeros(n, dtype=bool)
         segment = np.zeros(n, dtype=np.int64)
         t = np.empty(n)
@@ -550,7 +547,6 @@ class Estimator:
                     res["alpha"][i] = y[8:12]
                     res["fy"][i] = y[0:4]
                     res["fz"][i] = y[4:8]
-                    res["fx_fz"][i] = y[12:16] / np.maximum(y[4:8], FZ_MIN_N)
         finally:
             self.features_only = False
         res.update(t=t, pushed=pushed, segment=segment)

@@ -9,9 +9,8 @@ layer of H tanh neurons (50), one linear output (mu):
     mu = (W2 h + b2) * y_std + y_mean
 
 A model may take more input blocks than the paper's two (the ``inputs`` key, `INPUT_BLOCKS`): the wheel's
-current load Fz, its current Fx/Fz (braking or driving: the friction circle leaves less lateral force), and the
-other wheel of the same axle ("partner": fl <-> fr, rl <-> rr), whose force the observer splits from the same
-axle total. x is then the blocks' values concatenated in the order of ``inputs``.
+current load Fz, and the other wheel of the same axle ("partner": fl <-> fr, rl <-> rr), whose force the
+observer splits from the same axle total. x is then the blocks' values concatenated in the order of ``inputs``.
 
 Weights file (``.npz``, loaded with ``allow_pickle=False``), ``format_version`` 1, keys:
 
@@ -63,7 +62,7 @@ _REQUIRED = ("format_version", "taps", "W1", "b1", "W2", "b2", "x_mean", "x_std"
 class InputBlock:
     """One input block of the net: a filtered signal of the wheel (or of its axle partner), windowed or current."""
 
-    channel: str  # "fy_fz" (-), "alpha" (rad), "fz" (N) or "fx_fz" (-): the estimator's filtered signals
+    channel: str  # "fy_fz" (-), "alpha" (rad) or "fz" (N): the estimator's filtered signals
     window: bool  # True: the last T cycles, oldest first; False: the current cycle's value only
     partner: bool  # True: the other wheel of the same axle
     odd: bool  # changes sign in the mirror image (a left turn vs a right turn)
@@ -76,7 +75,6 @@ INPUT_BLOCKS: dict[str, InputBlock] = {
     "fy_fz_partner": InputBlock("fy_fz", True, True, True),
     "alpha_partner": InputBlock("alpha", True, True, True),
     "fz_partner": InputBlock("fz", False, True, False),
-    "fx_fz": InputBlock("fx_fz", False, False, False),  # even: a mirror image brakes and drives alike
 }
 DEFAULT_INPUTS = ("fy_fz", "alpha")
 PARTNER = np.array([1, 0, 3, 2])  # fl <-> fr, rl <-> rr (WHEELS order)
@@ -205,9 +203,6 @@ class TdnnModel:
         self._w_alpha, self._pair_alpha = _channel_weights(blocks.get("alpha"), blocks.get("alpha_partner"))
         self._w_fz, self._pair_fz = _channel_weights(blocks.get("fz"), blocks.get("fz_partner"))
         self.uses_fz = self._w_fz is not None
-        fx_block = blocks.get("fx_fz")
-        self._w_fxfz = None if fx_block is None else np.ascontiguousarray(fx_block[0])  # (H,)
-        self.uses_fx_fz = self._w_fxfz is not None
         self.uses_partner = self._pair_fyfz or self._pair_alpha or self._pair_fz
         self._odd = odd_columns(self.inputs, T)
         self._alpha_cols = dict(layout)["alpha"]
@@ -227,14 +222,12 @@ class TdnnModel:
         window_alpha: np.ndarray,
         sign: np.ndarray | None = None,
         fz: np.ndarray | None = None,
-        fx_fz: np.ndarray | None = None,
     ) -> np.ndarray:
         """mu per wheel from (W, T) windows of Fy/Fz and alpha (rad), oldest first. Returns a new (W,) array.
 
         sign: canonical_sign(window_alpha) when the caller has it already (the estimator: saves ~3 us).
-        fz: (W,) current filtered loads (N), needed when the model takes a "fz" block; fx_fz: (W,) current
-        filtered Fx/Fz, for a "fx_fz" block. A model with partner blocks needs the four wheels in WHEELS order
-        (W = 4)."""
+        fz: (W,) current filtered loads (N), needed when the model takes a "fz" block. A model with partner
+        blocks needs the four wheels in WHEELS order (W = 4)."""
         W = window_fyfz.shape[0]
         H = self.hidden
         bufs = self._bufs
@@ -264,11 +257,6 @@ class TdnnModel:
                 np.matmul(fz.reshape(half, 2), self._w_fz, out=h2.reshape(half, 2 * H))
             else:
                 np.multiply.outer(fz, self._w_fz[0], out=h2)
-            h += h2
-        if self._w_fxfz is not None:  # even, like the loads
-            if fx_fz is None:
-                raise ValueError("this TDNN takes the current Fx/Fz: pass fx_fz")
-            np.multiply.outer(fx_fz, self._w_fxfz, out=h2)
             h += h2
         h += self._b1n
         np.tanh(h, out=h)

@@ -96,7 +96,6 @@ class ScenarioFeatures:
     valid: np.ndarray  # (N,) the cycle entered the run-time windows (observer valid, inputs finite)
     segment: np.ndarray | None = None  # (N,) signal-chain restarts so far; a window never spans two
     sat_true: np.ndarray | None = None  # (N,4) |Fy| / (mu Fz) of the truth: a diagnostic, never a network input
-    fx_fz: np.ndarray | None = None  # (N,4) filtered Fx / Fz (estimator); caches before it: nan
 
 
 @dataclass
@@ -700,7 +699,6 @@ def save_features(path: Path, feats: Sequence[ScenarioFeatures]) -> None:
         "sat_true": np.concatenate(
             [f.sat_true if f.sat_true is not None else np.full(f.alpha.shape, np.nan) for f in feats]
         ),
-        "fx_fz": np.concatenate([f.fx_fz if f.fx_fz is not None else np.full(f.alpha.shape, np.nan) for f in feats]),
     }
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **arrays)
@@ -711,7 +709,7 @@ def load_features(path: Path) -> list[ScenarioFeatures]:
     with np.load(path, allow_pickle=False) as z:
         lengths = z["lengths"]
         edges = np.concatenate([[0], np.cumsum(lengths)])
-        keys = ("fy_fz", "alpha", "mu", "fz", "valid", "segment", "sat_true", "fx_fz")
+        keys = ("fy_fz", "alpha", "mu", "fz", "valid", "segment", "sat_true")
         arr = {k: z[k] if k in z.files else np.full((int(lengths.sum()), 4), np.nan) for k in keys}
         names = [str(s) for s in z["names"]]
     return [ScenarioFeatures(names[i], *(arr[k][edges[i] : edges[i + 1]] for k in keys)) for i in range(len(names))]
@@ -746,7 +744,6 @@ def chain_features(smp: list[Any], vehicle: Any, taps: int = 50) -> dict[str, np
         "fy_fz": f["fy_fz"],
         "alpha": f["alpha"],
         "fz": f["fz"],
-        "fx_fz": f["fx_fz"],
         "valid": f["pushed"],
         "segment": f["segment"],
     }
@@ -795,7 +792,7 @@ def _simulate_one(plan: dict[str, Any], vehicle: Any) -> ScenarioFeatures:
     n = usable_cycles(res.truth)
     smp = samples(res)[:n]
     if n < 60:
-        f = {k: np.zeros((0, 4)) for k in ("fy_fz", "alpha", "fz", "fx_fz")}
+        f = {k: np.zeros((0, 4)) for k in ("fy_fz", "alpha", "fz")}
         f["valid"] = np.zeros(0, dtype=bool)
         f["segment"] = np.zeros(0, dtype=np.int64)
         n = 0
@@ -810,7 +807,6 @@ def _simulate_one(plan: dict[str, Any], vehicle: Any) -> ScenarioFeatures:
         valid=np.asarray(f["valid"], dtype=bool),
         segment=np.asarray(f["segment"], dtype=np.int64),
         sat_true=np.abs(res.truth["fy"][:n]) / np.maximum(res.truth["mu"][:n] * res.truth["fz"][:n], 1.0),
-        fx_fz=np.asarray(f["fx_fz"], dtype=float),
     )
 
 
