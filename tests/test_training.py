@@ -232,6 +232,19 @@ def test_tiny_training_is_deterministic_and_learns():
     assert h1["stop_reason"] in ("iterations", "validation patience", "time budget")
 
 
+def test_patience_counts_only_after_the_minimum_lbfgs_steps():
+    """A validation mse that stalls right after the warm start does not end the training before min_lbfgs_steps."""
+    data = _tiny_dataset()
+    _, h = tr.train_network(
+        data.x, data.y, data.split, _cfg(patience=1, min_lbfgs_steps=1, lbfgs_iters=40), progress=False
+    )
+    assert h["stop_reason"] == "validation patience" and h["lbfgs_steps_run"] < 12  # stalls early on this data
+    _, h = tr.train_network(
+        data.x, data.y, data.split, _cfg(patience=1, min_lbfgs_steps=12, lbfgs_iters=40), progress=False
+    )
+    assert h["lbfgs_steps_run"] >= 12
+
+
 def test_full_batch_loss_equals_autograd():
     """The hand-written L-BFGS loss and gradient equal autograd's on the same weighted, decayed loss."""
     torch = pytest.importorskip("torch")

@@ -53,6 +53,10 @@ class TrainConfig:
     adam_lr: float = 3e-3
     lbfgs_iters: int = 300  # outer L-BFGS steps of LBFGS_INNER iterations each
     patience: int = 30  # outer L-BFGS steps without a better validation mse before stopping
+    # patience counts only after this many L-BFGS steps: on a new recipe the validation mse can sit flat for the
+    # first 40 steps after the Adam warm start and then fall (speed_change_share 0.35: the optimiser stopped on
+    # Adam's best state, step 27, with patience alone); the shipped run's best step is 272, so it is unchanged
+    min_lbfgs_steps: int = 60
     weight_decay: float = 1e-6  # L2 on the weights (not biases), relative to the mse
     time_budget_s: float = 400.0
 
@@ -302,7 +306,9 @@ def train_network(
 
     stale = 0
     stop_reason = "iterations"
+    steps_run = 0
     for it in range(cfg.lbfgs_iters):
+        steps_run = it + 1
         loss = lbfgs.step(closure)
         improved = snapshot(cfg.adam_epochs + it)
         stale = 0 if improved else stale + 1
@@ -310,7 +316,7 @@ def train_network(
             history["lbfgs"].append([it, float(loss.detach()), best["val"]])
         bar.update(1)
         bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="lbfgs")
-        if stale >= cfg.patience:
+        if stale >= cfg.patience and it + 1 >= cfg.min_lbfgs_steps:
             stop_reason = "validation patience"
             break
         if time.perf_counter() - t_start > cfg.time_budget_s:
@@ -331,6 +337,7 @@ def train_network(
         stop_reason=stop_reason,
         train_seconds=time.perf_counter() - t_start,
         adam_epochs_run=len(history["adam"]),
+        lbfgs_steps_run=steps_run,
     )
     return net, history
 
