@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     from sim_bridge.scenario import scenario_from_dict
     from sim_bridge.simulate import simulate
     from trfcd.estimation.pipeline import Estimator
-    from trfcd.evaluate import _first_active
+    from trfcd.evaluate import first_active
     from trfcd.params import load_vehicle
     from trfcd.training import dataset as ds
     from trfcd.training.export import default_model_path
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         rec = Estimator(vehicle, model=args.model).run(samples(res)[:n])
         t = rec["t"] - rec["t"][0]
         err = rec["mu_tdnn"][:, :2] - np.asarray(res.truth["mu"][:n], dtype=float)[:, :2]
-        first = _first_active(rec["status"])
+        first = first_active(rec["status"])
         for w in range(2):  # scored from the wheel's first active cycle, as trfcd evaluate scores
             err[: first[w] if first[w] >= 0 else n, w] = np.nan
         fx_fz = np.abs(rec["fx"][:, :2] / np.maximum(rec["fz"][:, :2], 100.0))

@@ -126,7 +126,7 @@ class ChainRun:
     step_us: np.ndarray  # (N,) wall time of Estimator.step
 
 
-def _first_active(status: np.ndarray) -> np.ndarray:
+def first_active(status: np.ndarray) -> np.ndarray:
     """Index of each wheel's first active cycle, -1 if never active. status (N,4)."""
     act = np.isin(status, ACTIVE)
     first = np.where(act.any(axis=0), act.argmax(axis=0), -1)
@@ -135,7 +135,7 @@ def _first_active(status: np.ndarray) -> np.ndarray:
 
 def rms_from_first_active(est: np.ndarray, truth: np.ndarray, status: np.ndarray) -> list[float | None]:
     """RMS of est - truth per wheel, from the wheel's first active cycle to the end; None if never active."""
-    first = _first_active(status)
+    first = first_active(status)
     out: list[float | None] = []
     for w in range(4):
         if first[w] < 0:
@@ -172,7 +172,7 @@ def scenario_report(run: ChainRun) -> dict[str, Any]:
 
 def activation(run: ChainRun, threshold_rad: float) -> dict[str, dict[str, float | None]]:
     """Per wheel: when estimation started, and when |alpha| first crossed the threshold (estimated and true)."""
-    first = _first_active(run.status)
+    first = first_active(run.status)
     out: dict[str, dict[str, float | None]] = {}
     for w, name in enumerate(WHEELS):
 

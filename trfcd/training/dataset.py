@@ -388,13 +388,14 @@ def _speed_change(
     recipe's top speed), as far as the rear motors can. `rng` is the scenario's own stream for this draw
     (random_scenario), so the share changes only which scenarios change speed, never the other draws.
     """
+    # every draw is made whatever the share, so a scenario that changes speed at one share does so alike at another
     r, t_start, frac_brake, frac_accel, rate, brake = (
-        rng.random(),
-        rng.uniform(0.5, 0.55 * recipe.duration_s),
-        rng.uniform(0.45, 0.85),
-        rng.uniform(1.15, 1.5),
-        rng.uniform(1.0, 4.0),
-        rng.random() < SPEED_CHANGE_BRAKE_P,
+        float(rng.random()),
+        float(rng.uniform(0.5, 0.55 * recipe.duration_s)),
+        float(rng.uniform(0.45, 0.85)),
+        float(rng.uniform(1.15, 1.5)),
+        float(rng.uniform(1.0, 4.0)),  # m/s^2
+        bool(rng.random() < SPEED_CHANGE_BRAKE_P),
     )
     if not r < recipe.speed_change_share:
         return None, ""
@@ -402,12 +403,12 @@ def _speed_change(
     v1 = v0 * frac_brake if brake else min(v0 * frac_accel, recipe.speed_range_m_s[1])
     if abs(v1 - v0) < 0.5:  # already at the top speed: nothing to accelerate to
         return None, ""
-    t0 = round(float(t_start), 2)
-    t1 = round(min(t0 + abs(v1 - v0) / float(rate), recipe.duration_s), 2)
+    t0 = round(t_start, 2)
+    t1 = round(min(t0 + abs(v1 - v0) / rate, recipe.duration_s), 2)
     if t1 <= t0 + 0.1:
         return None, ""
     # the set speed actually reached at t1 if the duration cut the change short
-    v1 = v0 + (v1 - v0) * min(1.0, (t1 - t0) * float(rate) / abs(v1 - v0))
+    v1 = v0 + (v1 - v0) * min(1.0, (t1 - t0) * rate / abs(v1 - v0))
     pts = [(0.0, v0), (t0, v0), (t1, round(float(v1), 2))]
     if t1 < recipe.duration_s:
         pts.append((recipe.duration_s, round(float(v1), 2)))
@@ -458,10 +459,10 @@ def random_scenario(
 
 def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
     """The plan in the simulator's scenario format (sim_bridge.scenario.scenario_from_dict, TOML-shaped)."""
+    manoeuvre = plan["kind"] + (f" + {plan['speed_change']}" if plan.get("speed_change") else "")
     d: dict[str, Any] = {
         "name": plan["name"],
-        "description": f"generated training scenario ({plan['kind']}{' + ' + plan['speed_change'] if plan.get('speed_change') else ''}"
-        f", mu {plan['mu_mode']}, rho {plan['rho']:.2f})",
+        "description": f"generated training scenario ({manoeuvre}, mu {plan['mu_mode']}, rho {plan['rho']:.2f})",
         "duration_s": plan["duration_s"],
         "speed_m_s": plan["speed_m_s"],
         "seed": plan["seed"],
