@@ -25,9 +25,6 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sim_bridge.frames import samples
-    from sim_bridge.scenario import scenario_from_dict
-    from sim_bridge.simulate import simulate
     from trfcd.estimation.pipeline import Estimator
     from trfcd.evaluate import rms_from_first_active
     from trfcd.params import load_vehicle
@@ -48,19 +45,16 @@ def main(argv: list[str] | None = None) -> int:
         tire_spread=args.tire_spread,
         speed_change_share=args.speed_change_share,
     )
-    plans = ds.generate_plans(recipe)
-    splits = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
-    test = [p for p, s in zip(plans, splits) if s == 2]
+    test = ds.split_plans(recipe, 2)
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     kinds: list[str] = []
     changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
     for plan in test:
-        res = simulate(scenario_from_dict(ds.to_sim_dict(plan), name=plan["name"], source="benchmark"))
-        n = ds.usable_cycles(res.truth)
+        res, smp = ds.simulate_plan(plan, source="benchmark")
+        n = len(smp)
         if n < 100:  # spun out at once: nothing to score
             continue
-        smp = samples(res)[:n]
         mu = np.asarray(res.truth["mu"][:n], dtype=float)
         kinds.append(plan["kind"])
         changes.append(plan.get("speed_change") or "steady")

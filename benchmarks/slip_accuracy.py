@@ -26,9 +26,6 @@ MIN_CYCLES = SKIP_CYCLES + 1  # at least one scored cycle
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sim_bridge.frames import samples
-    from sim_bridge.scenario import scenario_from_dict
-    from sim_bridge.simulate import simulate
     from trfcd.estimation.lowpass import LowPass
     from trfcd.estimation.pipeline import Estimator
     from trfcd.params import load_vehicle
@@ -39,16 +36,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     recipe = ds.DatasetRecipe()
-    plans = ds.generate_plans(recipe)
-    splits = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
     vehicle = load_vehicle()
     rows = []
-    for plan in (p for p, s in zip(plans, splits) if s == 2):
-        res = simulate(scenario_from_dict(ds.to_sim_dict(plan), name=plan["name"], source="benchmark"))
-        n = ds.usable_cycles(res.truth)
+    for plan in ds.split_plans(recipe, 2):
+        res, smp = ds.simulate_plan(plan, source="benchmark")
+        n = len(smp)
         if n < MIN_CYCLES:  # spun out early: too little to score
             continue
-        feats = Estimator(vehicle, model=None).features(samples(res)[:n])
+        feats = Estimator(vehicle, model=None).features(smp)
         truth = {k: np.asarray(res.truth[k][:n], dtype=float) for k in ("alpha", "fy", "fz", "mu")}
         alpha_t = LowPass(4).filter_batch(truth["alpha"])
         fyfz_t = LowPass(4).filter_batch(truth["fy"]) / LowPass(4).filter_batch(truth["fz"])

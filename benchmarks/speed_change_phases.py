@@ -20,9 +20,6 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sim_bridge.frames import samples
-    from sim_bridge.scenario import scenario_from_dict
-    from sim_bridge.simulate import simulate
     from trfcd.estimation.pipeline import Estimator
     from trfcd.evaluate import first_active
     from trfcd.params import load_vehicle
@@ -35,18 +32,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", type=int, default=2, help="0 training, 1 validation, 2 test")
     args = ap.parse_args(argv)
     recipe = dataclasses.replace(ds.DatasetRecipe(), speed_change_share=args.speed_change_share)
-    plans = ds.generate_plans(recipe)
-    splits = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
     vehicle = load_vehicle()
     rows: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
-    for plan, split in zip(plans, splits):
-        if split != args.split or not plan.get("speed_change"):
+    for plan in ds.split_plans(recipe, args.split):
+        if not plan.get("speed_change"):
             continue
-        res = simulate(scenario_from_dict(ds.to_sim_dict(plan), name=plan["name"], source="benchmark"))
-        n = ds.usable_cycles(res.truth)
+        res, smp = ds.simulate_plan(plan, source="benchmark")
+        n = len(smp)
         if n < 100:  # spun out at once
             continue
-        rec = Estimator(vehicle, model=args.model).run(samples(res)[:n])
+        rec = Estimator(vehicle, model=args.model).run(smp)
         t = rec["t"] - rec["t"][0]
         err = rec["mu_tdnn"][:, :2] - np.asarray(res.truth["mu"][:n], dtype=float)[:, :2]
         first = first_active(rec["status"])

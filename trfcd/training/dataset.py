@@ -489,6 +489,12 @@ def generate_plans(recipe: DatasetRecipe) -> list[dict[str, Any]]:
     return [random_scenario(rng, i, recipe, base)[0] for i in range(recipe.n_scenarios)]
 
 
+def split_plans(recipe: DatasetRecipe, split: int) -> list[dict[str, Any]]:
+    """The recipe's plans of one split (0 training, 1 validation, 2 test), in order."""
+    plans = generate_plans(recipe)
+    return [p for p, s in zip(plans, split_scenarios(len(plans), recipe.fractions, recipe.seed)) if s == split]
+
+
 def split_scenarios(n: int, fractions: Sequence[float], seed: int) -> np.ndarray:
     """Assign each scenario (not window) to a split: 0 training, 1 validation, 2 test, in the given fractions."""
     rng = np.random.default_rng(seed + 7919)
@@ -782,16 +788,21 @@ def quiet_spin_outs() -> Iterator[None]:
         sim_log.setLevel(level)
 
 
-def _simulate_one(plan: dict[str, Any], vehicle: Any) -> ScenarioFeatures:
-    """One plan simulated and run through the estimator chain (`chain_features`); cut at a spin-out."""
+def simulate_plan(plan: dict[str, Any], vehicle: Any = None, source: str = "trfcd.training") -> tuple[Any, list[Any]]:
+    """The plan simulated (vehicle: the base car, default configs/vehicle.toml) and its bus samples up to a
+    spin-out (`usable_cycles`): (SimResult, samples); the truth arrays run longer than the samples."""
     from sim_bridge.frames import samples
     from sim_bridge.scenario import scenario_from_dict
     from sim_bridge.simulate import simulate
 
-    sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
-    res = simulate(sc, vehicle)
-    n = usable_cycles(res.truth)
-    smp = samples(res)[:n]
+    res = simulate(scenario_from_dict(to_sim_dict(plan), name=plan["name"], source=source), vehicle)
+    return res, samples(res)[: usable_cycles(res.truth)]
+
+
+def _simulate_one(plan: dict[str, Any], vehicle: Any) -> ScenarioFeatures:
+    """One plan simulated and run through the estimator chain (`chain_features`); cut at a spin-out."""
+    res, smp = simulate_plan(plan, vehicle)
+    n = len(smp)
     if n < 60:
         f = {k: np.zeros((0, 4)) for k in ("fy_fz", "alpha", "fz")}
         f["valid"] = np.zeros(0, dtype=bool)

@@ -93,16 +93,12 @@ def record_validation_runs(
 
 def _record(model_path: Path, plan: dict[str, Any], vehicle: Any) -> ValidationRun | None:
     """One plan simulated and run through the estimator, its arbiter and fusion calls recorded (None: too short)."""
-    from sim_bridge.frames import samples
-    from sim_bridge.scenario import scenario_from_dict
-    from sim_bridge.simulate import simulate
     from trfcd.estimation.arbiter import ArbiterParams
     from trfcd.estimation.pipeline import Estimator
-    from trfcd.training.dataset import to_sim_dict, usable_cycles
+    from trfcd.training.dataset import simulate_plan
 
-    sc = scenario_from_dict(to_sim_dict(plan), name=plan["name"], source="trfcd.training")
-    res = simulate(sc, vehicle)
-    n = usable_cycles(res.truth)
+    res, smp = simulate_plan(plan, vehicle)
+    n = len(smp)
     if n < 100:
         return None
     est = Estimator(vehicle, model=model_path, nls_model="dugoff", arbiter_params=ArbiterParams(), fusion_params=False)
@@ -110,7 +106,7 @@ def _record(model_path: Path, plan: dict[str, Any], vehicle: Any) -> ValidationR
     fus = _Recorder(est.fusion, clock=lambda est=est: est.cycles, methods=("predict", "step"))
     est.arbiter = rec  # type: ignore[assignment]
     est.fusion = fus  # type: ignore[assignment]
-    for s in samples(res)[:n]:
+    for s in smp:
         est.step(s)
     mu_true = np.asarray(res.truth["mu"][:n], dtype=float)
     return ValidationRun(rec.calls, mu_true, rec._arb, fus.calls, fus.cycles)
@@ -120,11 +116,9 @@ def validation_runs(
     model_path: Path, recipe: Any, progress: bool = False, max_scenarios: int = 60
 ) -> list[ValidationRun]:
     """The recipe's validation scenarios (never the test split, never the paper's) through the estimator."""
-    from trfcd.training.dataset import generate_plans, recipe_vehicle, split_scenarios
+    from trfcd.training.dataset import recipe_vehicle, split_plans
 
-    plans = generate_plans(recipe)
-    splits = split_scenarios(len(plans), recipe.fractions, recipe.seed)
-    val = [p for p, s in zip(plans, splits) if s == 1][:max_scenarios]
+    val = split_plans(recipe, 1)[:max_scenarios]
     return record_validation_runs(model_path, val, progress, workers=recipe.workers, vehicle=recipe_vehicle(recipe))
 
 
