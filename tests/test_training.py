@@ -232,6 +232,18 @@ def test_tiny_training_is_deterministic_and_learns():
     assert h1["stop_reason"] in ("iterations", "validation patience", "time budget")
 
 
+def test_init_seed_seeds_the_optimiser_alone():
+    """--init-seed changes the optimiser's seed and leaves the data recipe's (--seed) as it is."""
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    tr.add_arguments(parser)
+    args = parser.parse_args(["--seed", "3"])
+    assert tr.train_config(args).seed == 3
+    args = parser.parse_args(["--seed", "3", "--init-seed", "7"])
+    assert tr.train_config(args).seed == 7 and args.seed == 3  # the recipe is built from args.seed
+
+
 def test_patience_counts_only_after_the_minimum_lbfgs_steps():
     """A validation mse that stalls right after the warm start does not end the training before min_lbfgs_steps."""
     data = _tiny_dataset()

@@ -388,6 +388,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c = TrainConfig()
     parser.add_argument("--out", type=Path, default=None, help="weights .npz (default trfcd/models/tdnn.npz)")
     parser.add_argument("--seed", type=int, default=c.seed, help="seed of data recipe and training")
+    parser.add_argument(
+        "--init-seed",
+        type=int,
+        default=None,
+        metavar="N",
+        help="seed of the weights' initialisation and the Adam batches alone (default: --seed); the data set stays "
+        "that of --seed",
+    )
     parser.add_argument("--scenarios", type=int, default=d.n_scenarios, help="number of generated scenarios")
     parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
     parser.add_argument(
@@ -490,6 +498,20 @@ def _inputs_arg(text: str) -> tuple[str, ...]:
     return blocks
 
 
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The optimiser's settings from `trfcd train`'s options; its seed is --init-seed, else the recipe's --seed."""
+    return TrainConfig(
+        hidden=args.hidden,
+        seed=args.seed if args.init_seed is None else args.init_seed,
+        threads=args.threads,
+        adam_epochs=args.adam_epochs,
+        lbfgs_iters=args.lbfgs_iters,
+        patience=args.patience,
+        time_budget_s=args.time_budget,
+        weight_decay=args.weight_decay,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     if args.select_only:
         return run_select_only(args)
@@ -518,16 +540,7 @@ def run(args: argparse.Namespace) -> int:
         reuse_stale_cache=args.reuse_stale_cache,
     )
     t_data = time.perf_counter() - t0
-    cfg = TrainConfig(
-        hidden=args.hidden,
-        seed=args.seed,
-        threads=args.threads,
-        adam_epochs=args.adam_epochs,
-        lbfgs_iters=args.lbfgs_iters,
-        patience=args.patience,
-        time_budget_s=args.time_budget,
-        weight_decay=args.weight_decay,
-    )
+    cfg = train_config(args)
     canonical = not args.no_sign_canonical
     if canonical:  # a mirrored window canonicalises to its original: train on each once
         data = data.subset(~data.mirrored)
