@@ -18,6 +18,7 @@ from sim_bridge.frames import iter_frames, write_truth_csv
 from tests.daemon_helpers import components, run_live, short_drive
 from trfcd.cli import main as trfcd_main
 from trfcd.config import DEFAULT_DBC_FILE
+from trfcd.errors import TrfcdError
 from trfcd.io.codec import check_crc
 from trfcd.io.outputs import CSV_COLUMNS
 from trfcd.replay import iter_log, play_realtime, replay
@@ -81,6 +82,58 @@ def test_broken_lines_are_skipped_counted_and_lose_no_cycle(recorded, tmp_path):
     assert len(res.estimates) == len(clean.estimates)
     for key, arr in _arrays(res.estimates).items():
         np.testing.assert_array_equal(arr, _arrays(clean.estimates)[key], err_msg=key)
+
+
+def test_the_reader_process_changes_nothing(recorded, tmp_path):
+    """A replay read in a second process gives the estimates, output frames and counts of one process, on a log
+    with broken lines, foreign IDs, an IMU outage (stale inputs) and a jump in time."""
+    _, log, _ = recorded
+    out = []
+    for i, line in enumerate(log.read_text().splitlines()):
+        ts, rest = line.split(" ", 1)
+        t = float(ts.strip("()"))
+        if 900 <= i < 1300 and " 100#" in rest:
+            continue  # about 0.6 s without IMU_Accel
+        if i >= 2000:
+            t -= 3.0  # the clock jumps back
+        out.append(f"({t:.6f}) {rest}")
+        if i % 300 == 7:
+            out.append(f"({t:.6f}) vcan0 7FF#0011")  # not an input
+        if i % 700 == 11:
+            out.append("garbage")
+    bad = tmp_path / "bad.log"
+    bad.write_text("\n".join(out) + "\n")
+    one = replay(bad, components(), reader_process=False, log_out=tmp_path / "one.log")
+    two = replay(bad, components(), reader_process=True, log_out=tmp_path / "two.log")
+    assert len(one.estimates) == len(two.estimates) > 0
+    for key, arr in _arrays(one.estimates).items():
+        np.testing.assert_array_equal(_arrays(two.estimates)[key], arr, err_msg=key)
+    assert (tmp_path / "one.log").read_bytes() == (tmp_path / "two.log").read_bytes()  # TRFC_Status included
+    h1, h2 = one.health.as_dict(), two.health.as_dict()
+    for h in (h1, h2):
+        h.pop("uptime_s")
+    assert h1 == h2
+    assert h1["bad_frames_by_cause"]["unknown_id"] >= 10 and h1["stale_inputs"] >= 1 and h1["time_jumps"]
+    assert (one.stats.frames, one.stats.broken, one.stats.broken_examples) == (
+        two.stats.frames,
+        two.stats.broken,
+        two.stats.broken_examples,
+    )
+    assert one.stats.broken >= 3
+
+
+def test_a_reader_process_that_dies_is_a_clear_error(recorded, monkeypatch):
+    """The reader's failure reaches the caller as one TrfcdError with its cause, not a hang."""
+    _, log, _ = recorded
+    import trfcd.replay as rp
+
+    def broken_iter(path, stats):
+        yield from ()
+        raise OSError("disk went away")
+
+    monkeypatch.setattr(rp, "iter_log", broken_iter)
+    with pytest.raises(TrfcdError, match="disk went away"):
+        replay(log, components(), reader_process=True)
 
 
 def test_replay_cli_outputs(recorded, tmp_path, capsys):

@@ -719,7 +719,7 @@ def _components() -> Any:
 def measure_replay(log_path: Path) -> dict[str, Any]:
     """``trfcd.replay.replay`` over the log (no sinks kept): bus seconds per wall second, frames per second; plus
     the log reader alone and the DBC decoder alone, to say where the time goes."""
-    from trfcd.replay import iter_log, replay
+    from trfcd.replay import iter_log, reader_process_default, replay
 
     _, comp = _components()
     keep: list[Any] = []
@@ -739,7 +739,9 @@ def measure_replay(log_path: Path) -> dict[str, Any]:
     n_decoded = len(keep)
     keep.clear()
     _, comp = _components()  # a fresh estimator
-    res = replay(log_path, comp, keep=False)
+    res = replay(log_path, comp, keep=False)  # as `trfcd replay` runs: the log read in a second process if it can
+    _, comp = _components()
+    one = replay(log_path, comp, keep=False, reader_process=False)
     return {
         "log": str(log_path),
         "log_s": round(res.bus_s, 2),
@@ -748,6 +750,8 @@ def measure_replay(log_path: Path) -> dict[str, Any]:
         "wall_s": round(res.wall_s, 3),
         "x_realtime": round(res.x_realtime, 2),
         "frames_per_s": round(res.stats.frames / res.wall_s, 1) if res.wall_s > 0 else None,
+        "reader_process": reader_process_default(),
+        "one_process_x_realtime": round(one.x_realtime, 2),
         "read_only_frames_per_s": round(n_read / read_s, 1) if read_s > 0 else None,
         "decode_only_frames_per_s": round(n_decoded / decode_s, 1) if decode_s > 0 else None,
         "bad_frames": dict(res.health.bad_frames),
@@ -1656,7 +1660,12 @@ def format_table(report: dict[str, Any]) -> str:
             f"replay: {rp['log_s']:.0f} s log, {rp['frames']} frames in {rp['wall_s']:.1f} s = "
             f"{rp['x_realtime']:.1f}x real time ({_mark(tg.get('replay_x_realtime'))} >= 20x), "
             f"{rp['frames_per_s']:.0f} frames/s (log reader alone {rp['read_only_frames_per_s']:.0f}/s, "
-            f"decoder alone {rp['decode_only_frames_per_s']:.0f}/s)"
+            f"decoder alone {rp['decode_only_frames_per_s']:.0f}/s); "
+            + (
+                f"the log read in a second process; in one process {rp['one_process_x_realtime']:.1f}x"
+                if rp.get("reader_process")
+                else "in one process"
+            )
         )
     ld = report.get("load")
     if ld:

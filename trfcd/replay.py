@@ -16,11 +16,14 @@ import csv
 import gzip
 import io
 import logging
+import multiprocessing
+import os
 import re
 import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import IO, Any
 
@@ -29,7 +32,9 @@ import numpy as np
 
 from trfcd.config import DEFAULT_CONFIG_FILE, load_config
 from trfcd.errors import TrfcdError
-from trfcd.estimation.types import WHEELS, Estimate, Status
+from trfcd.estimation.types import WHEELS, Estimate, Sample, Status
+from trfcd.io.codec import sample_from_values, values_from_sample
+from trfcd.io.cycles import CycleAssembler
 from trfcd.io.health import Health
 from trfcd.io.outputs import CandumpWriter, CanOutput, CsvWriter, EstimateRecorder
 from trfcd.io.pipeline import Components, Pipeline, build_components
@@ -141,6 +146,19 @@ class ReplayResult:
         return self.bus_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
+READ_BATCH_CYCLES = 128  # cycles per message from the reader process
+
+
+def reader_process_default() -> bool:
+    """Whether `replay` reads the log in a second process by default: with two or more CPUs to run on, and where
+    processes can be forked (Linux)."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cpus = os.cpu_count() or 1
+    return cpus >= 2 and "fork" in multiprocessing.get_all_start_methods()
+
+
 def replay(
     path: str | Path,
     components: Components,
@@ -149,8 +167,20 @@ def replay(
     log_out: str | Path | None = None,
     keep: bool = True,
     progress: bool = False,
+    reader_process: bool | None = None,
 ) -> ReplayResult:
-    """Run the pipeline over a log; returns the estimates (if `keep`) and the counts (`progress`: a tqdm bar)."""
+    """Run the pipeline over a log; returns the estimates (if `keep`) and the counts (`progress`: a tqdm bar).
+
+    reader_process: read, decode and assemble the log's frames into cycles in a second process while this one
+    runs the estimator and the sinks (None: `reader_process_default()`). The two stages are a pipeline: each cycle's
+    Sample crosses as 27 float64 values, exactly, so the estimates are those of one process (a test), and the
+    replay runs at the pace of the estimator alone (trfcd bench's replay figure; the reading is about a quarter of
+    the work, benchmarks/profile_hotspots.py replay). The counters of both stages end in the result's health."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrfcdError(f"{path}: log file not found")
+    if reader_process is None:
+        reader_process = reader_process_default()
     health = Health()
     sinks: list[Any] = []
     recorder = EstimateRecorder()
@@ -168,14 +198,17 @@ def replay(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(unit=" frames", unit_scale=True, desc=Path(path).name, file=sys.stderr)
+        bar = tqdm(unit=" frames", unit_scale=True, desc=path.name, file=sys.stderr)
     t0 = time.perf_counter()
     try:
-        for n, msg in enumerate(iter_log(path, stats), 1):
-            pipeline.feed(msg)
-            if bar is not None and n % 5000 == 0:
-                bar.update(5000)
-        pipeline.flush()
+        if reader_process:
+            stats = _replay_two_stages(path, pipeline, bar)
+        else:
+            for n, msg in enumerate(iter_log(path, stats), 1):
+                pipeline.feed(msg)
+                if bar is not None and n % 5000 == 0:
+                    bar.update(5000)
+            pipeline.flush()
     finally:
         pipeline.close()
         if bar is not None:
@@ -185,6 +218,71 @@ def replay(
     wall = time.perf_counter() - t0
     bus_s = health.cycles * 0.01 if health.cycles else 0.0
     return ReplayResult(stats, health, recorder.estimates, wall, bus_s)
+
+
+def _sample_row(sample: Sample) -> list[float]:
+    """A Sample as 27 floats: t, the stale bits (exact in a float64), the 25 values in SIGNAL_NAMES order."""
+    return [sample.t, float(sample.stale), *values_from_sample(sample).tolist()]
+
+
+def _read_stage(path: Path, assembler: CycleAssembler, conn: Connection) -> None:
+    """The reader process: log -> frames -> cycles, sent as ("cycles", rows (n, 27), frames read so far), then
+    ("end", LogStats, the assembler's Health), or ("error", message)."""
+    stats = LogStats()
+    rows: list[list[float]] = []
+    try:
+        for msg in iter_log(path, stats):
+            for sample in assembler.feed(msg):
+                rows.append(_sample_row(sample))
+            if len(rows) >= READ_BATCH_CYCLES:
+                conn.send(("cycles", np.array(rows), stats.frames))
+                rows = []
+        rows.extend(_sample_row(sample) for sample in assembler.flush())
+        if rows:
+            conn.send(("cycles", np.array(rows), stats.frames))
+        conn.send(("end", stats, assembler.health))
+    except BaseException as exc:  # the parent reports it; nothing may be left unsaid
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+def _replay_two_stages(path: Path, pipeline: Pipeline, bar: Any) -> LogStats:
+    """The estimator and sinks here, on the cycles a forked reader process sends (see `replay`)."""
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    reader = ctx.Process(target=_read_stage, args=(path, pipeline.assembler, send), name="trfcd-replay-reader")
+    reader.daemon = True
+    reader.start()
+    send.close()
+    health = pipeline.health
+    shown = 0
+    try:
+        while True:
+            try:
+                kind, *payload = recv.recv()
+            except EOFError:
+                raise TrfcdError(f"{path}: the replay's reader process ended without a result") from None
+            if kind == "cycles":
+                rows, frames = payload
+                for row in rows:
+                    stale = int(row[1])
+                    health.input_faults = stale  # as the assembler sets it for its cycle (TRFC_Status reads it)
+                    pipeline.step(sample_from_values(float(row[0]), row[2:], stale))
+                if bar is not None:
+                    bar.update(frames - shown)
+                    shown = frames
+            elif kind == "end":
+                stats, counts = payload
+                health.take_assembler_counts(counts)
+                return stats
+            else:
+                raise TrfcdError(f"{path}: replay reader failed: {payload[0]}")
+    finally:
+        recv.close()
+        if reader.is_alive():
+            reader.terminate()
+        reader.join()
 
 
 def read_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -248,6 +346,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", help="truth CSV: print the RMS error of mu per wheel")
     parser.add_argument("--config", default=None, help="daemon config TOML (default configs/trfcd.toml)")
     parser.add_argument("--dbc", default=None, help="DBC of the input frames")
+    parser.add_argument(
+        "--one-process",
+        action="store_true",
+        help="read the log in this process too (default: in a second process, where there are two CPUs)",
+    )
     parser.add_argument("--realtime", action="store_true", help="play the log onto a bus, paced by its timestamps")
     parser.add_argument("--interface", default=None, help="with --realtime: python-can interface")
     parser.add_argument("--channel", default=None, help="with --realtime: python-can channel")
@@ -291,7 +394,15 @@ def run(args: argparse.Namespace) -> int:
     config_file = args.config or (DEFAULT_CONFIG_FILE if DEFAULT_CONFIG_FILE.exists() else None)
     components = build_components(cfg, config_file=config_file, dbc=args.dbc)
     keep = bool(args.plot or args.truth)
-    res = replay(args.log, components, out_csv=args.out, log_out=args.log_out, keep=keep, progress=sys.stderr.isatty())
+    res = replay(
+        args.log,
+        components,
+        out_csv=args.out,
+        log_out=args.log_out,
+        keep=keep,
+        progress=sys.stderr.isatty(),
+        reader_process=False if args.one_process else None,
+    )
     h, st = res.health, res.stats
     bad = ", ".join(f"{k} {v}" for k, v in sorted(h.bad_frames.items())) or "none"
     _out(

@@ -47,6 +47,19 @@ class RateLimitedLog:
             self._since[cause] += 1
 
 
+# the Health fields the cycle assembler (trfcd.io.cycles) writes; the others belong to the estimator and the sinks
+ASSEMBLER_COUNTS = (
+    "cycles",
+    "timer_cycles",
+    "stale_cycles",
+    "stale_inputs",
+    "bad_frames",
+    "time_jumps",
+    "frames_in",
+    "input_faults",
+)
+
+
 @dataclass
 class Health:
     """Counters since start. bad_frames: by cause (unknown_id, dlc, decode, nan, range, counter, error_frame,
@@ -75,6 +88,13 @@ class Health:
 
     def count_bad(self, cause: str) -> None:
         self.bad_frames[cause] += 1
+
+    def take_assembler_counts(self, other: Health) -> None:
+        """Copy the counters the cycle assembler keeps (frames in, bad frames, cycles, stale inputs, time jumps)
+        from `other`: a replay whose frames were read and assembled in another process (trfcd.replay)."""
+        for name in ASSEMBLER_COUNTS:
+            value = getattr(other, name)
+            setattr(self, name, value.copy() if isinstance(value, Counter) else value)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready snapshot (MQTT health topic)."""

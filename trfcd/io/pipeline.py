@@ -88,6 +88,10 @@ class Pipeline:
             self._step(sample)
         return len(samples)
 
+    def step(self, sample: Sample) -> None:
+        """One cycle assembled elsewhere (a replay's reader process): stepped and sent to the sinks."""
+        self._step(sample)
+
     def flush(self) -> int:
         """End of the frames: close the open cycle."""
         samples = self.assembler.flush()
