@@ -58,7 +58,10 @@ class TrainConfig:
     # Adam's best state, step 27, with patience alone); the shipped run's best step is 272, so it is unchanged
     min_lbfgs_steps: int = 60
     weight_decay: float = 1e-6  # L2 on the weights (not biases), relative to the mse
-    time_budget_s: float = 400.0
+    # an optional wall-time cap on the optimiser (Adam may use 0.3 of it). Off by default: a run it cuts depends on
+    # the machine's load, while the epochs, lbfgs_iters and patience bound the work alike on every machine (the
+    # shipped recipe: 248-288 s idle, and byte-identical weights in 683 s with the other core busy)
+    time_budget_s: float | None = None
 
 
 @dataclass
@@ -281,7 +284,7 @@ def train_network(
         history["adam"].append(best["val"])
         bar.update(1)
         bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="adam")
-        if time.perf_counter() - t_start > 0.3 * cfg.time_budget_s:
+        if cfg.time_budget_s is not None and time.perf_counter() - t_start > 0.3 * cfg.time_budget_s:
             bar.update(cfg.adam_epochs - epoch - 1)
             break
 
@@ -319,7 +322,7 @@ def train_network(
         if stale >= cfg.patience and it + 1 >= cfg.min_lbfgs_steps:
             stop_reason = "validation patience"
             break
-        if time.perf_counter() - t_start > cfg.time_budget_s:
+        if cfg.time_budget_s is not None and time.perf_counter() - t_start > cfg.time_budget_s:
             stop_reason = "time budget"
             break
         if not np.isfinite(float(loss.detach())):
@@ -449,7 +452,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=c.patience,
         help="L-BFGS steps without a better validation mse before stopping",
     )
-    parser.add_argument("--time-budget", type=float, default=c.time_budget_s, help="optimiser wall-time cap, s")
+    parser.add_argument(
+        "--time-budget",
+        type=_bounded(1.0, 1e7),
+        default=c.time_budget_s,
+        metavar="S",
+        help="cap the optimiser's wall time at S seconds (default: no cap; a run the cap cuts depends on the "
+        "machine's load and is not reproducible)",
+    )
     parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--no-sign-canonical", action="store_true", help="the paper's plain input (mirror-trained)")
