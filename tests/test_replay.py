@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import gzip
+import os
 import subprocess
 import sys
 import time
@@ -133,6 +134,9 @@ def test_a_reader_process_that_dies_is_a_clear_error(recorded, monkeypatch):
 
     monkeypatch.setattr(rp, "iter_log", broken_iter)
     with pytest.raises(TrfcdError, match="disk went away"):
+        replay(log, components(), reader_process=True)
+    monkeypatch.setattr(rp, "_read_stage", lambda *args: os._exit(3))  # killed without a word
+    with pytest.raises(TrfcdError, match="ended without a result"):
         replay(log, components(), reader_process=True)
 
 

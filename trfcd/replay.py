@@ -194,15 +194,17 @@ def replay(
         sinks.append(CanOutput(components.encoder, writer, health, model_id=components.model_id))
     pipeline = Pipeline(components.assembler(health), components.estimator, sinks, health)
     stats = LogStats()
+    t0 = time.perf_counter()
+    # the reader is forked before this process starts any thread of its own (tqdm's monitor)
+    reader = _start_reader(path, pipeline.assembler) if reader_process else None
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(unit=" frames", unit_scale=True, desc=path.name, file=sys.stderr)
-    t0 = time.perf_counter()
     try:
-        if reader_process:
-            stats = _replay_two_stages(path, pipeline, bar)
+        if reader is not None:
+            stats = _run_two_stages(path, *reader, pipeline, bar)
         else:
             for n, msg in enumerate(iter_log(path, stats), 1):
                 pipeline.feed(msg)
@@ -247,14 +249,18 @@ def _read_stage(path: Path, assembler: CycleAssembler, conn: Connection) -> None
         conn.close()
 
 
-def _replay_two_stages(path: Path, pipeline: Pipeline, bar: Any) -> LogStats:
-    """The estimator and sinks here, on the cycles a forked reader process sends (see `replay`)."""
+def _start_reader(path: Path, assembler: CycleAssembler) -> tuple[Any, Connection]:
+    """The forked reader process (`_read_stage`) and the end of the pipe its cycles come out of."""
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
-    reader = ctx.Process(target=_read_stage, args=(path, pipeline.assembler, send), name="trfcd-replay-reader")
-    reader.daemon = True
+    reader = ctx.Process(target=_read_stage, args=(path, assembler, send), name="trfcd-replay-reader", daemon=True)
     reader.start()
     send.close()
+    return reader, recv
+
+
+def _run_two_stages(path: Path, reader: Any, recv: Connection, pipeline: Pipeline, bar: Any) -> LogStats:
+    """The estimator and sinks here, on the cycles the reader process sends (see `replay`)."""
     health = pipeline.health
     shown = 0
     try:
