@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import csv
 import gzip
 import io
@@ -244,13 +245,17 @@ def _read_stage(path: Path, assembler: CycleAssembler, conn: Connection) -> None
             conn.send(("cycles", np.array(rows), stats.frames))
         conn.send(("end", stats, assembler.health))
     except BaseException as exc:  # the parent reports it; nothing may be left unsaid
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        with contextlib.suppress(OSError):  # the parent is gone: nobody to tell
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
     finally:
         conn.close()
 
 
 def _start_reader(path: Path, assembler: CycleAssembler) -> tuple[Any, Connection]:
-    """The forked reader process (`_read_stage`) and the end of the pipe its cycles come out of."""
+    """The forked reader process (`_read_stage`) and the end of the pipe its cycles come out of.
+
+    The pipe carries multiprocessing's pickles between this process and its own fork, never from a file or
+    another program (weights files are never pickles: trfcd.estimation.tdnn)."""
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     reader = ctx.Process(target=_read_stage, args=(path, assembler, send), name="trfcd-replay-reader", daemon=True)
