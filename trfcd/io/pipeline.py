@@ -3,12 +3,12 @@
 They differ only in where frames come from (a bus, a log, the simulator) and in the sinks. Bus time drives it:
 the same frames give the same Samples and so the same Estimates, whatever the source.
 
-The NLS checker runs inside ``Estimator.step``, inline, once per cycle, because the whole step fits the cycle
-budget: measured with benchmarks/daemon_latency.py on this 2-core machine shared with other jobs (load 3-4),
-``Estimator.step`` (EKF + TDNN + NLS, 4 wheels) took p50 0.75-1.1 ms, p99 1.5-5 ms, max 2-9.5 ms against the 10 ms cycle,
-and no cycle was lost. A worker would not help here: the NLS is many small numpy calls that hold the GIL, so a
-thread would still stall the loop, and a process would add an IPC hop to every cycle. If a step ever runs over, the
-cycle is counted late (health.late_cycles) and frames keep being read and queued meanwhile (bounded reader). A
+The estimator runs in this thread, once per cycle, since the whole step fits the cycle budget (trfcd bench: p99
+about 1 ms against the 10 ms cycle). The NLS checker's fit of a cycle's windows is deferred past the cycle's
+estimate (``run_checker``: the live daemon runs it after the frames are out; otherwise the next step runs it
+first, with the same results). A worker thread would not help the live loop: the NLS is many small numpy calls
+that hold the GIL, and a process would add an IPC hop to every cycle. (A replay, which has no deadline, reads and
+assembles its log in a second process: trfcd.replay.) If a step ever runs over, the cycle is counted late (health.late_cycles) and frames keep being read and queued meanwhile (bounded reader). A
 step that raises is counted as a dropped cycle, the estimator is reset, and a FAULT estimate goes out instead, so
 the consumers still see the cycle.
 """
