@@ -8,7 +8,8 @@ The TDNN's R and mse are per window. What a driver sees is the published mu over
 fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
 trained on, never used to stop or tune) through `Estimator.run` for each model, and reports the mean over
 scenarios of the per-wheel RMS of mu from the wheel's first active cycle (as `trfcd evaluate` scores), for the
-fused TDNN (`mu_tdnn`) and the net's latest window alone (`mu_window`), overall and per manoeuvre. Models trained
+fused TDNN (`mu_tdnn`) and the net's latest window alone (`mu_window`), overall and per manoeuvre, and how well the
+published confidence ranks the published mu's error (Spearman over every active wheel-cycle). Models trained
 on another recipe share its scenarios: a recipe's knobs change how a scenario is driven, not which scenarios
 exist or how they are split, so the same held-out scenarios (driven either way, `--near-limit-share`) serve
 both.
@@ -25,8 +26,10 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
+    from scipy.stats import spearmanr
+
     from trfcd.estimation.pipeline import Estimator
-    from trfcd.evaluate import rms_from_first_active
+    from trfcd.evaluate import ACTIVE, rms_from_first_active
     from trfcd.params import load_vehicle
     from trfcd.training import dataset as ds
     from trfcd.training.export import default_model_path
@@ -48,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     test = ds.split_plans(recipe, 2)
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
+    conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
     kinds: list[str] = []
     changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
     for plan in test:
@@ -63,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
             for key in ("mu_tdnn", "mu_window"):
                 v = rms_from_first_active(rec[key], mu, rec["status"])
                 rms[m][key].append([np.nan if x is None else x for x in v])
+            act = np.isin(rec["status"], ACTIVE)
+            conf[m].append((rec["confidence"][act], np.abs(rec["mu"] - mu)[act]))
     kind_arr, change_arr = np.array(kinds), np.array(changes)
     report: dict[str, object] = {
         "near_limit_share": args.near_limit_share,
@@ -72,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     for m in models:
         fused, window = np.array(rms[m]["mu_tdnn"]), np.array(rms[m]["mu_window"])
+        c, e = (np.concatenate(x) for x in zip(*conf[m]))
         per_kind = {
             k: float(np.nanmean(fused[kind_arr == k][:, :2])) for k in sorted(set(kinds)) if (kind_arr == k).any()
         }
@@ -81,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
             "front_rms_window": float(np.nanmean(window[:, :2])),
             "front_rms_by_manoeuvre": per_kind,
             "front_rms_by_speed": {k: float(np.nanmean(fused[change_arr == k][:, :2])) for k in sorted(set(changes))},
+            "confidence_spearman": float(spearmanr(c, e).statistic),
+            "rms_by_confidence": {
+                f"{lo:g}-{hi:g}": float(np.sqrt(np.mean(e[(c >= lo) & (c < hi)] ** 2)))
+                for lo, hi in ((0.0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 1.01))
+                if ((c >= lo) & (c < hi)).any()
+            },
         }
     if args.json:
         print(json.dumps(report, indent=2))
@@ -89,12 +102,19 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(kinds)} held-out test scenarios, near_limit_share {args.near_limit_share},"
         f" speed_change_share {args.speed_change_share}"
     )
-    print("| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre | front by speed |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre | front by speed "
+        "| confidence Spearman, RMS by confidence |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for m, r in report["models"].items():  # type: ignore[union-attr]
         by = ", ".join(f"{k} {v:.3f} ({int(np.sum(kind_arr == k))})" for k, v in r["front_rms_by_manoeuvre"].items())
         sp = ", ".join(f"{k} {v:.3f} ({int(np.sum(change_arr == k))})" for k, v in r["front_rms_by_speed"].items())
-        print(f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} | {by} | {sp} |")
+        cb = ", ".join(f"{k} {v:.3f}" for k, v in r["rms_by_confidence"].items())
+        print(
+            f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} | {by} | {sp} "
+            f"| {r['confidence_spearman']:.3f}; {cb} |"
+        )
     return 0
 
 
