@@ -95,7 +95,7 @@ def profile_replay(log: Path, seconds: float, interval_s: float, html: Path | No
         short = _short_log(log, seconds, Path(tmp))
         prof = _profiler(interval_s)
         prof.start()
-        res = replay(short, comp, keep=False)
+        res = replay(short, comp, keep=False, reader_process=False)  # one process: the profile sees every stage
         prof.stop()
     sys.stdout.write(f"replay: {res.bus_s:.1f} s of log in {res.wall_s:.2f} s = {res.x_realtime:.1f}x real time\n")
     _show("replay", prof, html)

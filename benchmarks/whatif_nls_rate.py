@@ -78,7 +78,7 @@ def run(log: Path, every: list[int]) -> dict[str, Any]:
         timed = _StepCpu(comp.estimator)
         comp.estimator = timed
         with bench.gc_off():
-            res = replay(log, comp, keep=True)
+            res = replay(log, comp, keep=True, reader_process=False)  # as measured before the reader process
         _, mu, status, nls = arrays(res.estimates)
         conf = np.array([e.confidence for e in res.estimates], dtype=float)
         row: dict[str, Any] = {
