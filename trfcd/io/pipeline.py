@@ -8,9 +8,10 @@ about 1 ms against the 10 ms cycle). The NLS checker's fit of a cycle's windows 
 estimate (``run_checker``: the live daemon runs it after the frames are out; otherwise the next step runs it
 first, with the same results). A worker thread would not help the live loop: the NLS is many small numpy calls
 that hold the GIL, and a process would add an IPC hop to every cycle. (A replay, which has no deadline, reads and
-assembles its log in a second process: trfcd.replay.) If a step ever runs over, the cycle is counted late (health.late_cycles) and frames keep being read and queued meanwhile (bounded reader). A
-step that raises is counted as a dropped cycle, the estimator is reset, and a FAULT estimate goes out instead, so
-the consumers still see the cycle.
+assembles its log in a second process: trfcd.replay.) If a step ever runs over, the cycle is counted late
+(health.late_cycles) and frames keep being read and queued meanwhile (bounded reader). A step that raises is
+counted as a dropped cycle, the estimator is reset, and a FAULT estimate goes out instead, so the consumers still
+see the cycle.
 """
 
 from __future__ import annotations

@@ -390,7 +390,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = DatasetRecipe()
     c = TrainConfig()
     parser.add_argument("--out", type=Path, default=None, help="weights .npz (default trfcd/models/tdnn.npz)")
-    parser.add_argument("--seed", type=int, default=c.seed, help="seed of data recipe and training")
+    parser.add_argument(
+        "--seed", type=int, default=c.seed, help="seed of the data recipe (and of the training, unless --init-seed)"
+    )
     parser.add_argument(
         "--init-seed",
         type=int,
