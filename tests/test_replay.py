@@ -123,9 +123,17 @@ def test_the_reader_process_changes_nothing(recorded, tmp_path):
     assert one.stats.broken >= 3
 
 
-def test_a_reader_process_that_dies_is_a_clear_error(recorded, monkeypatch):
+def test_a_reader_process_that_dies_is_a_clear_error(recorded, monkeypatch, tmp_path):
     """The reader's failure reaches the caller as one TrfcdError with its cause, not a hang."""
     _, log, _ = recorded
+    odd = tmp_path / "drive.xyz"  # a format python-can cannot read: the same one-line message either way
+    odd.write_text("hello\n")
+    messages = []
+    for two in (False, True):
+        with pytest.raises(TrfcdError) as err:
+            replay(odd, components(), reader_process=two)
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "cannot read log" in messages[0]
     import trfcd.replay as rp
 
     def broken_iter(path, stats):

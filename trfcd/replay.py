@@ -230,7 +230,7 @@ def _sample_row(sample: Sample) -> list[float]:
 
 def _read_stage(path: Path, assembler: CycleAssembler, conn: Connection) -> None:
     """The reader process: log -> frames -> cycles, sent as ("cycles", rows (n, 27), frames read so far), then
-    ("end", LogStats, the assembler's Health), or ("error", message)."""
+    ("end", LogStats, the assembler's Health), or ("error", the one-line message for the user)."""
     stats = LogStats()
     rows: list[list[float]] = []
     try:
@@ -245,8 +245,9 @@ def _read_stage(path: Path, assembler: CycleAssembler, conn: Connection) -> None
             conn.send(("cycles", np.array(rows), stats.frames))
         conn.send(("end", stats, assembler.health))
     except BaseException as exc:  # the parent reports it; nothing may be left unsaid
+        text = str(exc) if isinstance(exc, TrfcdError) else f"{path}: replay reader failed: {type(exc).__name__}: {exc}"
         with contextlib.suppress(OSError):  # the parent is gone: nobody to tell
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+            conn.send(("error", text))
     finally:
         conn.close()
 
@@ -288,7 +289,7 @@ def _run_two_stages(path: Path, reader: Any, recv: Connection, pipeline: Pipelin
                 health.take_assembler_counts(counts)
                 return stats
             else:
-                raise TrfcdError(f"{path}: replay reader failed: {payload[0]}")
+                raise TrfcdError(payload[0])
     finally:
         recv.close()
         if reader.is_alive():
