@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -146,6 +147,44 @@ def test_a_reader_process_that_dies_is_a_clear_error(recorded, monkeypatch, tmp_
     monkeypatch.setattr(rp, "_read_stage", lambda *args: os._exit(3))  # killed without a word
     with pytest.raises(TrfcdError, match="ended without a result"):
         replay(log, components(), reader_process=True)
+
+
+def test_the_reader_process_ends_when_the_replay_is_killed(recorded, tmp_path):
+    """A replay killed outright (SIGTERM, no clean-up) leaves no reader behind blocked on a full pipe."""
+    _, log, _ = recorded
+    lines = log.read_text().splitlines()
+    t_first = float(lines[0].split(" ", 1)[0].strip("()"))
+    span = float(lines[-1].split(" ", 1)[0].strip("()")) - t_first + 0.01
+    long_log = tmp_path / "long.log"
+    with long_log.open("w") as fh:  # the drive 60 times over, end to end: a few seconds of replay
+        for k in range(60):
+            for line in lines:
+                ts, rest = line.split(" ", 1)
+                fh.write(f"({float(ts.strip('()')) + k * span:.6f}) {rest}\n")
+    proc = subprocess.Popen([sys.executable, "-m", "trfcd", "replay", str(long_log)], stdout=subprocess.DEVNULL)
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    deadline = time.monotonic() + 30
+    kids: list[int] = []
+    while not kids and time.monotonic() < deadline and proc.poll() is None:
+        kids = [int(k) for k in children.read_text().split()] if children.exists() else []
+        time.sleep(0.05)
+    assert kids, "the replay started no reader process"
+    time.sleep(0.5)
+    proc.kill()
+    proc.wait(10)
+    deadline = time.monotonic() + 10
+    while not _gone(kids[0]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _gone(kids[0]), "the reader outlived the replay"
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (no /proc entry, or a zombie waiting for init to reap it)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return True
+    return state in ("Z", "X")
 
 
 def test_replay_cli_outputs(recorded, tmp_path, capsys):

@@ -228,9 +228,12 @@ def _sample_row(sample: Sample) -> list[float]:
     return [sample.t, float(sample.stale), *values_from_sample(sample).tolist()]
 
 
-def _read_stage(path: Path, assembler: CycleAssembler, conn: Connection) -> None:
+def _read_stage(path: Path, assembler: CycleAssembler, conn: Connection, parent_end: Connection) -> None:
     """The reader process: log -> frames -> cycles, sent as ("cycles", rows (n, 27), frames read so far), then
     ("end", LogStats, the assembler's Health), or ("error", the one-line message for the user)."""
+    # the fork inherited the parent's end of the pipe: closed, so that a parent that dies leaves the pipe without a
+    # reader and the next send fails (EPIPE) instead of blocking this process forever
+    parent_end.close()
     stats = LogStats()
     rows: list[list[float]] = []
     try:
@@ -259,7 +262,9 @@ def _start_reader(path: Path, assembler: CycleAssembler) -> tuple[Any, Connectio
     another program (weights files are never pickles: trfcd.estimation.tdnn)."""
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
-    reader = ctx.Process(target=_read_stage, args=(path, assembler, send), name="trfcd-replay-reader", daemon=True)
+    reader = ctx.Process(
+        target=_read_stage, args=(path, assembler, send, recv), name="trfcd-replay-reader", daemon=True
+    )
     reader.start()
     send.close()
     return reader, recv
