@@ -238,10 +238,14 @@ def test_init_seed_seeds_the_optimiser_alone():
 
     parser = argparse.ArgumentParser()
     tr.add_arguments(parser)
+    from trfcd.training.dataset import DatasetRecipe
+
+    assert tr.recipe_from_args(parser.parse_args([])) == DatasetRecipe()  # the CLI's default is the shipped recipe
     args = parser.parse_args(["--seed", "3"])
     assert tr.train_config(args).seed == 3
+    assert tr.recipe_from_args(args).seed == 3
     args = parser.parse_args(["--seed", "3", "--init-seed", "7"])
-    assert tr.train_config(args).seed == 7 and args.seed == 3  # the recipe is built from args.seed
+    assert tr.train_config(args).seed == 7 and tr.recipe_from_args(args).seed == 3
 
 
 def test_patience_counts_only_after_the_minimum_lbfgs_steps():

@@ -739,9 +739,12 @@ def measure_replay(log_path: Path) -> dict[str, Any]:
     n_decoded = len(keep)
     keep.clear()
     _, comp = _components()  # a fresh estimator
+    two_stages = reader_process_default()
     res = replay(log_path, comp, keep=False)  # as `trfcd replay` runs: the log read in a second process if it can
-    _, comp = _components()
-    one = replay(log_path, comp, keep=False, reader_process=False)
+    one = res
+    if two_stages:  # and in one process, for comparison
+        _, comp = _components()
+        one = replay(log_path, comp, keep=False, reader_process=False)
     return {
         "log": str(log_path),
         "log_s": round(res.bus_s, 2),
@@ -750,7 +753,7 @@ def measure_replay(log_path: Path) -> dict[str, Any]:
         "wall_s": round(res.wall_s, 3),
         "x_realtime": round(res.x_realtime, 2),
         "frames_per_s": round(res.stats.frames / res.wall_s, 1) if res.wall_s > 0 else None,
-        "reader_process": reader_process_default(),
+        "reader_process": two_stages,
         "one_process_x_realtime": round(one.x_realtime, 2),
         "read_only_frames_per_s": round(n_read / read_s, 1) if read_s > 0 else None,
         "decode_only_frames_per_s": round(n_decoded / decode_s, 1) if decode_s > 0 else None,

@@ -524,14 +524,11 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.select_only:
-        return run_select_only(args)
-    from trfcd.training import dataset as ds
-    from trfcd.training.export import default_model_path, error_histogram, write_model
+def recipe_from_args(args: argparse.Namespace) -> Any:
+    """The data recipe (trfcd.training.dataset.DatasetRecipe) from `trfcd train`'s options; its seed is --seed."""
+    from trfcd.training.dataset import DatasetRecipe
 
-    t0 = time.perf_counter()
-    recipe = ds.DatasetRecipe(
+    return DatasetRecipe(
         n_scenarios=args.scenarios,
         duration_s=args.duration,
         seed=args.seed,
@@ -542,6 +539,16 @@ def run(args: argparse.Namespace) -> int:
         speed_change_share=args.speed_change_share,
         vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.select_only:
+        return run_select_only(args)
+    from trfcd.training import dataset as ds
+    from trfcd.training.export import default_model_path, error_histogram, write_model
+
+    t0 = time.perf_counter()
+    recipe = recipe_from_args(args)
     vehicle = ds.recipe_vehicle(recipe)  # a bad vehicle file fails here, in one line, before any simulation
     for problem in stiffness_mismatch(vehicle):  # the simulated tire and the estimator's prior would disagree
         log.warning("%s: %s", recipe.vehicle_file or "configs/vehicle.toml", problem)
