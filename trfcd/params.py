@@ -189,13 +189,19 @@ def vehicle_from_dict(data: dict[str, Any], *, file: str | Path = "<vehicle>") -
     return load_dataclass(VehicleParams, data, file=file)
 
 
+def static_wheel_loads_n(vehicle: VehicleParams) -> tuple[float, float]:
+    """The static load of a front and of a rear wheel (N): m g b / 2L and m g a / 2L."""
+    body = vehicle.body
+    weight = body.mass_kg * body.gravity_m_s2
+    return weight * body.b_m / (2 * body.wheelbase_m), weight * body.a_m / (2 * body.wheelbase_m)
+
+
 def tire_cornering_stiffness_n_rad(vehicle: VehicleParams) -> tuple[float, float]:
     """The Magic Formula tire's cornering stiffness K(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))) (N/rad) at the static
     load of a front and of a rear wheel (m g b / 2L, m g a / 2L): what the estimator's C_alpha should be for this
     tire ([estimator] cornering_stiffness_*), so that the observer's Dugoff prior and the NLS share the tire."""
-    body, lat, fz0 = vehicle.body, vehicle.tire.lateral, vehicle.tire.nominal_load_n
-    weight = body.mass_kg * body.gravity_m_s2
-    loads = (weight * body.b_m / (2 * body.wheelbase_m), weight * body.a_m / (2 * body.wheelbase_m))
+    lat, fz0 = vehicle.tire.lateral, vehicle.tire.nominal_load_n
+    loads = static_wheel_loads_n(vehicle)
     k = [lat.stiffness_c1 * fz0 * math.sin(2 * math.atan(fz / (lat.stiffness_c2 * fz0))) for fz in loads]
     return k[0], k[1]
 
@@ -220,10 +226,18 @@ def vehicle_digest(vehicle: VehicleParams) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def vehicle_record(path: str | Path | None, vehicle: VehicleParams) -> dict[str, str]:
+def vehicle_record(path: str | Path | None, vehicle: VehicleParams) -> dict[str, Any]:
     """Which car: the data sheet's file (configs/vehicle.toml when None or "") and its parameter digest, as the
-    model card (data.vehicle) and `trfcd evaluate --json` (estimator.vehicle) record it."""
-    return {"file": str(path) if path else "configs/vehicle.toml", "digest": vehicle_digest(vehicle)}
+    model card (data.vehicle) and `trfcd evaluate --json` (estimator.vehicle) record it, with the two figures a
+    TDNN's inputs are scaled by on another car (trfcd.estimation.pipeline.car_input_scales): the estimator's
+    C_alpha and the static wheel load, front and rear."""
+    est = vehicle.estimator
+    return {
+        "file": str(path) if path else "configs/vehicle.toml",
+        "digest": vehicle_digest(vehicle),
+        "c_alpha_n_rad": [est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad],
+        "static_load_n": list(static_wheel_loads_n(vehicle)),
+    }
 
 
 def load_vehicle(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> VehicleParams:

@@ -47,7 +47,7 @@ from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
 from trfcd.estimation.slip import SlipAngles
 from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, PARTNER, TdnnModel, canonical_sign, card_path
 from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, Estimate, Sample, Status
-from trfcd.params import VehicleParams, vehicle_digest
+from trfcd.params import VehicleParams, static_wheel_loads_n, vehicle_digest
 from trfcd.tomlconfig import load_dataclass
 
 log = logging.getLogger(__name__)
@@ -127,6 +127,7 @@ class Estimator:
         taps: int | None = None,
         max_gap_s: float = MAX_GAP_S,
         min_speed_m_s: float = MIN_SPEED_M_S,
+        car_scaling: bool = True,
     ) -> None:
         if observer is None:
             from trfcd.estimation.forces import ForceObserver
@@ -184,6 +185,7 @@ class Estimator:
         )
         self._car_in_domain = True
         self._same_car = self._trained_for(vehicle)
+        self._car_scales = car_input_scales(m, vehicle) if car_scaling else None
         self.features_only = False  # True: skip TDNN/NLS/arbiter (the training feature path)
         self.reset()
 
@@ -332,9 +334,14 @@ class Estimator:
             sign = canonical_sign(wa) if m.sign_canonical else None
             sg = sign.tolist() if sign is not None else (1.0, 1.0, 1.0, 1.0)
             (flo, fhi), (alo, ahi) = self._dom_fyfz_t, self._dom_alpha_t
-            zl = fzf.tolist() if self._dom_fz_t is not None else None
+            wa_net, fz_net, al = wa, fzf, afl
+            if self._car_scales is not None:  # the signals of another car, as the trained car's would read
+                sa, sz = self._car_scales
+                wa_net, fz_net = wa * sa[:, None], fzf * sz
+                al = (af * sa).tolist()
+            zl = fz_net.tolist() if self._dom_fz_t is not None else None
             oods = self._ood_age
-            for i, (q, a, si) in enumerate(zip(fyfz.tolist(), afl, sg)):
+            for i, (q, a, si) in enumerate(zip(fyfz.tolist(), al, sg)):
                 q *= si
                 a *= si
                 ood = not (flo <= q <= fhi and alo <= a <= ahi)
@@ -345,7 +352,7 @@ class Estimator:
             in_domain = np.array([o >= T for o in oods])
             if m.uses_partner:  # the net also reads the axle partner's windows: both must be in the domain
                 in_domain &= in_domain[PARTNER]
-            raw = m.predict(wfz, wa, sign, fzf)
+            raw = m.predict(wfz, wa_net, sign, fz_net)
             # as the NLS: a window without a sample over alpha_thres is outside the net's training data (and
             # tells nothing about mu); the last estimate is held, mu0 before the first excitation
             self.mu_window = np.where(excited, raw, self.mu_window)
@@ -575,6 +582,39 @@ def feature_windows(
         v = np.lib.stride_tricks.sliding_window_view(a, taps, axis=0)  # (P - taps + 1, 4, taps)
         out.append(np.ascontiguousarray(v[ends - taps + 1]))
     return out, pushed[ends]
+
+
+def car_input_scales(model: TdnnModel | None, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray] | None:
+    """How a net trained for one car reads another's signals: (alpha scale, Fz scale), each (4,) in WHEELS order;
+    None when there is nothing to scale (the same car, or a card without the record of `params.vehicle_record`).
+
+    Below its limit a tire's Fy/Fz rises with alpha at the slope C_alpha / Fz, and the net reads mu from where the
+    tire sits on that curve. On a car whose data sheet gives another slope, the slip angles the net sees are scaled
+    by (C_alpha / Fz0)_car / (C_alpha / Fz0)_trained per axle (Fz0 the static wheel load), so that the car's linear
+    region lands on the trained car's; the loads by Fz0_trained / Fz0_car, so that they keep their meaning relative
+    to the static load. What this cannot map is the shape of the curve beyond the linear region: that stays the
+    trained tire's (docs/evaluation.md, "Another car")."""
+    if model is None:
+        return None
+    rec = ((model.card or {}).get("data") or {}).get("vehicle") or {}
+    if rec.get("digest") == vehicle_digest(vehicle):
+        return None
+    try:
+        c_t = np.asarray(rec["c_alpha_n_rad"], dtype=float)
+        z_t = np.asarray(rec["static_load_n"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        return None
+    if c_t.shape != (2,) or z_t.shape != (2,) or not (np.all(c_t > 0) and np.all(z_t > 0)):
+        return None
+    est = vehicle.estimator
+    c = np.array([est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad])
+    z = np.array(static_wheel_loads_n(vehicle))
+    sa = (c / z) / (c_t / z_t)
+    sz = z_t / z
+    if np.allclose(sa, 1.0, rtol=1e-9, atol=0.0) and np.allclose(sz, 1.0, rtol=1e-9, atol=0.0):
+        return None
+    axle = np.array([0, 0, 1, 1])
+    return sa[axle], sz[axle]
 
 
 def _widen(dom: np.ndarray, margin: float) -> np.ndarray:

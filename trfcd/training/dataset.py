@@ -332,7 +332,7 @@ def recipe_vehicle(recipe: DatasetRecipe) -> VehicleParams:
     return load_vehicle(recipe.vehicle_file or None)
 
 
-def vehicle_card(recipe: DatasetRecipe) -> dict[str, str]:
+def vehicle_card(recipe: DatasetRecipe) -> dict[str, Any]:
     """The card's record of the car a net is trained for: its data sheet's file and parameter digest (the
     estimator compares the digest with the car it is configured for)."""
     from trfcd.params import vehicle_record
