@@ -485,3 +485,58 @@ def test_a_net_trained_for_another_car_lowers_the_tdnn_confidence(caplog, tmp_pa
     again = Estimator(VEHICLE, model=other).run(smp)
     assert not caplog.records
     np.testing.assert_array_equal(again["confidence"], out["confidence"])
+
+
+def test_car_input_scales_map_another_car_onto_the_trained_one():
+    """alpha x (C_alpha / Fz0)_car / (C_alpha / Fz0)_trained and Fz x Fz0_trained / Fz0_car, per axle; nothing to
+    scale for the trained car itself or for a card without the record."""
+    import dataclasses
+
+    from trfcd.estimation.pipeline import car_input_scales
+    from trfcd.params import static_wheel_loads_n
+    from trfcd.training.export import default_model_path
+
+    model = TdnnModel.load(default_model_path())
+    assert car_input_scales(model, VEHICLE) is None
+    est = VEHICLE.estimator
+    stiffer = dataclasses.replace(
+        VEHICLE,
+        estimator=dataclasses.replace(est, cornering_stiffness_front_n_rad=1.2 * est.cornering_stiffness_front_n_rad),
+    )
+    sa, sz = car_input_scales(model, stiffer)
+    np.testing.assert_allclose(sa, [1.2, 1.2, 1.0, 1.0], rtol=1e-12)
+    np.testing.assert_allclose(sz, 1.0, rtol=1e-12)
+    heavier = dataclasses.replace(VEHICLE, body=dataclasses.replace(VEHICLE.body, mass_kg=1.25 * VEHICLE.body.mass_kg))
+    assert static_wheel_loads_n(heavier)[0] == pytest.approx(1.25 * static_wheel_loads_n(VEHICLE)[0])
+    sa, sz = car_input_scales(model, heavier)
+    np.testing.assert_allclose(sa, 0.8, rtol=1e-12)  # the same C_alpha on 25 % more load: a flatter Fy/Fz curve
+    np.testing.assert_allclose(sz, 0.8, rtol=1e-12)
+    del model.card["data"]["vehicle"]["c_alpha_n_rad"]  # a card from before the record: not scaled
+    assert car_input_scales(model, stiffer) is None
+
+
+def test_a_net_reads_a_stiffer_tire_through_its_data_sheet():
+    """The data-sheet car on a tire 17 % stiffer (benchmarks/cars/stiff_tire.toml, its data sheet's C_alpha the
+    tire's): in a steady turn at 0.75 of the limit the shipped net, trained on the softer tire, takes the steeper
+    curve for grip (reads about 0.25 high). With the slip angles scaled by the two data sheets' C_alpha it reads
+    within 0.1."""
+    sim = pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples as sim_samples
+    from sim_bridge.scenario import scenario_from_dict
+    from trfcd.training.dataset import REPO_ROOT
+
+    car = load_vehicle(REPO_ROOT / "benchmarks" / "cars" / "stiff_tire.toml")
+    lat = car.tire.lateral
+    d = {
+        "duration_s": 10.0,
+        "speed_m_s": 16.0,
+        "seed": 5,
+        "steering": {"input": "road_wheel", "unit": "deg", "type": "constant", "value": -5.0},
+        "mu": {"all": 0.7},
+        "vehicle": {"tire": {"lateral": {"C": lat.C, "E": lat.E, "stiffness_c1": lat.stiffness_c1}}},
+    }
+    smp = sim_samples(sim.simulate(scenario_from_dict(d, name="stiff turn")))
+    scaled = Estimator(car).run(smp)["mu"][-300:, :2].mean(axis=0)
+    plain = Estimator(car, car_scaling=False).run(smp)["mu"][-300:, :2].mean(axis=0)
+    assert np.all(plain - 0.7 > 0.15), plain
+    assert np.all(np.abs(scaled - 0.7) < 0.1), scaled

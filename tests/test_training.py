@@ -441,7 +441,7 @@ def test_a_data_sheets_c_alpha_is_checked_against_its_own_tire(tmp_path):
     from trfcd.params import load_vehicle, stiffness_mismatch, tire_cornering_stiffness_n_rad
 
     root = ds.REPO_ROOT
-    for f in (None, root / "benchmarks/cars/stiff_tire.toml", root / "benchmarks/cars/suv.toml"):
+    for f in (None, *sorted((root / "benchmarks/cars").glob("*.toml"))):
         v = load_vehicle(f)
         assert stiffness_mismatch(v) == []
         kf, kr = tire_cornering_stiffness_n_rad(v)

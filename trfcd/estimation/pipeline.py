@@ -184,8 +184,8 @@ class Estimator:
             None if not ms else (m_nom * (float(ms[0]) - MASS_TOLERANCE), m_nom * (float(ms[1]) + MASS_TOLERANCE))
         )
         self._car_in_domain = True
-        self._same_car = self._trained_for(vehicle)
         self._car_scales = car_input_scales(m, vehicle) if car_scaling else None
+        self._same_car = self._trained_for(vehicle)
         self.features_only = False  # True: skip TDNN/NLS/arbiter (the training feature path)
         self.reset()
 
@@ -401,12 +401,22 @@ class Estimator:
         if (m.path, have) in _WARNED_CARS:  # once per process: evaluation builds an estimator per scenario
             return False
         _WARNED_CARS.add((m.path, have))
+        sc = self._car_scales
+        recorded = "c_alpha_n_rad" in (((m.card or {}).get("data") or {}).get("vehicle") or {})
+        if sc is not None:
+            (a_f, _, a_r, _), (z_f, _, z_r, _) = sc[0].tolist(), sc[1].tolist()
+            scaled = f"its slip angles are scaled by {a_f:.3f} / {a_r:.3f} and its loads by {z_f:.3f} / {z_r:.3f} (front / rear)"
+        elif recorded:
+            scaled = "its inputs need no scaling (the same C_alpha and static loads)"
+        else:
+            scaled = "its inputs are not scaled (its card does not record the C_alpha and static loads of its car)"
         log.warning(
-            "%s was trained for another car (data sheet %s) than the one configured (%s): its confidence is scaled "
+            "%s was trained for another car (data sheet %s) than the one configured (%s): %s, and its confidence "
             "by %.2f; train a TDNN for this car with `trfcd train --vehicle FILE`",
             m.path,
             want,
             have,
+            scaled,
             self.arbiter_params.fallback_factor,
         )
         return False
