@@ -153,7 +153,7 @@ def test_bus_path_gives_the_same_estimates_as_samples(tmp_path, tiny_model):
 
 @pytest.mark.slow
 def test_evaluate_drives_and_configures_the_car_of_the_vehicle_file(tmp_path, tiny_model):
-    from trfcd.params import DEFAULT_VEHICLE_FILE, load_vehicle, vehicle_digest
+    from trfcd.params import DEFAULT_VEHICLE_FILE, load_vehicle, vehicle_digest, vehicle_record
 
     scen = tmp_path / "short_left_turn.toml"
     scen.write_text(SHORT)
@@ -161,12 +161,21 @@ def test_evaluate_drives_and_configures_the_car_of_the_vehicle_file(tmp_path, ti
     assert "mass_kg = 1100.0" in text
     car = tmp_path / "heavy.toml"
     car.write_text(text.replace("mass_kg = 1100.0", "mass_kg = 1400.0"))
-    loads = {}
+    card_file = tiny_model.with_suffix(".json")
+    card = json.loads(card_file.read_text())
+    card.setdefault("data", {})["vehicle"] = vehicle_record(None, load_vehicle())  # trained for the data sheet
+    card_file.write_text(json.dumps(card))
+    loads, scales = {}, {}
     for label, vehicle in (("default", None), ("heavy", car)):
         report, runs, _ = ev.evaluate([str(scen)], model_path=tiny_model, progress=False, vehicle_file=vehicle)
         fz = runs[0].fz[50:100].sum(axis=1)  # the observer's four loads add up to the car's weight
         loads[label] = float(np.nanmean(fz))
         assert report["estimator"]["vehicle"]["digest"] == vehicle_digest(load_vehicle(vehicle))
+        scales[label] = report["estimator"]["model"]["input_scales"]
+    assert scales["default"] is None
+    # the same C_alpha on 1400/1100 of the load: the net reads alpha and Fz scaled by 1100/1400
+    assert scales["heavy"]["alpha"] == pytest.approx([1100 / 1400] * 2, rel=1e-9)
+    assert scales["heavy"]["fz"] == pytest.approx([1100 / 1400] * 2, rel=1e-9)
     g = 9.81
     assert loads["default"] == pytest.approx(1100 * g, rel=0.03)
     assert loads["heavy"] == pytest.approx(1400 * g, rel=0.03)  # the file's car was simulated

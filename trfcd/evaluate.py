@@ -335,6 +335,7 @@ def evaluate(
     vehicle_file: the car's data sheet (default configs/vehicle.toml): the estimator's parameters, and the car
     each scenario's [vehicle] overrides apply to."""
     from sim_bridge.simulate import simulate_batch
+    from trfcd.estimation.pipeline import car_input_scales
     from trfcd.estimation.tdnn import TdnnModel
     from trfcd.params import load_vehicle, vehicle_record
     from trfcd.training.export import default_model_path, read_card
@@ -369,9 +370,17 @@ def evaluate(
     report["confidence"] = confidence_analysis(runs)
     report["confidence"]["by_scenario"] = {r.name: confidence_split(r) for r in runs}
     # beside the contract: which car and net were scored (the car's parameter digest, as the model card's)
+    # and how the net's inputs were scaled for this car (null: not scaled; car_input_scales)
+    scales = car_input_scales(model, vehicle)
     report["estimator"] = {
         "vehicle": vehicle_record(vehicle_file, vehicle),
-        "model": {"file": str(path), "trained_for": ((card.get("data") or {}).get("vehicle") or {}).get("digest")},
+        "model": {
+            "file": str(path),
+            "trained_for": ((card.get("data") or {}).get("vehicle") or {}).get("digest"),
+            "input_scales": None
+            if scales is None
+            else {"alpha": [scales[0][0], scales[0][2]], "fz": [scales[1][0], scales[1][2]]},
+        },
     }
     return report, runs, card
 
