@@ -23,6 +23,10 @@ with `run_checker()` once the cycle's frames are out (the daemon does), off the 
 runs it first thing in the next cycle. Either way the results are the same. The NLS value the arbiter compares
 with is one cycle (10 ms, one of the window's 50 samples) older than the TDNN's.
 
+A net trained for another car than the configured one (its card's data.vehicle) reads this car's slip angles and
+loads scaled onto the trained car's by the two data sheets' C_alpha and static loads (`car_input_scales`); for the
+car it was trained for nothing is scaled.
+
 Batch helpers for training and evaluation run exactly this chain: `Estimator.run(samples)` (every output, per
 cycle) and `Estimator.features(samples)` + `feature_windows(...)` (the TDNN inputs, through the same observer,
 slip, filter and ring code path as `step`, with the TDNN and NLS skipped).
