@@ -511,7 +511,8 @@ def test_car_input_scales_map_another_car_onto_the_trained_one():
     sa, sz = car_input_scales(model, heavier)
     np.testing.assert_allclose(sa, 0.8, rtol=1e-12)  # the same C_alpha on 25 % more load: a flatter Fy/Fz curve
     np.testing.assert_allclose(sz, 0.8, rtol=1e-12)
-    del model.card["data"]["vehicle"]["c_alpha_n_rad"]  # a card from before the record: not scaled
+    for key in ("c_alpha_n_rad", "static_load_n"):  # a card from before the record: not scaled
+        del model.card["data"]["vehicle"][key]
     assert car_input_scales(model, stiffer) is None
 
 
@@ -540,3 +541,23 @@ def test_a_net_reads_a_stiffer_tire_through_its_data_sheet():
     plain = Estimator(car, car_scaling=False).run(smp)["mu"][-300:, :2].mean(axis=0)
     assert np.all(plain - 0.7 > 0.15), plain
     assert np.all(np.abs(scaled - 0.7) < 0.1), scaled
+
+
+@pytest.mark.parametrize("bad", [[40540.0], [40540.0, -1.0], [40540.0, float("nan")], "stiff", None])
+def test_a_card_with_a_broken_car_record_is_a_clear_error(tmp_path, bad):
+    """A weights file whose card records its car's C_alpha wrongly fails to load into an estimator for another
+    car with one line naming the card (trfcd's CLI prints it without a traceback)."""
+    import json
+    import shutil
+
+    from trfcd.training.export import default_model_path
+
+    shipped = default_model_path()
+    other = tmp_path / "other.npz"
+    shutil.copy(shipped, other)
+    card = json.loads(shipped.with_suffix(".json").read_text())
+    card["data"]["vehicle"]["c_alpha_n_rad"] = bad
+    other.with_suffix(".json").write_text(json.dumps(card))
+    car = load_vehicle(overrides={"body": {"mass_kg": 1200.0}})
+    with pytest.raises(ConfigError, match=r"other\.json: data\.vehicle\.c_alpha_n_rad and static_load_n"):
+        Estimator(car, model=other)

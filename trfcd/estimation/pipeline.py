@@ -613,13 +613,21 @@ def car_input_scales(model: TdnnModel | None, vehicle: VehicleParams) -> tuple[n
     rec = ((model.card or {}).get("data") or {}).get("vehicle") or {}
     if rec.get("digest") == vehicle_digest(vehicle):
         return None
+    if "c_alpha_n_rad" not in rec and "static_load_n" not in rec:
+        return None  # a card from before stop 16
     try:
         c_t = np.asarray(rec["c_alpha_n_rad"], dtype=float)
         z_t = np.asarray(rec["static_load_n"], dtype=float)
+        ok = c_t.shape == z_t.shape == (2,) and bool(
+            np.all(np.isfinite(c_t) & np.isfinite(z_t) & (c_t > 0) & (z_t > 0))
+        )
     except (KeyError, TypeError, ValueError):
-        return None
-    if c_t.shape != (2,) or z_t.shape != (2,) or not (np.all(c_t > 0) and np.all(z_t > 0)):
-        return None
+        ok = False
+    if not ok:
+        where = card_path(model.path) if model.path else "the TDNN's card"
+        raise ConfigError(
+            f"{where}: data.vehicle.c_alpha_n_rad and static_load_n must each be two positive numbers (front, rear)"
+        )
     est = vehicle.estimator
     c = np.array([est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad])
     z = np.array(static_wheel_loads_n(vehicle))
