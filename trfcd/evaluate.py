@@ -335,7 +335,7 @@ def evaluate(
     vehicle_file: the car's data sheet (default configs/vehicle.toml): the estimator's parameters, and the car
     each scenario's [vehicle] overrides apply to."""
     from sim_bridge.simulate import simulate_batch
-    from trfcd.estimation.pipeline import car_input_scales
+    from trfcd.estimation.pipeline import car_input_scales, trained_car_record
     from trfcd.estimation.tdnn import TdnnModel
     from trfcd.params import load_vehicle, vehicle_record
     from trfcd.training.export import default_model_path, read_card
@@ -376,7 +376,7 @@ def evaluate(
         "vehicle": vehicle_record(vehicle_file, vehicle),
         "model": {
             "file": str(path),
-            "trained_for": ((card.get("data") or {}).get("vehicle") or {}).get("digest"),
+            "trained_for": trained_car_record(model).get("digest"),
             "input_scales": None
             if scales is None
             else {"alpha": [scales[0][0], scales[0][2]], "fz": [scales[1][0], scales[1][2]]},

@@ -396,7 +396,7 @@ class Estimator:
         one: not checked). A net for another car is logged here, once per process and car; its confidence is
         scaled as for a car outside its mass range (arbiter.py)."""
         m = self.model
-        want = (((m.card or {}).get("data") or {}).get("vehicle") or {}).get("digest") if m is not None else None
+        want = trained_car_record(m).get("digest")
         if not want:
             return True
         have = vehicle_digest(vehicle)
@@ -406,11 +406,13 @@ class Estimator:
             return False
         _WARNED_CARS.add((m.path, have))
         sc = self._car_scales
-        recorded = "c_alpha_n_rad" in (((m.card or {}).get("data") or {}).get("vehicle") or {})
         if sc is not None:
             (a_f, _, a_r, _), (z_f, _, z_r, _) = sc[0].tolist(), sc[1].tolist()
-            scaled = f"its slip angles are scaled by {a_f:.3f} / {a_r:.3f} and its loads by {z_f:.3f} / {z_r:.3f} (front / rear)"
-        elif recorded:
+            scaled = (
+                f"its slip angles are scaled by {a_f:.3f} / {a_r:.3f} and its loads by {z_f:.3f} / {z_r:.3f}"
+                " (front / rear)"
+            )
+        elif "c_alpha_n_rad" in trained_car_record(m):
             scaled = "its inputs need no scaling (the same C_alpha and static loads)"
         else:
             scaled = "its inputs are not scaled (its card does not record the C_alpha and static loads of its car)"
@@ -598,6 +600,13 @@ def feature_windows(
     return out, pushed[ends]
 
 
+def trained_car_record(model: TdnnModel | None) -> dict[str, Any]:
+    """The model card's record of the car the net was trained for (data.vehicle: file, digest, C_alpha, static
+    loads; `params.vehicle_record`), {} without one."""
+    rec = (((model.card or {}).get("data") or {}).get("vehicle") or {}) if model is not None else {}
+    return rec if isinstance(rec, dict) else {}
+
+
 def car_input_scales(model: TdnnModel | None, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray] | None:
     """How a net trained for one car reads another's signals: (alpha scale, Fz scale), each (4,) in WHEELS order;
     None when there is nothing to scale (the same car, or a card without the record of `params.vehicle_record`).
@@ -608,10 +617,8 @@ def car_input_scales(model: TdnnModel | None, vehicle: VehicleParams) -> tuple[n
     region lands on the trained car's; the loads by Fz0_trained / Fz0_car, so that they keep their meaning relative
     to the static load. What this cannot map is the shape of the curve beyond the linear region: that stays the
     trained tire's (docs/evaluation.md, "Another car")."""
-    if model is None:
-        return None
-    rec = ((model.card or {}).get("data") or {}).get("vehicle") or {}
-    if rec.get("digest") == vehicle_digest(vehicle):
+    rec = trained_car_record(model)
+    if model is None or rec.get("digest") == vehicle_digest(vehicle):
         return None
     if "c_alpha_n_rad" not in rec and "static_load_n" not in rec:
         return None  # a card from before stop 16

@@ -334,7 +334,8 @@ def recipe_vehicle(recipe: DatasetRecipe) -> VehicleParams:
 
 def vehicle_card(recipe: DatasetRecipe) -> dict[str, Any]:
     """The card's record of the car a net is trained for: its data sheet's file and parameter digest (the
-    estimator compares the digest with the car it is configured for)."""
+    estimator compares the digest with the car it is configured for), its C_alpha and static loads (by which the
+    net's inputs are scaled on another car)."""
     from trfcd.params import vehicle_record
 
     return vehicle_record(recipe.vehicle_file, recipe_vehicle(recipe))
