@@ -561,3 +561,26 @@ def test_a_card_with_a_broken_car_record_is_a_clear_error(tmp_path, bad):
     car = load_vehicle(overrides={"body": {"mass_kg": 1200.0}})
     with pytest.raises(ConfigError, match=r"other\.json: data\.vehicle\.c_alpha_n_rad and static_load_n"):
         Estimator(car, model=other)
+
+
+def test_a_c_alpha_left_from_the_trained_car_is_logged(caplog):
+    """A data sheet edited for a heavier car whose C_alpha is still the trained car's: the scaling would read the
+    new loads through an old stiffness, so the estimator says so once, naming the keys to set. A car with its own
+    C_alpha, or the same loads, is not flagged."""
+    import dataclasses
+    import logging
+
+    from trfcd.estimation.pipeline import stale_c_alpha
+    from trfcd.training.export import default_model_path
+
+    model = TdnnModel.load(default_model_path())
+    heavier = dataclasses.replace(VEHICLE, body=dataclasses.replace(VEHICLE.body, mass_kg=1.2 * VEHICLE.body.mass_kg))
+    assert stale_c_alpha(model, heavier) == pytest.approx(0.2)
+    assert stale_c_alpha(model, VEHICLE) is None
+    est = dataclasses.replace(heavier.estimator, cornering_stiffness_front_n_rad=48000.0)
+    assert stale_c_alpha(model, dataclasses.replace(heavier, estimator=est)) is None
+    caplog.set_level(logging.WARNING, logger="trfcd.estimation.pipeline")
+    Estimator(heavier, model=model)
+    Estimator(heavier, model=model)
+    stale = [r.getMessage() for r in caplog.records if "C_alpha is the one" in r.getMessage()]
+    assert len(stale) == 1 and "up to 20 %" in stale[0] and "cornering_stiffness_front_n_rad" in stale[0]

@@ -416,6 +416,16 @@ class Estimator:
             scaled = "its inputs need no scaling (the same C_alpha and static loads)"
         else:
             scaled = "its inputs are not scaled (its card does not record the C_alpha and static loads of its car)"
+        stale = stale_c_alpha(m, vehicle)
+        if stale is not None:
+            log.warning(
+                "the configured car's C_alpha is the one %s was trained for, but its static wheel loads differ by up "
+                "to %.0f %%: set [estimator] cornering_stiffness_front_n_rad / _rear_n_rad to this car's tire (the "
+                "net's slip angles are scaled by C_alpha / load, and a C_alpha left from another car can make the "
+                'estimates worse than not scaling them; docs/evaluation.md, "Another car")',
+                m.path,
+                100 * stale,
+            )
         log.warning(
             "%s was trained for another car (data sheet %s) than the one configured (%s): %s, and its confidence "
             "by %.2f; train a TDNN for this car with `trfcd train --vehicle FILE`",
@@ -605,6 +615,26 @@ def trained_car_record(model: TdnnModel | None) -> dict[str, Any]:
     loads; `params.vehicle_record`), {} without one."""
     rec = (((model.card or {}).get("data") or {}).get("vehicle") or {}) if model is not None else {}
     return rec if isinstance(rec, dict) else {}
+
+
+STALE_LOAD_CHANGE = 0.05  # relative change of a static wheel load beyond which an unchanged C_alpha is suspect
+
+
+def stale_c_alpha(model: TdnnModel | None, vehicle: VehicleParams) -> float | None:
+    """The largest relative change of a static wheel load against the trained car's, when the configured C_alpha is
+    exactly the trained car's and a load moved by more than STALE_LOAD_CHANGE (a data sheet edited for another
+    car's mass or geometry, its C_alpha left as it was); None otherwise."""
+    rec = trained_car_record(model)
+    try:
+        c_t = [float(v) for v in rec["c_alpha_n_rad"]]
+        z_t = [float(v) for v in rec["static_load_n"]]
+    except (KeyError, TypeError, ValueError):
+        return None
+    est = vehicle.estimator
+    if [est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad] != c_t or len(z_t) != 2:
+        return None
+    change = max(abs(z / zt - 1.0) for z, zt in zip(static_wheel_loads_n(vehicle), z_t))
+    return change if change > STALE_LOAD_CHANGE else None
 
 
 def car_input_scales(model: TdnnModel | None, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray] | None:
