@@ -176,6 +176,11 @@ def test_evaluate_drives_and_configures_the_car_of_the_vehicle_file(tmp_path, ti
     # the same C_alpha on 1400/1100 of the load: the net reads alpha and Fz scaled by 1100/1400
     assert scales["heavy"]["alpha"] == pytest.approx([1100 / 1400] * 2, rel=1e-9)
     assert scales["heavy"]["fz"] == pytest.approx([1100 / 1400] * 2, rel=1e-9)
+    plain, plain_runs, _ = ev.evaluate(
+        [str(scen)], model_path=tiny_model, progress=False, vehicle_file=car, car_scaling=False
+    )
+    assert plain["estimator"]["model"]["input_scales"] is None  # --no-car-scaling: the net reads the car as it is
+    assert not np.array_equal(plain_runs[0].mu["tdnn_window"], runs[0].mu["tdnn_window"], equal_nan=True)
     g = 9.81
     assert loads["default"] == pytest.approx(1100 * g, rel=0.03)
     assert loads["heavy"] == pytest.approx(1400 * g, rel=0.03)  # the file's car was simulated

@@ -268,10 +268,12 @@ def run_chain(
     bus: bool = False,
     card: dict[str, Any] | None = None,
     vehicle: Any = None,
+    car_scaling: bool = True,
 ) -> ChainRun:
     """The full estimator (TDNN + Dugoff NLS, with a Brush NLS beside it) over one simulated scenario.
 
-    vehicle: the estimator's data sheet (default configs/vehicle.toml); never the scenario's overrides."""
+    vehicle: the estimator's data sheet (default configs/vehicle.toml); never the scenario's overrides.
+    car_scaling: scale the net's inputs for a car it was not trained for (`Estimator`'s, the default)."""
     from sim_bridge.frames import samples
     from trfcd.estimation.pipeline import Estimator
     from trfcd.params import load_vehicle
@@ -285,7 +287,7 @@ def run_chain(
         log.warning("%s: the car spins out at t = %.2f s; scored up to there", scenario.name, spin_s)
         smp = smp[: max(1, round(float(spin_s) / 0.01))]
     # arbiter tuning as at run time: from the model card's "arbiter" object (the data-chosen threshold)
-    est = Estimator(vehicle, model=model, nls_model="dugoff", extra_nls=("brush",))
+    est = Estimator(vehicle, model=model, nls_model="dugoff", extra_nls=("brush",), car_scaling=car_scaling)
     t_start = time.perf_counter()
     rec = est.run(smp)
     wall = time.perf_counter() - t_start
@@ -329,11 +331,12 @@ def evaluate(
     bus: bool = False,
     progress: bool = True,
     vehicle_file: Path | None = None,
+    car_scaling: bool = True,
 ) -> tuple[dict[str, Any], list[ChainRun], dict[str, Any]]:
     """Simulate, run, score. Returns (the DESIGN.md report + extras, the runs, the model card).
 
     vehicle_file: the car's data sheet (default configs/vehicle.toml): the estimator's parameters, and the car
-    each scenario's [vehicle] overrides apply to."""
+    each scenario's [vehicle] overrides apply to. car_scaling: see `run_chain`."""
     from sim_bridge.simulate import simulate_batch
     from trfcd.estimation.pipeline import car_input_scales, trained_car_record
     from trfcd.estimation.tdnn import TdnnModel
@@ -354,7 +357,7 @@ def evaluate(
     for sc, res in tqdm(
         list(zip(scenarios, results)), desc="evaluate", unit="scenario", disable=not progress, leave=False
     ):
-        runs.append(run_chain(sc, res, model, bus=bus, card=card, vehicle=vehicle))
+        runs.append(run_chain(sc, res, model, bus=bus, card=card, vehicle=vehicle, car_scaling=car_scaling))
     report: dict[str, Any] = {"scenarios": {r.name: scenario_report(r) for r in runs}}
     # beside the contract: the TDNN on its latest window alone, without the fusion over time
     report["tdnn_window_rms"] = {
@@ -371,7 +374,7 @@ def evaluate(
     report["confidence"]["by_scenario"] = {r.name: confidence_split(r) for r in runs}
     # beside the contract: which car and net were scored (the car's parameter digest, as the model card's)
     # and how the net's inputs were scaled for this car (null: not scaled; car_input_scales)
-    scales = car_input_scales(model, vehicle)
+    scales = car_input_scales(model, vehicle) if car_scaling else None
     report["estimator"] = {
         "vehicle": vehicle_record(vehicle_file, vehicle),
         "model": {
@@ -508,6 +511,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="the car's data sheet (default configs/vehicle.toml): the estimator's, and the car the scenarios drive",
     )
+    parser.add_argument(
+        "--no-car-scaling",
+        action="store_true",
+        help="hand a net trained for another car this car's slip angles and loads unscaled (as before stop 16)",
+    )
     parser.add_argument("--bus", action="store_true", help="go through DBC-encoded CAN frames and the decoder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -524,6 +532,7 @@ def run(args: argparse.Namespace) -> int:
         bus=args.bus,
         progress=not args.no_progress and not args.json,
         vehicle_file=args.vehicle,
+        car_scaling=not args.no_car_scaling,
     )
     if args.plots:
         paths = write_plots(Path(args.plots), runs, card, report)
