@@ -105,6 +105,7 @@ def pack_params(v: VehicleParams) -> np.ndarray:
         "ey": ti.lateral.E,
         "c1": ti.lateral.stiffness_c1,
         "c2": ti.lateral.stiffness_c2,
+        "ky_mu_exp": ti.lateral.stiffness_mu_exponent,
         "cx": ti.longitudinal.C,
         "ex": ti.longitudinal.E,
         "kx_per_load": ti.longitudinal.stiffness_per_load,

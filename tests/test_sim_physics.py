@@ -74,6 +74,22 @@ def test_cornering_stiffness_does_not_depend_on_mu():
     assert abs(run({**d, "mu": 0.6}).truth["yaw_rate"][-1]) < 0.9 * abs(run({**d, "mu": 1.0}).truth["yaw_rate"][-1])
 
 
+def test_a_tire_whose_cornering_stiffness_follows_mu():
+    """tire.lateral.stiffness_mu_exponent p: K = K(Fz) mu^p. With p = 1 each tire's Fy / alpha in the linear range
+    halves on mu 0.5; with p = 0 (the data sheet's tire) it does not change with mu, and at mu 1.0 p changes
+    nothing."""
+    d = {"duration_s": 3.0, "speed_m_s": 15.0, "steering": {"type": "constant", "value": -0.5}}
+    soft = {"tire": {"lateral": {"stiffness_mu_exponent": 1.0}}}
+
+    def slope(tr):  # steady state: the relaxed slip angle has caught up with the kinematic one
+        return tr["fy"][-1] / tr["alpha"][-1]
+
+    dry = run({**d, "mu": 1.0}).truth
+    np.testing.assert_allclose(run({**d, "mu": 1.0, "vehicle": soft}).truth["alpha"][-1], dry["alpha"][-1], rtol=1e-9)
+    np.testing.assert_allclose(slope(run({**d, "mu": 0.5}).truth), slope(dry), rtol=0.03)
+    np.testing.assert_allclose(slope(run({**d, "mu": 0.5, "vehicle": soft}).truth), 0.5 * slope(dry), rtol=0.03)
+
+
 def test_lateral_force_bounded_by_mu_fz_and_reaches_it():
     r = run(
         {

@@ -93,6 +93,10 @@ class TireLateral:
     E: float
     stiffness_c1: float
     stiffness_c2: float
+    # the cornering stiffness on a road of friction mu: K(Fz) (mu / 1.0)^p. 0 (the data sheet's): K does not change
+    # with mu, the friction scales the Magic Formula's peak D alone; 1: K = B C mu Fz, the paper's eq. 2 with
+    # D = mu Fz and B fixed, a tire as much softer on a slippery road as its grip is lower (simulator only)
+    stiffness_mu_exponent: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -220,9 +224,21 @@ def stiffness_mismatch(vehicle: VehicleParams, tolerance: float = 0.10) -> list[
     return out
 
 
+# parameters added after cards were written, left out of the digest at their default so that an older card's
+# digest still names the same car: (section path, key, default)
+_DIGEST_LATER = ((("tire", "lateral"), "stiffness_mu_exponent", 0.0),)
+
+
 def vehicle_digest(vehicle: VehicleParams) -> str:
     """A short hash of every parameter of a car's data sheet: a TDNN's card names the car it was trained for."""
-    text = json.dumps(dataclasses.asdict(vehicle), sort_keys=True)
+    d = dataclasses.asdict(vehicle)
+    for path, key, default in _DIGEST_LATER:
+        sec = d
+        for name in path:
+            sec = sec[name]
+        if sec.get(key) == default:
+            del sec[key]
+    text = json.dumps(d, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
