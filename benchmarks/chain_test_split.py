@@ -1,7 +1,7 @@
 # ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
 """The whole estimator on the held-out test scenarios of the training recipe: the measure for a model change.
 
-    .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--speed-change-share S]
+    .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--speed-change-share S] [--stiffness-mu-share S]
         [--json]
 
 The TDNN's R and mse are per window. What a driver sees is the published mu over a drive, after the hold and the
@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--near-limit-share", type=float, default=ds.DatasetRecipe().near_limit_share)
     ap.add_argument("--tire-spread", type=float, default=ds.DatasetRecipe().tire_spread)
     ap.add_argument("--speed-change-share", type=float, default=ds.DatasetRecipe().speed_change_share)
+    ap.add_argument("--stiffness-mu-share", type=float, default=ds.DatasetRecipe().stiffness_mu_share)
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
@@ -47,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         near_limit_share=args.near_limit_share,
         tire_spread=args.tire_spread,
         speed_change_share=args.speed_change_share,
+        stiffness_mu_share=args.stiffness_mu_share,
     )
     test = ds.split_plans(recipe, 2)
     vehicle = load_vehicle()
@@ -54,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
     kinds: list[str] = []
     changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
+    tires: list[str] = []  # the tire's stiffness: "K fixed" (the data sheet's kind) or "K(mu)" (--stiffness-mu-share)
     for plan in test:
         res, smp = ds.simulate_plan(plan, source="benchmark")
         n = len(smp)
@@ -62,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         mu = np.asarray(res.truth["mu"][:n], dtype=float)
         kinds.append(plan["kind"])
         changes.append(plan.get("speed_change") or "steady")
+        p_mu = plan["vehicle"].get("tire", {}).get("lateral", {}).get("stiffness_mu_exponent")
+        tires.append("K(mu)" if p_mu else "K fixed")
         for m in models:
             rec = Estimator(vehicle, model=m).run(smp)
             for key in ("mu_tdnn", "mu_window"):
@@ -69,10 +74,11 @@ def main(argv: list[str] | None = None) -> int:
                 rms[m][key].append([np.nan if x is None else x for x in v])
             act = np.isin(rec["status"], ACTIVE)
             conf[m].append((rec["confidence"][act], np.abs(rec["mu"] - mu)[act]))
-    kind_arr, change_arr = np.array(kinds), np.array(changes)
+    kind_arr, change_arr, tire_arr = np.array(kinds), np.array(changes), np.array(tires)
     report: dict[str, object] = {
         "near_limit_share": args.near_limit_share,
         "speed_change_share": args.speed_change_share,
+        "stiffness_mu_share": args.stiffness_mu_share,
         "scenarios": len(kinds),
         "models": {},
     }
@@ -88,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             "front_rms_window": float(np.nanmean(window[:, :2])),
             "front_rms_by_manoeuvre": per_kind,
             "front_rms_by_speed": {k: float(np.nanmean(fused[change_arr == k][:, :2])) for k in sorted(set(changes))},
+            "front_rms_by_tire": {k: float(np.nanmean(fused[tire_arr == k][:, :2])) for k in sorted(set(tires))},
             "confidence_spearman": float(spearmanr(c, e).statistic),
             "rms_by_confidence": {
                 f"{lo:g}-{hi:g}": float(np.sqrt(np.mean(e[(c >= lo) & (c < hi)] ** 2)))
@@ -100,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{len(kinds)} held-out test scenarios, near_limit_share {args.near_limit_share},"
-        f" speed_change_share {args.speed_change_share}"
+        f" speed_change_share {args.speed_change_share}, stiffness_mu_share {args.stiffness_mu_share}"
     )
     print(
         "| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre | front by speed "
@@ -110,6 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     for m, r in report["models"].items():  # type: ignore[union-attr]
         by = ", ".join(f"{k} {v:.3f} ({int(np.sum(kind_arr == k))})" for k, v in r["front_rms_by_manoeuvre"].items())
         sp = ", ".join(f"{k} {v:.3f} ({int(np.sum(change_arr == k))})" for k, v in r["front_rms_by_speed"].items())
+        if len(r["front_rms_by_tire"]) > 1:
+            sp += "; " + ", ".join(
+                f"{k} {v:.3f} ({int(np.sum(tire_arr == k))})" for k, v in r["front_rms_by_tire"].items()
+            )
         cb = ", ".join(f"{k} {v:.3f}" for k, v in r["rms_by_confidence"].items())
         print(
             f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} | {by} | {sp} "

@@ -203,6 +203,33 @@ def test_speed_changes_keep_the_scenarios_and_the_default_recipe():
     assert 18 <= kinds["brake"] + kinds["accelerate"] <= 42 and kinds["brake"] > kinds["accelerate"] > 0
 
 
+def test_soft_tires_keep_the_scenarios_and_the_default_recipe():
+    """--stiffness-mu-share S puts S of the scenarios on a tire whose cornering stiffness follows mu (p 0.3-1);
+    everything else of every scenario, and the default recipe's cache key, stay as they were."""
+    scenario = pytest.importorskip("sim_bridge.scenario")
+    base = ds.DatasetRecipe(n_scenarios=60, seed=4)
+    assert base.key() == ds.DatasetRecipe(n_scenarios=60, seed=4, stiffness_mu_share=0.0).key()
+    soft = ds.DatasetRecipe(n_scenarios=60, seed=4, stiffness_mu_share=0.5)
+    assert soft.key() != base.key()
+    n_soft = 0
+    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(soft)):
+        assert "stiffness_mu_exponent" not in str(pa["vehicle"])
+        lat = pb["vehicle"].get("tire", {}).get("lateral", {})
+        p = lat.pop("stiffness_mu_exponent", None)
+        if not lat:  # the tire was the data sheet's: only the exponent was added
+            pb["vehicle"].pop("tire", None)
+        assert pb == pa
+        if p is not None:
+            n_soft += 1
+            lo, hi = ds.STIFFNESS_MU_EXPONENT_RANGE
+            assert lo <= p <= hi
+            lat["stiffness_mu_exponent"] = p
+            pb["vehicle"].setdefault("tire", {})["lateral"] = lat
+            s = scenario.scenario_from_dict(ds.to_sim_dict(pb), name=pb["name"])
+            assert s.vehicle().tire.lateral.stiffness_mu_exponent == p
+    assert 18 <= n_soft <= 42
+
+
 def test_generated_scenarios_are_valid_simulator_input():
     scenario = pytest.importorskip("sim_bridge.scenario")
     for seed in (0, 2, 3):

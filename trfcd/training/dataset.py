@@ -61,6 +61,8 @@ class DatasetRecipe:
     near_limit_share: float = 0.85  # share of scenarios driven at or past the limit (demand ratio 0.6-1.6)
     tire_spread: float = 1.0  # width of the simulated tires' perturbation, in units of TIRE_SPREAD (_vehicle_overrides)
     speed_change_share: float = 0.0  # share of scenarios that brake or accelerate once mid-run (_speed_change)
+    # share of scenarios on a tire whose cornering stiffness follows mu (_stiffness_mu_exponent)
+    stiffness_mu_share: float = 0.0
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -73,8 +75,9 @@ class DatasetRecipe:
         d.pop("inputs")
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
-        if d["speed_change_share"] == 0.0:  # likewise
-            d.pop("speed_change_share")
+        for knob in ("speed_change_share", "stiffness_mu_share"):  # likewise
+            if d[knob] == 0.0:
+                d.pop(knob)
         if d["vehicle_file"]:  # the car by its parameters: the file may move, or its comments change
             from trfcd.params import vehicle_digest
 
@@ -375,6 +378,19 @@ def _vehicle_overrides(rng: np.random.Generator, base: VehicleParams, tire_sprea
     return out
 
 
+STIFFNESS_MU_EXPONENT_RANGE = (0.3, 1.0)  # p of K(Fz) mu^p in the share of stiffness_mu_share (1: K = B C mu Fz)
+
+
+def _stiffness_mu_exponent(rng: np.random.Generator, recipe: DatasetRecipe) -> float | None:
+    """The tire's tire.lateral.stiffness_mu_exponent in `recipe.stiffness_mu_share` of the scenarios, else None.
+
+    A real tire is softer on a slippery road too, by an amount no data sheet gives, and a simulator written with
+    the paper's eq. 2 (D = mu Fz, B fixed) has K proportional to mu. `rng` is the scenario's own stream for this
+    draw (random_scenario): both draws are made whatever the share, so the share only decides which scenarios."""
+    r, p = float(rng.random()), float(np.round(rng.uniform(*STIFFNESS_MU_EXPONENT_RANGE), 3))
+    return p if r < recipe.stiffness_mu_share else None
+
+
 SPEED_CHANGE_BRAKE_P = 0.65  # of the speed changes, the share that brake (the rest accelerate)
 
 
@@ -455,6 +471,11 @@ def random_scenario(
     if speed_table is not None:
         plan["speed_table"] = speed_table
         plan["speed_change"] = change
+    p = _stiffness_mu_exponent(np.random.default_rng([plan["seed"], 0x57F0]), recipe)
+    if p is not None:
+        veh = plan["vehicle"] = {**plan["vehicle"]}
+        tire = veh["tire"] = {**veh.get("tire", {})}
+        tire["lateral"] = {**tire.get("lateral", {}), "stiffness_mu_exponent": p}
     return plan, kind
 
 

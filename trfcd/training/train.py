@@ -422,6 +422,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="share of scenarios that brake (1-4 m/s^2, to 0.45-0.85 of their speed) or accelerate once mid-run",
     )
     parser.add_argument(
+        "--stiffness-mu-share",
+        type=_bounded(0.0, 1.0),
+        default=d.stiffness_mu_share,
+        help="share of scenarios on a tire whose cornering stiffness follows mu (K mu^p, p 0.3-1; the data sheet's: 0)",
+    )
+    parser.add_argument(
         "--vehicle",
         type=Path,
         default=None,
@@ -537,6 +543,7 @@ def recipe_from_args(args: argparse.Namespace) -> Any:
         near_limit_share=args.near_limit_share,
         tire_spread=args.tire_spread,
         speed_change_share=args.speed_change_share,
+        stiffness_mu_share=args.stiffness_mu_share,
         vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
 
