@@ -135,8 +135,8 @@ def magic_formula(alpha, kappa, fz, mu, P):  # pragma: no cover - compiled
     """Combined-slip Magic Formula (Pacejka 2006 ch. 4), returns (Fx, Fy) in the wheel frame, N.
 
     Pure slip: F = D sin(C atan(B s - E (B s - atan(B s)))), D = mu Fz (friction scales only the peak),
-    B = K / (C D) so the slip stiffness K is independent of mu (unless P[52] = p != 0: K_y times mu^p). K_y(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))),
-    K_x = k Fz. Combined slip, cosine weighting (sec. 4.3.2, no shifts): Fx = Fx0 cos(rCx atan(rBx alpha)),
+    B = K / (C D) so the slip stiffness K is independent of mu (unless P[52] = p != 0: K_y times mu^p).
+    K_y(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))), K_x = k Fz. Combined slip, cosine weighting (sec. 4.3.2, no shifts): Fx = Fx0 cos(rCx atan(rBx alpha)),
     Fy = Fy0 cos(rCy atan(rBy kappa)). Lateral sign per the paper's eq. 3: Fy < 0 for alpha > 0.
     """
     if fz <= 0.0:
