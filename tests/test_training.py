@@ -273,6 +273,9 @@ def test_init_seed_seeds_the_optimiser_alone():
     assert tr.recipe_from_args(args).seed == 3
     args = parser.parse_args(["--seed", "3", "--init-seed", "7"])
     assert tr.train_config(args).seed == 7 and tr.recipe_from_args(args).seed == 3
+    assert tr.recipe_from_args(parser.parse_args(["--stiffness-mu-share", "0.3"])).stiffness_mu_share == 0.3
+    with pytest.raises(SystemExit):  # a share outside 0-1 is an argument error, not a recipe
+        parser.parse_args(["--stiffness-mu-share", "1.5"])
 
 
 def test_patience_counts_only_after_the_minimum_lbfgs_steps():
