@@ -412,7 +412,7 @@ class Estimator:
                 f"its slip angles are scaled by {a_f:.3f} / {a_r:.3f} and its loads by {z_f:.3f} / {z_r:.3f}"
                 " (front / rear)"
             )
-        elif "c_alpha_n_rad" in trained_car_record(m):
+        elif trained_car_axles(m) is not None:
             scaled = "its inputs need no scaling (the same C_alpha and static loads)"
         else:
             scaled = "its inputs are not scaled (its card does not record the C_alpha and static loads of its car)"
@@ -620,20 +620,46 @@ def trained_car_record(model: TdnnModel | None) -> dict[str, Any]:
 STALE_LOAD_CHANGE = 0.05  # relative change of a static wheel load beyond which an unchanged C_alpha is suspect
 
 
+def trained_car_axles(model: TdnnModel | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The trained car's C_alpha (N/rad) and static wheel loads (N), front and rear, from the card's record; None
+    for a card from before stop 16 (no record). A broken record is a ConfigError naming the card."""
+    rec = trained_car_record(model)
+    if "c_alpha_n_rad" not in rec and "static_load_n" not in rec:
+        return None
+    try:
+        c_t = np.asarray(rec["c_alpha_n_rad"], dtype=float)
+        z_t = np.asarray(rec["static_load_n"], dtype=float)
+        ok = c_t.shape == z_t.shape == (2,) and bool(
+            np.all(np.isfinite(c_t) & np.isfinite(z_t) & (c_t > 0) & (z_t > 0))
+        )
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        where = card_path(model.path) if model is not None and model.path else "the TDNN's card"
+        raise ConfigError(
+            f"{where}: data.vehicle.c_alpha_n_rad and static_load_n must each be two positive numbers (front, rear)"
+        )
+    return c_t, z_t
+
+
+def _car_axles(vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """The configured car's C_alpha (N/rad) and static wheel loads (N), front and rear."""
+    est = vehicle.estimator
+    c = np.array([est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad])
+    return c, np.array(static_wheel_loads_n(vehicle))
+
+
 def stale_c_alpha(model: TdnnModel | None, vehicle: VehicleParams) -> float | None:
     """The largest relative change of a static wheel load against the trained car's, when the configured C_alpha is
     exactly the trained car's and a load moved by more than STALE_LOAD_CHANGE (a data sheet edited for another
     car's mass or geometry, its C_alpha left as it was); None otherwise."""
-    rec = trained_car_record(model)
-    try:
-        c_t = [float(v) for v in rec["c_alpha_n_rad"]]
-        z_t = [float(v) for v in rec["static_load_n"]]
-    except (KeyError, TypeError, ValueError):
+    trained = trained_car_axles(model)
+    if trained is None:
         return None
-    est = vehicle.estimator
-    if [est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad] != c_t or len(z_t) != 2:
+    (c_t, z_t), (c, z) = trained, _car_axles(vehicle)
+    if not np.array_equal(c, c_t):
         return None
-    change = max(abs(z / zt - 1.0) for z, zt in zip(static_wheel_loads_n(vehicle), z_t))
+    change = float(np.max(np.abs(z / z_t - 1.0)))
     return change if change > STALE_LOAD_CHANGE else None
 
 
@@ -647,27 +673,12 @@ def car_input_scales(model: TdnnModel | None, vehicle: VehicleParams) -> tuple[n
     region lands on the trained car's; the loads by Fz0_trained / Fz0_car, so that they keep their meaning relative
     to the static load. What this cannot map is the shape of the curve beyond the linear region: that stays the
     trained tire's (docs/evaluation.md, "Another car")."""
-    rec = trained_car_record(model)
-    if model is None or rec.get("digest") == vehicle_digest(vehicle):
+    if model is None or trained_car_record(model).get("digest") == vehicle_digest(vehicle):
         return None
-    if "c_alpha_n_rad" not in rec and "static_load_n" not in rec:
-        return None  # a card from before stop 16
-    try:
-        c_t = np.asarray(rec["c_alpha_n_rad"], dtype=float)
-        z_t = np.asarray(rec["static_load_n"], dtype=float)
-        ok = c_t.shape == z_t.shape == (2,) and bool(
-            np.all(np.isfinite(c_t) & np.isfinite(z_t) & (c_t > 0) & (z_t > 0))
-        )
-    except (KeyError, TypeError, ValueError):
-        ok = False
-    if not ok:
-        where = card_path(model.path) if model.path else "the TDNN's card"
-        raise ConfigError(
-            f"{where}: data.vehicle.c_alpha_n_rad and static_load_n must each be two positive numbers (front, rear)"
-        )
-    est = vehicle.estimator
-    c = np.array([est.cornering_stiffness_front_n_rad, est.cornering_stiffness_rear_n_rad])
-    z = np.array(static_wheel_loads_n(vehicle))
+    trained = trained_car_axles(model)
+    if trained is None:
+        return None
+    (c_t, z_t), (c, z) = trained, _car_axles(vehicle)
     sa = (c / z) / (c_t / z_t)
     sz = z_t / z
     if np.allclose(sa, 1.0, rtol=1e-9, atol=0.0) and np.allclose(sz, 1.0, rtol=1e-9, atol=0.0):

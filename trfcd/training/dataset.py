@@ -472,10 +472,8 @@ def random_scenario(
         plan["speed_table"] = speed_table
         plan["speed_change"] = change
     p = _stiffness_mu_exponent(np.random.default_rng([plan["seed"], 0x57F0]), recipe)
-    if p is not None:
-        veh = plan["vehicle"] = {**plan["vehicle"]}
-        tire = veh["tire"] = {**veh.get("tire", {})}
-        tire["lateral"] = {**tire.get("lateral", {}), "stiffness_mu_exponent": p}
+    if p is not None:  # plan["vehicle"] is this scenario's own dict (_vehicle_overrides, or a fresh {})
+        plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {})["stiffness_mu_exponent"] = p
     return plan, kind
 
 
