@@ -93,6 +93,7 @@ P_NAMES = (
     "kappa_sc1",
     "kappa_sc2",
     "ky_mu_exp",  # K_y scales as mu^p (tire.lateral.stiffness_mu_exponent)
+    "ty_brush",  # 1: the lateral force is the brush model's, 0: the Magic Formula's (tire.lateral.model)
 )
 PI = {name: i for i, name in enumerate(P_NAMES)}
 N_PARAM = len(P_NAMES)
@@ -135,7 +136,8 @@ def magic_formula(alpha, kappa, fz, mu, P):  # pragma: no cover - compiled
     """Combined-slip Magic Formula (Pacejka 2006 ch. 4), returns (Fx, Fy) in the wheel frame, N.
 
     Pure slip: F = D sin(C atan(B s - E (B s - atan(B s)))), D = mu Fz (friction scales only the peak),
-    B = K / (C D) so the slip stiffness K is independent of mu (unless P[52] = p != 0: K_y times mu^p).
+    B = K / (C D) so the slip stiffness K is independent of mu (unless P[52] = p != 0: K_y times mu^p). With
+    P[53] = 1 the pure lateral force is the brush model's instead (same K_y and mu Fz; C_y and E_y unused).
     K_y(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))), K_x = k Fz. Combined slip, cosine weighting (sec. 4.3.2, no shifts): Fx = Fx0 cos(rCx atan(rBx alpha)),
     Fy = Fy0 cos(rCy atan(rBy kappa)). Lateral sign per the paper's eq. 3: Fy < 0 for alpha > 0.
     """
@@ -149,8 +151,15 @@ def magic_formula(alpha, kappa, fz, mu, P):  # pragma: no cover - compiled
     cy = P[27]
     by = ky / (cy * D)
     ey = P[28]
-    bya = by * alpha
-    fy0 = -D * math.sin(cy * math.atan(bya - ey * (bya - math.atan(bya))))
+    if P[53] != 0.0:
+        # brush (Fiala, parabolic pressure, one friction coefficient): the same K and peak mu Fz, reached at
+        # tan(alpha_sl) = 3 mu Fz / K and held beyond, with no fall-off after the peak
+        z = ky * abs(math.tan(alpha)) / (3.0 * D)
+        zc = min(z, 1.0)
+        fy0 = -math.copysign(D * (1.0 - (1.0 - zc) ** 3), alpha)
+    else:
+        bya = by * alpha
+        fy0 = -D * math.sin(cy * math.atan(bya - ey * (bya - math.atan(bya))))
     # longitudinal
     kx = P[33] * fz
     cx = P[31]

@@ -87,6 +87,9 @@ class Suspension:
         return _positive(self, "spring_front_n_m", "spring_rear_n_m", "damper_front_n_s_m", "damper_rear_n_s_m")
 
 
+TIRE_LATERAL_MODELS = ("magic_formula", "brush")
+
+
 @dataclass(frozen=True)
 class TireLateral:
     C: float
@@ -97,6 +100,14 @@ class TireLateral:
     # with mu, the friction scales the Magic Formula's peak D alone; 1: K = B C mu Fz, the paper's eq. 2 with
     # D = mu Fz and B fixed, a tire as much softer on a slippery road as its grip is lower (simulator only)
     stiffness_mu_exponent: float = 0.0
+    # the lateral force curve (simulator only): "magic_formula" (the data sheet's, with C and E above) or "brush"
+    # (the Fiala brush model with the same K(Fz) and peak mu Fz; C and E unused): a tire of another shape
+    model: str = "magic_formula"
+
+    def validate(self) -> list[tuple[str, str]]:
+        if self.model not in TIRE_LATERAL_MODELS:
+            return [("model", f"must be one of {', '.join(map(repr, TIRE_LATERAL_MODELS))}, got {self.model!r}")]
+        return []
 
 
 @dataclass(frozen=True)
@@ -226,7 +237,10 @@ def stiffness_mismatch(vehicle: VehicleParams, tolerance: float = 0.10) -> list[
 
 # parameters added after cards were written, left out of the digest at their default so that an older card's
 # digest still names the same car: (section path, key, default)
-_DIGEST_LATER = ((("tire", "lateral"), "stiffness_mu_exponent", 0.0),)
+_DIGEST_LATER = (
+    (("tire", "lateral"), "stiffness_mu_exponent", 0.0),
+    (("tire", "lateral"), "model", "magic_formula"),
+)
 
 
 def vehicle_digest(vehicle: VehicleParams) -> str:
