@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tire-spread", type=float, default=ds.DatasetRecipe().tire_spread)
     ap.add_argument("--speed-change-share", type=float, default=ds.DatasetRecipe().speed_change_share)
     ap.add_argument("--stiffness-mu-share", type=float, default=ds.DatasetRecipe().stiffness_mu_share)
+    ap.add_argument("--brush-share", type=float, default=ds.DatasetRecipe().brush_share)
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
@@ -49,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         tire_spread=args.tire_spread,
         speed_change_share=args.speed_change_share,
         stiffness_mu_share=args.stiffness_mu_share,
+        brush_share=args.brush_share,
     )
     test = ds.split_plans(recipe, 2)
     vehicle = load_vehicle()
@@ -56,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
     kinds: list[str] = []
     changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
-    tires: list[str] = []  # the tire's stiffness: "K fixed" (the data sheet's kind) or "K(mu)" (--stiffness-mu-share)
+    # the tire: "K fixed" (the data sheet's kind), "K(mu)" (--stiffness-mu-share), "brush" (--brush-share)
+    tires: list[str] = []
     for plan in test:
         res, smp = ds.simulate_plan(plan, source="benchmark")
         n = len(smp)
@@ -66,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
         kinds.append(plan["kind"])
         changes.append(plan.get("speed_change") or "steady")
         p_mu = plan["vehicle"].get("tire", {}).get("lateral", {}).get("stiffness_mu_exponent")
-        tires.append("K(mu)" if p_mu else "K fixed")
+        brush = plan["vehicle"].get("tire", {}).get("lateral", {}).get("model") == "brush"
+        tires.append(("brush " if brush else "") + ("K(mu)" if p_mu else "K fixed"))
         for m in models:
             rec = Estimator(vehicle, model=m).run(smp)
             for key in ("mu_tdnn", "mu_window"):
@@ -79,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         "near_limit_share": args.near_limit_share,
         "speed_change_share": args.speed_change_share,
         "stiffness_mu_share": args.stiffness_mu_share,
+        "brush_share": args.brush_share,
         "scenarios": len(kinds),
         "models": {},
     }
@@ -107,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(
         f"{len(kinds)} held-out test scenarios, near_limit_share {args.near_limit_share},"
-        f" speed_change_share {args.speed_change_share}, stiffness_mu_share {args.stiffness_mu_share}"
+        f" speed_change_share {args.speed_change_share}, stiffness_mu_share {args.stiffness_mu_share},"
+        f" brush_share {args.brush_share}"
     )
     print(
         "| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre | front by speed "

@@ -203,31 +203,38 @@ def test_speed_changes_keep_the_scenarios_and_the_default_recipe():
     assert 18 <= kinds["brake"] + kinds["accelerate"] <= 42 and kinds["brake"] > kinds["accelerate"] > 0
 
 
-def test_soft_tires_keep_the_scenarios_and_the_default_recipe():
-    """--stiffness-mu-share S puts S of the scenarios on a tire whose cornering stiffness follows mu (p 0.3-1);
-    everything else of every scenario, and the default recipe's cache key, stay as they were."""
+@pytest.mark.parametrize(
+    ("knob", "key", "valid"),
+    [
+        ("stiffness_mu_share", "stiffness_mu_exponent", lambda p: ds.STIFFNESS_MU_EXPONENT_RANGE[0] <= p <= 1.0),
+        ("brush_share", "model", lambda m: m == "brush"),
+    ],
+)
+def test_other_tires_keep_the_scenarios_and_the_default_recipe(knob, key, valid):
+    """--stiffness-mu-share S puts S of the scenarios on a tire whose cornering stiffness follows mu (p 0.3-1),
+    --brush-share S on a brush-model tire; everything else of every scenario, and the default recipe's cache key,
+    stay as they were."""
     scenario = pytest.importorskip("sim_bridge.scenario")
     base = ds.DatasetRecipe(n_scenarios=60, seed=4)
-    assert base.key() == ds.DatasetRecipe(n_scenarios=60, seed=4, stiffness_mu_share=0.0).key()
-    soft = ds.DatasetRecipe(n_scenarios=60, seed=4, stiffness_mu_share=0.5)
-    assert soft.key() != base.key()
-    n_soft = 0
-    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(soft)):
-        assert "stiffness_mu_exponent" not in str(pa["vehicle"])
+    assert base.key() == ds.DatasetRecipe(n_scenarios=60, seed=4, **{knob: 0.0}).key()
+    other = ds.DatasetRecipe(n_scenarios=60, seed=4, **{knob: 0.5})
+    assert other.key() != base.key()
+    n_other = 0
+    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(other)):
+        assert key not in str(pa["vehicle"])
         lat = pb["vehicle"].get("tire", {}).get("lateral", {})
-        p = lat.pop("stiffness_mu_exponent", None)
-        if not lat:  # the tire was the data sheet's: only the exponent was added
+        value = lat.pop(key, None)
+        if not lat:  # the tire was the data sheet's: only the key was added
             pb["vehicle"].pop("tire", None)
         assert pb == pa
-        if p is not None:
-            n_soft += 1
-            lo, hi = ds.STIFFNESS_MU_EXPONENT_RANGE
-            assert lo <= p <= hi
-            lat["stiffness_mu_exponent"] = p
+        if value is not None:
+            n_other += 1
+            assert valid(value)
+            lat[key] = value
             pb["vehicle"].setdefault("tire", {})["lateral"] = lat
             s = scenario.scenario_from_dict(ds.to_sim_dict(pb), name=pb["name"])
-            assert s.vehicle().tire.lateral.stiffness_mu_exponent == p
-    assert 18 <= n_soft <= 42
+            assert getattr(s.vehicle().tire.lateral, key) == value
+    assert 18 <= n_other <= 42
 
 
 def test_generated_scenarios_are_valid_simulator_input():
@@ -274,6 +281,7 @@ def test_init_seed_seeds_the_optimiser_alone():
     args = parser.parse_args(["--seed", "3", "--init-seed", "7"])
     assert tr.train_config(args).seed == 7 and tr.recipe_from_args(args).seed == 3
     assert tr.recipe_from_args(parser.parse_args(["--stiffness-mu-share", "0.3"])).stiffness_mu_share == 0.3
+    assert tr.recipe_from_args(parser.parse_args(["--brush-share", "0.25"])).brush_share == 0.25
     with pytest.raises(SystemExit):  # a share outside 0-1 is an argument error, not a recipe
         parser.parse_args(["--stiffness-mu-share", "1.5"])
 

@@ -63,6 +63,7 @@ class DatasetRecipe:
     speed_change_share: float = 0.0  # share of scenarios that brake or accelerate once mid-run (_speed_change)
     # share of scenarios on a tire whose cornering stiffness follows mu (_stiffness_mu_exponent)
     stiffness_mu_share: float = 0.0
+    brush_share: float = 0.0  # share of scenarios on a brush-model tire instead of the Magic Formula (_brush_tire)
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -75,7 +76,7 @@ class DatasetRecipe:
         d.pop("inputs")
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
-        for knob in ("speed_change_share", "stiffness_mu_share"):  # likewise
+        for knob in ("speed_change_share", "stiffness_mu_share", "brush_share"):  # likewise
             if d[knob] == 0.0:
                 d.pop(knob)
         if d["vehicle_file"]:  # the car by its parameters: the file may move, or its comments change
@@ -391,6 +392,16 @@ def _stiffness_mu_exponent(rng: np.random.Generator, recipe: DatasetRecipe) -> f
     return p if r < recipe.stiffness_mu_share else None
 
 
+def _brush_tire(rng: np.random.Generator, recipe: DatasetRecipe) -> bool:
+    """Whether the scenario's tire is the brush model (tire.lateral.model = "brush"), in `recipe.brush_share` of
+    the scenarios.
+
+    The brush curve has the data sheet's K(Fz) and peak mu Fz, but bends from the start and holds its peak: a tire
+    of another shape than the Magic Formula's, as another simulator or a real tire may have. `rng` is the
+    scenario's own stream for this draw (random_scenario), so the share only decides which scenarios."""
+    return float(rng.random()) < recipe.brush_share
+
+
 SPEED_CHANGE_BRAKE_P = 0.65  # of the speed changes, the share that brake (the rest accelerate)
 
 
@@ -474,6 +485,8 @@ def random_scenario(
     p = _stiffness_mu_exponent(np.random.default_rng([plan["seed"], 0x57F0]), recipe)
     if p is not None:  # plan["vehicle"] is this scenario's own dict (_vehicle_overrides, or a fresh {})
         plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {})["stiffness_mu_exponent"] = p
+    if _brush_tire(np.random.default_rng([plan["seed"], 0xB205]), recipe):
+        plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {})["model"] = "brush"
     return plan, kind
 
 

@@ -428,6 +428,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="share of scenarios on a tire whose cornering stiffness follows mu (K mu^p, p 0.3-1; the data sheet's: 0)",
     )
     parser.add_argument(
+        "--brush-share",
+        type=_bounded(0.0, 1.0),
+        default=d.brush_share,
+        help="share of scenarios on a brush-model tire (the same K(Fz) and peak mu Fz, another curve between)",
+    )
+    parser.add_argument(
         "--vehicle",
         type=Path,
         default=None,
@@ -544,6 +550,7 @@ def recipe_from_args(args: argparse.Namespace) -> Any:
         tire_spread=args.tire_spread,
         speed_change_share=args.speed_change_share,
         stiffness_mu_share=args.stiffness_mu_share,
+        brush_share=args.brush_share,
         vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
 
