@@ -93,7 +93,7 @@ P_NAMES = (
     "kappa_sc1",
     "kappa_sc2",
     "ky_mu_exp",  # K_y scales as mu^p (tire.lateral.stiffness_mu_exponent)
-    "ty_brush",  # 1: the lateral force is the brush model's, 0: the Magic Formula's (tire.lateral.model)
+    "ty_model",  # the pure lateral force curve (tire.lateral.model): 0 Magic Formula, 1 brush, 2 Dugoff
 )
 PI = {name: i for i, name in enumerate(P_NAMES)}
 N_PARAM = len(P_NAMES)
@@ -137,7 +137,8 @@ def magic_formula(alpha, kappa, fz, mu, P):  # pragma: no cover - compiled
 
     Pure slip: F = D sin(C atan(B s - E (B s - atan(B s)))), D = mu Fz (friction scales only the peak),
     B = K / (C D) so the slip stiffness K is independent of mu (unless P[52] = p != 0: K_y times mu^p). With
-    P[53] = 1 the pure lateral force is the brush model's instead (same K_y and mu Fz; C_y and E_y unused).
+    P[53] = 1 the pure lateral force is the brush model's instead, with P[53] = 2 Dugoff's (same K_y and mu Fz;
+    C_y and E_y unused).
     K_y(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))), K_x = k Fz. Combined slip, cosine weighting (sec. 4.3.2, no shifts): Fx = Fx0 cos(rCx atan(rBx alpha)),
     Fy = Fy0 cos(rCy atan(rBy kappa)). Lateral sign per the paper's eq. 3: Fy < 0 for alpha > 0.
     """
@@ -151,12 +152,17 @@ def magic_formula(alpha, kappa, fz, mu, P):  # pragma: no cover - compiled
     cy = P[27]
     by = ky / (cy * D)
     ey = P[28]
-    if P[53] != 0.0:
+    if P[53] == 1.0:
         # brush (Fiala, parabolic pressure, one friction coefficient): the same K and peak mu Fz, reached at
         # tan(alpha_sl) = 3 mu Fz / K and held beyond, with no fall-off after the peak
         z = ky * abs(math.tan(alpha)) / (3.0 * D)
         zc = min(z, 1.0)
         fy0 = -math.copysign(D * (1.0 - (1.0 - zc) ** 3), alpha)
+    elif P[53] == 2.0:
+        # Dugoff (eq. 3): linear up to mu Fz / 2, then bending towards mu Fz, which it reaches only as alpha -> 90 deg
+        lin = ky * abs(math.tan(alpha))
+        lam = D / (2.0 * lin) if lin > 0.0 else 2.0
+        fy0 = -math.copysign(lin * (2.0 - lam) * lam if lam < 1.0 else lin, alpha)
     else:
         bya = by * alpha
         fy0 = -D * math.sin(cy * math.atan(bya - ey * (bya - math.atan(bya))))

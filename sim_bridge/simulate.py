@@ -106,7 +106,7 @@ def pack_params(v: VehicleParams) -> np.ndarray:
         "c1": ti.lateral.stiffness_c1,
         "c2": ti.lateral.stiffness_c2,
         "ky_mu_exp": ti.lateral.stiffness_mu_exponent,
-        "ty_brush": {"magic_formula": 0.0, "brush": 1.0}[ti.lateral.model],
+        "ty_model": {"magic_formula": 0.0, "brush": 1.0, "dugoff": 2.0}[ti.lateral.model],
         "cx": ti.longitudinal.C,
         "ex": ti.longitudinal.E,
         "kx_per_load": ti.longitudinal.stiffness_per_load,

@@ -13,7 +13,7 @@ import pytest
 
 from sim_bridge.scenario import load_scenario, scenario_from_dict
 from sim_bridge.simulate import cornering_stiffness, simulate
-from trfcd.estimation.tires import brush_fy
+from trfcd.estimation.tires import brush_fy, dugoff_fy
 from trfcd.params import load_vehicle
 
 
@@ -91,28 +91,33 @@ def test_a_tire_whose_cornering_stiffness_follows_mu():
     np.testing.assert_allclose(slope(run({**d, "mu": 0.5, "vehicle": soft}).truth), 0.5 * slope(dry), rtol=0.03)
 
 
-def test_a_brush_tire_follows_the_estimators_brush_model():
-    """tire.lateral.model = "brush": the simulated front tires' Fy is eq. 4 (trfcd.estimation.tires.brush_fy, an
-    independent implementation) at the tire's own K(Fz), and it holds mu Fz past the limit, where the data sheet's
-    Magic Formula tire falls off."""
+@pytest.mark.parametrize(("model", "model_fy"), [("brush", brush_fy), ("dugoff", dugoff_fy)])
+def test_a_tire_of_another_shape_follows_the_estimators_model(model, model_fy):
+    """tire.lateral.model = "brush" / "dugoff": the simulated front tires' Fy is eq. 4 / eq. 3
+    (trfcd.estimation.tires, an independent implementation) at the tire's own K(Fz). The brush tire holds mu Fz
+    past its limit, where the data sheet's Magic Formula tire falls off."""
     d = {
         "duration_s": 8.0,
         "speed_m_s": 12.0,
         "steering": {"type": "ramp", "from": 0.0, "to": -24.0, "start_s": 0.0, "end_s": 6.0},
         "mu": 0.6,
     }
-    brush = run({**d, "vehicle": {"tire": {"lateral": {"model": "brush"}}}}).truth
+    tr = run({**d, "vehicle": {"tire": {"lateral": {"model": model}}}}).truth
     lat, fz0 = load_vehicle().tire.lateral, load_vehicle().tire.nominal_load_n
-    fz, alpha = brush["fz"][:, :2], brush["alpha_relaxed"][:, :2]
+    fz, alpha = tr["fz"][:, :2], tr["alpha_relaxed"][:, :2]
     k = lat.stiffness_c1 * fz0 * np.sin(2.0 * np.arctan(fz / (lat.stiffness_c2 * fz0)))
-    expect = brush_fy(alpha, fz, brush["mu"][:, :2], k)
-    # the front wheels roll free: only rolling resistance's kappa weights Fy, by well under 0.1 %
-    np.testing.assert_allclose(brush["fy"][:, :2], expect, rtol=2e-3, atol=1.0)
-    used = np.abs(brush["fy"][:, :2]) / (0.6 * fz)
-    past = np.abs(np.tan(alpha)) > 3.0 * 0.6 * fz / k
-    assert past[:, 0].sum() > 50 and np.all(used[past] > 0.995)
-    mf = run(d).truth
-    assert (np.abs(mf["fy"][-1, 0]) / (0.6 * mf["fz"][-1, 0])) < 0.97  # the Magic Formula's peak is behind it
+    # the front wheels roll free: only rolling resistance's kappa weights Fy, by well under 0.1 %, until the car
+    # slides out (the Dugoff tire's force creeps up to mu Fz only slowly); up to 0.25 rad of slip, as in training
+    keep = np.cumprod(np.abs(alpha).max(axis=1) < 0.25).astype(bool)
+    fy, expect = tr["fy"][keep, :2], model_fy(alpha, fz, tr["mu"][:, :2], k)[keep]
+    np.testing.assert_allclose(fy, expect, rtol=2e-3, atol=1.0)
+    used = np.abs(tr["fy"][:, :2]) / (0.6 * fz)
+    assert used[keep].max() > 0.95  # the ramp reaches the limit region before the cut
+    if model == "brush":
+        past = np.abs(np.tan(alpha)) > 3.0 * 0.6 * fz / k
+        assert past[:, 0].sum() > 50 and np.all(used[past] > 0.995)
+        mf = run(d).truth
+        assert (np.abs(mf["fy"][-1, 0]) / (0.6 * mf["fz"][-1, 0])) < 0.97  # the Magic Formula's peak is behind it
 
 
 def test_lateral_force_bounded_by_mu_fz_and_reaches_it():

@@ -87,7 +87,7 @@ class Suspension:
         return _positive(self, "spring_front_n_m", "spring_rear_n_m", "damper_front_n_s_m", "damper_rear_n_s_m")
 
 
-TIRE_LATERAL_MODELS = ("magic_formula", "brush")
+TIRE_LATERAL_MODELS = ("magic_formula", "brush", "dugoff")
 
 
 @dataclass(frozen=True)
@@ -100,8 +100,9 @@ class TireLateral:
     # with mu, the friction scales the Magic Formula's peak D alone; 1: K = B C mu Fz, the paper's eq. 2 with
     # D = mu Fz and B fixed, a tire as much softer on a slippery road as its grip is lower (simulator only)
     stiffness_mu_exponent: float = 0.0
-    # the lateral force curve (simulator only): "magic_formula" (the data sheet's, with C and E above) or "brush"
-    # (the Fiala brush model with the same K(Fz) and peak mu Fz; C and E unused): a tire of another shape
+    # the lateral force curve (simulator only): "magic_formula" (the data sheet's, with C and E above), "brush"
+    # (the Fiala brush model) or "dugoff" (eq. 3), both with the same K(Fz) and mu Fz and C, E unused: a tire of
+    # another shape
     model: str = "magic_formula"
 
     def validate(self) -> list[tuple[str, str]]:
