@@ -2,7 +2,7 @@
 """The whole estimator on the held-out test scenarios of the training recipe: the measure for a model change.
 
     .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--speed-change-share S] [--stiffness-mu-share S]
-        [--json]
+        [--brush-share S] [--scenarios N [--also-held-out-at M]] [--json]
 
 The TDNN's R and mse are per window. What a driver sees is the published mu over a drive, after the hold and the
 fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
@@ -12,7 +12,10 @@ fused TDNN (`mu_tdnn`) and the net's latest window alone (`mu_window`), overall 
 published confidence ranks the published mu's error (Spearman over every active wheel-cycle). Models trained
 on another recipe share its scenarios: a recipe's knobs change how a scenario is driven, not which scenarios
 exist or how they are split, so the same held-out scenarios (driven either way, `--near-limit-share`) serve
-both.
+both. The scenario count is the exception: a recipe of N scenarios splits them anew, so a net trained on 800
+scenarios has trained or validated on 72 of the 600-scenario recipe's 90 test scenarios. `--scenarios 800
+--also-held-out-at 600` keeps the 800-scenario recipe's test scenarios that neither recipe trained or validated
+on (49).
 """
 
 from __future__ import annotations
@@ -41,6 +44,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-change-share", type=float, default=ds.DatasetRecipe().speed_change_share)
     ap.add_argument("--stiffness-mu-share", type=float, default=ds.DatasetRecipe().stiffness_mu_share)
     ap.add_argument("--brush-share", type=float, default=ds.DatasetRecipe().brush_share)
+    ap.add_argument(
+        "--scenarios",
+        type=int,
+        default=ds.DatasetRecipe().n_scenarios,
+        help="the recipe's scenario count: its test split is another set of scenarios for another count",
+    )
+    ap.add_argument(
+        "--also-held-out-at",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep only the test scenarios a recipe of N scenarios does not train or validate on either",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
@@ -51,8 +67,13 @@ def main(argv: list[str] | None = None) -> int:
         speed_change_share=args.speed_change_share,
         stiffness_mu_share=args.stiffness_mu_share,
         brush_share=args.brush_share,
+        n_scenarios=args.scenarios,
     )
     test = ds.split_plans(recipe, 2)
+    if args.also_held_out_at is not None:  # scenario i is the same plan in both recipes; only the split differs
+        other = ds.split_scenarios(args.also_held_out_at, recipe.fractions, recipe.seed)
+        names = {p["name"] for p, s in zip(ds.generate_plans(recipe), other) if s in (0, 1)}
+        test = [p for p in test if p["name"] not in names]
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
