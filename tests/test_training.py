@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -131,7 +133,7 @@ def test_a_recipe_for_another_car_perturbs_that_car(tmp_path):
     for pd, po in zip(default, other):
         assert pd["kind"] == po["kind"] and pd["mu"] == po["mu"]  # the same draws
         assert po["vehicle"]["body"]["mass_kg"] == pytest.approx(pd["vehicle"]["body"]["mass_kg"] * 1500 / 1100)
-        if "tire" in po["vehicle"]:
+        if "stiffness_c1" in po["vehicle"].get("tire", {}).get("lateral", {}):  # a perturbed tire
             n_tires += 1
             k = po["vehicle"]["tire"]["lateral"]["stiffness_c1"] / pd["vehicle"]["tire"]["lateral"]["stiffness_c1"]
             assert k == pytest.approx(18.0 / 15.0)
@@ -148,9 +150,10 @@ def test_a_recipe_for_another_car_perturbs_that_car(tmp_path):
 
 
 def test_tire_spread_widens_the_same_tires_and_keeps_the_default_recipe():
-    base = ds.DatasetRecipe(n_scenarios=40, seed=3)
-    wide = ds.DatasetRecipe(n_scenarios=40, seed=3, tire_spread=2.0)
-    assert base.key() == ds.DatasetRecipe(n_scenarios=40, seed=3, tire_spread=1.0).key()
+    # the Magic Formula tires alone: the spread perturbs their C, E and c1 (the other kinds are drawn apart)
+    base = ds.DatasetRecipe(n_scenarios=40, seed=3, stiffness_mu_share=0.0, brush_share=0.0)
+    wide = dataclasses.replace(base, tire_spread=2.0)
+    assert base.key() == dataclasses.replace(base, tire_spread=1.0).key()
     assert wide.key() != base.key()
     a, b = ds.generate_plans(base), ds.generate_plans(wide)
     nominal = {"C": 1.30, "E": -0.5, "stiffness_c1": 15.0}
@@ -215,9 +218,9 @@ def test_other_tires_keep_the_scenarios_and_the_default_recipe(knob, key, valid)
     --brush-share S on a brush-model tire; everything else of every scenario, and the default recipe's cache key,
     stay as they were."""
     scenario = pytest.importorskip("sim_bridge.scenario")
-    base = ds.DatasetRecipe(n_scenarios=60, seed=4)
-    assert base.key() == ds.DatasetRecipe(n_scenarios=60, seed=4, **{knob: 0.0}).key()
-    other = ds.DatasetRecipe(n_scenarios=60, seed=4, **{knob: 0.5})
+    base = ds.DatasetRecipe(n_scenarios=60, seed=4, stiffness_mu_share=0.0, brush_share=0.0)  # the Magic Formula's
+    assert base.key() == ds.DatasetRecipe(**{**asdict(base), knob: 0.0}).key()
+    other = ds.DatasetRecipe(**{**asdict(base), knob: 0.5})
     assert other.key() != base.key()
     n_other = 0
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(other)):

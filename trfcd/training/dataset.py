@@ -46,7 +46,7 @@ G = 9.81
 class DatasetRecipe:
     """Everything that determines the data set (its hash names the cache entry). Angles rad, speeds m/s, times s."""
 
-    n_scenarios: int = 600
+    n_scenarios: int = 800  # 600 until stop 17, when a share of the tires became other kinds (below)
     duration_s: float = 12.0
     seed: int = 0
     taps: int = 50
@@ -61,9 +61,11 @@ class DatasetRecipe:
     near_limit_share: float = 0.85  # share of scenarios driven at or past the limit (demand ratio 0.6-1.6)
     tire_spread: float = 1.0  # width of the simulated tires' perturbation, in units of TIRE_SPREAD (_vehicle_overrides)
     speed_change_share: float = 0.0  # share of scenarios that brake or accelerate once mid-run (_speed_change)
-    # share of scenarios on a tire whose cornering stiffness follows mu (_stiffness_mu_exponent)
-    stiffness_mu_share: float = 0.0
-    brush_share: float = 0.0  # share of scenarios on a brush-model tire instead of the Magic Formula (_brush_tire)
+    # share of scenarios on a tire whose cornering stiffness follows mu (_stiffness_mu_exponent), and on a
+    # brush-model tire instead of the Magic Formula (_brush_tire): the net learns mu on more than one kind of tire
+    # (docs/evaluation.md, "Tires of other kinds")
+    stiffness_mu_share: float = 0.25
+    brush_share: float = 0.2
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
