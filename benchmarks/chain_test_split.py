@@ -89,9 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         mu = np.asarray(res.truth["mu"][:n], dtype=float)
         kinds.append(plan["kind"])
         changes.append(plan.get("speed_change") or "steady")
-        p_mu = plan["vehicle"].get("tire", {}).get("lateral", {}).get("stiffness_mu_exponent")
-        brush = plan["vehicle"].get("tire", {}).get("lateral", {}).get("model") == "brush"
-        tires.append(("brush " if brush else "") + ("K(mu)" if p_mu else "K fixed"))
+        lat = plan["vehicle"].get("tire", {}).get("lateral", {})
+        brush = "brush " if lat.get("model") == "brush" else ""
+        tires.append(brush + ("K(mu)" if lat.get("stiffness_mu_exponent") else "K fixed"))
         for m in models:
             rec = Estimator(vehicle, model=m).run(smp)
             for key in ("mu_tdnn", "mu_window"):
