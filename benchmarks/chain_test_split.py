@@ -36,14 +36,14 @@ def main(argv: list[str] | None = None) -> int:
     from trfcd.params import load_vehicle
     from trfcd.training import dataset as ds
     from trfcd.training.export import default_model_path
+    from trfcd.training.train import RECIPE_KNOBS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(default_model_path()), help="weights files, comma-separated")
-    ap.add_argument("--near-limit-share", type=float, default=ds.DatasetRecipe().near_limit_share)
-    ap.add_argument("--tire-spread", type=float, default=ds.DatasetRecipe().tire_spread)
-    ap.add_argument("--speed-change-share", type=float, default=ds.DatasetRecipe().speed_change_share)
-    ap.add_argument("--stiffness-mu-share", type=float, default=ds.DatasetRecipe().stiffness_mu_share)
-    ap.add_argument("--brush-share", type=float, default=ds.DatasetRecipe().brush_share)
+    for field, _, text in RECIPE_KNOBS:  # the recipe's knobs, as `trfcd train` takes them
+        ap.add_argument(
+            "--" + field.replace("_", "-"), type=float, default=getattr(ds.DatasetRecipe(), field), help=text
+        )
     ap.add_argument(
         "--scenarios",
         type=int,
@@ -62,18 +62,14 @@ def main(argv: list[str] | None = None) -> int:
     models = [m for m in args.model.split(",") if m]
     recipe = dataclasses.replace(
         ds.DatasetRecipe(),
-        near_limit_share=args.near_limit_share,
-        tire_spread=args.tire_spread,
-        speed_change_share=args.speed_change_share,
-        stiffness_mu_share=args.stiffness_mu_share,
-        brush_share=args.brush_share,
+        **{field: getattr(args, field) for field, _, _ in RECIPE_KNOBS},
         n_scenarios=args.scenarios,
     )
-    test = ds.split_plans(recipe, 2)
-    if args.also_held_out_at is not None:  # scenario i is the same plan in both recipes; only the split differs
-        other = ds.split_scenarios(args.also_held_out_at, recipe.fractions, recipe.seed)
-        names = {p["name"] for p, s in zip(ds.generate_plans(recipe), other) if s in (0, 1)}
-        test = [p for p in test if p["name"] not in names]
+    plans = ds.generate_plans(recipe)
+    own = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
+    # scenario i is the same plan in a recipe of any count; only the split differs
+    other = ds.split_scenarios(args.also_held_out_at or 0, recipe.fractions, recipe.seed)
+    test = [p for i, p in enumerate(plans) if own[i] == 2 and (i >= other.size or other[i] == 2)]
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)

@@ -13,7 +13,7 @@ from sim_bridge import dynamics as dyn
 from sim_bridge.scenario import Scenario, road_wheel_angles_rad
 from sim_bridge.sensors import apply_sensors
 from trfcd.estimation.types import CYCLE_S
-from trfcd.params import VehicleParams, load_vehicle
+from trfcd.params import TIRE_LATERAL_MODELS, VehicleParams, load_vehicle
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ def pack_params(v: VehicleParams) -> np.ndarray:
         "c1": ti.lateral.stiffness_c1,
         "c2": ti.lateral.stiffness_c2,
         "ky_mu_exp": ti.lateral.stiffness_mu_exponent,
-        "ty_model": {"magic_formula": 0.0, "brush": 1.0, "dugoff": 2.0}[ti.lateral.model],
+        "ty_model": float(TIRE_LATERAL_MODELS.index(ti.lateral.model)),  # 0 Magic Formula, 1 brush, 2 Dugoff
         "cx": ti.longitudinal.C,
         "ex": ti.longitudinal.E,
         "kx_per_load": ti.longitudinal.stiffness_per_load,

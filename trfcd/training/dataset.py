@@ -484,11 +484,14 @@ def random_scenario(
     if speed_table is not None:
         plan["speed_table"] = speed_table
         plan["speed_change"] = change
+    other_tire: dict[str, Any] = {}  # a tire of another kind, each from its own stream likewise
     p = _stiffness_mu_exponent(np.random.default_rng([plan["seed"], 0x57F0]), recipe)
-    if p is not None:  # plan["vehicle"] is this scenario's own dict (_vehicle_overrides, or a fresh {})
-        plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {})["stiffness_mu_exponent"] = p
+    if p is not None:
+        other_tire["stiffness_mu_exponent"] = p
     if _brush_tire(np.random.default_rng([plan["seed"], 0xB205]), recipe):
-        plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {})["model"] = "brush"
+        other_tire["model"] = "brush"
+    if other_tire:  # plan["vehicle"] is this scenario's own dict (_vehicle_overrides, or a fresh {})
+        plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {}).update(other_tire)
     return plan, kind
 
 

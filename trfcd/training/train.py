@@ -403,36 +403,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--scenarios", type=int, default=d.n_scenarios, help="number of generated scenarios")
     parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
-    parser.add_argument(
-        "--near-limit-share",
-        type=_bounded(0.0, 1.0),
-        default=d.near_limit_share,
-        help="share of scenarios driven at or past the limit (demand ratio 0.6-1.6; the rest 0.3-0.6)",
-    )
-    parser.add_argument(
-        "--tire-spread",
-        type=_bounded(0.0, 4.0),
-        default=d.tire_spread,
-        help="width of the simulated tires' departure from the data sheet (1: C +-5 %%, E +-0.25, c1 +-8 %%)",
-    )
-    parser.add_argument(
-        "--speed-change-share",
-        type=_bounded(0.0, 1.0),
-        default=d.speed_change_share,
-        help="share of scenarios that brake (1-4 m/s^2, to 0.45-0.85 of their speed) or accelerate once mid-run",
-    )
-    parser.add_argument(
-        "--stiffness-mu-share",
-        type=_bounded(0.0, 1.0),
-        default=d.stiffness_mu_share,
-        help="share of scenarios on a tire whose cornering stiffness follows mu (K mu^p, p 0.3-1; the data sheet's: 0)",
-    )
-    parser.add_argument(
-        "--brush-share",
-        type=_bounded(0.0, 1.0),
-        default=d.brush_share,
-        help="share of scenarios on a brush-model tire (the same K(Fz) and peak mu Fz, another curve between)",
-    )
+    for field, high, text in RECIPE_KNOBS:
+        flag = "--" + field.replace("_", "-")
+        parser.add_argument(flag, type=_bounded(0.0, high), default=getattr(d, field), help=text)
     parser.add_argument(
         "--vehicle",
         type=Path,
@@ -485,6 +458,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="keep the weights of --out (default: the shipped model); choose its fusion and arbiter tuning again",
     )
+
+
+# the data recipe's shares and spreads, each a `trfcd train --FIELD-WITH-DASHES` option bounded to [0, high]:
+# (DatasetRecipe field, high, help)
+RECIPE_KNOBS = (
+    (
+        "near_limit_share",
+        1.0,
+        "share of scenarios driven at or past the limit (demand ratio 0.6-1.6; the rest 0.3-0.6)",
+    ),
+    (
+        "tire_spread",
+        4.0,
+        "width of the simulated tires' departure from the data sheet (1: C +-5 %%, E +-0.25, c1 +-8 %%)",
+    ),
+    (
+        "speed_change_share",
+        1.0,
+        "share of scenarios that brake (1-4 m/s^2, to 0.45-0.85 of their speed) or accelerate once mid-run",
+    ),
+    (
+        "stiffness_mu_share",
+        1.0,
+        "share of scenarios on a tire whose cornering stiffness follows mu (K mu^p, p 0.3-1; the data sheet's: 0)",
+    ),
+    (
+        "brush_share",
+        1.0,
+        "share of scenarios on a brush-model tire (the same K(Fz) and peak mu Fz, another curve between)",
+    ),
+)
 
 
 def _bounded(lo: float, hi: float) -> Callable[[str], float]:
@@ -546,11 +550,7 @@ def recipe_from_args(args: argparse.Namespace) -> Any:
         seed=args.seed,
         workers=args.workers,
         inputs=args.inputs,
-        near_limit_share=args.near_limit_share,
-        tire_spread=args.tire_spread,
-        speed_change_share=args.speed_change_share,
-        stiffness_mu_share=args.stiffness_mu_share,
-        brush_share=args.brush_share,
+        **{field: getattr(args, field) for field, _, _ in RECIPE_KNOBS},
         vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
 
