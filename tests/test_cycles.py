@@ -156,3 +156,27 @@ def test_error_unknown_and_remote_frames_are_counted():
     assert (h["unknown_id"], h["error_frame"], h["remote_frame"], h["dlc"]) == (1, 1, 1, 1)
     out = _run(asm, gen.cycles(3, k0=2))
     assert [round((s.t - T0) / 0.01) for s in out] == [2, 3, 4]
+
+
+def test_a_burst_after_a_stall_keeps_every_cycle():
+    """Live receive timestamps after the sender (or the whole machine) stalled: the frames of many cycles arrive
+    within microseconds, on inputs already stale. Each message's second frame starts the next cycle, so no cycle's
+    frames merge into another's."""
+    gen, asm = FrameGen(), _asm()
+    out = _run(asm, gen.cycles(10))
+    burst = list(gen.cycles(30, k0=30))  # 20 cycles (0.2 s) silent, then 30 cycles' frames at once
+    t_burst = burst[0].timestamp
+    for j, m in enumerate(burst):
+        m.timestamp = t_burst + j * 20e-6  # the receiver's clock: 20 us apart
+    out += _run(asm, burst)
+    out += asm.flush()
+    assert asm.health.cycles == len(out)
+    assert len(out) == 10 + 20 + 30  # the 10, the 20 silent ones as filler, and each of the 30 burst cycles
+    gyro = [s.gyro[2] for s in out[30:]]
+    expected = [values_at(k)["r"] for k in range(30, 60)]
+    assert gyro == pytest.approx(expected, abs=2e-4)  # the burst's cycles in order, none merged
+    # the grid now runs 0.29 s ahead of the frames' clock (0.28 s beyond a cycle's phase): a silent bus is still
+    # found 0.1 s after the last frame, as 0.1 s after a cycle in step with its frames
+    out = asm.close_due(burst[-1].timestamp + 0.1)
+    assert [round((s.t - T0) / 0.01) for s in out] == list(range(60, 67))
+    assert out[-1].stale == 0x7F

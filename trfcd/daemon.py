@@ -317,7 +317,9 @@ class Daemon:
             now = time.monotonic()
             silent = now - self._last_frame_wall
             last_ts = self.pipeline.assembler.last_ts
-            if last_ts is not None and silent >= self.silent_timeout_s:
+            reader = self.link.reader
+            waiting = reader is not None and bool(reader.queue)  # frames received, not yet consumed: not silent
+            if last_ts is not None and silent >= self.silent_timeout_s and not waiting:
                 self.pipeline.tick(last_ts + silent)
             if self.can_out is not None and now - self._last_status_wall >= STATUS_FALLBACK_S:
                 # no cycle sent a status frame (due every 100 ms): a bus silent since start-up, or the bus is down

@@ -7,10 +7,13 @@ When a cycle closes (bus time only, so a replay reproduces the live run frame fo
    latency: the last frame of a cycle closes it and the estimate goes out at once.
 2. **Next cycle**: a frame that belongs to a later cycle closes the open one (incomplete). A frame's cycle is
    predicted from its own message's last frame: ``k = k_last + round((t - t_last) / P)``, so sensors with
-   arbitrary phases on a real bus are grouped correctly. Whole cycles without any frame in between are emitted
+   arbitrary phases on a real bus are grouped correctly. A second frame of a message sent once per cycle (or
+   slower) always belongs to a later cycle: a burst after a stall, whose receive timestamps are microseconds
+   apart, keeps each of its cycles. Whole cycles without any frame in between are emitted
    as filler cycles (held values, stale mask aged), so a gap in a log gives the cycles the live timer gives.
 3. **Timer** (live only, ``close_due``): the daemon maps the wall clock onto bus time and closes a cycle no frame
-   closed (the same filler cycles), so STALE_INPUT still goes out on a silent bus.
+   closed (the same filler cycles), so STALE_INPUT still goes out on a silent bus. After a burst the grid runs
+   ahead of the frames' clock; the timer counts from the grid.
 
 Cycle k has the bus time ``t = anchor + k * CYCLE_S``, the anchor being the first frame's timestamp (the
 simulator's t0, so the times match its truth CSV).
@@ -84,6 +87,7 @@ class CycleAssembler:
         self._anchor: float | None = None
         self._offset = 0.0  # raw timestamp - bus time, changed by re-basing on a clock jump
         self._last_ts: float | None = None  # last frame's bus time (offset applied)
+        self._lead = 0.0  # grid time of the last frame's cycle - its bus time, beyond one cycle (>= 0)
         self._k_closed: int | None = None  # last closed cycle
         self._open_k: int | None = None
         self._open_ts = 0.0
@@ -157,6 +161,11 @@ class CycleAssembler:
 
         # which cycle does the frame belong to?
         k_frame = self._predict(i, ts)
+        bit = 1 << i
+        if self._open_k is not None and self._got & bit and self._slow_or_cycle[i]:
+            # a second frame of a once-per-cycle message belongs to the next cycle, whatever its timestamp: after
+            # a stall, live receive timestamps collapse a burst of cycles into microseconds
+            k_frame = max(k_frame, self._open_k + 1)
         if self._open_k is not None and k_frame > self._open_k:
             out.append(self._close())
         if self._open_k is None:
@@ -165,10 +174,11 @@ class CycleAssembler:
             out.extend(self._fill_until(k_new))
             self._open(k_new, ts)
         assert self._open_k is not None
-        bit = 1 << i
         self._got |= bit
         self._pred_k[i] = self._open_k
         self._pred_t[i] = ts
+        # how far the grid runs ahead of the frames' clock beyond a cycle's phase (a burst after a stall)
+        self._lead = max(0.0, self._t(self._open_k) - ts - self.cycle_s)
         vals = self._values
         for index, value in values.items():
             vals[index] = value
@@ -183,7 +193,8 @@ class CycleAssembler:
         out: list[Sample] = []
         if self._anchor is None:
             return out
-        limit = bus_now - (1.0 + grace_cycles) * self.cycle_s
+        # bus_now is on the frames' clock; after a burst the grid runs ahead of it by the lead
+        limit = bus_now + self._lead - (1.0 + grace_cycles) * self.cycle_s
         if self._open_k is not None:
             if self._t(self._open_k) <= limit:
                 out.append(self._close())
