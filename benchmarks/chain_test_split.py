@@ -2,7 +2,7 @@
 """The whole estimator on the held-out test scenarios of the training recipe: the measure for a model change.
 
     .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--speed-change-share S] [--stiffness-mu-share S]
-        [--brush-share S] [--scenarios N [--also-held-out-at M]] [--json]
+        [--brush-share S] [--scenarios N [--also-held-out-at M[,M2...]]] [--json]
 
 The TDNN's R and mse are per window. What a driver sees is the published mu over a drive, after the hold and the
 fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
@@ -15,7 +15,7 @@ exist or how they are split, so the same held-out scenarios (driven either way, 
 both. The scenario count is the exception: a recipe of N scenarios splits them anew, so a net trained on 800
 scenarios has trained or validated on 72 of the 600-scenario recipe's 90 test scenarios. `--scenarios 800
 --also-held-out-at 600` keeps the 800-scenario recipe's test scenarios that neither recipe trained or validated
-on (49).
+on (49); `--scenarios 1000 --also-held-out-at 800,600` those that none of the three did.
 """
 
 from __future__ import annotations
@@ -52,10 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--also-held-out-at",
-        type=int,
-        default=None,
-        metavar="N",
-        help="keep only the test scenarios a recipe of N scenarios does not train or validate on either",
+        type=lambda text: [int(x) for x in text.split(",") if x],
+        default=[],
+        metavar="N[,M...]",
+        help="keep only the test scenarios that recipes of N (M, ...) scenarios do not train or validate on either",
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
@@ -68,8 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     plans = ds.generate_plans(recipe)
     own = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
     # scenario i is the same plan in a recipe of any count; only the split differs
-    other = ds.split_scenarios(args.also_held_out_at or 0, recipe.fractions, recipe.seed)
-    test = [p for i, p in enumerate(plans) if own[i] == 2 and (i >= other.size or other[i] == 2)]
+    others = [ds.split_scenarios(n, recipe.fractions, recipe.seed) for n in args.also_held_out_at]
+    test = [
+        p for i, p in enumerate(plans) if own[i] == 2 and all(i >= other.size or other[i] == 2 for other in others)
+    ]
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)

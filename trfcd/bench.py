@@ -893,11 +893,17 @@ class BusRun:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def latency_ns(self) -> np.ndarray:
-        ok = (self.sent_ns > 0) & (self.out_ns > 0)
+        """Cycle latencies: the cycle-closing frame's send to the TRFC_RR frame's reception. A cycle whose output
+        came before its closing frame was sent (the daemon's silent-bus timer closed it first, after this process
+        stalled) has no latency; `out_before_sent` counts those."""
+        ok = (self.sent_ns > 0) & (self.out_ns > self.sent_ns)
         return (self.out_ns[ok] - self.sent_ns[ok]).astype(np.int64)
 
+    def out_before_sent(self) -> int:
+        return int(np.count_nonzero((self.sent_ns > 0) & (self.out_ns > 0) & (self.out_ns <= self.sent_ns)))
+
     def handed_ns_latency(self) -> np.ndarray:
-        ok = (self.sent_ns > 0) & (self.handed_ns > 0)
+        ok = (self.sent_ns > 0) & (self.handed_ns > self.sent_ns)
         return (self.handed_ns[ok] - self.sent_ns[ok]).astype(np.int64)
 
     def decomposition(self) -> dict[str, dict[str, float]] | None:
@@ -1100,6 +1106,7 @@ def measure_cycle(log_path: Path, n_cycles: int) -> tuple[dict[str, Any], BusRun
         "cycles": sched.n_cycles,
         "measured": int(lat.size),
         "lost_cycles": run.lost_cycles(),
+        "out_before_sent": run.out_before_sent(),
         "cycles_later_than_10ms": int(np.count_nonzero(lat > 10_000_000)),
         "daemon_late_cycles": run.health.get("late_cycles"),
         "handed_to_bus_us": percentiles_us(run.handed_ns_latency()),
