@@ -269,6 +269,19 @@ def test_tiny_training_is_deterministic_and_learns():
     assert h1["stop_reason"] in ("iterations", "validation patience", "time budget")
 
 
+def test_float32_training_is_deterministic_learns_and_exports_float64():
+    data = _tiny_dataset()
+    w32, h = tr.train_network(data.x, data.y, data.split, _cfg(precision="float32"), progress=False)
+    again, _ = tr.train_network(data.x, data.y, data.split, _cfg(precision="float32"), progress=False)
+    assert np.array_equal(w32.w1, again.w1) and w32.b2 == again.b2
+    assert w32.w1.dtype == np.float64 and w32.b1.dtype == np.float64 and w32.w2.dtype == np.float64
+    w64, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
+    mse32, mse64 = (tr.evaluate_fit(w, data)["test"]["mse"] for w in (w32, w64))
+    assert mse32 < 0.5 * float(np.var(data.y[data.split == 2])) and mse32 < 1.5 * mse64
+    with pytest.raises(ValueError, match="precision"):
+        tr.TrainConfig(precision="float16")
+
+
 def test_init_seed_seeds_the_optimiser_alone():
     """--init-seed changes the optimiser's seed and leaves the data recipe's (--seed) as it is."""
     import argparse

@@ -62,6 +62,16 @@ class TrainConfig:
     # the machine's load, while the epochs, lbfgs_iters and patience bound the work alike on every machine (the
     # shipped recipe: 248-288 s idle, and byte-identical weights in 683 s with the other core busy)
     time_budget_s: float | None = None
+    # the optimiser's arithmetic: float32 halves the cost of each L-BFGS closure (0.36 against 0.85 s for 300k
+    # windows on an AMD EPYC with 33 % steal); the weights are exported as float64 either way
+    precision: str = "float64"
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+
+
+PRECISIONS = ("float64", "float32")
 
 
 @dataclass
@@ -229,7 +239,7 @@ def train_network(
     norm = fit_normalisation(x[tr], y[tr], inputs)
     xn = (x - norm.x_offset) / norm.x_scale
     yn = (y - norm.y_offset) / norm.y_scale
-    dt = torch.float64
+    dt = getattr(torch, cfg.precision)
     xt = torch.from_numpy(np.ascontiguousarray(xn[tr])).to(dt)
     yt = torch.from_numpy(np.ascontiguousarray(yn[tr])).to(dt)
     xv = torch.from_numpy(np.ascontiguousarray(xn[va])).to(dt)
@@ -330,9 +340,9 @@ def train_network(
             break
     bar.close()
     model.load_state_dict(best["state"])
-    w1n = model[0].weight.detach().numpy().copy()
-    b1n = model[0].bias.detach().numpy().copy()
-    w2n = model[2].weight.detach().numpy()[0].copy()
+    w1n = model[0].weight.detach().numpy().astype(np.float64)
+    b1n = model[0].bias.detach().numpy().astype(np.float64)
+    w2n = model[2].weight.detach().numpy()[0].astype(np.float64)
     b2n = float(model[2].bias.detach().numpy()[0])
     net = Network(w1n, b1n, w2n, b2n, norm, sign_canonical, tuple(inputs), _taps(n_in, tuple(inputs)))
     history.update(
@@ -447,6 +457,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cap the optimiser's wall time at S seconds (default: no cap; a run the cap cuts depends on the "
         "machine's load and is not reproducible)",
     )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=c.precision,
+        help="the optimiser's arithmetic (float32: about half the time; the weights are saved as float64)",
+    )
     parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--no-sign-canonical", action="store_true", help="the paper's plain input (mirror-trained)")
@@ -537,6 +553,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         patience=args.patience,
         time_budget_s=args.time_budget,
         weight_decay=args.weight_decay,
+        precision=args.precision,
     )
 
 
@@ -607,7 +624,7 @@ def run(args: argparse.Namespace) -> int:
         "data": data.card(),
         "training": {
             **asdict(cfg),
-            "optimiser": "Adam warm start + full-batch L-BFGS (strong Wolfe), float64, early stop on validation",
+            "optimiser": f"Adam warm start + full-batch L-BFGS (strong Wolfe), {cfg.precision}, early stop on validation",
             **{k: v for k, v in history.items() if k not in ("adam", "lbfgs")},
         },
         "fit": fit,
