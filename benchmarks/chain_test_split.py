@@ -69,9 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     own = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
     # scenario i is the same plan in a recipe of any count; only the split differs
     others = [ds.split_scenarios(n, recipe.fractions, recipe.seed) for n in args.also_held_out_at]
-    test = [
-        p for i, p in enumerate(plans) if own[i] == 2 and all(i >= other.size or other[i] == 2 for other in others)
-    ]
+    test = [p for i, p in enumerate(plans) if own[i] == 2 and all(i >= other.size or other[i] == 2 for other in others)]
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)

@@ -271,7 +271,7 @@ def test_tiny_training_is_deterministic_and_learns():
 
 def test_float32_training_is_deterministic_learns_and_exports_float64():
     data = _tiny_dataset()
-    w32, h = tr.train_network(data.x, data.y, data.split, _cfg(precision="float32"), progress=False)
+    w32, _ = tr.train_network(data.x, data.y, data.split, _cfg(precision="float32"), progress=False)
     again, _ = tr.train_network(data.x, data.y, data.split, _cfg(precision="float32"), progress=False)
     assert np.array_equal(w32.w1, again.w1) and w32.b2 == again.b2
     assert w32.w1.dtype == np.float64 and w32.b1.dtype == np.float64 and w32.w2.dtype == np.float64
