@@ -1,7 +1,7 @@
 """The L-BFGS closure of `trfcd train`: the hand-written full-batch loss and gradient (train.FullBatchLoss) against
 the same loss through autograd, on the default recipe's training windows, per call.
 
-    .venv/bin/python benchmarks/lbfgs_closure.py [--calls 5] [--threads 2]
+    .venv/bin/python benchmarks/lbfgs_closure.py [--calls 5] [--threads 2] [--precision float32] [--scenarios N]
 
 Uses the recipe's cached features (out/cache; any entry of the recipe, the features do not depend on the NLS,
 the TDNN or the arbiter), simulated first if there is none (about 70 s).
@@ -20,12 +20,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", choices=("float64", "float32"), default="float64")
+    ap.add_argument("--scenarios", type=int, default=None, help="the recipe's scenario count (default: shipped)")
     args = ap.parse_args(argv)
+    import dataclasses
+
     from trfcd.training import dataset as ds
     from trfcd.training import train as tr
 
     torch = tr._setup_torch(0, args.threads)
     recipe = ds.DatasetRecipe()
+    if args.scenarios is not None:
+        recipe = dataclasses.replace(recipe, n_scenarios=args.scenarios)
     data = ds.build_dataset(recipe, progress=False, reuse_stale_cache=True)
     data = data.subset(~data.mirrored)
     tr_rows = data.split == 0
@@ -36,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     w = np.asarray(data.weight, dtype=float)[tr_rows]
     wt = torch.from_numpy(w / w.mean())
     cfg = tr.TrainConfig()
-    dt = torch.float64
+    dt = getattr(torch, args.precision)
+    xt, yt, wt = xt.to(dt), yt.to(dt), wt.to(dt)
     model = torch.nn.Sequential(
         torch.nn.Linear(xt.shape[1], cfg.hidden, dtype=dt), torch.nn.Tanh(), torch.nn.Linear(cfg.hidden, 1, dtype=dt)
     )
@@ -49,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         loss.backward()
 
     by_hand = tr.FullBatchLoss(model, xt, yt, wt, cfg.weight_decay)
-    sys.stdout.write(f"{xt.shape[0]} training windows x {xt.shape[1]} inputs, {cfg.hidden} hidden, float64, ")
+    sys.stdout.write(f"{xt.shape[0]} training windows x {xt.shape[1]} inputs, {cfg.hidden} hidden, {args.precision}, ")
     sys.stdout.write(f"{args.threads} threads\n")
     for name, fn in (("autograd", autograd), ("FullBatchLoss", by_hand), ("autograd", autograd)):
         fn()  # warm-up
