@@ -41,6 +41,9 @@ def _say(msg: str) -> None:
     sys.stdout.flush()
 
 
+PRECISIONS = ("float64", "float32")  # the optimiser's arithmetic (TrainConfig.precision)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimiser settings. Times in seconds."""
@@ -62,16 +65,13 @@ class TrainConfig:
     # the machine's load, while the epochs, lbfgs_iters and patience bound the work alike on every machine (the
     # shipped recipe: 248-288 s idle, and byte-identical weights in 683 s with the other core busy)
     time_budget_s: float | None = None
-    # the optimiser's arithmetic: float32 halves the cost of each L-BFGS closure (0.36 against 0.85 s for 300k
-    # windows on an AMD EPYC with 33 % steal); the weights are exported as float64 either way
+    # the optimiser's arithmetic: float32 halves the cost of each L-BFGS closure (0.23 against 0.51 s for the
+    # 1000-scenario recipe's 301k windows, benchmarks/lbfgs_closure.py); the weights are exported as float64
     precision: str = "float64"
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-
-
-PRECISIONS = ("float64", "float32")
 
 
 @dataclass
