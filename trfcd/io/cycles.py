@@ -87,7 +87,6 @@ class CycleAssembler:
         self._anchor: float | None = None
         self._offset = 0.0  # raw timestamp - bus time, changed by re-basing on a clock jump
         self._last_ts: float | None = None  # last frame's bus time (offset applied)
-        self._lead = 0.0  # grid time of the last frame's cycle - its bus time, beyond one cycle (>= 0)
         self._k_closed: int | None = None  # last closed cycle
         self._open_k: int | None = None
         self._open_ts = 0.0
@@ -161,11 +160,6 @@ class CycleAssembler:
 
         # which cycle does the frame belong to?
         k_frame = self._predict(i, ts)
-        bit = 1 << i
-        if self._open_k is not None and self._got & bit and self._slow_or_cycle[i]:
-            # a second frame of a once-per-cycle message belongs to the next cycle, whatever its timestamp: after
-            # a stall, live receive timestamps collapse a burst of cycles into microseconds
-            k_frame = max(k_frame, self._open_k + 1)
         if self._open_k is not None and k_frame > self._open_k:
             out.append(self._close())
         if self._open_k is None:
@@ -174,11 +168,10 @@ class CycleAssembler:
             out.extend(self._fill_until(k_new))
             self._open(k_new, ts)
         assert self._open_k is not None
+        bit = 1 << i
         self._got |= bit
         self._pred_k[i] = self._open_k
         self._pred_t[i] = ts
-        # how far the grid runs ahead of the frames' clock beyond a cycle's phase (a burst after a stall)
-        self._lead = max(0.0, self._t(self._open_k) - ts - self.cycle_s)
         vals = self._values
         for index, value in values.items():
             vals[index] = value
@@ -193,8 +186,10 @@ class CycleAssembler:
         out: list[Sample] = []
         if self._anchor is None:
             return out
-        # bus_now is on the frames' clock; after a burst the grid runs ahead of it by the lead
-        limit = bus_now + self._lead - (1.0 + grace_cycles) * self.cycle_s
+        # bus_now is on the frames' clock; after a burst the grid runs ahead of it: by how much the last frame's
+        # cycle (the latest of any message's) is later than that frame, beyond a cycle's phase
+        lead = max(0.0, self._t(max(self._pred_k)) - (self._last_ts or 0.0) - self.cycle_s)
+        limit = bus_now + lead - (1.0 + grace_cycles) * self.cycle_s
         if self._open_k is not None:
             if self._t(self._open_k) <= limit:
                 out.append(self._close())
@@ -229,7 +224,9 @@ class CycleAssembler:
                 return 0
             return self._k_closed + max(1, round((ts - self._open_ts) / self.cycle_s))
         steps = round((ts - self._pred_t[i]) / self.cycle_s)
-        return self._pred_k[i] + max(0, steps)
+        # at least the next cycle: a message sent once per cycle (or slower) has one frame per cycle, whatever
+        # the timestamps say (after a stall, live receive timestamps collapse a burst of cycles into microseconds)
+        return self._pred_k[i] + max(1, steps)
 
     def _stale_at(self, k: int, last_k: list[int] | None = None) -> int:
         """Indices bitmask of messages stale at cycle k."""
