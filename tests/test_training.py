@@ -275,7 +275,7 @@ def test_float32_training_is_deterministic_learns_and_exports_float64():
     again, _ = tr.train_network(data.x, data.y, data.split, _cfg(precision="float32"), progress=False)
     assert np.array_equal(w32.w1, again.w1) and w32.b2 == again.b2
     assert w32.w1.dtype == np.float64 and w32.b1.dtype == np.float64 and w32.w2.dtype == np.float64
-    w64, _ = tr.train_network(data.x, data.y, data.split, _cfg(), progress=False)
+    w64, _ = tr.train_network(data.x, data.y, data.split, _cfg(precision="float64"), progress=False)
     mse32, mse64 = (tr.evaluate_fit(w, data)["test"]["mse"] for w in (w32, w64))
     assert mse32 < 0.5 * float(np.var(data.y[data.split == 2])) and mse32 < 1.5 * mse64
     with pytest.raises(ValueError, match="precision"):
@@ -417,6 +417,28 @@ def test_feature_cache_roundtrip(tmp_path):
     for a, b in zip(feats, back):
         for key in ("fy_fz", "alpha", "mu", "fz", "valid", "segment", "sat_true"):
             assert np.array_equal(getattr(a, key), getattr(b, key))
+
+
+def test_one_cache_entry_serves_every_stride(tmp_path):
+    """The cache holds per-cycle features, so a recipe that cuts its windows more sparsely reuses the entry."""
+    rng = np.random.default_rng(4)
+    calls = []
+
+    def simulate(plans, progress):
+        calls.append(len(plans))
+        feats = [_feature(p["name"], 200, 0.6, 0.12, rng) for p in plans]
+        for f in feats:
+            f.segment = np.zeros(f.alpha.shape[0], dtype=np.int64)
+            f.sat_true = rng.uniform(0, 1, f.alpha.shape)
+        return feats
+
+    dense = ds.DatasetRecipe(n_scenarios=8, taps=10, stride=2, seed=1, inputs=PAPER)
+    sparse = dataclasses.replace(dense, stride=6)
+    assert dense.key() == sparse.key()
+    a = ds.build_dataset(dense, cache_dir=tmp_path, progress=False, simulate_fn=simulate)
+    b = ds.build_dataset(sparse, cache_dir=tmp_path, progress=False, simulate_fn=simulate)
+    assert calls == [8]  # simulated once
+    assert 2.5 < a.y.size / b.y.size < 3.5
 
 
 def test_threshold_replay_reproduces_the_estimator(tmp_path):

@@ -46,7 +46,9 @@ G = 9.81
 class DatasetRecipe:
     """Everything that determines the data set (its hash names the cache entry). Angles rad, speeds m/s, times s."""
 
-    n_scenarios: int = 800  # 600 until stop 17, when a share of the tires became other kinds (below)
+    # 600 until stop 17, when a share of the tires became other kinds (below); 800 until stop 19, when the float32
+    # optimiser paid for more
+    n_scenarios: int = 1000
     duration_s: float = 12.0
     seed: int = 0
     taps: int = 50
@@ -74,8 +76,9 @@ class DatasetRecipe:
 
     def key(self) -> str:
         d = asdict(self)
-        d.pop("workers")
-        d.pop("inputs")
+        # the cache holds per-cycle features: the windows (taps, stride, limits, inputs) are cut after loading
+        for window_only in ("workers", "inputs", "stride"):
+            d.pop(window_only)
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
         for knob in ("speed_change_share", "stiffness_mu_share", "brush_share"):  # likewise

@@ -54,7 +54,11 @@ class TrainConfig:
     adam_epochs: int = 30
     adam_batch: int = 1024
     adam_lr: float = 3e-3
-    lbfgs_iters: int = 300  # outer L-BFGS steps of LBFGS_INNER iterations each
+    # outer L-BFGS steps of LBFGS_INNER iterations each: a cap on the work, the same on every machine. 150 since
+    # stop 19: the 1000-scenario recipe's validation mse still falls slowly at 280 steps (1.26e-2 at 150, 1.24e-2
+    # at 200, 1.23e-2 at 251), but through the whole estimator a net cut at 200 steps reads the held-out
+    # scenarios as the one run to 282 (within 0.0004), and 300 steps would not fit the 10-minute budget
+    lbfgs_iters: int = 150
     patience: int = 30  # outer L-BFGS steps without a better validation mse before stopping
     # patience counts only after this many L-BFGS steps: on a new recipe the validation mse can sit flat for the
     # first 40 steps after the Adam warm start and then fall (speed_change_share 0.35: the optimiser stopped on
@@ -66,8 +70,9 @@ class TrainConfig:
     # shipped recipe: 248-288 s idle, and byte-identical weights in 683 s with the other core busy)
     time_budget_s: float | None = None
     # the optimiser's arithmetic: float32 halves the cost of each L-BFGS closure (0.23 against 0.51 s for the
-    # 1000-scenario recipe's 301k windows, benchmarks/lbfgs_closure.py); the weights are exported as float64
-    precision: str = "float64"
+    # 1000-scenario recipe's 301k windows, benchmarks/lbfgs_closure.py) and fits as well (stop 18: test mse
+    # 1.448e-2 against 1.451e-2 on that recipe); the weights are exported as float64. float64 until stop 19
+    precision: str = "float32"
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
@@ -325,8 +330,8 @@ def train_network(
         loss = lbfgs.step(closure)
         improved = snapshot(cfg.adam_epochs + it)
         stale = 0 if improved else stale + 1
-        if it % 10 == 0:
-            history["lbfgs"].append([it, float(loss.detach()), best["val"]])
+        if it % 10 == 9 or it == 0:
+            history["lbfgs"].append([it + 1, best["val"] * norm.y_scale**2])
         bar.update(1)
         bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="lbfgs")
         if stale >= cfg.patience and it + 1 >= cfg.min_lbfgs_steps:
@@ -413,6 +418,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--scenarios", type=int, default=d.n_scenarios, help="number of generated scenarios")
     parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
+    parser.add_argument(
+        "--stride", type=_positive_int, default=d.stride, help="cycles between the windows taken from a scenario"
+    )
     for field, high, text in RECIPE_KNOBS:
         flag = "--" + field.replace("_", "-")
         parser.add_argument(flag, type=_bounded(0.0, high), default=getattr(d, field), help=text)
@@ -564,6 +572,7 @@ def recipe_from_args(args: argparse.Namespace) -> Any:
     return DatasetRecipe(
         n_scenarios=args.scenarios,
         duration_s=args.duration,
+        stride=args.stride,
         seed=args.seed,
         workers=args.workers,
         inputs=args.inputs,
@@ -626,6 +635,11 @@ def run(args: argparse.Namespace) -> int:
             **asdict(cfg),
             "optimiser": f"Adam warm start + full-batch L-BFGS (strong Wolfe), {cfg.precision}, early stop on validation",
             **{k: v for k, v in history.items() if k not in ("adam", "lbfgs")},
+            # the best validation mse (mu^2) after each tenth L-BFGS step: where a step cap would have cut
+            "validation_curve": {
+                "lbfgs_step": [s for s, _ in history["lbfgs"]],
+                "best_mse": [v for _, v in history["lbfgs"]],
+            },
         },
         "fit": fit,
         "fit_test_by_saturation": fit_by_saturation(net, data),
