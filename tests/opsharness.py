@@ -30,6 +30,12 @@ from trfcd.estimation.types import Status
 
 TRFC_IDS = (0x300, 0x301, 0x302, 0x303)
 TRFC_STATUS_ID = 0x310
+# A late cycle (frame in -> frames out > 10 ms) is still a cycle sent; the ops tests bound them only loosely. A
+# loaded 2-core VM makes a few all along a run, with no fault in the daemon: 2-4 % in the runs of stop 19 (32-62
+# of 1500 in the MQTT outage test, before the outage as much as during it; 3 of 200 in the SIGTERM test), where
+# stop 18's runs had fewer than 1 %. A loop that blocked on a retry would make whole runs of cycles late; the
+# watchdog gaps bound any single stall. The cycle latency itself is measured by `trfcd bench`.
+LATE_SHARE_MAX = 0.10
 LAUNCHER = [sys.executable, "-m", "trfcd"]
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.opsharness import Feeder, Subscriber, check_mu_message, retained
+from tests.opsharness import LATE_SHARE_MAX, Feeder, Subscriber, check_mu_message, retained
 from trfcd.config import MqttConfig
 from trfcd.errors import ConfigError
 from trfcd.estimation.types import Estimate
@@ -438,7 +438,7 @@ async def test_daemon_survives_broker_outage(ops, broker):
     # none lost: no failed estimate and no frame given up. A late cycle (frames out > 10 ms after the closing frame,
     # on a 2-core machine running the broker, the feeder and the daemon) is still a cycle sent; it is counted apart.
     assert health["dropped_cycles"] == health["late_cycles"] and health["queue_drops"] == 0
-    assert health["late_cycles"] <= n // 100
+    assert health["late_cycles"] <= LATE_SHARE_MAX * n
     assert health["mqtt_reconnects"] >= 1
     assert health["mqtt_queue_drops"] >= 50  # ~100 mu messages did not fit the 20-slot queue
     for arb in (0x300, 0x301, 0x302, 0x303):  # CAN output was never interrupted

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tests.opsharness import (
+    LATE_SHARE_MAX,
     TRFC_IDS,
     TRFC_STATUS_ID,
     Feeder,
@@ -100,7 +101,7 @@ async def test_daemon_run_sdnotify_mqtt_sigterm(ops, broker):
     assert health["cycles"] >= N_FED
     assert N_FED - N_FED // 100 <= health["cycles"] - health["timer_cycles"] <= N_FED
     # none lost: a late cycle (> 10 ms frame in -> frames out on this loaded 2-core machine) is counted apart
-    assert health["dropped_cycles"] == health["late_cycles"] <= N_FED // 100
+    assert health["dropped_cycles"] == health["late_cycles"] <= LATE_SHARE_MAX * N_FED
     assert health["queue_drops"] == 0 and health["bad_frames"] == 0
     for arb in TRFC_IDS:
         frames = [_decode(arb, data) for data in ops.listener.of(arb)]

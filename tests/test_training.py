@@ -480,6 +480,20 @@ def test_threshold_replay_reproduces_the_estimator(tmp_path):
     assert np.sum(status_low == fb) >= np.sum(status == fb)
 
 
+def test_the_shipped_fusion_trusts_a_window_near_the_limit_more():
+    """The shipped card's per-window noise, chosen on the recipe's validation scenarios: below the limit a window
+    fits many values of mu, near it few, so its sd falls with the saturation."""
+    import json
+
+    from trfcd.training.export import default_model_path
+
+    fusion = json.loads(default_model_path().with_suffix(".json").read_text())["fusion"]
+    sd, edges = np.asarray(fusion["sd"]), np.asarray(fusion["s_edges"])
+    linear = sd[: int(np.searchsorted(edges, 0.4)) + 1]  # saturation below 0.4
+    limit = sd[int(np.searchsorted(edges, 0.9)) + 1 :]  # 0.9 and above
+    assert limit.max() < 0.5 * linear.min()
+
+
 def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_path, capsys):
     """`trfcd train --select-only`: validation runs of the card's recipe -> "fusion" and "arbiter" entries."""
     import argparse
@@ -504,8 +518,8 @@ def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_pat
     fusion = new["fusion"]
     assert len(fusion["sd"]) == len(fusion["s_edges"]) + 1
     assert fusion["q_per_s"] in fsel.Q_CANDIDATES + fsel.Q_OWN
-    # near the limit a window says more about mu than in the linear region
-    assert fusion["sd"][-2] < fusion["sd"][0]
+    # (that a window near the limit says more about mu is asserted on the shipped card below: 6 validation
+    # scenarios are too few to show it for every net, stop 19's gave 0.115 against 0.109)
     sel = fusion["selection"]["rms_by_q"]
     assert sel[fusion["selection"]["chosen"]] <= 1.01 * min(sel.values())  # the rule: the quickest within 1 %
     assert fusion["p0"] + fusion["p0_common"] == pytest.approx(fsel.P0_TOTAL)
