@@ -17,12 +17,12 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    from trfcd.training.train import PRECISIONS  # torch is imported later, by _setup_torch
+    from trfcd.training.train import PRECISIONS, TrainConfig  # torch is imported later, by _setup_torch
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", choices=PRECISIONS, default=PRECISIONS[0])
+    ap.add_argument("--precision", choices=PRECISIONS, default=TrainConfig().precision)
     ap.add_argument("--scenarios", type=int, default=None, help="the recipe's scenario count (default: shipped)")
     args = ap.parse_args(argv)
     import dataclasses

@@ -46,8 +46,8 @@ G = 9.81
 class DatasetRecipe:
     """Everything that determines the data set (its hash names the cache entry). Angles rad, speeds m/s, times s."""
 
-    # 600 until stop 17, when a share of the tires became other kinds (below); 800 until stop 19, when the float32
-    # optimiser paid for more
+    # 600 until stop 16; 800 at stops 17 and 18, when a share of the tires became other kinds (below); 1000 since
+    # stop 19, when the float32 optimiser paid for more
     n_scenarios: int = 1000
     duration_s: float = 12.0
     seed: int = 0
@@ -76,7 +76,8 @@ class DatasetRecipe:
 
     def key(self) -> str:
         d = asdict(self)
-        # the cache holds per-cycle features: the windows (taps, stride, limits, inputs) are cut after loading
+        # the cache holds per-cycle features; the stride and the input blocks apply only when the windows are cut
+        # (the taps and the alpha limits do too, but stay in the key so that the cache entries of stop 18 hold)
         for window_only in ("workers", "inputs", "stride"):
             d.pop(window_only)
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries

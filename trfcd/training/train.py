@@ -67,11 +67,11 @@ class TrainConfig:
     weight_decay: float = 1e-6  # L2 on the weights (not biases), relative to the mse
     # an optional wall-time cap on the optimiser (Adam may use 0.3 of it). Off by default: a run it cuts depends on
     # the machine's load, while the epochs, lbfgs_iters and patience bound the work alike on every machine (the
-    # shipped recipe: 248-288 s idle, and byte-identical weights in 683 s with the other core busy)
+    # recipe of stop 16: 248-288 s idle, and byte-identical weights in 683 s with the other core busy)
     time_budget_s: float | None = None
     # the optimiser's arithmetic: float32 halves the cost of each L-BFGS closure (0.23 against 0.51 s for the
     # 1000-scenario recipe's 301k windows, benchmarks/lbfgs_closure.py) and fits as well (stop 18: test mse
-    # 1.448e-2 against 1.451e-2 on that recipe); the weights are exported as float64. float64 until stop 19
+    # 1.448e-2 against 1.451e-2 on that recipe); the weights are exported as float64. float64 until stop 18
     precision: str = "float32"
 
     def __post_init__(self) -> None:
