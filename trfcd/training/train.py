@@ -450,7 +450,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers", type=int, default=d.workers, help="processes for data generation and the run-time tuning searches"
     )
     parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
-    parser.add_argument("--lbfgs-iters", type=int, default=c.lbfgs_iters)
+    parser.add_argument(
+        "--lbfgs-iters",
+        type=_positive_int,
+        default=c.lbfgs_iters,
+        metavar="N",
+        help=f"at most N L-BFGS steps (default {c.lbfgs_iters}): a cap on the work, the same on every machine",
+    )
     parser.add_argument(
         "--patience",
         type=_positive_int,
