@@ -55,9 +55,9 @@ class TrainConfig:
     adam_batch: int = 1024
     adam_lr: float = 3e-3
     # outer L-BFGS steps of LBFGS_INNER iterations each: a cap on the work, the same on every machine. 150 since
-    # stop 19: the 1000-scenario recipe's validation mse still falls slowly at 280 steps (1.26e-2 at 150, 1.24e-2
-    # at 200, 1.23e-2 at 251), but through the whole estimator a net cut at 200 steps reads the held-out
-    # scenarios as the one run to 282 (within 0.0004), and 300 steps would not fit the 10-minute budget
+    # stop 19: the 1000-scenario recipe's validation mse falls slowly up to step 251 (1.26e-2 at 150, 1.24e-2 at
+    # 200, 1.23e-2 at 251), and patience stops it at 282, past the 10-minute budget; through the whole estimator
+    # a net cut at 200 steps reads the held-out scenarios as the one run to 282 (within 0.0004)
     lbfgs_iters: int = 150
     patience: int = 30  # outer L-BFGS steps without a better validation mse before stopping
     # patience counts only after this many L-BFGS steps: on a new recipe the validation mse can sit flat for the
