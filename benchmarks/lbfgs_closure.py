@@ -17,23 +17,18 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    from trfcd.training.train import PRECISIONS, TrainConfig  # torch is imported later, by _setup_torch
+    from trfcd.training import dataset as ds
+    from trfcd.training import train as tr  # torch is imported later, by _setup_torch
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", choices=PRECISIONS, default=TrainConfig().precision)
-    ap.add_argument("--scenarios", type=int, default=None, help="the recipe's scenario count (default: shipped)")
+    ap.add_argument("--precision", choices=tr.PRECISIONS, default=tr.TrainConfig().precision)
+    ap.add_argument("--scenarios", type=int, default=ds.DatasetRecipe().n_scenarios, help="the recipe's scenario count")
     args = ap.parse_args(argv)
-    import dataclasses
-
-    from trfcd.training import dataset as ds
-    from trfcd.training import train as tr
 
     torch = tr._setup_torch(0, args.threads)
-    recipe = ds.DatasetRecipe()
-    if args.scenarios is not None:
-        recipe = dataclasses.replace(recipe, n_scenarios=args.scenarios)
+    recipe = ds.DatasetRecipe(n_scenarios=args.scenarios)
     data = ds.build_dataset(recipe, progress=False, reuse_stale_cache=True)
     data = data.subset(~data.mirrored)
     tr_rows = data.split == 0

@@ -282,7 +282,9 @@ def train_network(
             return True
         return False
 
-    history: dict[str, Any] = {"adam": [], "lbfgs": []}
+    # the best validation mse (mu^2) after each tenth L-BFGS step: where a step cap would have cut
+    curve: dict[str, list[float]] = {"lbfgs_step": [], "best_mse": []}
+    adam_epochs_run = 0
     n_tr = xt.shape[0]
     total_steps = cfg.adam_epochs + cfg.lbfgs_iters
     bar = tqdm(total=total_steps, desc="train", unit="it", disable=not progress, dynamic_ncols=True)
@@ -296,7 +298,7 @@ def train_network(
             loss.backward()
             opt.step()
         snapshot(epoch)
-        history["adam"].append(best["val"])
+        adam_epochs_run += 1
         bar.update(1)
         bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="adam")
         if cfg.time_budget_s is not None and time.perf_counter() - t_start > 0.3 * cfg.time_budget_s:
@@ -331,7 +333,8 @@ def train_network(
         improved = snapshot(cfg.adam_epochs + it)
         stale = 0 if improved else stale + 1
         if it % 10 == 9 or it == 0:
-            history["lbfgs"].append([it + 1, best["val"] * norm.y_scale**2])
+            curve["lbfgs_step"].append(it + 1)
+            curve["best_mse"].append(best["val"] * norm.y_scale**2)
         bar.update(1)
         bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="lbfgs")
         if stale >= cfg.patience and it + 1 >= cfg.min_lbfgs_steps:
@@ -350,13 +353,14 @@ def train_network(
     w2n = model[2].weight.detach().numpy()[0].astype(np.float64)
     b2n = float(model[2].bias.detach().numpy()[0])
     net = Network(w1n, b1n, w2n, b2n, norm, sign_canonical, tuple(inputs), _taps(n_in, tuple(inputs)))
-    history.update(
-        best_iteration=int(best["iter"]),
-        stop_reason=stop_reason,
-        train_seconds=time.perf_counter() - t_start,
-        adam_epochs_run=len(history["adam"]),
-        lbfgs_steps_run=steps_run,
-    )
+    history: dict[str, Any] = {
+        "best_iteration": int(best["iter"]),
+        "stop_reason": stop_reason,
+        "train_seconds": time.perf_counter() - t_start,
+        "adam_epochs_run": adam_epochs_run,
+        "lbfgs_steps_run": steps_run,
+        "validation_curve": curve,
+    }
     return net, history
 
 
@@ -640,12 +644,7 @@ def run(args: argparse.Namespace) -> int:
         "training": {
             **asdict(cfg),
             "optimiser": f"Adam warm start + full-batch L-BFGS (strong Wolfe), {cfg.precision}, early stop on validation",
-            **{k: v for k, v in history.items() if k not in ("adam", "lbfgs")},
-            # the best validation mse (mu^2) after each tenth L-BFGS step: where a step cap would have cut
-            "validation_curve": {
-                "lbfgs_step": [s for s, _ in history["lbfgs"]],
-                "best_mse": [v for _, v in history["lbfgs"]],
-            },
+            **history,
         },
         "fit": fit,
         "fit_test_by_saturation": fit_by_saturation(net, data),
