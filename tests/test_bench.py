@@ -49,10 +49,6 @@ def test_quick_json_has_the_design_keys(tmp_path, capsys):
     assert load["frames_per_s"] > 1000  # the injector really loaded the bus
     assert report["training_s"] is None or report["training_s"] > 0
     assert report["machine"]["cores"] >= 1 and report["machine"]["cpu"]
-    # the machine's own speed around each part: the reference workload, timed before and after it
-    ref = report["reference_us"]
-    assert {"tdnn", "nls", "step", "cycle", "replay"} <= set(ref)
-    assert all(len(v) == 2 and 0 < v[0] < 1e5 and 0 < v[1] < 1e5 for v in ref.values()), ref
     # the same-windows NLS comparison: both minimisers of the same cost agree on real windows
     agree = report["detail"]["nls_scipy"]
     assert agree["wheel_fits_compared"] > 0 and agree["trfcd_cost_not_worse"] > 0.95

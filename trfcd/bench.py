@@ -1336,43 +1336,11 @@ def cpu_pressure_us() -> int | None:
     return None
 
 
-_REF_X = np.random.default_rng(0).normal(size=(4, 202))
-_REF_W = np.random.default_rng(1).normal(size=(202, 50)) * 0.05
-
-
-def _reference_once() -> float:
-    """The reference workload: a (4, 202) @ (202, 50) matmul and a tanh (numpy's per-call cost, as the TDNN's),
-    then 200 scalar float operations in python (as the observer's per-wheel loop)."""
-    h = np.tanh(_REF_X @ _REF_W)
-    acc = 0.0
-    for i in range(50):
-        acc = acc * 0.5 + math.sin(i * 0.01) * 1.0001
-    return acc + float(h[0, 0])
-
-
-def reference_us(n: int = 300) -> float:
-    """Median wall time (us) of the fixed reference workload: the machine's own speed at this moment.
-
-    The same code reads twice as slow on some shared VMs for seconds at a time, with no CPU pressure or steal
-    to show for it (a noisy neighbour on the host). Timed before and after each part, it tells such a run from a
-    change in trfcd's code."""
-    clock = time.perf_counter_ns
-    out = np.empty(n, dtype=np.int64)
-    _reference_once()
-    for i in range(n):
-        t0 = clock()
-        _reference_once()
-        out[i] = clock() - t0
-    return round(float(np.median(out)) / 1e3, 2)
-
-
 def _try(report: dict[str, Any], errors: dict[str, str], name: str, fn: Callable[[], Any]) -> Any:
     """Run one measurement; a part whose code is missing or fails is reported in `errors`, not as a figure.
 
-    Records the part's wall time (`bench_s`), the machine's CPU pressure during it (`cpu_pressure_pct`: share
-    of the time some task was waiting for a CPU, Linux PSI; this bench's own threads count too) and the
-    reference workload's time just before and just after it (`reference_us`: [before, after])."""
-    ref0 = reference_us()
+    Records the part's wall time (`bench_s`) and the machine's CPU pressure during it (`cpu_pressure_pct`: share
+    of the time some task was waiting for a CPU, Linux PSI; this bench's own threads count too)."""
     t0 = time.perf_counter()
     p0 = cpu_pressure_us()
     try:
@@ -1386,7 +1354,6 @@ def _try(report: dict[str, Any], errors: dict[str, str], name: str, fn: Callable
     p1 = cpu_pressure_us()
     if p0 is not None and p1 is not None and wall > 0:
         report.setdefault("cpu_pressure_pct", {})[name] = round(100.0 * (p1 - p0) / 1e6 / wall, 1)
-    report.setdefault("reference_us", {})[name] = [ref0, reference_us()]
     return value
 
 
@@ -1600,9 +1567,6 @@ def format_table(report: dict[str, Any]) -> str:
         f"python {m.get('python')}, numpy {m.get('numpy')}, scipy {m.get('scipy')}",
         "CPU pressure during the parts (share of time some task waited for a CPU, PSI): "
         + (", ".join(f"{k} {v} %" for k, v in (report.get("cpu_pressure_pct") or {}).items()) or "n/a"),
-        "reference workload before / after each part (us; fixed numpy + python work, the machine's own speed: a "
-        "run whose figures move with it moved with the machine): "
-        + (", ".join(f"{k} {a:g}/{b:g}" for k, (a, b) in (report.get("reference_us") or {}).items()) or "n/a"),
         "",
         f"{'per call, 4 wheels':<30} {'n':>6} {'p50 us':>9} {'p99 us':>9} {'max us':>9} {'mean/cpu us':>13}  target",
     ]
