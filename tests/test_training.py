@@ -302,6 +302,27 @@ def test_init_seed_seeds_the_optimiser_alone():
         parser.parse_args(["--stiffness-mu-share", "1.5"])
 
 
+def test_limit_weight_weighs_the_windows_near_the_limit():
+    import argparse
+
+    data = _tiny_dataset()
+    data.sat = np.linspace(0.0, 1.2, data.y.size)
+    data.sat[:3] = np.nan  # a window without the truth's saturation counts as below the limit
+    assert tr.loss_weights(data, 1.0) is data.weight
+    w = tr.loss_weights(data, 3.0)
+    near = data.sat >= tr.LIMIT_SATURATION
+    assert near.any() and (~near).any()
+    assert np.all(w[near] == 3.0) and np.all(w[~near] == 1.0)
+    parser = argparse.ArgumentParser()
+    tr.add_arguments(parser)
+    assert tr.train_config(parser.parse_args([])).limit_weight == 1.0  # the shipped training: all windows alike
+    assert tr.train_config(parser.parse_args(["--limit-weight", "2.5"])).limit_weight == 2.5
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--limit-weight", "0"])
+    with pytest.raises(ValueError, match="limit_weight"):
+        tr.TrainConfig(limit_weight=-1.0)
+
+
 def test_patience_counts_only_after_the_minimum_lbfgs_steps():
     """A validation mse that stalls right after the warm start does not end the training before min_lbfgs_steps."""
     data = _tiny_dataset()

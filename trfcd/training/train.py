@@ -15,6 +15,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -42,6 +43,7 @@ def _say(msg: str) -> None:
 
 
 PRECISIONS = ("float64", "float32")  # the optimiser's arithmetic (TrainConfig.precision)
+LIMIT_SATURATION = 0.8  # truth |Fy| / (mu Fz) from which a window counts as near the limit (TrainConfig.limit_weight)
 
 
 @dataclass(frozen=True)
@@ -73,10 +75,15 @@ class TrainConfig:
     # 1000-scenario recipe's 301k windows, benchmarks/lbfgs_closure.py) and fits as well (stop 18: test mse
     # 1.448e-2 against 1.451e-2 on that recipe); the weights are exported as float64. float64 until stop 18
     precision: str = "float32"
+    # the loss weight of windows whose tire works at or above LIMIT_SATURATION of its limit (truth |Fy| / (mu Fz)
+    # at the window's last cycle: a training-time weight only, never an input), against 1 for the others
+    limit_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if not self.limit_weight > 0:
+            raise ValueError(f"limit_weight must be > 0, got {self.limit_weight!r}")
 
 
 @dataclass
@@ -482,6 +489,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the optimiser's arithmetic (float32: about half the time; the weights are saved as float64)",
     )
     parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
+    parser.add_argument(
+        "--limit-weight",
+        type=_positive_float,
+        default=c.limit_weight,
+        metavar="K",
+        help=f"loss weight of the windows whose tire works at >= {LIMIT_SATURATION} of its limit (truth), against 1",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--no-sign-canonical", action="store_true", help="the paper's plain input (mirror-trained)")
     parser.add_argument(
@@ -540,6 +554,26 @@ def _bounded(lo: float, hi: float) -> Callable[[str], float]:
     return parse
 
 
+def loss_weights(data: Any, limit_weight: float) -> np.ndarray:
+    """Per-window loss weights: the data set's, times `limit_weight` where the tire worked at or above
+    LIMIT_SATURATION of its limit (the truth's |Fy| / (mu Fz), `Dataset.sat`; a window without it counts as below)."""
+    if limit_weight == 1.0:
+        return data.weight
+    near = np.nan_to_num(data.sat, nan=0.0) >= LIMIT_SATURATION
+    return np.where(near, limit_weight, 1.0) * data.weight
+
+
+def _positive_float(text: str) -> float:
+    """argparse type: a finite float > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
 def _positive_int(text: str) -> int:
     """An argparse type: an integer >= 1."""
     try:
@@ -572,6 +606,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         time_budget_s=args.time_budget,
         weight_decay=args.weight_decay,
         precision=args.precision,
+        limit_weight=args.limit_weight,
     )
 
 
@@ -622,7 +657,7 @@ def run(args: argparse.Namespace) -> int:
         data.y,
         data.split,
         cfg,
-        data.weight,
+        loss_weights(data, cfg.limit_weight),
         progress=not args.no_progress,
         sign_canonical=canonical,
         inputs=recipe.inputs,
