@@ -123,7 +123,7 @@ def card_path(path: str | Path) -> Path:
 def canonical_sign(window_alpha: np.ndarray) -> np.ndarray:
     """The sign-canonicalisation factor per window, (..., T) -> (...,): sign of the mean alpha, +1 for 0."""
     # The sum is np.sum's (add.reduce, pairwise), so the sign is the training's to the last bit; copysign of the
-    # sum (+ 0.0 turns -0.0 into +0.0) costs 2.8 us on a (4, 50) window against 4.5 us for (sum >= 0) * 2 - 1.
+    # sum (+ 0.0 turns -0.0 into +0.0) costs 2.1 us on a (4, 50) window against 4.5 us for (sum >= 0) * 2 - 1.
     return np.copysign(1.0, np.add.reduce(window_alpha, axis=-1) + 0.0)
 
 

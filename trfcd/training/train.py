@@ -15,7 +15,6 @@ import argparse
 import contextlib
 import json
 import logging
-import math
 import os
 import sys
 import time
@@ -491,7 +490,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weight-decay", type=float, default=c.weight_decay, help="L2 on the weights (x mse)")
     parser.add_argument(
         "--limit-weight",
-        type=_positive_float,
+        type=_bounded(0.01, 100.0),
         default=c.limit_weight,
         metavar="K",
         help=f"loss weight of the windows whose tire works at >= {LIMIT_SATURATION} of its limit (truth), against 1",
@@ -561,17 +560,6 @@ def loss_weights(data: Any, limit_weight: float) -> np.ndarray:
         return data.weight
     near = np.nan_to_num(data.sat, nan=0.0) >= LIMIT_SATURATION
     return np.where(near, limit_weight, 1.0) * data.weight
-
-
-def _positive_float(text: str) -> float:
-    """argparse type: a finite float > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
 
 
 def _positive_int(text: str) -> int:
