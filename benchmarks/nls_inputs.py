@@ -31,8 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     from sim_bridge.simulate import simulate_batch
     from trfcd.estimation.lowpass import LowPass
     from trfcd.estimation.nls import MODELS, NlsFitter
-    from trfcd.estimation.pipeline import Estimator
-    from trfcd.params import load_vehicle
+    from trfcd.estimation.pipeline import DEFAULT_TAPS, Estimator
+    from trfcd.params import load_vehicle, tire_stiffness_at_load_n_rad
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenario", nargs="?", default="ramp_steer")
@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     estimator_car = load_vehicle()  # the estimator knows the data sheet only, as at run time
     res = simulate_batch([load_scenario(args.scenario)], load_vehicle(args.vehicle), progress=False)[0]
-    f = Estimator(estimator_car, model=None).features(samples(res))
+    estimator = Estimator(estimator_car, model=None)
+    f = estimator.features(samples(res))
     n = f["t"].size
     tr = {k: np.asarray(res.truth[k], dtype=float)[:n] for k in ("mu", "fy", "fz", "alpha")}
     y = LowPass(12).filter_batch(np.concatenate([tr["fy"], tr["fz"], tr["alpha"]], axis=1))
@@ -53,19 +54,11 @@ def main(argv: list[str] | None = None) -> int:
         "true alpha": {**obs, "alpha": true["alpha"]},
         "true forces": {**obs, "fy": true["fy"], "fz": true["fz"]},
     }
-    est = estimator_car.estimator
-    c_static = np.array([est.cornering_stiffness_front_n_rad] * 2 + [est.cornering_stiffness_rear_n_rad] * 2)
-    lat = estimator_car.tire.lateral
-    fz0 = estimator_car.tire.nominal_load_n
-
-    def k_of_fz(fz: np.ndarray) -> np.ndarray:  # the data sheet tire's K(Fz), N/rad (configs/vehicle.toml)
-        return lat.stiffness_c1 * fz0 * np.sin(2.0 * np.arctan(fz / (lat.stiffness_c2 * fz0)))
-
-    taps = 50
+    taps, thr = DEFAULT_TAPS, estimator.alpha_threshold_rad
     ends = [
         k
         for k in range(taps, n + 1, args.every)
-        if f["pushed"][k - taps : k].all() and np.max(np.abs(obs["alpha"][k - taps : k, :2])) > np.deg2rad(1.0)
+        if f["pushed"][k - taps : k].all() and np.max(np.abs(obs["alpha"][k - taps : k, :2])) > thr
     ]
     mu_true = tr["mu"][np.array(ends) - 1, :2]
     print(f"{args.scenario} on {args.vehicle or 'configs/vehicle.toml'}: NLS front RMS fl / fr (mean error), "
@@ -79,7 +72,11 @@ def main(argv: list[str] | None = None) -> int:
                 mu = np.empty((len(ends), 2))
                 for j, k in enumerate(ends):
                     a, fy, fz = (src[c][k - taps : k].T for c in ("alpha", "fy", "fz"))
-                    c = c_static if c_label == "static" else k_of_fz(fz.mean(axis=1))
+                    c = (
+                        estimator.c_alpha
+                        if c_label == "static"
+                        else tire_stiffness_at_load_n_rad(estimator_car, fz.mean(axis=1))
+                    )
                     mu[j] = NlsFitter(model, c).fit(a, fy, fz).mu[:2]
                 e = mu - mu_true
                 rms, bias = np.sqrt(np.mean(e**2, axis=0)), e.mean(axis=0)

@@ -9,10 +9,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from trfcd.resources import CONFIG_DIR
 from trfcd.tomlconfig import deep_update, load_dataclass, read_toml
@@ -212,14 +213,19 @@ def static_wheel_loads_n(vehicle: VehicleParams) -> tuple[float, float]:
     return weight * body.b_m / (2 * body.wheelbase_m), weight * body.a_m / (2 * body.wheelbase_m)
 
 
-def tire_cornering_stiffness_n_rad(vehicle: VehicleParams) -> tuple[float, float]:
-    """The Magic Formula tire's cornering stiffness K(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))) (N/rad) at the static
-    load of a front and of a rear wheel (m g b / 2L, m g a / 2L): what the estimator's C_alpha should be for this
-    tire ([estimator] cornering_stiffness_*), so that the observer's Dugoff prior and the NLS share the tire."""
+def tire_stiffness_at_load_n_rad(vehicle: VehicleParams, fz_n: Any) -> Any:
+    """The Magic Formula tire's cornering stiffness K(Fz) = c1 Fz0 sin(2 atan(Fz / (c2 Fz0))) (N/rad) at the
+    load(s) fz_n (N): a float for a float, an array for an array."""
     lat, fz0 = vehicle.tire.lateral, vehicle.tire.nominal_load_n
-    loads = static_wheel_loads_n(vehicle)
-    k = [lat.stiffness_c1 * fz0 * math.sin(2 * math.atan(fz / (lat.stiffness_c2 * fz0))) for fz in loads]
-    return k[0], k[1]
+    return lat.stiffness_c1 * fz0 * np.sin(2.0 * np.arctan(np.asarray(fz_n) / (lat.stiffness_c2 * fz0)))
+
+
+def tire_cornering_stiffness_n_rad(vehicle: VehicleParams) -> tuple[float, float]:
+    """The tire's K(Fz) (tire_stiffness_at_load_n_rad) at the static load of a front and of a rear wheel (m g b / 2L,
+    m g a / 2L): what the estimator's C_alpha should be for this tire ([estimator] cornering_stiffness_*), so that
+    the observer's Dugoff prior and the NLS share the tire."""
+    front, rear = (float(tire_stiffness_at_load_n_rad(vehicle, fz)) for fz in static_wheel_loads_n(vehicle))
+    return front, rear
 
 
 def stiffness_mismatch(vehicle: VehicleParams, tolerance: float = 0.10) -> list[str]:
