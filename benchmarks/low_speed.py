@@ -62,7 +62,7 @@ def main() -> None:
                 {
                     "duration_s": 20.0,
                     "speed_m_s": speed,
-                    "seed": 950 + 4 * j + k + 1,
+                    "seed": 950 + 4 * j + k + 1,  # a noise seed of its own per run (fixed: the docs' figures)
                     "steering": steering,
                     "mu": {"all": mu},
                 },
