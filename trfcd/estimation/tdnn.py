@@ -206,6 +206,17 @@ class TdnnModel:
         self._w_fz, self._pair_fz = _channel_weights(blocks.get("fz"), blocks.get("fz_partner"))
         self.uses_fz = self._w_fz is not None
         self.uses_partner = self._pair_fyfz or self._pair_alpha or self._pair_fz
+        # Both window channels in pair form (the shipped inputs): one matmul for both, (2, 4T) @ (4T, 2H), on a
+        # preallocated row buffer the windows are copied into. It saves a matmul and an add per call (~4 us of
+        # ~22 us on the AMD machine of stops 18-21, `trfcd bench --only tdnn`).
+        self._w_odd: np.ndarray | None = None
+        if self._pair_fyfz and self._pair_alpha:
+            self._w_odd = np.ascontiguousarray(np.vstack([self._w_fyfz, self._w_alpha]))  # (4T, 2H)
+            x_odd = np.empty((2, 4 * T))
+            self._x_odd = x_odd
+            # views of the buffer as (axle, side, tap) per channel: row k = [fyfz L, fyfz R, alpha L, alpha R]
+            self._x_odd_fyfz = x_odd[:, : 2 * T].reshape(2, 2, T)
+            self._x_odd_alpha = x_odd[:, 2 * T :].reshape(2, 2, T)
         self._odd = odd_columns(self.inputs, T)
         self._alpha_cols = dict(layout)["alpha"]
         self._w2n = np.ascontiguousarray(self.W2[0] * self.y_std)  # (H,)
@@ -239,15 +250,20 @@ class TdnnModel:
         if self.uses_partner and W % 4:
             raise ValueError("this TDNN takes the axle partner's inputs: pass whole cars (4 wheels, WHEELS order)")
         half = W // 2
-        if self._pair_fyfz:
-            np.matmul(window_fyfz.reshape(half, -1), self._w_fyfz, out=h.reshape(half, 2 * H))
+        if self._w_odd is not None and W == 4:
+            np.copyto(self._x_odd_fyfz, window_fyfz.reshape(2, 2, -1))
+            np.copyto(self._x_odd_alpha, window_alpha.reshape(2, 2, -1))
+            np.matmul(self._x_odd, self._w_odd, out=h.reshape(2, 2 * H))
         else:
-            np.matmul(window_fyfz, self._w_fyfz, out=h)
-        if self._pair_alpha:
-            np.matmul(window_alpha.reshape(half, -1), self._w_alpha, out=h2.reshape(half, 2 * H))
-        else:
-            np.matmul(window_alpha, self._w_alpha, out=h2)
-        h += h2
+            if self._pair_fyfz:
+                np.matmul(window_fyfz.reshape(half, -1), self._w_fyfz, out=h.reshape(half, 2 * H))
+            else:
+                np.matmul(window_fyfz, self._w_fyfz, out=h)
+            if self._pair_alpha:
+                np.matmul(window_alpha.reshape(half, -1), self._w_alpha, out=h2.reshape(half, 2 * H))
+            else:
+                np.matmul(window_alpha, self._w_alpha, out=h2)
+            h += h2
         if self.sign_canonical:
             if sign is None:
                 sign = canonical_sign(window_alpha)
@@ -262,7 +278,7 @@ class TdnnModel:
             h += h2
         h += self._b1n
         np.tanh(h, out=h)
-        out = h @ self._w2n
+        out = np.dot(h, self._w2n)  # np.dot: ~0.4 us less call overhead than @ on (4, H) @ (H,)
         out += self._b2n
         return out
 
