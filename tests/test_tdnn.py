@@ -206,6 +206,12 @@ def test_every_input_block_layout_equals_the_row_form(inputs):
         fz = rng.uniform(1500, 4500, 4)
         x = build_inputs({"fy_fz": wf, "alpha": wa}, {"fz": fz}, inputs)
         np.testing.assert_allclose(m.predict(wf, wa, None, fz), m.predict_x(x), rtol=0, atol=1e-12)
+        # the estimator passes strided views of its ring buffer (channel, wheel, 2T), not contiguous windows
+        ring = np.zeros((2, 4, 2 * T))
+        ring[0, :, 3 : 3 + T], ring[1, :, 3 : 3 + T] = wf, wa
+        np.testing.assert_allclose(
+            m.predict(ring[0, :, 3 : 3 + T], ring[1, :, 3 : 3 + T], None, fz), m.predict_x(x), rtol=0, atol=1e-12
+        )
         # the mirror image (odd blocks negated, wheels swapped) gives the swapped mu
         sw = [1, 0, 3, 2]
         np.testing.assert_allclose(
