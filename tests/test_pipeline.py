@@ -7,7 +7,7 @@ from trfcd.config import Config, EstimatorConfig
 from trfcd.errors import ConfigError
 from trfcd.estimation.forces import Forces
 from trfcd.estimation.lowpass import LowPass
-from trfcd.estimation.pipeline import Estimator, feature_windows
+from trfcd.estimation.pipeline import Estimator, feature_windows, resolve_model
 from trfcd.estimation.slip import slip_angles
 from trfcd.estimation.tdnn import TdnnModel
 from trfcd.estimation.tires import dugoff_fy
@@ -285,6 +285,9 @@ def test_from_config_and_model_errors(tmp_path):
         Estimator.from_config(Config(estimator=EstimatorConfig(model=str(tmp_path / "missing.npz"))))
     rel = Estimator.from_config(Config(estimator=EstimatorConfig(model="tdnn.npz")), config_file=tmp_path / "x.toml")
     assert rel.model is not None and rel.model.path == path
+    # None and True both mean the shipped net, False none
+    assert resolve_model(True).sha256 == resolve_model(None).sha256 != ""
+    assert resolve_model(False) is None
 
 
 def test_simulated_scenario_through_the_real_observer():

@@ -71,7 +71,8 @@ _FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
 
 
 def resolve_model(model: TdnnModel | str | Path | bool | None) -> TdnnModel | None:
-    """A TdnnModel from a model, a path, or None (the shipped trfcd/models/tdnn.npz); False: no TDNN (NLS only).
+    """A TdnnModel from a model, a path, or None or True (the shipped trfcd/models/tdnn.npz); False: no TDNN (NLS
+    only).
 
     An explicit path that is missing or bad raises ConfigError. If the *default* file does not exist (no model
     shipped yet), a warning is logged and None is returned: the estimator then runs NLS-only (NLS_FALLBACK).
@@ -80,7 +81,7 @@ def resolve_model(model: TdnnModel | str | Path | bool | None) -> TdnnModel | No
         return model
     if model is False:
         return None
-    if model is None or str(model) == "":
+    if model is None or model is True or str(model) == "":
         if not DEFAULT_MODEL_FILE.exists():
             log.warning("no TDNN model at %s: running NLS-only (status NLS_FALLBACK)", DEFAULT_MODEL_FILE)
             return None
