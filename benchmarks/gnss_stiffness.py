@@ -33,12 +33,22 @@ from sim_bridge.simulate import simulate
 from trfcd.estimation.lowpass import LowPass
 from trfcd.estimation.pipeline import Estimator
 from trfcd.estimation.slip import SlipAngles
-from trfcd.params import load_vehicle, static_wheel_loads_n, tire_stiffness_at_load_n_rad
+from trfcd.params import VehicleParams, load_vehicle, static_wheel_loads_n, tire_stiffness_at_load_n_rad
 
 AXLES = ((0, 1), (2, 3))
 CUTOFF_HZ = 1.0  # keeps the manoeuvre (<= 0.5 Hz here), drops the GNSS white noise
 SETTLE_CYCLES = 300
 MIN_SPEED_M_S = 5.0
+
+
+def k_per_load(vehicle: VehicleParams) -> np.ndarray:
+    """The Magic Formula tire's K(Fz) / Fz at the static front and rear wheel loads (1/rad)."""
+    z = np.array(static_wheel_loads_n(vehicle))
+    return np.array(tire_stiffness_at_load_n_rad(vehicle, z)) / z
+
+
+def car_file(car: str) -> str | None:
+    return None if car == "sheet" else f"benchmarks/cars/{car}.toml"
 
 
 def reverse_slope(alpha: np.ndarray, ratio: np.ndarray, sel: np.ndarray) -> float:
@@ -53,9 +63,8 @@ def reverse_slope(alpha: np.ndarray, ratio: np.ndarray, sel: np.ndarray) -> floa
 def axle_slopes(car: str, scenario: str, seed: int, max_ratio: float) -> dict[str, np.ndarray]:
     """Front and rear slope (over the data sheet's k) from the GNSS slip angle and from the true one."""
     sheet = load_vehicle()
-    zs = np.array(static_wheel_loads_n(sheet))
-    k_sheet = np.array(tire_stiffness_at_load_n_rad(sheet, zs)) / zs
-    vehicle = load_vehicle(None if car == "sheet" else f"benchmarks/cars/{car}.toml")
+    k_sheet = k_per_load(sheet)
+    vehicle = load_vehicle(car_file(car))
     sc = dataclasses.replace(load_scenario(scenario), seed=seed)
     res = simulate(sc, vehicle)
     smp = samples(res)
@@ -66,12 +75,12 @@ def axle_slopes(car: str, scenario: str, seed: int, max_ratio: float) -> dict[st
     gnss = np.array([slip.step(float(q.velocity[0]), float(q.velocity[1]), float(q.gyro[2]), q.delta) for q in smp[:n]])
     true_alpha = np.asarray(res.truth["alpha"], dtype=float)[:n]
     x = np.concatenate([gnss, f["fy"], f["fz"], true_alpha], axis=1)
-    y = LowPass(16, cutoff_hz=CUTOFF_HZ).filter_batch(np.nan_to_num(x))
+    y = LowPass(16, cutoff_hz=CUTOFF_HZ).filter_batch(np.nan_to_num(x))  # the observer's first cycle: nan
     u = np.array([q.velocity[0] for q in smp[:n]])
     out = {"gnss": np.full(2, np.nan), "truth": np.full(2, np.nan)}
     for i, (w0, w1) in enumerate(AXLES):
         ratio = (y[:, 4 + w0] + y[:, 4 + w1]) / np.maximum(y[:, 8 + w0] + y[:, 8 + w1], 1.0)
-        sel = np.isfinite(ratio) & (np.abs(ratio) < max_ratio) & (u > MIN_SPEED_M_S) & (np.arange(n) >= SETTLE_CYCLES)
+        sel = (np.abs(ratio) < max_ratio) & (u > MIN_SPEED_M_S) & (np.arange(n) >= SETTLE_CYCLES)
         for key, col in (("gnss", 0), ("truth", 12)):
             alpha = 0.5 * (y[:, col + w0] + y[:, col + w1])
             out[key][i] = -reverse_slope(alpha, ratio, sel) / k_sheet[i]  # SAE: Fy = -C alpha
@@ -92,16 +101,12 @@ def main(argv: list[str] | None = None) -> int:
         "| manoeuvre | seed | car | true k ratio f / r | GNSS fit f / r | truth fit f / r | GNSS fit over the sheet car's f / r |"
     )
     print("|---|---|---|---|---|---|---|")
-    sheet = load_vehicle()
-    zs = np.array(static_wheel_loads_n(sheet))
-    k_sheet = np.array(tire_stiffness_at_load_n_rad(sheet, zs)) / zs
+    k_sheet = k_per_load(load_vehicle())
     for scenario in args.scenarios.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
             ref = None
             for car in cars:
-                v = load_vehicle(None if car == "sheet" else f"benchmarks/cars/{car}.toml")
-                z = np.array(static_wheel_loads_n(v))
-                true = np.array(tire_stiffness_at_load_n_rad(v, z)) / z / k_sheet
+                true = k_per_load(load_vehicle(car_file(car))) / k_sheet
                 s = axle_slopes(car, scenario, seed, args.max_ratio)
                 ref = s["gnss"] if car == "sheet" else ref
                 rel = s["gnss"] / ref

@@ -207,8 +207,8 @@ class TdnnModel:
         self.uses_fz = self._w_fz is not None
         self.uses_partner = self._pair_fyfz or self._pair_alpha or self._pair_fz
         # Both window channels in pair form (the shipped inputs): one matmul for both, (2, 4T) @ (4T, 2H), on a
-        # preallocated row buffer the windows are copied into. It saves a matmul and an add per call (~4 us of
-        # ~22 us on the AMD machine of stops 18-21, `trfcd bench --only tdnn`).
+        # preallocated row buffer the windows are copied into. It saves a matmul and an add per call: p50 24.3 ->
+        # 20.2 us, the mean of five interleaved `trfcd bench --only tdnn` runs each on the AMD VM of stop 22.
         self._w_odd: np.ndarray | None = None
         if self._pair_fyfz and self._pair_alpha:
             self._w_odd = np.ascontiguousarray(np.vstack([self._w_fyfz, self._w_alpha]))  # (4T, 2H)
