@@ -8,7 +8,8 @@ The TDNN's R and mse are per window. What a driver sees is the published mu over
 fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
 trained on, never used to stop or tune) through `Estimator.run` for each model, and reports the mean over
 scenarios of the per-wheel RMS of mu from the wheel's first active cycle (as `trfcd evaluate` scores), for the
-fused TDNN (`mu_tdnn`) and the net's latest window alone (`mu_window`), overall and per manoeuvre, and how well the
+fused TDNN (`mu_tdnn`), the net's latest window alone (`mu_window`) and the published mu (`mu`, with the share
+of front-wheel cycles in NLS_FALLBACK), overall and per manoeuvre, and how well the
 published confidence ranks the published mu's error (Spearman over every active wheel-cycle). Models trained
 on another recipe share its scenarios: a recipe's knobs change how a scenario is driven, not which scenarios
 exist or how they are split, so the same held-out scenarios (driven either way, `--near-limit-share`) serve
@@ -32,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     from scipy.stats import spearmanr
 
     from trfcd.estimation.pipeline import Estimator
+    from trfcd.estimation.types import Status
     from trfcd.evaluate import ACTIVE, rms_from_first_active
     from trfcd.params import load_vehicle
     from trfcd.training import dataset as ds
@@ -73,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
+    fallback: dict[str, list[float]] = {m: [] for m in models}  # share of front-wheel cycles in NLS_FALLBACK
     kinds: list[str] = []
     changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
     # the tire: "K fixed" (the data sheet's kind), "K(mu)" (--stiffness-mu-share), "brush" (--brush-share)
@@ -90,11 +93,12 @@ def main(argv: list[str] | None = None) -> int:
         tires.append(brush + ("K(mu)" if lat.get("stiffness_mu_exponent") else "K fixed"))
         for m in models:
             rec = Estimator(vehicle, model=m).run(smp)
-            for key in ("mu_tdnn", "mu_window"):
+            for key in ("mu_tdnn", "mu_window", "mu"):
                 v = rms_from_first_active(rec[key], mu, rec["status"])
                 rms[m][key].append([np.nan if x is None else x for x in v])
             act = np.isin(rec["status"], ACTIVE)
             conf[m].append((rec["confidence"][act], np.abs(rec["mu"] - mu)[act]))
+            fallback[m].append(float(np.mean(rec["status"][:, :2] == int(Status.NLS_FALLBACK))))
     kind_arr, change_arr, tire_arr = np.array(kinds), np.array(changes), np.array(tires)
     report: dict[str, object] = {
         "near_limit_share": args.near_limit_share,
@@ -105,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         "models": {},
     }
     for m in models:
-        fused, window = np.array(rms[m]["mu_tdnn"]), np.array(rms[m]["mu_window"])
+        fused, window, published = (np.array(rms[m][k]) for k in ("mu_tdnn", "mu_window", "mu"))
         c, e = (np.concatenate(x) for x in zip(*conf[m]))
         per_kind = {
             k: float(np.nanmean(fused[kind_arr == k][:, :2])) for k in sorted(set(kinds)) if (kind_arr == k).any()
@@ -114,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
             "front_rms": float(np.nanmean(fused[:, :2])),
             "all_rms": float(np.nanmean(fused)),
             "front_rms_window": float(np.nanmean(window[:, :2])),
+            # the arbiter's choice, what goes on the bus: the fused TDNN, or the NLS in NLS_FALLBACK
+            "front_rms_published": float(np.nanmean(published[:, :2])),
+            "front_nls_fallback_share": float(np.mean(fallback[m])),
             "front_rms_by_manoeuvre": per_kind,
             "front_rms_by_speed": {k: float(np.nanmean(fused[change_arr == k][:, :2])) for k in sorted(set(changes))},
             "front_rms_by_tire": {k: float(np.nanmean(fused[tire_arr == k][:, :2])) for k in sorted(set(tires))},
@@ -133,10 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         f" brush_share {args.brush_share}"
     )
     print(
-        "| model | front RMS (fused) | all wheels | front RMS (window alone) | front by manoeuvre | front by speed "
-        "| confidence Spearman, RMS by confidence |"
+        "| model | front RMS (fused) | all wheels | front RMS (window alone) | front RMS published (NLS_FALLBACK share) "
+        "| front by manoeuvre | front by speed | confidence Spearman, RMS by confidence |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for m, r in report["models"].items():  # type: ignore[union-attr]
         by = ", ".join(f"{k} {v:.3f} ({int(np.sum(kind_arr == k))})" for k, v in r["front_rms_by_manoeuvre"].items())
         sp = ", ".join(f"{k} {v:.3f} ({int(np.sum(change_arr == k))})" for k, v in r["front_rms_by_speed"].items())
@@ -146,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         cb = ", ".join(f"{k} {v:.3f}" for k, v in r["rms_by_confidence"].items())
         print(
-            f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} | {by} | {sp} "
+            f"| {m} | {r['front_rms']:.4f} | {r['all_rms']:.4f} | {r['front_rms_window']:.4f} "
+            f"| {r['front_rms_published']:.4f} ({r['front_nls_fallback_share']:.3f}) | {by} | {sp} "
             f"| {r['confidence_spearman']:.3f}; {cb} |"
         )
     return 0

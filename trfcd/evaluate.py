@@ -363,6 +363,10 @@ def evaluate(
     report["tdnn_window_rms"] = {
         r.name: dict(zip(WHEELS, rms_from_first_active(r.mu["tdnn_window"], r.mu_true, r.status))) for r in runs
     }
+    # beside the contract: the published mu, the arbiter's choice (the TDNN's, or the NLS's in NLS_FALLBACK)
+    report["published_rms"] = {
+        r.name: dict(zip(WHEELS, rms_from_first_active(r.mu_published, r.mu_true, r.status))) for r in runs
+    }
     fit = card.get("fit", {})
     report["tdnn_fit"] = {
         "R": {k: fit.get(k, {}).get("R") for k in ("training", "validation", "test", "total")},
@@ -404,9 +408,10 @@ def format_tables(report: dict[str, Any]) -> str:
         for m in METHODS:
             vals = sc["rms"][m]
             lines.append(f"  {METHOD_TITLES[m]:<12}" + "".join(f"{_fmt(vals[w]):>9}" for w in WHEELS))
-        if name in report.get("tdnn_window_rms", {}):
-            vals = report["tdnn_window_rms"][name]
-            lines.append(f"  {'(window)':<12}" + "".join(f"{_fmt(vals[w]):>9}" for w in WHEELS))
+        for key, title in (("tdnn_window_rms", "(window)"), ("published_rms", "published")):
+            if name in report.get(key, {}):
+                vals = report[key][name]
+                lines.append(f"  {title:<12}" + "".join(f"{_fmt(vals[w]):>9}" for w in WHEELS))
         f = sc["forces"]
         lines.append(f"  {'Fy RMS %pk':<12}" + "".join(f"{_fmt(f['fy_rms_pct'][w], '.2f'):>9}" for w in WHEELS))
         lines.append(f"  {'Fz RMS %st':<12}" + "".join(f"{_fmt(f['fz_rms_pct'][w], '.2f'):>9}" for w in WHEELS))

@@ -13,7 +13,11 @@ Per wheel and cycle, in priority order:
   decaying as exp(-age / hold_tau_s).
 - ``NLS_FALLBACK``: the TDNN has no finite output, its inputs left the training domain (window-wise), or it has
   disagreed with the NLS by more than `disagree_threshold` for `disagree_cycles` (hysteresis: the counter runs
-  down while they agree). The NLS mu is published.
+  down while they agree). The NLS mu is published. A fresh NLS value below `mu_trained_min - low_mu_margin`
+  with the TDNN above it counts as a disagreement whatever the threshold: the net was trained on roads of mu >=
+  `mu_trained_min` (the model card's, 0.3) and cannot answer below (ice, packed snow). There it reads 0.2-0.3,
+  too high, while the NLS fit of a tire at its limit is about Fy/Fz (docs/evaluation.md, "Shipped at stop
+  22").
 - ``TDNN``: otherwise.
 
 Confidence (0..1) of a fresh estimate is the product of three factors, each in (0, 1]:
@@ -41,6 +45,13 @@ import numpy as np
 from trfcd.estimation.types import CYCLE_S, Status
 
 MU_PUBLISH_MAX = 2.0  # the DBC range of TRFC_*.mu
+# The low-mu check takes an NLS mu only if it is at least this share of the window's largest |Fy/Fz|: on glare
+# ice the fit reads 0.91-0.95 of it (the observer's Fy/Fz scatters about the limit), a bad fit of a slalom on a
+# soft tire 0.5 (docs/evaluation.md, "Shipped at stop 22").
+LOW_MU_FIT_RATIO = 0.85
+# ... and only if its residual RMS is at most this share of the limit force mu Fz it fits: 0.01 on glare ice, 0.04
+# on packed snow, 0.23-0.33 for the bad fits of slaloms on soft tires (same section).
+LOW_MU_RESIDUAL_SHARE = 0.15
 
 
 @dataclass(frozen=True)
@@ -54,6 +65,8 @@ class ArbiterParams:
     agree_ref: float = 0.10  # |mu_tdnn - mu_nls| at which the agreement factor is 0.5
     fallback_factor: float = 0.6  # confidence factor of an NLS_FALLBACK estimate
     domain_margin: float = 0.05  # tolerated excursion outside the training range, as a fraction of its width
+    mu_trained_min: float = 0.0  # the lowest road mu the net was trained on (the card's); 0: no low-mu check
+    low_mu_margin: float = 0.05  # an NLS mu this far below mu_trained_min is outside what the net can answer
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -64,8 +77,9 @@ class ArbiterParams:
             out.append(("disagree_cycles", f"must be >= 1, got {self.disagree_cycles}"))
         if not 0 < self.fallback_factor <= 1:
             out.append(("fallback_factor", f"must be within (0, 1], got {self.fallback_factor}"))
-        if self.domain_margin < 0:
-            out.append(("domain_margin", f"must be >= 0, got {self.domain_margin}"))
+        for name in ("domain_margin", "mu_trained_min", "low_mu_margin"):
+            if not getattr(self, name) >= 0:
+                out.append((name, f"must be >= 0, got {getattr(self, name)!r}"))
         return out
 
 
@@ -127,6 +141,8 @@ class Arbiter:
         nls_fresh: np.ndarray,
         nls_mu_std: np.ndarray,
         car_in_domain: bool = True,
+        fyfz_max: np.ndarray | None = None,
+        nls_residual_n: np.ndarray | None = None,
     ) -> None:
         """One estimating cycle (windows full, forces valid). Updates .mu, .status, .confidence in place.
 
@@ -134,11 +150,15 @@ class Arbiter:
         alpha_thres; mu_tdnn: the net's output (nan if none); tdnn_in_domain: the whole window lies inside the
         training domain; mu_nls / nls_fresh / nls_mu_std: the NLS value, whether it was fitted this cycle, and its
         standard error; car_in_domain: the car the observer weighs is one the net was trained on (else a TDNN
-        estimate's confidence is scaled by fallback_factor, as an NLS_FALLBACK one's).
+        estimate's confidence is scaled by fallback_factor, as an NLS_FALLBACK one's); fyfz_max: the largest
+        |Fy/Fz| of each wheel's window, and nls_residual_n: the NLS fit's residual RMS (N), for the low-mu check
+        (either None: no check). An NLS mu below the window's force ratio is a bad fit, since no tire carries more
+        than mu Fz, and so is one whose residual is a large share of the force mu Fz it fits.
         """
         # Per wheel in python floats: four wheels of scalar logic cost less than ~40 numpy calls on (4,) arrays.
         p = self.params
         thr = self.alpha_threshold_rad
+        mu_low = p.mu_trained_min - p.low_mu_margin  # an NLS value below it: the road is below the net's range
         decay = self._decay_per_cycle
         active = self.active
         mu_out = self.mu.tolist()
@@ -156,8 +176,10 @@ class Arbiter:
             np.asarray(nls_fresh).tolist(),
             np.asarray(nls_mu_std, dtype=float).tolist(),
             self.c_alpha.tolist(),
+            [math.inf] * self.n_wheels if fyfz_max is None else np.asarray(fyfz_max, dtype=float).tolist(),
+            [math.inf] * self.n_wheels if nls_residual_n is None else np.asarray(nls_residual_n, dtype=float).tolist(),
         )
-        for i, (a, fz, exc, mt, dom, mn, fresh, std, ca) in enumerate(rows):
+        for i, (a, fz, exc, mt, dom, mn, fresh, std, ca, fmax, res) in enumerate(rows):
             if abs(a) > thr:
                 active[i] = True
             if not (active[i] and exc):
@@ -167,7 +189,11 @@ class Arbiter:
             nls_ok = bool(fresh) and math.isfinite(mn)
             diff = abs(mt - mn) if tdnn_ok and nls_ok else math.nan
             if tdnn_ok and nls_ok:  # persistent disagreement, with hysteresis
-                d = dis_out[i] + (1 if diff > p.disagree_threshold else -1)
+                # the road is below the net's range: the NLS says so, consistently with the window's largest force
+                below = (
+                    mn < mu_low and mt > mn and mn >= LOW_MU_FIT_RATIO * fmax and res <= LOW_MU_RESIDUAL_SHARE * mn * fz
+                )
+                d = dis_out[i] + (1 if diff > p.disagree_threshold or below else -1)
                 d = min(max(d, 0), p.disagree_cycles)
                 dis_out[i] = d
                 if d >= p.disagree_cycles:

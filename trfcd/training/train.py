@@ -700,12 +700,15 @@ def select_run_time_tuning(model_path: Path, recipe: Any, progress: bool = False
     """The card's "fusion" and "arbiter" entries, chosen on the recipe's validation scenarios with this model: the
     fusion's noise model first (trfcd.training.fusion_select), then the arbiter's threshold and confidence scales
     on what the arbiter sees with that fusion (trfcd.training.threshold)."""
+    from trfcd.training.dataset import MU_GRID
     from trfcd.training.fusion_select import choose_fusion, fused_runs
     from trfcd.training.threshold import choose_disagreement_threshold, validation_runs
 
     runs = validation_runs(model_path, recipe, progress)
     params, fusion = choose_fusion(runs, recipe.workers)
-    return {"fusion": fusion, "arbiter": choose_disagreement_threshold(fused_runs(runs, params), recipe.workers)}
+    arbiter = choose_disagreement_threshold(fused_runs(runs, params), recipe.workers)
+    arbiter["mu_trained_min"] = float(min(MU_GRID))  # the lowest road of the training runs: the low-mu check
+    return {"fusion": fusion, "arbiter": arbiter}
 
 
 def _say_tuning(card: dict[str, Any]) -> None:
