@@ -140,3 +140,49 @@ def test_car_outside_the_training_range_scales_the_tdnn_confidence():
     )
     assert np.all(arb.status == Status.TDNN) and np.all(arb.mu == ref.mu)
     np.testing.assert_allclose(arb.confidence, arb.params.fallback_factor * ref.confidence, rtol=1e-12)
+
+
+def _low_mu_step(arb, mu_tdnn, mu_nls, fyfz_max, residual_n):
+    w4 = lambda x: np.full(4, float(x))  # noqa: E731
+    arb.step(
+        w4(0.06), FZ, np.ones(4, bool), w4(mu_tdnn), np.ones(4, bool), w4(mu_nls), np.ones(4, bool), w4(0.01),
+        True, w4(fyfz_max), w4(residual_n),
+    )  # fmt: skip
+    return arb
+
+
+def test_below_the_trained_mu_range_the_nls_is_published():
+    """On ice the net (trained on mu >= 0.3) reads ~0.25; a clean NLS fit at the limit reads 0.1: after
+    disagree_cycles the NLS is published, and the TDNN again once the NLS is back inside the range."""
+    arb = _arb(mu_trained_min=0.3, disagree_threshold=2.0, disagree_cycles=5)
+    for _ in range(4):
+        _low_mu_step(arb, 0.25, 0.10, 0.105, 3.0)
+    assert (arb.status == int(Status.TDNN)).all()  # hysteresis: not yet
+    _low_mu_step(arb, 0.25, 0.10, 0.105, 3.0)
+    assert (arb.status == int(Status.NLS_FALLBACK)).all() and arb.mu == pytest.approx(0.10)
+    for _ in range(5):
+        _low_mu_step(arb, 0.32, 0.31, 0.30, 3.0)
+    assert (arb.status == int(Status.TDNN)).all() and arb.mu == pytest.approx(0.32)
+
+
+@pytest.mark.parametrize(
+    ("mu_tdnn", "mu_nls", "fyfz_max", "residual_n", "why"),
+    [
+        (0.25, 0.27, 0.26, 3.0, "the NLS is inside the range (0.3 - margin 0.05)"),
+        (0.08, 0.10, 0.105, 3.0, "the TDNN reads lower than the NLS"),
+        (0.40, 0.12, 0.20, 3.0, "the window carries |Fy/Fz| 0.20 > 0.12 / 0.85: a bad fit"),
+        (0.40, 0.12, 0.125, 80.0, "residual 80 N > 0.15 x 0.12 x 3000 N: a bad fit"),
+    ],
+)
+def test_low_mu_check_keeps_the_tdnn(mu_tdnn, mu_nls, fyfz_max, residual_n, why):
+    arb = _arb(mu_trained_min=0.3, disagree_threshold=2.0, disagree_cycles=5)
+    for _ in range(20):
+        _low_mu_step(arb, mu_tdnn, mu_nls, fyfz_max, residual_n)
+    assert (arb.status == int(Status.TDNN)).all(), why
+
+
+def test_low_mu_check_is_off_without_a_trained_range():
+    off = _arb(disagree_threshold=2.0, disagree_cycles=5)  # mu_trained_min 0 (a card without it)
+    for _ in range(20):
+        _low_mu_step(off, 0.25, 0.10, 0.105, 3.0)
+    assert (off.status == int(Status.TDNN)).all()

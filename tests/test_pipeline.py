@@ -1,5 +1,7 @@
 """Estimator: the whole chain per cycle, its batch helpers, robustness (non-finite, stale, gaps) and a simulated run."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -588,3 +590,20 @@ def test_a_c_alpha_left_from_the_trained_car_is_logged(caplog):
     Estimator(heavier, model=model)
     stale = [r.getMessage() for r in caplog.records if "C_alpha is the one" in r.getMessage()]
     assert len(stale) == 1 and "up to 20 %" in stale[0] and "cornering_stiffness_front_n_rad" in stale[0]
+
+
+def test_on_ice_the_nls_is_published_where_the_net_reads_its_training_floor():
+    """Glare ice (mu 0.1) lies below the shipped net's training range (0.3-1.2): the net reads 0.2-0.25 there,
+    while the NLS fit of a front tire at its limit reads ~0.09. The arbiter publishes the NLS (NLS_FALLBACK)."""
+    from sim_bridge.scenario import load_scenario
+
+    sim = pytest.importorskip("sim_bridge.simulate")
+    from sim_bridge.frames import samples as sim_samples
+
+    ice = Path(__file__).resolve().parents[1] / "benchmarks" / "scenarios" / "ice_turn.toml"
+    rec = Estimator(VEHICLE).run(sim_samples(sim.simulate(load_scenario(ice))))
+    last = slice(-200, None)  # the last 2 s of the steady turn
+    front = rec["status"][last, :2]
+    assert (front == int(Status.NLS_FALLBACK)).all()
+    assert np.abs(rec["mu"][last, :2] - 0.1).max() < 0.03  # within 0.03 of the true 0.1
+    assert rec["mu_tdnn"][last, :2].min() > 0.18  # the net alone: about twice the truth

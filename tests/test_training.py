@@ -545,6 +545,7 @@ def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_pat
     assert sel[fusion["selection"]["chosen"]] <= 1.01 * min(sel.values())  # the rule: the quickest within 1 %
     assert fusion["p0"] + fusion["p0_common"] == pytest.approx(fsel.P0_TOTAL)
     assert new["arbiter"]["disagree_threshold"] > 0 and new["arbiter"]["selection"]["scenarios"] >= 3
+    assert new["arbiter"]["mu_trained_min"] == 0.3  # the training runs' lowest road: the low-mu check
     assert "fusion (validation scenarios)" in capsys.readouterr().out
 
 

@@ -46,7 +46,7 @@ class _Recorder:
         if name in self._methods:
 
             def wrapped(*args: Any) -> Any:
-                self.calls.append((name, tuple(np.array(a, copy=True) for a in args)))
+                self.calls.append((name, tuple(None if a is None else np.array(a, copy=True) for a in args)))
                 if self._clock is not None:
                     self.cycles.append(int(self._clock()) - 1)
                 return attr(*args)
