@@ -45,12 +45,12 @@ import numpy as np
 from trfcd.estimation.types import CYCLE_S, Status
 
 MU_PUBLISH_MAX = 2.0  # the DBC range of TRFC_*.mu
-# The low-mu check takes an NLS mu only if it is at least this share of the window's largest |Fy/Fz|: on glare
-# ice the fit reads 0.91-0.95 of it (the observer's Fy/Fz scatters about the limit), a bad fit of a slalom on a
-# soft tire 0.5 (docs/evaluation.md, "Shipped at stop 22").
+# The low-mu check takes an NLS mu only if it is at least this share of the window's largest |Fy/Fz|, and only if
+# the fit's residual RMS is at most LOW_MU_RESIDUAL_SHARE of the force mu Fz it fits. p10-p90 over the cycles
+# where the NLS reads under 0.25 and the TDNN higher (`benchmarks/low_mu.py [--held-out]`; docs/evaluation.md,
+# "Shipped at stop 22"): glare ice 0.99-1.02 and 0.006-0.028, packed snow 1.07-1.18 and 0.007-0.097; bad fits on
+# held-out roads of mu 0.30-0.34 driven on tires whose stiffness falls with mu, 0.67-1.07 and 0.07-0.37.
 LOW_MU_FIT_RATIO = 0.85
-# ... and only if its residual RMS is at most this share of the limit force mu Fz it fits: 0.01 on glare ice, 0.04
-# on packed snow, 0.23-0.33 for the bad fits of slaloms on soft tires (same section).
 LOW_MU_RESIDUAL_SHARE = 0.15
 
 
