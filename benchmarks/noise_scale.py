@@ -1,7 +1,7 @@
 # ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
 """The TDNN and NLS-Dugoff as the sensor noise grows beyond the training's (noise scale 0.7-1.5 per run).
 
-    .venv/bin/python benchmarks/noise_scale.py [--scales 1,1.5,2,3] [--scenarios sine_steer,...]
+    .venv/bin/python benchmarks/noise_scale.py [--scales 1,1.5,2,3] [--scenarios sine_steer,...] [--model M.npz]
 
 Each scenario is driven with its own seed and every sensor sigma (and the encoder's quantum) times the scale
 (`noise_scale`, sim_bridge.scenario.SensorParams); front-wheel RMS of mu fl / fr from the first active cycle, as
@@ -25,9 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scales", default="1,1.5,2,3")
     ap.add_argument("--scenarios", default="sine_steer,double_lane_change,constant_steer_case1,ramp_steer")
+    ap.add_argument("--model", default=str(default_model_path()))
     args = ap.parse_args(argv)
     vehicle = load_vehicle()
-    model = TdnnModel.load(default_model_path())
+    model = TdnnModel.load(args.model)
     print("| scenario | noise scale | TDNN fl / fr | NLS-Dugoff fl / fr |")
     print("|---|---|---|---|")
     for name in args.scenarios.split(","):
