@@ -562,3 +562,20 @@ def test_a_data_sheets_c_alpha_is_checked_against_its_own_tire(tmp_path):
     bad = load_vehicle(None, {"estimator": {"cornering_stiffness_rear_n_rad": 45000.0}})
     (msg,) = stiffness_mismatch(bad)
     assert "cornering_stiffness_rear_n_rad = 45000" in msg and "35822" in msg and "+26 %" in msg
+
+
+def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
+    """--noise-scale-max M draws each run's sensor noise scale in [0.7, M]; every other part of every plan, and the
+    default recipe's cache key (M = 1.5, the range before the knob), stay as they were."""
+    base = ds.DatasetRecipe(n_scenarios=40, seed=3)
+    assert base.key() == ds.DatasetRecipe(n_scenarios=40, seed=3, noise_scale_max=1.5).key()
+    wide = dataclasses.replace(base, noise_scale_max=3.0)
+    assert wide.key() != base.key()
+    scales = []
+    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(wide)):
+        assert 0.7 <= pa["noise_scale"] <= 1.5 and 0.7 <= pb["noise_scale"] <= 3.0
+        scales.append(pb["noise_scale"])
+        assert {k: v for k, v in pa.items() if k != "noise_scale"} == {
+            k: v for k, v in pb.items() if k != "noise_scale"
+        }
+    assert max(scales) > 1.5  # 40 draws in [0.7, 3.0]: P(none above 1.5) = (0.8 / 2.3)^40, nil

@@ -68,6 +68,10 @@ class DatasetRecipe:
     # (docs/evaluation.md, "Tires of other kinds")
     stiffness_mu_share: float = 0.25
     brush_share: float = 0.2
+    # each run's sensor noise scale (every sigma of sim_bridge.scenario.SensorParams times it) is drawn uniform in
+    # [0.7, noise_scale_max]: more for a car whose sensors are noisier than the MTi-100 class the simulator models
+    # (docs/evaluation.md, "Tried at stop 22, not shipped: training on up to three times the sensor noise")
+    noise_scale_max: float = 1.5
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -85,6 +89,8 @@ class DatasetRecipe:
         for knob in ("speed_change_share", "stiffness_mu_share", "brush_share"):  # likewise
             if d[knob] == 0.0:
                 d.pop(knob)
+        if d["noise_scale_max"] == 1.5:  # likewise (the range was fixed before stop 22)
+            d.pop("noise_scale_max")
         if d["vehicle_file"]:  # the car by its parameters: the file may move, or its comments change
             from trfcd.params import vehicle_digest
 
@@ -476,7 +482,7 @@ def random_scenario(
         "steer_table": [(t, turn * d) for t, d in table],
         "mu": mu_wheels,
         "seed": int(rng.integers(0, 2**31 - 1)),
-        "noise_scale": float(np.round(rng.uniform(0.7, 1.5), 3)),
+        "noise_scale": float(np.round(rng.uniform(0.7, recipe.noise_scale_max), 3)),
         "vehicle": _vehicle_overrides(rng, base, recipe.tire_spread) if recipe.perturb_vehicle else {},
         "kind": kind,
         "mu_mode": mu_mode,

@@ -535,6 +535,12 @@ RECIPE_KNOBS = (
         1.0,
         "share of scenarios on a brush-model tire (the same K(Fz) and peak mu Fz, another curve between)",
     ),
+    (
+        "noise_scale_max",
+        10.0,
+        "each run's sensor noise scale is drawn uniform in 0.7 to this (1.5; more for noisier sensors than the "
+        "simulator's MTi-100 class)",
+    ),
 )
 
 
