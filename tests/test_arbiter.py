@@ -186,3 +186,19 @@ def test_low_mu_check_is_off_without_a_trained_range():
     for _ in range(20):
         _low_mu_step(off, 0.25, 0.10, 0.105, 3.0)
     assert (off.status == int(Status.TDNN)).all()
+
+
+def test_in_the_low_mu_fallback_a_weak_window_keeps_it():
+    """A sine on ice: at its zero crossings the window holds too little force for a clean fit. In the fallback such
+    a window (the NLS below the range, the largest |Fy/Fz| below it too) keeps the counter; a clean fit inside the
+    range counts it down as before."""
+    arb = _arb(mu_trained_min=0.3, disagree_threshold=2.0, disagree_cycles=5)
+    for _ in range(5):
+        _low_mu_step(arb, 0.25, 0.10, 0.105, 3.0)
+    assert (arb.status == int(Status.NLS_FALLBACK)).all()
+    for _ in range(20):  # weak windows: fit ratio 0.10 / 0.2 fails, but 0.2 < 0.25 is no evidence of grip
+        _low_mu_step(arb, 0.25, 0.10, 0.20, 3.0)
+    assert (arb.status == int(Status.NLS_FALLBACK)).all()
+    for _ in range(5):  # the window carries |Fy/Fz| 0.4: the tire grips more than the fallback's mu
+        _low_mu_step(arb, 0.5, 0.10, 0.40, 3.0)
+    assert (arb.status == int(Status.TDNN)).all()

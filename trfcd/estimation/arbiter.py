@@ -17,7 +17,8 @@ Per wheel and cycle, in priority order:
   with the TDNN above it counts as a disagreement whatever the threshold: the net was trained on roads of mu >=
   `mu_trained_min` (the model card's, 0.3) and cannot answer below (ice, packed snow). There it reads 0.2-0.3,
   too high, while the NLS fit of a tire at its limit is about Fy/Fz (docs/evaluation.md, "Shipped at stop
-  22").
+  22"). Once in that fallback, a window too weak for a clean fit (its largest |Fy/Fz| below the same bound) holds
+  the counter rather than running it down, as at the zero crossings of a sine on ice.
 - ``TDNN``: otherwise.
 
 Confidence (0..1) of a fresh estimate is the product of three factors, each in (0, 1]:
@@ -190,10 +191,12 @@ class Arbiter:
             diff = abs(mt - mn) if tdnn_ok and nls_ok else math.nan
             if tdnn_ok and nls_ok:  # persistent disagreement, with hysteresis
                 # the road is below the net's range: the NLS says so, consistently with the window's largest force
-                below = (
-                    mn < mu_low and mt > mn and mn >= LOW_MU_FIT_RATIO * fmax and res <= LOW_MU_RESIDUAL_SHARE * mn * fz
-                )
-                d = dis_out[i] + (1 if diff > p.disagree_threshold or below else -1)
+                low = mn < mu_low and mt > mn
+                clean = mn >= LOW_MU_FIT_RATIO * fmax and res <= LOW_MU_RESIDUAL_SHARE * mn * fz
+                step = 1 if diff > p.disagree_threshold or (low and clean) else -1
+                if step < 0 and low and not clean and fb_out[i] and fmax < mu_low:
+                    step = 0  # in the fallback, a window too weak for a clean fit keeps the counter where it is
+                d = dis_out[i] + step
                 d = min(max(d, 0), p.disagree_cycles)
                 dis_out[i] = d
                 if d >= p.disagree_cycles:
