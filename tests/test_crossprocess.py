@@ -94,4 +94,8 @@ def test_a_sender_that_stalls_loses_no_cycle(tmp_path: Path):
     stale = [s == 4 for s in status]  # STALE_INPUT: the silent-bus cycles
     assert len(status) - sum(stale) >= 400
     runs = [len(list(g)) for is_stale, g in itertools.groupby(stale) if is_stale]
-    assert len(runs) == 2 and runs[0] >= 15  # 0.3 s: at least half of its 30 cycles found silent
+    during = runs[:-1]  # the last run is the silent bus after the drive
+    assert sum(r >= 15 for r in during) == 1  # the stall, 0.3 s: at least half of its 30 cycles found silent
+    # any other silent run is the bridge's own scheduling on a loaded 2-core machine (one CI run saw a single
+    # stale cycle mid-drive): short, and the cycles around it were all still sent (the count above)
+    assert all(r <= 3 for r in during if r < 15)
