@@ -2,7 +2,7 @@
 """The whole estimator on the held-out test scenarios of the training recipe: the measure for a model change.
 
     .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--speed-change-share S] [--stiffness-mu-share S]
-        [--brush-share S] [--scenarios N [--also-held-out-at M[,M2...]]] [--json]
+        [--brush-share S] [--scenarios N [--also-held-out-at M[,M2...]]] [--no-low-mu-check] [--json]
 
 The TDNN's R and mse are per window. What a driver sees is the published mu over a drive, after the hold and the
 fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
@@ -59,6 +59,11 @@ def main(argv: list[str] | None = None) -> int:
         metavar="N[,M...]",
         help="keep only the test scenarios that recipes of N (M, ...) scenarios do not train or validate on either",
     )
+    ap.add_argument(
+        "--no-low-mu-check",
+        action="store_true",
+        help="run each model with its card's arbiter but mu_trained_min = 0 (the arbiter's low-mu check off)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
@@ -67,11 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         **{field: getattr(args, field) for field, _, _ in RECIPE_KNOBS},
         n_scenarios=args.scenarios,
     )
-    plans = ds.generate_plans(recipe)
-    own = ds.split_scenarios(len(plans), recipe.fractions, recipe.seed)
-    # scenario i is the same plan in a recipe of any count; only the split differs
-    others = [ds.split_scenarios(n, recipe.fractions, recipe.seed) for n in args.also_held_out_at]
-    test = [p for i, p in enumerate(plans) if own[i] == 2 and all(i >= other.size or other[i] == 2 for other in others)]
+    test = [p for _, p in ds.held_out_plans(recipe, args.also_held_out_at)]
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
@@ -92,7 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         brush = "brush " if lat.get("model") == "brush" else ""
         tires.append(brush + ("K(mu)" if lat.get("stiffness_mu_exponent") else "K fixed"))
         for m in models:
-            rec = Estimator(vehicle, model=m).run(smp)
+            est = Estimator(vehicle, model=m)
+            if args.no_low_mu_check:
+                off = dataclasses.replace(est.arbiter_params, mu_trained_min=0.0)
+                est = Estimator(vehicle, model=est.model, arbiter_params=off)
+            rec = est.run(smp)
             for key in ("mu_tdnn", "mu_window", "mu"):
                 v = rms_from_first_active(rec[key], mu, rec["status"])
                 rms[m][key].append([np.nan if x is None else x for x in v])

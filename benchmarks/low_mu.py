@@ -17,7 +17,7 @@ front-wheel cycles where the NLS reads under 0.25 and the TDNN higher, the candi
 - the fit's residual RMS over mu Fz (the check needs <= LOW_MU_RESIDUAL_SHARE).
 
 The same is printed for three scenario files in benchmarks/scenarios (ice_turn, snow_sine, ice_patch_turn). The
-check itself is off in this count: the numbers come from a copy of the model's card without `mu_trained_min`.
+check itself is off in this count: the model's card's arbiter runs with `mu_trained_min = 0`.
 docs/evaluation.md, "Shipped at stop 22", has the tables.
 """
 
@@ -25,15 +25,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
 
-from trfcd.estimation.tdnn import card_path
 from trfcd.estimation.types import Status
 from trfcd.training.export import default_model_path
 
@@ -83,11 +80,16 @@ def ice_table(mus: list[float], model: str) -> None:
             )
 
 
-def _candidates(name: str, smp: list[Any], model: str) -> None:
+def _candidates(name: str, smp: list[Any], model: Any) -> None:
     from trfcd.estimation.pipeline import Estimator
     from trfcd.params import load_vehicle
 
-    rec = Estimator(load_vehicle(), model=model).run(smp)
+    vehicle = load_vehicle()
+    est = Estimator(vehicle, model=model)  # the card's arbiter with the check off: what the check would see
+    est = Estimator(
+        vehicle, model=est.model, arbiter_params=dataclasses.replace(est.arbiter_params, mu_trained_min=0.0)
+    )
+    rec = est.run(smp)
     fyfz = np.abs(np.nan_to_num(rec["fy_fz"][:, :2]))
     window_max = maximum_filter1d(fyfz, size=50, axis=0, origin=24)  # over the 50 cycles up to each one
     mn, res, fz, mt = (rec[k][:, :2] for k in ("mu_nls", "nls_residual", "fz", "mu_tdnn"))
@@ -108,33 +110,25 @@ def held_out_table(model: str, brush_share: float, stiffness_mu_share: float) ->
     from sim_bridge.frames import samples
     from sim_bridge.scenario import load_scenario
     from sim_bridge.simulate import simulate
+    from trfcd.estimation.tdnn import TdnnModel
     from trfcd.params import load_vehicle
     from trfcd.training import dataset as ds
 
-    card = json.loads(card_path(model).read_text())
-    card.get("arbiter", {}).pop("mu_trained_min", None)  # the check off: count what it would see
-    with tempfile.TemporaryDirectory() as tmp:
-        off = Path(tmp) / "off.npz"
-        off.write_bytes(Path(model).read_bytes())
-        card_path(off).write_text(json.dumps(card))
-        print("| scenario | candidate share | NLS mu / window max abs(Fy/Fz) | residual / (mu Fz) |")
-        print("|---|---|---|---|")
-        vehicle = load_vehicle()
-        for name in SCENARIO_FILES:
-            path = Path(__file__).resolve().parent / "scenarios" / f"{name}.toml"
-            _candidates(name, samples(simulate(load_scenario(path), vehicle)), str(off))
-        recipe = dataclasses.replace(
-            ds.DatasetRecipe(), n_scenarios=1000, brush_share=brush_share, stiffness_mu_share=stiffness_mu_share
-        )
-        plans = ds.generate_plans(recipe)
-        splits = [ds.split_scenarios(n, recipe.fractions, recipe.seed) for n in (1000, 800, 600)]
-        for i, plan in enumerate(plans):
-            if not all(i >= s.size or s[i] == 2 for s in splits):
-                continue
-            res, smp = ds.simulate_plan(plan, source="benchmark")
-            mu = np.asarray(res.truth["mu"][: len(smp)], dtype=float)
-            if len(smp) >= 100 and mu.min() < 0.45:
-                _candidates(f"held-out {i} ({plan['kind']}, lowest mu {mu.min():.2f})", smp, str(off))
+    net = TdnnModel.load(model)
+    print("| scenario | candidate share | NLS mu / window max abs(Fy/Fz) | residual / (mu Fz) |")
+    print("|---|---|---|---|")
+    vehicle = load_vehicle()
+    for name in SCENARIO_FILES:
+        path = Path(__file__).resolve().parent / "scenarios" / f"{name}.toml"
+        _candidates(name, samples(simulate(load_scenario(path), vehicle)), net)
+    recipe = dataclasses.replace(
+        ds.DatasetRecipe(), n_scenarios=1000, brush_share=brush_share, stiffness_mu_share=stiffness_mu_share
+    )
+    for i, plan in ds.held_out_plans(recipe, (800, 600)):
+        res, smp = ds.simulate_plan(plan, source="benchmark")
+        mu = np.asarray(res.truth["mu"][: len(smp)], dtype=float)
+        if len(smp) >= 100 and mu.min() < 0.45:
+            _candidates(f"held-out {i} ({plan['kind']}, lowest mu {mu.min():.2f})", smp, net)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -192,9 +192,9 @@ class Arbiter:
             if tdnn_ok and nls_ok:  # persistent disagreement, with hysteresis
                 # the road is below the net's range: the NLS says so, consistently with the window's largest force
                 low = mn < mu_low and mt > mn
-                clean = mn >= LOW_MU_FIT_RATIO * fmax and res <= LOW_MU_RESIDUAL_SHARE * mn * fz
-                step = 1 if diff > p.disagree_threshold or (low and clean) else -1
-                if step < 0 and low and not clean and fb_out[i] and fmax < mu_low:
+                clean = low and mn >= LOW_MU_FIT_RATIO * fmax and res <= LOW_MU_RESIDUAL_SHARE * mn * fz
+                step = 1 if diff > p.disagree_threshold or clean else -1
+                if step < 0 and low and fb_out[i] and fmax < mu_low:
                     step = 0  # in the fallback, a window too weak for a clean fit keeps the counter where it is
                 d = dis_out[i] + step
                 d = min(max(d, 0), p.disagree_cycles)

@@ -166,6 +166,7 @@ class Estimator:
             arbiter_params = _card_params(self.model, "arbiter", ArbiterParams)
         self.arbiter_params = arbiter_params or ArbiterParams()
         self.arbiter = Arbiter(self.c_alpha, self.alpha_threshold_rad, self.mu0, self.arbiter_params)
+        self._low_mu_check = self.arbiter_params.mu_trained_min > 0  # the arbiter's evidence is computed only then
         if fusion_params is None:
             fusion_params = _card_params(self.model, "fusion", FusionParams)
         self.fusion_params = fusion_params or None
@@ -369,9 +370,8 @@ class Estimator:
         nls = self.nls  # its fit of the last estimating cycle's windows (run_checker)
         # fresh only if those were the windows one sample before these (not before a chain restart)
         fresh = nls.fitted if self._checked_push == self._pushes - 1 else self._no_wheels
-        low_mu_check = self.arbiter_params.mu_trained_min > 0
-        fmax = np.abs(wfz).max(axis=1) if low_mu_check else None
-        res = nls.residual_rms if low_mu_check else None
+        fmax = np.abs(wfz).max(axis=1) if self._low_mu_check else None
+        res = nls.residual_rms if self._low_mu_check else None
         arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nls.mu, fresh, nls.mu_std, self._car_check(), fmax, res)
         # the NLS warm start needs to know whether the windows moved on by one sample since its last call
         shifted = self._pushes == self._nls_pushes + 1

@@ -543,6 +543,14 @@ def split_plans(recipe: DatasetRecipe, split: int) -> list[dict[str, Any]]:
     return [p for p, s in zip(plans, split_scenarios(len(plans), recipe.fractions, recipe.seed)) if s == split]
 
 
+def held_out_plans(recipe: DatasetRecipe, also_at: Sequence[int] = ()) -> list[tuple[int, dict[str, Any]]]:
+    """(index, plan) of the recipe's test-split scenarios that recipes of `also_at` scenario counts do not train or
+    validate on either: scenario i is the same plan in a recipe of any count, only the split differs."""
+    plans = generate_plans(recipe)
+    splits = [split_scenarios(n, recipe.fractions, recipe.seed) for n in (len(plans), *also_at)]
+    return [(i, p) for i, p in enumerate(plans) if all(i >= s.size or s[i] == 2 for s in splits)]
+
+
 def split_scenarios(n: int, fractions: Sequence[float], seed: int) -> np.ndarray:
     """Assign each scenario (not window) to a split: 0 training, 1 validation, 2 test, in the given fractions."""
     rng = np.random.default_rng(seed + 7919)
