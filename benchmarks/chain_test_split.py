@@ -2,7 +2,7 @@
 """The whole estimator on the held-out test scenarios of the training recipe: the measure for a model change.
 
     .venv/bin/python benchmarks/chain_test_split.py [--model A.npz,B.npz] [--near-limit-share 0.85] [--speed-change-share S] [--stiffness-mu-share S]
-        [--brush-share S] [--scenarios N [--also-held-out-at M[,M2...]]] [--no-low-mu-check] [--json]
+        [--brush-share S] [--low-mu-share S] [--scenarios N [--also-held-out-at M[,M2...]]] [--no-low-mu-check] [--json]
 
 The TDNN's R and mse are per window. What a driver sees is the published mu over a drive, after the hold and the
 fusion over time. This runs every test-split scenario of `trfcd train`'s recipe (90 generated scenarios, never
@@ -110,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         "speed_change_share": args.speed_change_share,
         "stiffness_mu_share": args.stiffness_mu_share,
         "brush_share": args.brush_share,
+        "low_mu_share": args.low_mu_share,
         "scenarios": len(kinds),
         "models": {},
     }

@@ -579,3 +579,33 @@ def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
             k: v for k, v in pb.items() if k != "noise_scale"
         }
     assert max(scales) > 1.5  # 40 draws in [0.7, 3.0]: P(none above 1.5) = (0.8 / 2.3)^40, nil
+
+
+def test_low_mu_share_puts_runs_on_ice_at_the_same_demand_and_keeps_the_rest():
+    """--low-mu-share S moves S of the scenarios to roads of mu 0.1-0.3 (with patches of the usual range) and
+    scales their steering to the same demand ratio on the new road; every other scenario, every other part of a
+    moved one, and the default recipe's cache key, stay as they were. The card's trained range follows."""
+    base = ds.DatasetRecipe(n_scenarios=80, seed=5)
+    assert base.key() == ds.DatasetRecipe(n_scenarios=80, seed=5, low_mu_share=0.0).key()
+    low = dataclasses.replace(base, low_mu_share=0.5)
+    assert low.key() != base.key()
+    assert ds.mu_trained_range(base) == (0.3, 1.2) and ds.mu_trained_range(low) == (0.1, 1.2)
+    moved, below, checked = 0, [], 0
+    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(low)):
+        rest = ("mu", "mu_mode", "steer_table")
+        assert {k: v for k, v in pa.items() if k not in rest} == {k: v for k, v in pb.items() if k not in rest}
+        if not pb["mu_mode"].startswith("low_"):
+            assert pb == pa
+            continue
+        moved += 1
+        mus = [m for w in pb["mu"] for _, m in w]
+        assert all(0.1 <= m <= 1.2 for m in mus)
+        below += [m < 0.3 for m in mus]
+        front = lambda p: float(np.mean([m for w in p["mu"][:2] for _, m in w]))  # noqa: E731
+        peak = lambda p: max(abs(d) for _, d in p["steer_table"])  # noqa: E731
+        # a constant turn's peak is the amplitude itself: compare where neither was clipped at max_steer_rad
+        if pa["kind"] == "constant" and max(peak(pa), peak(pb)) < base.max_steer_rad - 1e-9:
+            checked += 1
+            assert peak(pb) == pytest.approx(peak(pa) * front(pb) / front(pa), rel=1e-9)
+    assert 25 <= moved <= 55 and checked >= 5  # 80 draws at 0.5, 40 % constant turns
+    assert 0.5 <= np.mean(below) <= 0.9  # 70 % of a low run's roads are below 0.3, the rest of the usual range

@@ -2,7 +2,8 @@
 
 Recipe (issue 3, section 5): many short scenarios, each with a random manoeuvre (constant steer, ramps, sines,
 slaloms, lane changes, random steer steps with straight parts), speed, turn direction, piecewise-constant mu per
-wheel (grid values 0.3..1.2 and values between, left/right different in part of them), noise seed and scale, and a
+wheel (grid values 0.3..1.2 and values between, left/right different in part of them; with `low_mu_share`, a share
+of runs on ice and snow, 0.1-0.3), noise seed and scale, and a
 perturbed vehicle (mass, CG height, inertias, Magic Formula C/E/stiffness) the estimator does not know about.
 The inputs are what the run time sees: filtered Fy/Fz and alpha from the EKF cascade + eq. 1 + 5 Hz low-pass,
 computed from the bus signals (never simulator truth). The target is the true mu of the wheel at the window's last
@@ -37,6 +38,8 @@ log = logging.getLogger(__name__)
 REPO_ROOT = Path(__file__).resolve().parent.parent.parent
 DEFAULT_CACHE_DIR = Path(os.environ.get("TRFCD_CACHE", str(REPO_ROOT / "out" / "cache")))
 MU_GRID = tuple(round(0.3 + 0.1 * i, 1) for i in range(10))  # 0.3 .. 1.2
+# the roads of a low-mu run (DatasetRecipe.low_mu_share): glare ice 0.1 to packed snow, below the paper's range
+LOW_MU_RANGE = (0.1, 0.3)
 # The paper's evaluation scenarios: never trained on (their files are not even read here).
 EVALUATION_SCENARIOS = ("ramp_steer", "constant_steer_case1", "constant_steer_case2")
 G = 9.81
@@ -72,6 +75,9 @@ class DatasetRecipe:
     # [0.7, noise_scale_max]: more for a car whose sensors are noisier than the MTi-100 class the simulator models
     # (docs/evaluation.md, "Tried at stop 22, not shipped: training on up to three times the sensor noise")
     noise_scale_max: float = 1.5
+    # share of scenarios on ice and packed snow (LOW_MU_RANGE), below the paper's 0.3-1.2, with patches of that
+    # range (_low_mu_level): the net learns those roads instead of the arbiter replacing it there
+    low_mu_share: float = 0.0
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -86,7 +92,7 @@ class DatasetRecipe:
             d.pop(window_only)
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
-        for knob in ("speed_change_share", "stiffness_mu_share", "brush_share"):  # likewise
+        for knob in ("speed_change_share", "stiffness_mu_share", "brush_share", "low_mu_share"):  # likewise
             if d[knob] == 0.0:
                 d.pop(knob)
         if d["noise_scale_max"] == 1.5:  # likewise (the range was fixed before stop 22)
@@ -211,13 +217,27 @@ class Dataset:
 # Scenario generation
 
 
-def _mu_profile(rng: np.random.Generator, duration_s: float) -> tuple[list[list[tuple[float, float]]], str]:
-    """Piecewise-constant mu per wheel: [(t_start_s, mu), ...] for fl, fr, rl, rr, and a short description."""
+def _mu_level(rng: np.random.Generator) -> float:
+    """One road's mu in the paper's range: on its 0.1 grid (60 %) or anywhere in 0.3-1.2."""
+    if rng.random() < 0.6:
+        return float(rng.choice(MU_GRID))
+    return float(np.round(rng.uniform(0.3, 1.2), 3))
 
-    def level() -> float:
-        if rng.random() < 0.6:
-            return float(rng.choice(MU_GRID))
-        return float(np.round(rng.uniform(0.3, 1.2), 3))
+
+def _low_mu_level(rng: np.random.Generator) -> float:
+    """One road's mu in a low-mu run: ice to packed snow (LOW_MU_RANGE, 70 %), else a road of the usual range, so
+    the run also holds the steps between an icy patch and asphalt."""
+    if rng.random() < 0.7:
+        return float(np.round(rng.uniform(*LOW_MU_RANGE), 3))
+    return _mu_level(rng)
+
+
+def _mu_profile(
+    rng: np.random.Generator, duration_s: float, level: Callable[[np.random.Generator], float] = _mu_level
+) -> tuple[list[list[tuple[float, float]]], str]:
+    """Piecewise-constant mu per wheel: [(t_start_s, mu), ...] for fl, fr, rl, rr, and a short description.
+    `level` draws one segment's base mu; the others of a split-mu segment stay within the range it can draw."""
+    lo = LOW_MU_RANGE[0] if level is _low_mu_level else min(MU_GRID)
 
     n_seg = int(rng.choice([1, 2, 3, 4], p=[0.3, 0.35, 0.25, 0.1]))
     cuts = np.sort(rng.uniform(0.15, 0.9, size=n_seg - 1)) * duration_s
@@ -231,17 +251,17 @@ def _mu_profile(rng: np.random.Generator, duration_s: float) -> tuple[list[list[
     mode = rng.choice(["all", "left_right", "per_wheel", "front_rear"], p=[0.65, 0.2, 0.05, 0.1])
     wheels: list[list[tuple[float, float]]] = [[], [], [], []]
     for t in starts:
-        base = level()
+        base = level(rng)
         if mode == "all":
             mus = [base] * 4
         elif mode == "left_right":
-            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.25), 0.3, 1.2))
+            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.25), lo, 1.2))
             mus = [base, other, base, other]
         elif mode == "front_rear":
-            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.35), 0.3, 1.2))
+            other = float(np.clip(base + rng.choice([-1, 1]) * rng.uniform(0.05, 0.35), lo, 1.2))
             mus = [base, base, other, other]
         else:
-            mus = [float(np.clip(base + rng.uniform(-0.15, 0.15), 0.3, 1.2)) for _ in range(4)]
+            mus = [float(np.clip(base + rng.uniform(-0.15, 0.15), lo, 1.2)) for _ in range(4)]
         for w in range(4):
             wheels[w].append((t, round(mus[w], 3)))
     return wheels, str(mode)
@@ -472,7 +492,8 @@ def random_scenario(
     if kind == "straight":
         rho = 0.0
     wheelbase = base.body.wheelbase_m
-    amp = min(_steer_demand(rng, mu_front, speed, wheelbase, rho), recipe.max_steer_rad) if rho > 0 else 0.0
+    demand = _steer_demand(rng, mu_front, speed, wheelbase, rho) if rho > 0 else 0.0  # rad, linear in mu_front
+    amp = min(demand, recipe.max_steer_rad)
     table = _steer_table(rng, kind, T, amp)
     turn = -1.0 if rng.random() < 0.5 else 1.0  # negative steer = left turn
     plan = {
@@ -502,7 +523,20 @@ def random_scenario(
         other_tire["model"] = "brush"
     if other_tire:  # plan["vehicle"] is this scenario's own dict (_vehicle_overrides, or a fresh {})
         plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {}).update(other_tire)
+    low_rng = np.random.default_rng([plan["seed"], 0x1CE])  # likewise its own stream
+    if float(low_rng.random()) < recipe.low_mu_share:
+        plan["mu"], mode = _mu_profile(low_rng, T, _low_mu_level)
+        plan["mu_mode"] = "low_" + mode
+        # the same demand ratio on the new road: the steer table is linear in its amplitude, and the demand in mu
+        low_front = float(np.mean([m for w in plan["mu"][:2] for _, m in w]))
+        gain = min(demand * low_front / mu_front, recipe.max_steer_rad) / amp if amp > 0 else 0.0
+        plan["steer_table"] = [(t, d * gain) for t, d in plan["steer_table"]]
     return plan, kind
+
+
+def mu_trained_range(recipe: DatasetRecipe) -> tuple[float, float]:
+    """The lowest and highest road mu of the recipe's training runs."""
+    return (LOW_MU_RANGE[0] if recipe.low_mu_share > 0 else min(MU_GRID)), max(MU_GRID)
 
 
 def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
