@@ -54,6 +54,12 @@ def test_quick_json_has_the_design_keys(tmp_path, capsys):
     assert agree["wheel_fits_compared"] > 0 and agree["trfcd_cost_not_worse"] > 0.95
     if "tdnn" in report["detail"]:
         assert (tmp_path / "png" / "bench_latency_hist.png").stat().st_size > 1000
+    # where the step's tail comes from: the slowest 1 % of cycles by stage, at least the mean cycle
+    bd = report["detail"]["step_breakdown_mean_us"]
+    slow = bd["slowest_1pct"]
+    assert slow["step"] >= bd["step"] and slow["nls"] >= 0
+    assert sum(v for k, v in slow.items() if k != "step") == pytest.approx(slow["step"], abs=1.0)
+    assert 0.0 <= bd["nls_global_share"] <= 1.0
 
 
 def test_percentiles_in_microseconds():

@@ -603,14 +603,19 @@ STAGES: tuple[tuple[str, str], ...] = (
 def step_breakdown(data: BenchData, model: Any, n_max: int = 5000) -> dict[str, Any]:
     """Where one ``Estimator.step`` spends its time: mean CPU us per cycle (this thread's CPU clock, so other
     processes on the machine do not count) in each stage (the Estimator's own stage objects, wrapped in timers),
-    the rest of ``step`` (ring, windows, Estimate) as ``other``; and how often the NLS fit ran. Each wrapper costs
-    about 1 us (two clock reads), which lands in the stage it wraps."""
+    the rest of ``step`` (ring, windows, Estimate) as ``other``; and how often the NLS fit ran. ``slowest_1pct``:
+    the same means over the slowest 1 % of cycles, where the step's p99 comes from, and ``nls_global_share``: the
+    share of NLS fits made by its global search rather than the warm start. Each wrapper costs about 1 us (two
+    clock reads), which lands in the stage it wraps."""
     from trfcd.estimation.pipeline import Estimator
 
-    totals = dict.fromkeys([name for name, _ in STAGES], 0)
+    names = [name for name, _ in STAGES]
+    totals = dict.fromkeys(names, 0)
     step_ns = 0
     cycles = 0
     fits = 0
+    warm = glob = 0
+    per_cycle: list[list[int]] = []  # [step, *stages] ns of each cycle
     left = n_max
     with gc_off():
         for smp in data.samples:
@@ -624,21 +629,37 @@ def step_breakdown(data: BenchData, model: Any, n_max: int = 5000) -> dict[str, 
                     timers[name] = _Timed(obj, method)
                     setattr(est, name, timers[name])
             nls = getattr(est, "nls", None)
+            timed = [timers.get(name) for name in names]
+            before = [0] * len(names)
             for s in smp[:left]:
                 t0 = time.thread_time_ns()
                 est.step(s)
-                step_ns += time.thread_time_ns() - t0
+                dt = time.thread_time_ns() - t0
+                step_ns += dt
                 cycles += 1
                 fits += bool(np.any(getattr(nls, "fitted", False)))
+                now = [0 if t is None else object.__getattribute__(t, "ns") for t in timed]
+                per_cycle.append([dt, *(a - b for a, b in zip(now, before))])
+                before = now
             left -= len(smp)
             for name, t in timers.items():
                 totals[name] += object.__getattribute__(t, "ns")
+            warm += getattr(est.nls, "warm_fits", 0)
+            glob += getattr(est.nls, "global_fits", 0)
     out: dict[str, Any] = {name: round(ns / cycles / 1e3, 1) for name, ns in totals.items()} if cycles else {}
     if cycles:
         out["other"] = round((step_ns - sum(totals.values())) / cycles / 1e3, 1)
         out["step"] = round(step_ns / cycles / 1e3, 1)
         out["cycles"] = cycles
         out["nls_fit_share"] = round(fits / cycles, 3)
+        out["nls_global_share"] = round(glob / (warm + glob), 3) if warm + glob else None
+        a = np.asarray(per_cycle, dtype=float) / 1e3
+        slow = a[a[:, 0] >= np.percentile(a[:, 0], 99.0)].mean(axis=0)
+        out["slowest_1pct"] = {
+            "step": round(float(slow[0]), 1),
+            **{name: round(float(v), 1) for name, v in zip(names, slow[1:])},
+            "other": round(float(slow[0] - slow[1:].sum()), 1),
+        }
     return out
 
 
@@ -1640,6 +1661,13 @@ def format_table(report: dict[str, Any]) -> str:
             f"Estimator.step mean CPU time by stage (us, {bd.get('cycles')} cycles, NLS fit in "
             f"{_pct(bd.get('nls_fit_share'))} of them): {parts}; total {bd.get('step')}"
         )
+        slow = bd.get("slowest_1pct") or {}
+        if slow:
+            parts = ", ".join(f"{k} {slow[k]}" for k in (*(n for n, _ in STAGES), "other") if k in slow)
+            lines.append(
+                f"  the slowest 1 % of those cycles: {parts}; total {slow.get('step')} "
+                f"(the NLS's global search made {_pct(bd.get('nls_global_share'))} of its fits, the warm start the rest)"
+            )
     cyc = det.get("cycle") or {}
     if cyc:
         lines.append(
