@@ -589,7 +589,7 @@ def test_low_mu_share_puts_runs_on_ice_at_the_same_demand_and_keeps_the_rest():
     assert base.key() == ds.DatasetRecipe(n_scenarios=80, seed=5, low_mu_share=0.0).key()
     low = dataclasses.replace(base, low_mu_share=0.5)
     assert low.key() != base.key()
-    assert ds.mu_trained_range(base) == (0.3, 1.2) and ds.mu_trained_range(low) == (0.1, 1.2)
+    assert ds.mu_trained_min(base) == 0.3 and ds.mu_trained_min(low) == 0.1
     moved, below, checked = 0, [], 0
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(low)):
         rest = ("mu", "mu_mode", "steer_table")

@@ -233,11 +233,12 @@ def _low_mu_level(rng: np.random.Generator) -> float:
 
 
 def _mu_profile(
-    rng: np.random.Generator, duration_s: float, level: Callable[[np.random.Generator], float] = _mu_level
+    rng: np.random.Generator, duration_s: float, low: bool = False
 ) -> tuple[list[list[tuple[float, float]]], str]:
     """Piecewise-constant mu per wheel: [(t_start_s, mu), ...] for fl, fr, rl, rr, and a short description.
-    `level` draws one segment's base mu; the others of a split-mu segment stay within the range it can draw."""
-    lo = LOW_MU_RANGE[0] if level is _low_mu_level else min(MU_GRID)
+    low: a low-mu run's roads (_low_mu_level); the other wheels of a split-mu segment stay within the same range."""
+    level = _low_mu_level if low else _mu_level
+    lo = LOW_MU_RANGE[0] if low else min(MU_GRID)
 
     n_seg = int(rng.choice([1, 2, 3, 4], p=[0.3, 0.35, 0.25, 0.1]))
     cuts = np.sort(rng.uniform(0.15, 0.9, size=n_seg - 1)) * duration_s
@@ -525,7 +526,7 @@ def random_scenario(
         plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {}).update(other_tire)
     low_rng = np.random.default_rng([plan["seed"], 0x1CE])  # likewise its own stream
     if float(low_rng.random()) < recipe.low_mu_share:
-        plan["mu"], mode = _mu_profile(low_rng, T, _low_mu_level)
+        plan["mu"], mode = _mu_profile(low_rng, T, low=True)
         plan["mu_mode"] = "low_" + mode
         # the same demand ratio on the new road: the steer table is linear in its amplitude, and the demand in mu
         low_front = float(np.mean([m for w in plan["mu"][:2] for _, m in w]))
@@ -534,9 +535,9 @@ def random_scenario(
     return plan, kind
 
 
-def mu_trained_range(recipe: DatasetRecipe) -> tuple[float, float]:
-    """The lowest and highest road mu of the recipe's training runs."""
-    return (LOW_MU_RANGE[0] if recipe.low_mu_share > 0 else min(MU_GRID)), max(MU_GRID)
+def mu_trained_min(recipe: DatasetRecipe) -> float:
+    """The lowest road mu of the recipe's training runs."""
+    return LOW_MU_RANGE[0] if recipe.low_mu_share > 0 else min(MU_GRID)
 
 
 def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:

@@ -711,14 +711,14 @@ def select_run_time_tuning(model_path: Path, recipe: Any, progress: bool = False
     """The card's "fusion" and "arbiter" entries, chosen on the recipe's validation scenarios with this model: the
     fusion's noise model first (trfcd.training.fusion_select), then the arbiter's threshold and confidence scales
     on what the arbiter sees with that fusion (trfcd.training.threshold)."""
-    from trfcd.training.dataset import mu_trained_range
+    from trfcd.training.dataset import mu_trained_min
     from trfcd.training.fusion_select import choose_fusion, fused_runs
     from trfcd.training.threshold import choose_disagreement_threshold, validation_runs
 
     runs = validation_runs(model_path, recipe, progress)
     params, fusion = choose_fusion(runs, recipe.workers)
     arbiter = choose_disagreement_threshold(fused_runs(runs, params), recipe.workers)
-    arbiter["mu_trained_min"] = mu_trained_range(recipe)[0]  # the lowest road of the training runs: the low-mu check
+    arbiter["mu_trained_min"] = mu_trained_min(recipe)  # the lowest road of the training runs: the low-mu check
     return {"fusion": fusion, "arbiter": arbiter}
 
 
