@@ -1655,17 +1655,19 @@ def format_table(report: dict[str, Any]) -> str:
             f"then Estimator.run_checker (the NLS) p50 {c['p50']} / p99 {c['p99']} us"
         )
     bd = det.get("step_breakdown_mean_us") or {}
+
+    def stages(d: dict[str, Any]) -> str:
+        return ", ".join(f"{k} {d[k]}" for k in (*(n for n, _ in STAGES), "other") if k in d)
+
     if bd:
-        parts = ", ".join(f"{k} {bd[k]}" for k in (*(n for n, _ in STAGES), "other") if k in bd)
         lines.append(
             f"Estimator.step mean CPU time by stage (us, {bd.get('cycles')} cycles, NLS fit in "
-            f"{_pct(bd.get('nls_fit_share'))} of them): {parts}; total {bd.get('step')}"
+            f"{_pct(bd.get('nls_fit_share'))} of them): {stages(bd)}; total {bd.get('step')}"
         )
         slow = bd.get("slowest_1pct") or {}
         if slow:
-            parts = ", ".join(f"{k} {slow[k]}" for k in (*(n for n, _ in STAGES), "other") if k in slow)
             lines.append(
-                f"  the slowest 1 % of those cycles: {parts}; total {slow.get('step')} "
+                f"  the slowest 1 % of those cycles: {stages(slow)}; total {slow.get('step')} "
                 f"(the NLS's global search made {_pct(bd.get('nls_global_share'))} of its fits, the warm start the rest)"
             )
     cyc = det.get("cycle") or {}
