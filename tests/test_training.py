@@ -609,3 +609,29 @@ def test_low_mu_share_puts_runs_on_ice_at_the_same_demand_and_keeps_the_rest():
             assert peak(pb) == pytest.approx(peak(pa) * front(pb) / front(pa), rel=1e-9)
     assert 25 <= moved <= 55 and checked >= 5  # 80 draws at 0.5, 40 % constant turns
     assert 0.5 <= np.mean(below) <= 0.9  # 70 % of a low run's roads are below 0.3, the rest of the usual range
+
+
+def test_steer_ramp_min_shortens_only_the_ramps_and_keeps_the_default_recipe():
+    """--steer-ramp-min-s R draws the ramps into a constant turn and to a new step level in [R, ...] instead of
+    [0.8, 3] and [0.2, 2] s (the same quantile of the same draw); every other part of every plan, and the default
+    recipe's cache key, stay as they were."""
+    base = ds.DatasetRecipe(n_scenarios=80, seed=6)
+    assert base.key() == ds.DatasetRecipe(n_scenarios=80, seed=6, steer_ramp_min_s=0.0).key()
+    fast = dataclasses.replace(base, steer_ramp_min_s=0.1)
+    assert fast.key() != base.key()
+    shortest = []
+    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(fast)):
+        assert {k: v for k, v in pa.items() if k != "steer_table"} == {
+            k: v for k, v in pb.items() if k != "steer_table"
+        }
+        if pa["kind"] not in ("constant", "steps"):
+            assert pb == pa
+            continue
+        ta, tb = np.array(pa["steer_table"]), np.array(pb["steer_table"])
+        assert ta.shape == tb.shape and np.allclose(np.abs(ta[:, 1]), np.abs(tb[:, 1]))  # the same levels
+        ramps_a = np.diff(ta[:, 0])[np.diff(ta[:, 1]) != 0]
+        ramps_b = np.diff(tb[:, 0])[np.diff(tb[:, 1]) != 0]
+        assert np.all(ramps_b <= ramps_a + 1e-12)  # each ramp as short or shorter, none moved
+        if ramps_b.size:
+            shortest.append(ramps_b.min())
+    assert min(shortest) < 0.2  # ramps below the old shortest (0.2 s) appear

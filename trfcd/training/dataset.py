@@ -78,6 +78,8 @@ class DatasetRecipe:
     # share of scenarios on ice and packed snow (LOW_MU_RANGE), below the paper's 0.3-1.2, with patches of that
     # range (_low_mu_level): the net learns those roads instead of the arbiter replacing it there
     low_mu_share: float = 0.0
+    # the shortest steer ramp into a constant turn or a new step level, s (0: 0.8 s and 0.2 s, as before the knob)
+    steer_ramp_min_s: float = 0.0
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -92,7 +94,7 @@ class DatasetRecipe:
             d.pop(window_only)
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
-        for knob in ("speed_change_share", "stiffness_mu_share", "brush_share", "low_mu_share"):  # likewise
+        for knob in ("speed_change_share", "stiffness_mu_share", "brush_share", "low_mu_share", "steer_ramp_min_s"):
             if d[knob] == 0.0:
                 d.pop(knob)
         if d["noise_scale_max"] == 1.5:  # likewise (the range was fixed before stop 22)
@@ -282,14 +284,17 @@ def _steer_demand(rng: np.random.Generator, mu: float, speed: float, wheelbase: 
     return kinematic + slip
 
 
-def _steer_table(rng: np.random.Generator, kind: str, duration_s: float, amp: float) -> list[tuple[float, float]]:
-    """Mean road-wheel steer angle as a piecewise-linear table [(t_s, delta_rad)], delta > 0 here (turn sign later)."""
+def _steer_table(
+    rng: np.random.Generator, kind: str, duration_s: float, amp: float, ramp_min_s: float = 0.0
+) -> list[tuple[float, float]]:
+    """Mean road-wheel steer angle as a piecewise-linear table [(t_s, delta_rad)], delta > 0 here (turn sign later).
+    ramp_min_s > 0: the shortest ramp into a constant turn or to a new step level (else 0.8 s and 0.2 s; _ramp)."""
     T = duration_s
     if kind == "constant":
         if rng.random() < 0.5:  # already in the turn at t = 0 (the simulator settles it there)
             return [(0.0, amp), (T, amp)]
         t0 = rng.uniform(0.3, 3.0)
-        t1 = t0 + rng.uniform(0.8, 3.0)
+        t1 = t0 + _ramp(rng.uniform(0.8, 3.0), 0.8, 3.0, ramp_min_s)
         return [(0.0, 0.0), (t0, 0.0), (t1, amp), (T, amp)]
     if kind == "ramp":
         t0 = rng.uniform(0.5, 3.0)
@@ -332,9 +337,9 @@ def _steer_table(rng: np.random.Generator, kind: str, duration_s: float, amp: fl
             new = 0.0 if rng.random() < 0.25 else float(rng.choice([-1, 1]) * amp * rng.uniform(0.3, 1.0))
             ramp = rng.uniform(0.2, 2.0)
             pts.append((t, level))
-            pts.append((min(t + ramp, T), new))
+            pts.append((min(t + _ramp(ramp, 0.2, 2.0, ramp_min_s), T), new))
             level = new
-            t += ramp + rng.uniform(1.0, 5.0)
+            t += ramp + rng.uniform(1.0, 5.0)  # the next step where it was before the knob: the same draws follow
         pts.append((T, level))
         return _monotone(pts)
     if kind == "straight":
@@ -342,6 +347,12 @@ def _steer_table(rng: np.random.Generator, kind: str, duration_s: float, amp: fl
         d = np.cumsum(rng.normal(0.0, math.radians(0.05), ts.size))  # lane keeping: tiny corrections
         return [(float(t), float(v)) for t, v in zip(ts, np.clip(d, -0.004, 0.004))]
     raise ValueError(f"unknown manoeuvre {kind!r}")
+
+
+def _ramp(u: float, lo: float, hi: float, ramp_min_s: float) -> float:
+    """A ramp duration u drawn uniform in [lo, hi] s, moved to the same quantile of [ramp_min_s, hi] (ramp_min_s 0:
+    u itself). The draw stays the same, so the knob changes no other draw of the recipe."""
+    return u if not ramp_min_s else ramp_min_s + (u - lo) * (hi - ramp_min_s) / (hi - lo)
 
 
 def _monotone(pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -495,7 +506,7 @@ def random_scenario(
     wheelbase = base.body.wheelbase_m
     demand = _steer_demand(rng, mu_front, speed, wheelbase, rho) if rho > 0 else 0.0  # rad, linear in mu_front
     amp = min(demand, recipe.max_steer_rad)
-    table = _steer_table(rng, kind, T, amp)
+    table = _steer_table(rng, kind, T, amp, recipe.steer_ramp_min_s)
     turn = -1.0 if rng.random() < 0.5 else 1.0  # negative steer = left turn
     plan = {
         "name": f"train_{recipe.seed}_{index:05d}_{kind}",

@@ -546,6 +546,11 @@ RECIPE_KNOBS = (
         1.0,
         "share of scenarios on ice and packed snow (mu 0.1-0.3, with patches of the usual 0.3-1.2; default 0)",
     ),
+    (
+        "steer_ramp_min_s",
+        0.8,
+        "the shortest steer ramp into a constant turn or to a new step level, s (0: 0.8 and 0.2 s; a J-turn: 0.1)",
+    ),
 )
 
 
