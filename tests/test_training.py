@@ -564,6 +564,11 @@ def test_a_data_sheets_c_alpha_is_checked_against_its_own_tire(tmp_path):
     assert "cornering_stiffness_rear_n_rad = 45000" in msg and "35822" in msg and "+26 %" in msg
 
 
+def _without(plan: dict, *keys: str) -> dict:
+    """The plan less `keys`: what a recipe knob must leave as it was."""
+    return {k: v for k, v in plan.items() if k not in keys}
+
+
 def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
     """--noise-scale-max M draws each run's sensor noise scale in [0.7, M]; every other part of every plan, and the
     default recipe's cache key (M = 1.5, the range before the knob), stay as they were."""
@@ -575,9 +580,7 @@ def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(wide)):
         assert 0.7 <= pa["noise_scale"] <= 1.5 and 0.7 <= pb["noise_scale"] <= 3.0
         scales.append(pb["noise_scale"])
-        assert {k: v for k, v in pa.items() if k != "noise_scale"} == {
-            k: v for k, v in pb.items() if k != "noise_scale"
-        }
+        assert _without(pa, "noise_scale") == _without(pb, "noise_scale")
     assert max(scales) > 1.5  # 40 draws in [0.7, 3.0]: P(none above 1.5) = (0.8 / 2.3)^40, nil
 
 
@@ -593,7 +596,7 @@ def test_low_mu_share_puts_runs_on_ice_at_the_same_demand_and_keeps_the_rest():
     moved, below, checked = 0, [], 0
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(low)):
         rest = ("mu", "mu_mode", "steer_table")
-        assert {k: v for k, v in pa.items() if k not in rest} == {k: v for k, v in pb.items() if k not in rest}
+        assert _without(pa, *rest) == _without(pb, *rest)
         if not pb["mu_mode"].startswith("low_"):
             assert pb == pa
             continue
@@ -621,9 +624,7 @@ def test_steer_ramp_min_shortens_only_the_ramps_and_keeps_the_default_recipe():
     assert fast.key() != base.key()
     shortest = []
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(fast)):
-        assert {k: v for k, v in pa.items() if k != "steer_table"} == {
-            k: v for k, v in pb.items() if k != "steer_table"
-        }
+        assert _without(pa, "steer_table") == _without(pb, "steer_table")
         if pa["kind"] not in ("constant", "steps"):
             assert pb == pa
             continue
