@@ -569,13 +569,20 @@ def _without(plan: dict, *keys: str) -> dict:
     return {k: v for k, v in plan.items() if k not in keys}
 
 
+def _knob_recipes(n: int, seed: int, knob: str, default: float, value: float):
+    """The default recipe and one with `knob` at `value`: the knob at its default keeps the cache key (the recipes
+    before the knob keep their cache entries), another value makes a new one."""
+    base = ds.DatasetRecipe(n_scenarios=n, seed=seed)
+    assert base.key() == dataclasses.replace(base, **{knob: default}).key()
+    other = dataclasses.replace(base, **{knob: value})
+    assert other.key() != base.key()
+    return base, other
+
+
 def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
     """--noise-scale-max M draws each run's sensor noise scale in [0.7, M]; every other part of every plan, and the
     default recipe's cache key (M = 1.5, the range before the knob), stay as they were."""
-    base = ds.DatasetRecipe(n_scenarios=40, seed=3)
-    assert base.key() == ds.DatasetRecipe(n_scenarios=40, seed=3, noise_scale_max=1.5).key()
-    wide = dataclasses.replace(base, noise_scale_max=3.0)
-    assert wide.key() != base.key()
+    base, wide = _knob_recipes(40, 3, "noise_scale_max", 1.5, 3.0)
     scales = []
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(wide)):
         assert 0.7 <= pa["noise_scale"] <= 1.5 and 0.7 <= pb["noise_scale"] <= 3.0
@@ -588,10 +595,7 @@ def test_low_mu_share_puts_runs_on_ice_at_the_same_demand_and_keeps_the_rest():
     """--low-mu-share S moves S of the scenarios to roads of mu 0.1-0.3 (with patches of the usual range) and
     scales their steering to the same demand ratio on the new road; every other scenario, every other part of a
     moved one, and the default recipe's cache key, stay as they were. The card's trained range follows."""
-    base = ds.DatasetRecipe(n_scenarios=80, seed=5)
-    assert base.key() == ds.DatasetRecipe(n_scenarios=80, seed=5, low_mu_share=0.0).key()
-    low = dataclasses.replace(base, low_mu_share=0.5)
-    assert low.key() != base.key()
+    base, low = _knob_recipes(80, 5, "low_mu_share", 0.0, 0.5)
     assert ds.mu_trained_min(base) == 0.3 and ds.mu_trained_min(low) == 0.1
     moved, below, checked = 0, [], 0
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(low)):
@@ -618,10 +622,7 @@ def test_steer_ramp_min_shortens_only_the_ramps_and_keeps_the_default_recipe():
     """--steer-ramp-min-s R draws the ramps into a constant turn and to a new step level in [R, ...] instead of
     [0.8, 3] and [0.2, 2] s (the same quantile of the same draw); every other part of every plan, and the default
     recipe's cache key, stay as they were."""
-    base = ds.DatasetRecipe(n_scenarios=80, seed=6)
-    assert base.key() == ds.DatasetRecipe(n_scenarios=80, seed=6, steer_ramp_min_s=0.0).key()
-    fast = dataclasses.replace(base, steer_ramp_min_s=0.1)
-    assert fast.key() != base.key()
+    base, fast = _knob_recipes(80, 6, "steer_ramp_min_s", 0.0, 0.1)
     shortest = []
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(fast)):
         assert _without(pa, "steer_table") == _without(pb, "steer_table")
