@@ -67,11 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
-    recipe = dataclasses.replace(
-        ds.DatasetRecipe(),
-        **{field: getattr(args, field) for field, _, _ in RECIPE_KNOBS},
-        n_scenarios=args.scenarios,
-    )
+    knobs = {field: getattr(args, field) for field, _, _ in RECIPE_KNOBS}  # how the held-out scenarios are driven
+    recipe = dataclasses.replace(ds.DatasetRecipe(), **knobs, n_scenarios=args.scenarios)
     test = [p for _, p in ds.held_out_plans(recipe, args.also_held_out_at)]
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
@@ -105,15 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             conf[m].append((rec["confidence"][act], np.abs(rec["mu"] - mu)[act]))
             fallback[m].append(float(np.mean(rec["status"][:, :2] == int(Status.NLS_FALLBACK))))
     kind_arr, change_arr, tire_arr = np.array(kinds), np.array(changes), np.array(tires)
-    report: dict[str, object] = {
-        "near_limit_share": args.near_limit_share,
-        "speed_change_share": args.speed_change_share,
-        "stiffness_mu_share": args.stiffness_mu_share,
-        "brush_share": args.brush_share,
-        "low_mu_share": args.low_mu_share,
-        "scenarios": len(kinds),
-        "models": {},
-    }
+    report: dict[str, object] = {**knobs, "scenarios": len(kinds), "models": {}}
     for m in models:
         fused, window, published = (np.array(rms[m][k]) for k in ("mu_tdnn", "mu_window", "mu"))
         c, e = (np.concatenate(x) for x in zip(*conf[m]))
@@ -140,11 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(
-        f"{len(kinds)} held-out test scenarios, near_limit_share {args.near_limit_share},"
-        f" speed_change_share {args.speed_change_share}, stiffness_mu_share {args.stiffness_mu_share},"
-        f" brush_share {args.brush_share}"
-    )
+    print(f"{len(kinds)} held-out test scenarios, " + ", ".join(f"{k} {v:g}" for k, v in knobs.items()))
     print(
         "| model | front RMS (fused) | all wheels | front RMS (window alone) | front RMS published (NLS_FALLBACK share) "
         "| front by manoeuvre | front by speed | confidence Spearman, RMS by confidence |"

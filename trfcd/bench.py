@@ -644,8 +644,8 @@ def step_breakdown(data: BenchData, model: Any, n_max: int = 5000) -> dict[str, 
             left -= len(smp)
             for name, t in timers.items():
                 totals[name] += object.__getattribute__(t, "ns")
-            warm += getattr(est.nls, "warm_fits", 0)
-            glob += getattr(est.nls, "global_fits", 0)
+            warm += getattr(nls, "warm_fits", 0)
+            glob += getattr(nls, "global_fits", 0)
     out: dict[str, Any] = {name: round(ns / cycles / 1e3, 1) for name, ns in totals.items()} if cycles else {}
     if cycles:
         out["other"] = round((step_ns - sum(totals.values())) / cycles / 1e3, 1)
@@ -1655,19 +1655,15 @@ def format_table(report: dict[str, Any]) -> str:
             f"then Estimator.run_checker (the NLS) p50 {c['p50']} / p99 {c['p99']} us"
         )
     bd = det.get("step_breakdown_mean_us") or {}
-
-    def stages(d: dict[str, Any]) -> str:
-        return ", ".join(f"{k} {d[k]}" for k in (*(n for n, _ in STAGES), "other") if k in d)
-
     if bd:
         lines.append(
             f"Estimator.step mean CPU time by stage (us, {bd.get('cycles')} cycles, NLS fit in "
-            f"{_pct(bd.get('nls_fit_share'))} of them): {stages(bd)}; total {bd.get('step')}"
+            f"{_pct(bd.get('nls_fit_share'))} of them): {_stage_list(bd)}; total {bd.get('step')}"
         )
         slow = bd.get("slowest_1pct") or {}
         if slow:
             lines.append(
-                f"  the slowest 1 % of those cycles: {stages(slow)}; total {slow.get('step')} "
+                f"  the slowest 1 % of those cycles: {_stage_list(slow)}; total {slow.get('step')} "
                 f"(the NLS's global search made {_pct(bd.get('nls_global_share'))} of its fits, the warm start the rest)"
             )
     cyc = det.get("cycle") or {}
@@ -1744,6 +1740,11 @@ def _f(v: float | None, spec: str) -> str:
 
 def _x(r: float | None) -> str:
     return "n/a" if r is None else f"{r:.1f}x"
+
+
+def _stage_list(d: dict[str, Any]) -> str:
+    """'observer 183.7, slip 11.6, ...': the step's stages in STAGES order, then "other", those present in d."""
+    return ", ".join(f"{k} {d[k]}" for k in (*(n for n, _ in STAGES), "other") if k in d)
 
 
 def _pct(x: float | None) -> str:
