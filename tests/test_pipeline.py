@@ -1,5 +1,6 @@
 """Estimator: the whole chain per cycle, its batch helpers, robustness (non-finite, stale, gaps) and a simulated run."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 
 from trfcd.config import Config, EstimatorConfig
 from trfcd.errors import ConfigError
+from trfcd.estimation.arbiter import ArbiterParams
 from trfcd.estimation.forces import Forces
 from trfcd.estimation.lowpass import LowPass
 from trfcd.estimation.pipeline import Estimator, feature_windows, resolve_model
@@ -274,6 +276,36 @@ def test_out_of_training_domain_falls_back():
     assert np.all(out["status"][60:, :2] == Status.NLS_FALLBACK)
     out = _est(_model(np.random.default_rng(8), domain_alpha=(-0.2, 0.2))).run(_samples(200, steer))
     assert np.all(out["status"][60:, :2] == Status.TDNN)
+
+
+def test_each_input_has_its_own_domain_margin_and_the_window_returns_to_the_domain():
+    # the front slip angle reaches ~0.14 rad for 1 s, then 0: in widths of the (-0.05, 0.05) training range that is
+    # (0.14 - 0.05) / 0.1 ~ 0.9 outside; Fy/Fz and the load stay inside theirs
+    steer = -np.deg2rad(np.r_[np.full(150, 8.0), np.zeros(150)])
+    model = _model(np.random.default_rng(8), domain_alpha=(-0.05, 0.05))
+    est = _est(model)
+    samples = _samples(300, steer)
+    seen = []
+    for k, s in enumerate(samples):
+        est.step(s)
+        if k == 140:
+            seen = est.domain_excursion.copy()  # (fy_fz, alpha, fz) x wheel: the largest in each window
+    assert seen.shape == (3, 4)
+    assert np.all(seen[0] == 0.0) and np.all(seen[2] == 0.0)
+    assert np.all((seen[1, :2] > 0.7) & (seen[1, :2] < 1.0)) and np.all(seen[1, 2:] == 0.0)
+    for margin, status in ((0.5, Status.NLS_FALLBACK), (1.0, Status.TDNN)):
+        params = dataclasses.replace(ArbiterParams(), domain_margin_alpha=margin)
+        out = _est(model, arbiter_params=params).run(samples)
+        assert np.all(out["status"][60:150, :2] == status)
+    # a margin on another input changes nothing here
+    params = dataclasses.replace(ArbiterParams(), domain_margin_fy_fz=5.0, domain_margin_fz=5.0)
+    out = _est(model, arbiter_params=params).run(samples)
+    assert np.all(out["status"][60:150, :2] == Status.NLS_FALLBACK)
+    # the window is back in the domain once the last sample outside has left it (50 taps)
+    est = _est(model)
+    for s in samples[:240]:
+        est.step(s)
+    assert np.all(est.domain_excursion[1, :2] == 0.0)
 
 
 def test_from_config_and_model_errors(tmp_path):

@@ -13,6 +13,7 @@ import pytest
 from trfcd.estimation.tdnn import input_layout, odd_columns
 from trfcd.training import dataset as ds
 from trfcd.training import fusion_select as fsel
+from trfcd.training import threshold as th
 
 torch = pytest.importorskip("torch")
 from trfcd.training import train as tr  # noqa: E402
@@ -472,7 +473,6 @@ def test_threshold_replay_reproduces_the_estimator(tmp_path):
     from trfcd.estimation.pipeline import Estimator
     from trfcd.estimation.types import Status
     from trfcd.params import load_vehicle
-    from trfcd.training import threshold as th
     from trfcd.training.export import write_model
 
     recipe = ds.DatasetRecipe(taps=50)
@@ -493,12 +493,27 @@ def test_threshold_replay_reproduces_the_estimator(tmp_path):
     est = Estimator(load_vehicle(), model=path)
     rec = th._Recorder(est.arbiter)
     est.arbiter = rec
-    published = np.array([est.step(s).mu for s in samples(res)])
+    published, excursion = [], []
+    for s in samples(res):
+        before = len(rec.calls)
+        published.append(est.step(s).mu)
+        if len(rec.calls) > before and rec.calls[-1][0] == "step":
+            excursion.append(est.domain_excursion.copy())
+    published = np.array(published)
     mu, status, _ = th.replay(rec.calls, rec._arb)
     assert np.array_equal(mu, published)
     _, status_low, _ = th.replay(rec.calls, rec._arb, threshold=0.01)
     fb = int(Status.NLS_FALLBACK)
     assert np.sum(status_low == fb) >= np.sum(status == fb)
+    # other domain margins, replayed from the recorded excursions, are what an estimator with them publishes
+    run = th.ValidationRun(rec.calls, np.zeros((len(rec.calls), 4)), rec._arb, domain_excursion=np.array(excursion))
+    assert np.array(excursion)[:, 2, :2].max() > 0.5  # the turn takes the front loads far out of the toy's range
+    wide = {"fy_fz": 1.0, "alpha": 1.0, "fz": 1.0}
+    params = dataclasses.replace(est.arbiter_params, **{f"domain_margin_{k}": v for k, v in wide.items()})
+    other = Estimator(load_vehicle(), model=path, arbiter_params=params).run(samples(res))
+    mu_wide, status_wide, _ = th.replay(th.at_margins(run, wide).calls, rec._arb)
+    assert np.array_equal(mu_wide, other["mu"]) and np.array_equal(status_wide, other["status"])
+    assert np.sum(status_wide == fb) < np.sum(status == fb)
 
 
 def test_the_shipped_fusion_trusts_a_window_near_the_limit_more():
@@ -545,6 +560,12 @@ def test_select_only_rechooses_the_run_time_tuning_and_keeps_the_weights(tmp_pat
     assert sel[fusion["selection"]["chosen"]] <= 1.01 * min(sel.values())  # the rule: the quickest within 1 %
     assert fusion["p0"] + fusion["p0_common"] == pytest.approx(fsel.P0_TOTAL)
     assert new["arbiter"]["disagree_threshold"] > 0 and new["arbiter"]["selection"]["scenarios"] >= 3
+    # each input's domain margin: the smallest within 1 % of the RMS with every check at the widest
+    dom = new["arbiter"]["domain_selection"]["rms_by_margin"]
+    for k, table in dom.items():
+        chosen = new["arbiter"][f"domain_margin_{k}"]
+        ok = [m for m in th.MARGINS if table[f"{m:g}"] <= 1.01 * table[f"{th.MARGINS[-1]:g}"]]
+        assert chosen == min(ok)
     assert new["arbiter"]["mu_trained_min"] == 0.3  # the training runs' lowest road: the low-mu check
     assert "fusion (validation scenarios)" in capsys.readouterr().out
 

@@ -11,7 +11,9 @@ Per wheel and cycle, in priority order:
 - ``HOLD_LOW_EXCITATION``: before the wheel's slip angle has first exceeded alpha_thres (paper: mu0 is held), or
   after excitation is lost (no sample above alpha_thres in the window): the last value is held, its confidence
   decaying as exp(-age / hold_tau_s).
-- ``NLS_FALLBACK``: the TDNN has no finite output, its inputs left the training domain (window-wise), or it has
+- ``NLS_FALLBACK``: the TDNN has no finite output, its inputs left the training domain (window-wise: a sample
+  of the wheel's or its axle partner's window beyond an input's training range by more than that input's
+  `domain_margin_*`, in widths of the range; the card's margins are chosen on validation runs), or it has
   disagreed with the NLS by more than `disagree_threshold` for `disagree_cycles` (hysteresis: the counter runs
   down while they agree). The NLS mu is published. A fresh NLS value below `mu_trained_min - low_mu_margin`
   with the TDNN above it counts as a disagreement whatever the threshold: the net was trained on roads of mu >=
@@ -52,6 +54,7 @@ MU_PUBLISH_MAX = 2.0  # the DBC range of TRFC_*.mu
 # "Shipped at stop 22"): glare ice 0.99-1.02 and 0.006-0.028, packed snow 1.07-1.18 and 0.007-0.097; bad fits on
 # held-out roads of mu 0.30-0.34 driven on tires whose stiffness falls with mu, 0.67-1.07 and 0.07-0.37.
 LOW_MU_FIT_RATIO = 0.85
+DOMAIN_INPUTS = ("fy_fz", "alpha", "fz")  # the inputs whose training range the domain check holds a window to
 LOW_MU_RESIDUAL_SHARE = 0.15
 
 
@@ -65,7 +68,11 @@ class ArbiterParams:
     fit_std_ref: float = 0.05  # mu standard error at which the identifiability factor is 0.5
     agree_ref: float = 0.10  # |mu_tdnn - mu_nls| at which the agreement factor is 0.5
     fallback_factor: float = 0.6  # confidence factor of an NLS_FALLBACK estimate
-    domain_margin: float = 0.05  # tolerated excursion outside the training range, as a fraction of its width
+    # tolerated excursion of each TDNN input outside its training range, as a fraction of the range's width
+    # (DOMAIN_INPUTS: the window's Fy/Fz, its slip angle and the load); `trfcd train` chooses them from data
+    domain_margin_fy_fz: float = 0.05
+    domain_margin_alpha: float = 0.05
+    domain_margin_fz: float = 0.05
     mu_trained_min: float = 0.0  # the lowest road mu the net was trained on (the card's); 0: no low-mu check
     low_mu_margin: float = 0.05  # an NLS mu this far below mu_trained_min is outside what the net can answer
 
@@ -78,7 +85,7 @@ class ArbiterParams:
             out.append(("disagree_cycles", f"must be >= 1, got {self.disagree_cycles}"))
         if not 0 < self.fallback_factor <= 1:
             out.append(("fallback_factor", f"must be within (0, 1], got {self.fallback_factor}"))
-        for name in ("domain_margin", "mu_trained_min", "low_mu_margin"):
+        for name in (*(f"domain_margin_{k}" for k in DOMAIN_INPUTS), "mu_trained_min", "low_mu_margin"):
             if not getattr(self, name) >= 0:
                 out.append((name, f"must be >= 0, got {getattr(self, name)!r}"))
         return out

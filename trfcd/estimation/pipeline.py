@@ -44,7 +44,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from trfcd.errors import ConfigError
-from trfcd.estimation.arbiter import Arbiter, ArbiterParams
+from trfcd.estimation.arbiter import DOMAIN_INPUTS, Arbiter, ArbiterParams
 from trfcd.estimation.fusion import FusionParams, MuFusion
 from trfcd.estimation.lowpass import LowPass
 from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
@@ -175,14 +175,15 @@ class Estimator:
         self._ring = np.zeros((4, 4, 2 * T))  # (channel, wheel, 2T): each sample written twice -> views
         self._x12 = np.empty(12)
         m = self.model
+        # the training domain: each input's (lo, hi, width) over the training windows; an input beyond it by more
+        # than its margin (in widths) somewhere in the window sends that wheel to the NLS (arbiter.py)
+        self._domain_margins = np.array([[getattr(self.arbiter_params, f"domain_margin_{k}")] for k in DOMAIN_INPUTS])
+        self._excursion = np.zeros((3, 4, 2 * T))  # (DOMAIN_INPUTS, wheel, 2T) as the ring: how far out, in widths
+        self.domain_excursion = np.zeros((3, 4))  # the largest in each wheel's window (and its axle partner's)
         if m is not None:
-            margin = self.arbiter_params.domain_margin
-            self._dom_fyfz = _widen(m.domain_fyfz, margin)
-            self._dom_alpha = _widen(m.domain_alpha, margin)
-            self._dom_fz = None if m.domain_fz is None else _widen(m.domain_fz, margin)
-            self._dom_fyfz_t = tuple(self._dom_fyfz.tolist())
-            self._dom_alpha_t = tuple(self._dom_alpha.tolist())
-            self._dom_fz_t = None if self._dom_fz is None else tuple(self._dom_fz.tolist())
+            self._dom_fyfz_t = _domain(m.domain_fyfz)
+            self._dom_alpha_t = _domain(m.domain_alpha)
+            self._dom_fz_t = None if m.domain_fz is None else _domain(m.domain_fz)
         # the cars the net was trained on, as mass over the data sheet's (the card; older cards: no check)
         ms = ((m.card or {}).get("input_ranges") or {}).get("mass_scale") if m is not None else None
         m_nom = vehicle.body.mass_kg
@@ -249,7 +250,8 @@ class Estimator:
         self.segment = getattr(self, "segment", -1) + 1  # chain restarts so far (feature_windows splits on them)
         T = self.taps
         self._exc_age = [T] * 4  # cycles since |alpha| > alpha_thres, per wheel
-        self._ood_age = [T] * 4  # cycles since an input left the training domain, per wheel
+        self._excursion[...] = 0.0  # the samples of the refill are not checked: the windows start clean
+        self.domain_excursion = np.zeros((3, 4))
         self._filtered = np.full(12, np.nan)
 
     def windows(self) -> np.ndarray:
@@ -339,25 +341,32 @@ class Estimator:
         if m is not None:
             sign = canonical_sign(wa) if m.sign_canonical else None
             sg = sign.tolist() if sign is not None else (1.0, 1.0, 1.0, 1.0)
-            (flo, fhi), (alo, ahi) = self._dom_fyfz_t, self._dom_alpha_t
+            (flo, fhi, fw), (alo, ahi, aw) = self._dom_fyfz_t, self._dom_alpha_t
             wa_net, fz_net, al = wa, fzf, afl
             if self._car_scales is not None:  # the signals of another car, as the trained car's would read
                 sa, sz = self._car_scales
                 wa_net, fz_net = wa * sa[:, None], fzf * sz
                 al = (af * sa).tolist()
             zl = fz_net.tolist() if self._dom_fz_t is not None else None
-            oods = self._ood_age
+            # this sample's excursion outside the training domain per input (Fy/Fz, alpha, Fz), in range widths
+            now = [[0.0] * 4, [0.0] * 4, [0.0] * 4]
             for i, (q, a, si) in enumerate(zip(fyfz.tolist(), al, sg)):
                 q *= si
                 a *= si
-                ood = not (flo <= q <= fhi and alo <= a <= ahi)
+                now[0][i] = max(0.0, (flo - q) / fw, (q - fhi) / fw)
+                now[1][i] = max(0.0, (alo - a) / aw, (a - ahi) / aw)
                 if zl is not None:
-                    zlo, zhi = self._dom_fz_t
-                    ood = ood or not zlo <= zl[i] <= zhi
-                oods[i] = 0 if ood else oods[i] + 1
-            in_domain = np.array([o >= T for o in oods])
+                    zlo, zhi, zw = self._dom_fz_t
+                    now[2][i] = max(0.0, (zlo - zl[i]) / zw, (zl[i] - zhi) / zw)
+            exc = self._excursion
+            w = p - 1 if p else T - 1  # the slots this sample took in the ring (above)
+            exc[:, :, w] = now
+            exc[:, :, w + T] = now
+            win_exc = exc[:, :, p : p + T].max(axis=2)
             if m.uses_partner:  # the net also reads the axle partner's windows: both must be in the domain
-                in_domain &= in_domain[PARTNER]
+                win_exc = np.maximum(win_exc, win_exc[:, PARTNER])
+            self.domain_excursion = win_exc
+            in_domain = (win_exc <= self._domain_margins).all(axis=0)
             raw = m.predict(wfz, wa_net, sign, fz_net)
             # as the NLS: a window without a sample over alpha_thres is outside the net's training data (and
             # tells nothing about mu); the last estimate is held, mu0 before the first excitation
@@ -691,12 +700,12 @@ def car_input_scales(model: TdnnModel | None, vehicle: VehicleParams) -> tuple[n
     return sa[axle], sz[axle]
 
 
-def _widen(dom: np.ndarray, margin: float) -> np.ndarray:
+def _domain(dom: np.ndarray) -> tuple[float, float, float]:
+    """An input's training range as (lo, hi, width); a range that is not finite and positive is not checked."""
     lo, hi = float(dom[0]), float(dom[1])
-    if not (np.isfinite(lo) and np.isfinite(hi)):
-        return np.array([lo, hi])
-    w = (hi - lo) * margin
-    return np.array([lo - w, hi + w])
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        return -math.inf, math.inf, 1.0
+    return lo, hi, hi - lo
 
 
 __all__ = ["Estimator", "Status", "feature_windows", "resolve_model"]

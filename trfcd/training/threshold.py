@@ -8,6 +8,10 @@ over the estimating cycles (status TDNN or NLS_FALLBACK) against the true mu; wi
 threshold wins (fewer switches). "Never fall back on disagreement" is a candidate too, so the search can conclude
 that the NLS does not help. The same replay then picks the confidence scales (fit_std_ref, agree_ref) under
 which the confidence ranks the published error best (section 6: confidence must mean something).
+
+The domain check's margins (how far each TDNN input, Fy/Fz, alpha and Fz, may leave its training range before a
+wheel goes to the NLS) are chosen the same way: the estimator records how far each window reached outside
+(`Estimator.domain_excursion`), and the replay applies other margins to it (`at_margins`, `_choose_margins`).
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ from trfcd.estimation.types import Status
 log = logging.getLogger(__name__)
 
 CANDIDATES = (0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+# domain margins (ArbiterParams.domain_margin_*, in widths of each input's training range): per input, the smallest
+# within 1 % of the best, so the check stays as tight as the data allows; 1.0 is the widest, so it always exists
+MARGINS = (0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
 NEVER = 2.0  # larger than any |mu_tdnn - mu_nls| the DBC can carry: disagreement never triggers the fallback
 ACTIVE = (int(Status.TDNN), int(Status.NLS_FALLBACK))
 
@@ -62,7 +69,9 @@ class ValidationRun:
     calls: the arbiter's calls; mu_true (N, 4) per cycle; template: the arbiter (its parameters for the replay);
     fusion_calls: the fusion's predict(dt) and step(mu_window, fy_fz, excited) calls in order, fusion_cycles the
     cycle of each; one step per arbiter step call and in the same order (the estimator calls the fusion just
-    before the arbiter on a TDNN cycle).
+    before the arbiter on a TDNN cycle). domain_excursion (steps, 4): at each arbiter step call, how far each
+    input's window reached outside the net's training domain per wheel (`Estimator.domain_excursion`), so that
+    the replay can apply other domain margins (`at_margins`).
     """
 
     calls: list[tuple[str, tuple[Any, ...]]]
@@ -70,6 +79,7 @@ class ValidationRun:
     template: Any
     fusion_calls: list[tuple[str, tuple[Any, ...]]] = field(default_factory=list)
     fusion_cycles: list[int] = field(default_factory=list)
+    domain_excursion: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 4)))
 
 
 def record_validation_runs(
@@ -106,10 +116,30 @@ def _record(model_path: Path, plan: dict[str, Any], vehicle: Any) -> ValidationR
     fus = _Recorder(est.fusion, clock=lambda est=est: est.cycles, methods=("predict", "step"))
     est.arbiter = rec  # type: ignore[assignment]
     est.fusion = fus  # type: ignore[assignment]
+    excursion = []
     for s in smp:
+        before = len(rec.calls)
         est.step(s)
+        if len(rec.calls) > before and rec.calls[-1][0] == "step":  # at most one arbiter call per cycle
+            excursion.append(est.domain_excursion.copy())
     mu_true = np.asarray(res.truth["mu"][:n], dtype=float)
-    return ValidationRun(rec.calls, mu_true, rec._arb, fus.calls, fus.cycles)
+    exc = np.array(excursion).reshape(-1, 3, 4)
+    return ValidationRun(rec.calls, mu_true, rec._arb, fus.calls, fus.cycles, exc)
+
+
+def at_margins(run: ValidationRun, margins: dict[str, float]) -> ValidationRun:
+    """The run as the arbiter would see it with these domain margins (DOMAIN_INPUTS -> margin, in range widths):
+    each step call's tdnn_in_domain is whether every input of the window stays within its margin."""
+    from trfcd.estimation.arbiter import DOMAIN_INPUTS
+
+    lim = np.array([[margins[k]] for k in DOMAIN_INPUTS])
+    calls, i = [], 0
+    for name, args in run.calls:
+        if name == "step":
+            args = (*args[:4], (run.domain_excursion[i] <= lim).all(axis=0), *args[5:])
+            i += 1
+        calls.append((name, args))
+    return replace(run, calls=calls)
 
 
 def validation_runs(
@@ -201,14 +231,10 @@ def _threshold_score(runs: list[Any], threshold: float) -> tuple[float, int, int
 def choose_disagreement_threshold(runs: list[ValidationRun], workers: int = 1) -> dict[str, Any]:
     """Search the threshold on recorded validation runs (`validation_runs`, with the TDNN values the estimator
     will feed its arbiter: trfcd.training.fusion_select.fused_runs), over `workers` processes; returns the card's
-    "arbiter" entry."""
-    from trfcd.training.parallel import fork_map
-
+    "arbiter" entry: the threshold, the domain margin and the confidence scales."""
     if not runs:
         log.warning("no validation scenario for the threshold search: keeping the default")
         return {"disagree_threshold": None, "selection": "no validation scenarios"}
-    table: dict[str, float] = {}
-    fallback_share: dict[str, float] = {}
     diffs = []
     for name, args in (c for run in runs for c in run.calls):
         if name == "step":
@@ -216,21 +242,25 @@ def choose_disagreement_threshold(runs: list[ValidationRun], workers: int = 1) -
             d = np.abs(mu_tdnn - mu_nls)[fresh & np.isfinite(mu_tdnn)]
             diffs.append(d)
     d_all = np.concatenate(diffs) if diffs else np.zeros(0)
-    thresholds = (*CANDIDATES, NEVER)
-    scores = fork_map(lambda thr: _threshold_score(runs, thr), thresholds, workers)
-    for thr, (se, n, n_fb) in zip(thresholds, scores):
-        key = "never" if thr == NEVER else f"{thr:g}"
-        table[key] = float(np.sqrt(se / max(n, 1)))
-        fallback_share[key] = n_fb / max(n, 1)
-    best = min(table.values())
-    chosen_key = max(
-        (k for k, v in table.items() if v <= 1.02 * best), key=lambda k: NEVER if k == "never" else float(k)
-    )
-    chosen = NEVER if chosen_key == "never" else float(chosen_key)
     tmpl = runs[0].template
+    # the threshold at the recorded (default) margin, the margin at that threshold, then the threshold again at
+    # the chosen margin: both send a wheel to the NLS, so each is chosen with the other in place
+    chosen, _, _ = _choose_threshold(runs, workers)
+    margins, margin_table, margin_fallback, margin_rms = _choose_margins(runs, chosen, workers)
+    runs = [at_margins(run, margins) for run in runs]
+    chosen, table, fallback_share = _choose_threshold(runs, workers)
     conf = choose_confidence_params(runs, chosen, workers)
     return {
         "disagree_threshold": chosen,
+        **{f"domain_margin_{k}": v for k, v in margins.items()},
+        "domain_selection": {
+            "method": "RMS of the published mu over estimating cycles of the validation scenarios, per input with "
+            "the other inputs' margins at the widest: the smallest margin within 1 % of the RMS with all at the "
+            "widest; at the threshold chosen at the default margins",
+            "rms_by_margin": margin_table,
+            "fallback_share_by_margin": margin_fallback,
+            "rms_chosen": margin_rms,
+        },
         "disagree_cycles": int(tmpl.params.disagree_cycles),
         "fit_std_ref": conf["fit_std_ref"],
         "agree_ref": conf["agree_ref"],
@@ -241,7 +271,7 @@ def choose_disagreement_threshold(runs: list[ValidationRun], workers: int = 1) -
         },
         "selection": {
             "method": "min RMS of the published mu over estimating cycles of the validation scenarios "
-            "(largest threshold within 2 % of the best)",
+            "(largest threshold within 2 % of the best), at the chosen domain margin",
             "scenarios": len(runs),
             "cycles": int(sum(len(run.calls) for run in runs)),
             "rms_by_threshold": table,
@@ -251,3 +281,53 @@ def choose_disagreement_threshold(runs: list[ValidationRun], workers: int = 1) -
             },
         },
     }
+
+
+def _choose_threshold(runs: list[ValidationRun], workers: int) -> tuple[float, dict[str, float], dict[str, float]]:
+    """(threshold, RMS by threshold, NLS_FALLBACK share by threshold): the largest within 2 % of the best."""
+    from trfcd.training.parallel import fork_map
+
+    thresholds = (*CANDIDATES, NEVER)
+    scores = fork_map(lambda thr: _threshold_score(runs, thr), thresholds, workers)
+    table: dict[str, float] = {}
+    fallback_share: dict[str, float] = {}
+    for thr, (se, n, n_fb) in zip(thresholds, scores):
+        key = "never" if thr == NEVER else f"{thr:g}"
+        table[key] = float(np.sqrt(se / max(n, 1)))
+        fallback_share[key] = n_fb / max(n, 1)
+    best = min(table.values())
+    chosen_key = max(
+        (k for k, v in table.items() if v <= 1.02 * best), key=lambda k: NEVER if k == "never" else float(k)
+    )
+    return (NEVER if chosen_key == "never" else float(chosen_key)), table, fallback_share
+
+
+def _choose_margins(
+    runs: list[ValidationRun], threshold: float, workers: int
+) -> tuple[dict[str, float], dict[str, dict[str, float]], dict[str, dict[str, float]], float]:
+    """The domain margins at `threshold`. Each input's own cost is measured with the other inputs' checks at the
+    widest margin (a window often leaves the domain on several inputs at once, so one input's check alone
+    decides little while the others stay tight); its margin is the smallest within 1 % of the RMS with every
+    check at the widest. An input whose excursions cost the validation runs nothing keeps the tightest margin.
+    Returns (margins, RMS by input and margin, NLS_FALLBACK share likewise, RMS with the chosen margins)."""
+    from trfcd.estimation.arbiter import DOMAIN_INPUTS
+    from trfcd.training.parallel import fork_map
+
+    widest = {k: MARGINS[-1] for k in DOMAIN_INPUTS}
+    grid = [widest] + [{**widest, k: m} for k in DOMAIN_INPUTS for m in MARGINS[:-1]]
+    scores = fork_map(lambda mg: _threshold_score([at_margins(r, mg) for r in runs], threshold), grid, workers)
+
+    def rms(score: tuple[float, int, int]) -> float:
+        return float(np.sqrt(score[0] / max(score[1], 1)))
+
+    ref = rms(scores[0])
+    tables: dict[str, dict[str, float]] = {k: {f"{MARGINS[-1]:g}": ref} for k in DOMAIN_INPUTS}
+    fallback = {k: {f"{MARGINS[-1]:g}": scores[0][2] / max(scores[0][1], 1)} for k in DOMAIN_INPUTS}
+    for mg, score in zip(grid[1:], scores[1:]):
+        k = next(k for k in DOMAIN_INPUTS if mg[k] != MARGINS[-1])
+        tables[k][f"{mg[k]:g}"] = rms(score)
+        fallback[k][f"{mg[k]:g}"] = score[2] / max(score[1], 1)
+    tables = {k: {f"{m:g}": t[f"{m:g}"] for m in MARGINS} for k, t in tables.items()}  # in margin order
+    fallback = {k: {f"{m:g}": f[f"{m:g}"] for m in MARGINS} for k, f in fallback.items()}
+    margins = {k: min(m for m in MARGINS if tables[k][f"{m:g}"] <= 1.01 * ref) for k in DOMAIN_INPUTS}
+    return margins, tables, fallback, rms(_threshold_score([at_margins(r, margins) for r in runs], threshold))
