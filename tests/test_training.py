@@ -639,18 +639,24 @@ def test_low_mu_share_puts_runs_on_ice_at_the_same_demand_and_keeps_the_rest():
     assert 0.5 <= np.mean(below) <= 0.9  # 70 % of a low run's roads are below 0.3, the rest of the usual range
 
 
+def _ramped_plans(base: ds.DatasetRecipe, other: ds.DatasetRecipe):
+    """(plan, steer table of base, of other) for the constant turns and steps of two recipes whose plans differ in
+    the steer table alone (asserted), and only there: every other plan is the same (asserted)."""
+    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(other)):
+        assert _without(pa, "steer_table") == _without(pb, "steer_table")
+        if pa["kind"] not in ("constant", "steps"):
+            assert pb == pa
+            continue
+        yield pa, np.array(pa["steer_table"]), np.array(pb["steer_table"])
+
+
 def test_steer_ramp_min_shortens_only_the_ramps_and_keeps_the_default_recipe():
     """--steer-ramp-min-s R draws the ramps into a constant turn and to a new step level in [R, ...] instead of
     [0.8, 3] and [0.2, 2] s (the same quantile of the same draw); every other part of every plan, and the default
     recipe's cache key, stay as they were."""
     base, fast = _knob_recipes(80, 6, "steer_ramp_min_s", 0.0, 0.1)
     shortest = []
-    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(fast)):
-        assert _without(pa, "steer_table") == _without(pb, "steer_table")
-        if pa["kind"] not in ("constant", "steps"):
-            assert pb == pa
-            continue
-        ta, tb = np.array(pa["steer_table"]), np.array(pb["steer_table"])
+    for _, ta, tb in _ramped_plans(base, fast):
         assert ta.shape == tb.shape and np.allclose(np.abs(ta[:, 1]), np.abs(tb[:, 1]))  # the same levels
         ramps_a = np.diff(ta[:, 0])[np.diff(ta[:, 1]) != 0]
         ramps_b = np.diff(tb[:, 0])[np.diff(tb[:, 1]) != 0]
@@ -658,3 +664,33 @@ def test_steer_ramp_min_shortens_only_the_ramps_and_keeps_the_default_recipe():
         if ramps_b.size:
             shortest.append(ramps_b.min())
     assert min(shortest) < 0.2  # ramps below the old shortest (0.2 s) appear
+
+
+def test_steer_rate_draws_the_ramps_rate_apart_from_their_size():
+    """--steer-rate-rad-s R runs the ramps into a constant turn and to a new step level at a drawn rate within
+    [R / 5, 5 R] (durations kept in [0.1, 3] and [0.1, 2] s) instead of a drawn duration. A ramp's size follows the
+    road's mu (each run steers to a demand ratio of its mu); with a drawn duration its rate follows the size, with
+    a drawn rate far less (only where a duration bound clips it). The levels, every other part of every plan, and
+    the default recipe's cache key stay as they were."""
+    from scipy.stats import spearmanr
+
+    r = 0.105
+    base, rated = _knob_recipes(160, 7, "steer_rate_rad_s", 0.0, r)
+    ramps: dict[str, list[tuple[float, float, bool]]] = {"base": [], "rated": []}  # (size rad, rate rad/s, free)
+    for pa, ta, tb in _ramped_plans(base, rated):
+        # the same levels (a slower last ramp may end at the end of the run, where the table drops the duplicate)
+        assert np.array_equal(np.unique(ta[:, 1].round(12)), np.unique(tb[:, 1].round(12)))
+        assert np.all(np.diff(tb[:, 0]) > 0)
+        longest = 3.0 if pa["kind"] == "constant" else 2.0
+        for key, tab in (("base", ta), ("rated", tb)):
+            size, dt = np.abs(np.diff(tab[:, 1])), np.diff(tab[:, 0])
+            ramp = (size > 1e-4) & (tab[1:, 0] < pa["duration_s"] - 1e-9)  # not cut by the end of the run
+            assert np.all(dt[ramp] >= 0.1 - 1e-12)
+            free = (dt > 0.1 + 1e-9) & (dt < longest - 1e-9)  # a duration not held at a bound
+            ramps[key] += list(zip(size[ramp], size[ramp] / dt[ramp], free[ramp]))
+    size_a, rate_a, _ = np.array(ramps["base"]).T
+    size_b, rate_b, free_b = np.array(ramps["rated"]).T
+    free_b = free_b.astype(bool)
+    assert free_b.sum() >= 30 and np.all((rate_b[free_b] >= r / 5 - 1e-9) & (rate_b[free_b] <= 5 * r + 1e-9))
+    assert spearmanr(size_a, rate_a).statistic > 0.7  # a drawn duration: the bigger ramp is the faster one
+    assert spearmanr(size_b, rate_b).statistic < 0.5

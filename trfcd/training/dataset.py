@@ -80,6 +80,10 @@ class DatasetRecipe:
     low_mu_share: float = 0.0
     # the shortest steer ramp into a constant turn or a new step level, s (0: 0.8 s and 0.2 s, as before the knob)
     steer_ramp_min_s: float = 0.0
+    # > 0: those ramps run at a road-wheel steer rate drawn log-uniform within 5x either side of this (rad/s), so
+    # that their rate no longer follows the road's mu (the amplitude does: each run steers to a demand ratio of
+    # its mu); 0: their durations are drawn as above, whatever the amplitude (_ramp_time)
+    steer_rate_rad_s: float = 0.0
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -94,7 +98,14 @@ class DatasetRecipe:
             d.pop(window_only)
         if d["tire_spread"] == 1.0:  # the recipes before the knob existed keep their cache entries
             d.pop("tire_spread")
-        for knob in ("speed_change_share", "stiffness_mu_share", "brush_share", "low_mu_share", "steer_ramp_min_s"):
+        for knob in (
+            "speed_change_share",
+            "stiffness_mu_share",
+            "brush_share",
+            "low_mu_share",
+            "steer_ramp_min_s",
+            "steer_rate_rad_s",
+        ):
             if d[knob] == 0.0:
                 d.pop(knob)
         if d["noise_scale_max"] == 1.5:  # likewise (the range was fixed before stop 22)
@@ -285,16 +296,22 @@ def _steer_demand(rng: np.random.Generator, mu: float, speed: float, wheelbase: 
 
 
 def _steer_table(
-    rng: np.random.Generator, kind: str, duration_s: float, amp: float, ramp_min_s: float = 0.0
+    rng: np.random.Generator,
+    kind: str,
+    duration_s: float,
+    amp: float,
+    ramp_min_s: float = 0.0,
+    rate_rad_s: float = 0.0,
 ) -> list[tuple[float, float]]:
     """Mean road-wheel steer angle as a piecewise-linear table [(t_s, delta_rad)], delta > 0 here (turn sign later).
-    ramp_min_s > 0: the shortest ramp into a constant turn or to a new step level (else 0.8 s and 0.2 s; _ramp)."""
+    ramp_min_s > 0: the shortest ramp into a constant turn or to a new step level (else 0.8 s and 0.2 s; _ramp);
+    rate_rad_s > 0: those ramps at a drawn steer rate instead of a drawn duration (_ramp_time)."""
     T = duration_s
     if kind == "constant":
         if rng.random() < 0.5:  # already in the turn at t = 0 (the simulator settles it there)
             return [(0.0, amp), (T, amp)]
         t0 = rng.uniform(0.3, 3.0)
-        t1 = t0 + _ramp(rng.uniform(0.8, 3.0), 0.8, 3.0, ramp_min_s)
+        t1 = t0 + _ramp_time(rng.uniform(0.8, 3.0), 0.8, 3.0, ramp_min_s, rate_rad_s, amp)
         return [(0.0, 0.0), (t0, 0.0), (t1, amp), (T, amp)]
     if kind == "ramp":
         t0 = rng.uniform(0.5, 3.0)
@@ -337,7 +354,7 @@ def _steer_table(
             new = 0.0 if rng.random() < 0.25 else float(rng.choice([-1, 1]) * amp * rng.uniform(0.3, 1.0))
             ramp = rng.uniform(0.2, 2.0)
             pts.append((t, level))
-            pts.append((min(t + _ramp(ramp, 0.2, 2.0, ramp_min_s), T), new))
+            pts.append((min(t + _ramp_time(ramp, 0.2, 2.0, ramp_min_s, rate_rad_s, abs(new - level)), T), new))
             level = new
             t += ramp + rng.uniform(1.0, 5.0)  # the next step where it was before the knob: the same draws follow
         pts.append((T, level))
@@ -347,6 +364,18 @@ def _steer_table(
         d = np.cumsum(rng.normal(0.0, math.radians(0.05), ts.size))  # lane keeping: tiny corrections
         return [(float(t), float(v)) for t, v in zip(ts, np.clip(d, -0.004, 0.004))]
     raise ValueError(f"unknown manoeuvre {kind!r}")
+
+
+def _ramp_time(u: float, lo: float, hi: float, ramp_min_s: float, rate_rad_s: float, step_rad: float) -> float:
+    """A ramp's duration (s) from its draw u, uniform in [lo, hi]. rate_rad_s 0: _ramp. Else the ramp of step_rad
+    runs at a rate log-uniform in [rate / 5, 5 rate] (the same quantile of u: a long draw is a slow ramp), so that
+    the rate does not follow the amplitude, which follows the road's mu; its duration is kept within
+    [max(ramp_min_s, 0.1), hi] s, so that the schedule of the table stays as it was."""
+    if not rate_rad_s:
+        return _ramp(u, lo, hi, ramp_min_s)
+    q = (u - lo) / (hi - lo)
+    rate = rate_rad_s * 5.0 ** (1.0 - 2.0 * q)
+    return min(max(step_rad / rate, ramp_min_s, 0.1), hi)
 
 
 def _ramp(u: float, lo: float, hi: float, ramp_min_s: float) -> float:
@@ -506,7 +535,7 @@ def random_scenario(
     wheelbase = base.body.wheelbase_m
     demand = _steer_demand(rng, mu_front, speed, wheelbase, rho) if rho > 0 else 0.0  # rad, linear in mu_front
     amp = min(demand, recipe.max_steer_rad)
-    table = _steer_table(rng, kind, T, amp, recipe.steer_ramp_min_s)
+    table = _steer_table(rng, kind, T, amp, recipe.steer_ramp_min_s, recipe.steer_rate_rad_s)
     turn = -1.0 if rng.random() < 0.5 else 1.0  # negative steer = left turn
     plan = {
         "name": f"train_{recipe.seed}_{index:05d}_{kind}",

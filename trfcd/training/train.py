@@ -551,6 +551,12 @@ RECIPE_KNOBS = (
         0.8,
         "the shortest steer ramp into a constant turn or to a new step level, s (0: 0.8 and 0.2 s; a J-turn: 0.1)",
     ),
+    (
+        "steer_rate_rad_s",
+        2.0,
+        "those ramps at a road-wheel steer rate drawn within 5x either side of this, rad/s, instead of a drawn "
+        "duration (0: off), so that the rate does not follow the road's mu",
+    ),
 )
 
 
