@@ -177,9 +177,7 @@ class Estimator:
         m = self.model
         # the training domain: each input's (lo, hi, width) over the training windows; an input beyond it by more
         # than its margin (in widths) somewhere in the window sends that wheel to the NLS (arbiter.py)
-        self._domain_margins = np.array([[getattr(self.arbiter_params, f"domain_margin_{k}")] for k in DOMAIN_INPUTS])
-        self._excursion = np.zeros((3, 4, 2 * T))  # (DOMAIN_INPUTS, wheel, 2T) as the ring: how far out, in widths
-        self.domain_excursion = np.zeros((3, 4))  # the largest in each wheel's window (and its axle partner's)
+        self._domain_margins = tuple(float(getattr(self.arbiter_params, f"domain_margin_{k}")) for k in DOMAIN_INPUTS)
         if m is not None:
             self._dom_fyfz_t = _domain(m.domain_fyfz)
             self._dom_alpha_t = _domain(m.domain_alpha)
@@ -250,9 +248,22 @@ class Estimator:
         self.segment = getattr(self, "segment", -1) + 1  # chain restarts so far (feature_windows splits on them)
         T = self.taps
         self._exc_age = [T] * 4  # cycles since |alpha| > alpha_thres, per wheel
-        self._excursion[...] = 0.0  # the samples of the refill are not checked: the windows start clean
-        self.domain_excursion = np.zeros((3, 4))
+        self._ood_age = [T] * 4  # cycles since an input left the training domain by more than its margin, per wheel
+        # per window slot, each input's excursion outside its training range (DOMAIN_INPUTS x wheel, flat), in range
+        # widths; the samples of the refill are not checked: the windows start clean (domain_excursion)
+        self._excursion = [(0.0,) * 12] * T
         self._filtered = np.full(12, np.nan)
+
+    @property
+    def domain_excursion(self) -> np.ndarray:
+        """(DOMAIN_INPUTS, wheel): how far each input of each wheel's current window (or of its axle partner's, for
+        a net that reads it) reached outside the net's training range, in widths of the range; 0 inside. A wheel is
+        in the domain while every input stays within its `domain_margin_*`. Built on demand (the recorder of
+        trfcd.training.threshold reads it), not in the cycle."""
+        e = np.array(self._excursion).max(axis=0).reshape(3, 4)
+        if self.model is not None and self.model.uses_partner:
+            e = np.maximum(e, e[:, PARTNER])
+        return e
 
     def windows(self) -> np.ndarray:
         """The current windows (channel, wheel, taps) as a view, oldest first: Fy/Fz, alpha, Fy, Fz."""
@@ -349,24 +360,24 @@ class Estimator:
                 al = (af * sa).tolist()
             zl = fz_net.tolist() if self._dom_fz_t is not None else None
             # this sample's excursion outside the training domain per input (Fy/Fz, alpha, Fz), in range widths
-            now = [[0.0] * 4, [0.0] * 4, [0.0] * 4]
+            mf, ma, mz = self._domain_margins
+            now = [0.0] * 12
+            oods = self._ood_age
             for i, (q, a, si) in enumerate(zip(fyfz.tolist(), al, sg)):
                 q *= si
                 a *= si
-                now[0][i] = max(0.0, (flo - q) / fw, (q - fhi) / fw)
-                now[1][i] = max(0.0, (alo - a) / aw, (a - ahi) / aw)
+                ef = max(0.0, (flo - q) / fw, (q - fhi) / fw)
+                ea = max(0.0, (alo - a) / aw, (a - ahi) / aw)
+                ez = 0.0
                 if zl is not None:
                     zlo, zhi, zw = self._dom_fz_t
-                    now[2][i] = max(0.0, (zlo - zl[i]) / zw, (zl[i] - zhi) / zw)
-            exc = self._excursion
-            w = p - 1 if p else T - 1  # the slots this sample took in the ring (above)
-            exc[:, :, w] = now
-            exc[:, :, w + T] = now
-            win_exc = exc[:, :, p : p + T].max(axis=2)
+                    ez = max(0.0, (zlo - zl[i]) / zw, (zl[i] - zhi) / zw)
+                now[i], now[4 + i], now[8 + i] = ef, ea, ez
+                oods[i] = 0 if (ef > mf or ea > ma or ez > mz) else oods[i] + 1
+            self._excursion[p - 1 if p else T - 1] = tuple(now)  # the window slot this sample took (above)
+            in_domain = np.array([o >= T for o in oods])
             if m.uses_partner:  # the net also reads the axle partner's windows: both must be in the domain
-                win_exc = np.maximum(win_exc, win_exc[:, PARTNER])
-            self.domain_excursion = win_exc
-            in_domain = (win_exc <= self._domain_margins).all(axis=0)
+                in_domain &= in_domain[PARTNER]
             raw = m.predict(wfz, wa_net, sign, fz_net)
             # as the NLS: a window without a sample over alpha_thres is outside the net's training data (and
             # tells nothing about mu); the last estimate is held, mu0 before the first excitation
