@@ -54,8 +54,8 @@ MU_PUBLISH_MAX = 2.0  # the DBC range of TRFC_*.mu
 # "Shipped at stop 22"): glare ice 0.99-1.02 and 0.006-0.028, packed snow 1.07-1.18 and 0.007-0.097; bad fits on
 # held-out roads of mu 0.30-0.34 driven on tires whose stiffness falls with mu, 0.67-1.07 and 0.07-0.37.
 LOW_MU_FIT_RATIO = 0.85
-DOMAIN_INPUTS = ("fy_fz", "alpha", "fz")  # the inputs whose training range the domain check holds a window to
 LOW_MU_RESIDUAL_SHARE = 0.15
+DOMAIN_INPUTS = ("fy_fz", "alpha", "fz")  # the inputs whose training range the domain check holds a window to
 
 
 @dataclass(frozen=True)

@@ -359,6 +359,7 @@ class Estimator:
                 wa_net, fz_net = wa * sa[:, None], fzf * sz
                 al = (af * sa).tolist()
             zl = fz_net.tolist() if self._dom_fz_t is not None else None
+            zlo, zhi, zw = self._dom_fz_t or (0.0, 0.0, 1.0)
             # this sample's excursion outside the training domain per input (Fy/Fz, alpha, Fz), in range widths
             mf, ma, mz = self._domain_margins
             now = [0.0] * 12
@@ -370,7 +371,6 @@ class Estimator:
                 ea = max(0.0, (alo - a) / aw, (a - ahi) / aw)
                 ez = 0.0
                 if zl is not None:
-                    zlo, zhi, zw = self._dom_fz_t
                     ez = max(0.0, (zlo - zl[i]) / zw, (zl[i] - zhi) / zw)
                 now[i], now[4 + i], now[8 + i] = ef, ea, ez
                 oods[i] = 0 if (ef > mf or ea > ma or ez > mz) else oods[i] + 1

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from trfcd.estimation.arbiter import DOMAIN_INPUTS
 from trfcd.estimation.types import Status
 
 log = logging.getLogger(__name__)
@@ -69,7 +70,7 @@ class ValidationRun:
     calls: the arbiter's calls; mu_true (N, 4) per cycle; template: the arbiter (its parameters for the replay);
     fusion_calls: the fusion's predict(dt) and step(mu_window, fy_fz, excited) calls in order, fusion_cycles the
     cycle of each; one step per arbiter step call and in the same order (the estimator calls the fusion just
-    before the arbiter on a TDNN cycle). domain_excursion (steps, 4): at each arbiter step call, how far each
+    before the arbiter on a TDNN cycle). domain_excursion (steps, 3, 4): at each arbiter step call, how far each
     input's window reached outside the net's training domain per wheel (`Estimator.domain_excursion`), so that
     the replay can apply other domain margins (`at_margins`).
     """
@@ -121,7 +122,7 @@ def _record(model_path: Path, plan: dict[str, Any], vehicle: Any) -> ValidationR
         before = len(rec.calls)
         est.step(s)
         if len(rec.calls) > before and rec.calls[-1][0] == "step":  # at most one arbiter call per cycle
-            excursion.append(est.domain_excursion.copy())
+            excursion.append(est.domain_excursion)  # a fresh array each time
     mu_true = np.asarray(res.truth["mu"][:n], dtype=float)
     exc = np.array(excursion).reshape(-1, 3, 4)
     return ValidationRun(rec.calls, mu_true, rec._arb, fus.calls, fus.cycles, exc)
@@ -130,8 +131,6 @@ def _record(model_path: Path, plan: dict[str, Any], vehicle: Any) -> ValidationR
 def at_margins(run: ValidationRun, margins: dict[str, float]) -> ValidationRun:
     """The run as the arbiter would see it with these domain margins (DOMAIN_INPUTS -> margin, in range widths):
     each step call's tdnn_in_domain is whether every input of the window stays within its margin."""
-    from trfcd.estimation.arbiter import DOMAIN_INPUTS
-
     lim = np.array([[margins[k]] for k in DOMAIN_INPUTS])
     calls, i = [], 0
     for name, args in run.calls:
@@ -310,24 +309,22 @@ def _choose_margins(
     decides little while the others stay tight); its margin is the smallest within 1 % of the RMS with every
     check at the widest. An input whose excursions cost the validation runs nothing keeps the tightest margin.
     Returns (margins, RMS by input and margin, NLS_FALLBACK share likewise, RMS with the chosen margins)."""
-    from trfcd.estimation.arbiter import DOMAIN_INPUTS
     from trfcd.training.parallel import fork_map
 
     widest = {k: MARGINS[-1] for k in DOMAIN_INPUTS}
-    grid = [widest] + [{**widest, k: m} for k in DOMAIN_INPUTS for m in MARGINS[:-1]]
+    one = [(k, m) for k in DOMAIN_INPUTS for m in MARGINS[:-1]]  # one input's margin, the others at the widest
+    grid = [widest] + [{**widest, k: m} for k, m in one]
     scores = fork_map(lambda mg: _threshold_score([at_margins(r, mg) for r in runs], threshold), grid, workers)
+    by = dict(zip(one, scores[1:]))
 
-    def rms(score: tuple[float, int, int]) -> float:
-        return float(np.sqrt(score[0] / max(score[1], 1)))
+    def score(k: str, m: float) -> tuple[float, int, int]:
+        return scores[0] if m == MARGINS[-1] else by[(k, m)]
 
+    def rms(sc: tuple[float, int, int]) -> float:
+        return float(np.sqrt(sc[0] / max(sc[1], 1)))
+
+    tables = {k: {f"{m:g}": rms(score(k, m)) for m in MARGINS} for k in DOMAIN_INPUTS}
+    fallback = {k: {f"{m:g}": score(k, m)[2] / max(score(k, m)[1], 1) for m in MARGINS} for k in DOMAIN_INPUTS}
     ref = rms(scores[0])
-    tables: dict[str, dict[str, float]] = {k: {f"{MARGINS[-1]:g}": ref} for k in DOMAIN_INPUTS}
-    fallback = {k: {f"{MARGINS[-1]:g}": scores[0][2] / max(scores[0][1], 1)} for k in DOMAIN_INPUTS}
-    for mg, score in zip(grid[1:], scores[1:]):
-        k = next(k for k in DOMAIN_INPUTS if mg[k] != MARGINS[-1])
-        tables[k][f"{mg[k]:g}"] = rms(score)
-        fallback[k][f"{mg[k]:g}"] = score[2] / max(score[1], 1)
-    tables = {k: {f"{m:g}": t[f"{m:g}"] for m in MARGINS} for k, t in tables.items()}  # in margin order
-    fallback = {k: {f"{m:g}": f[f"{m:g}"] for m in MARGINS} for k, f in fallback.items()}
     margins = {k: min(m for m in MARGINS if tables[k][f"{m:g}"] <= 1.01 * ref) for k in DOMAIN_INPUTS}
     return margins, tables, fallback, rms(_threshold_score([at_margins(r, margins) for r in runs], threshold))
