@@ -241,6 +241,37 @@ def test_other_tires_keep_the_scenarios_and_the_default_recipe(knob, key, valid)
     assert 18 <= n_other <= 42
 
 
+def test_relaxation_share_draws_the_tires_lag_and_keeps_the_rest():
+    """--relaxation-share S gives S of the scenarios a lateral relaxation length drawn log-uniform in
+    RELAXATION_RANGE_M; everything else of every scenario, and the default recipe's cache key, stay as they were,
+    and the simulator builds the drawn length."""
+    scenario = pytest.importorskip("sim_bridge.scenario")
+    base = ds.DatasetRecipe(n_scenarios=80, seed=5)
+    assert base.key() == dataclasses.replace(base, relaxation_share=0.0).key()
+    other = dataclasses.replace(base, relaxation_share=0.5)
+    assert other.key() != base.key()
+    lengths = []
+    for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(other)):
+        assert "relaxation_length_lat_m" not in str(pa["vehicle"])
+        tire = pb["vehicle"].get("tire", {})
+        value = tire.pop("relaxation_length_lat_m", None)
+        if not tire:  # the tire was the data sheet's: only the length was added
+            pb["vehicle"].pop("tire", None)
+        assert pb == pa
+        if value is not None:
+            lengths.append(value)
+            tire["relaxation_length_lat_m"] = value
+            pb["vehicle"]["tire"] = tire
+            s = scenario.scenario_from_dict(ds.to_sim_dict(pb), name=pb["name"])
+            assert s.vehicle().tire.relaxation_length_lat_m == value
+    lo, hi = ds.RELAXATION_RANGE_M
+    assert 25 <= len(lengths) <= 55
+    assert all(lo - 1e-4 <= v <= hi + 1e-4 for v in lengths)
+    # log-uniform: about as many below the range's geometric middle as above it
+    mid = math.sqrt(lo * hi)
+    assert 0.25 <= np.mean(np.array(lengths) < mid) <= 0.75
+
+
 def test_generated_scenarios_are_valid_simulator_input():
     scenario = pytest.importorskip("sim_bridge.scenario")
     for seed in (0, 2, 3):

@@ -84,6 +84,10 @@ class DatasetRecipe:
     # that their rate no longer follows the road's mu (the amplitude does: each run steers to a demand ratio of
     # its mu); 0: their durations are drawn as above, whatever the amplitude (_ramp_time)
     steer_rate_rad_s: float = 0.0
+    # share of scenarios whose tire's lateral relaxation length is drawn log-uniform in RELAXATION_RANGE_M instead
+    # of the data sheet's (_relaxation_length): how far the force lags the slip angle differs between tires,
+    # loads and tire models, and a net trained on one length learns that one lag
+    relaxation_share: float = 0.0
     vehicle_file: str = ""  # the car's data sheet (vehicle.toml format); "" = configs/vehicle.toml
     workers: int = 2
     # the net's input blocks (trfcd.estimation.tdnn.INPUT_BLOCKS); they select columns of the cached features,
@@ -105,6 +109,7 @@ class DatasetRecipe:
             "low_mu_share",
             "steer_ramp_min_s",
             "steer_rate_rad_s",
+            "relaxation_share",
         ):
             if d[knob] == 0.0:
                 d.pop(knob)
@@ -475,6 +480,21 @@ def _brush_tire(rng: np.random.Generator, recipe: DatasetRecipe) -> bool:
     return float(rng.random()) < recipe.brush_share
 
 
+RELAXATION_RANGE_M = (0.05, 1.0)  # lateral relaxation lengths drawn in `relaxation_share` of the scenarios
+
+
+def _relaxation_length(rng: np.random.Generator, recipe: DatasetRecipe) -> float | None:
+    """The tire's lateral relaxation length (m) in `recipe.relaxation_share` of the scenarios, else None (the
+    data sheet's).
+
+    Log-uniform over RELAXATION_RANGE_M: from a steady-state tire, as many simulators model it, to a long carcass
+    lag; a real tire's length also moves with its load and pressure. `rng` is the scenario's own stream for this
+    draw (random_scenario): both draws are made whatever the share, so the share only decides which scenarios."""
+    lo, hi = RELAXATION_RANGE_M
+    r, length = float(rng.random()), float(np.round(np.exp(rng.uniform(np.log(lo), np.log(hi))), 4))
+    return length if r < recipe.relaxation_share else None
+
+
 SPEED_CHANGE_BRAKE_P = 0.65  # of the speed changes, the share that brake (the rest accelerate)
 
 
@@ -564,6 +584,9 @@ def random_scenario(
         other_tire["model"] = "brush"
     if other_tire:  # plan["vehicle"] is this scenario's own dict (_vehicle_overrides, or a fresh {})
         plan["vehicle"].setdefault("tire", {}).setdefault("lateral", {}).update(other_tire)
+    relax = _relaxation_length(np.random.default_rng([plan["seed"], 0x5E1A]), recipe)
+    if relax is not None:
+        plan["vehicle"].setdefault("tire", {})["relaxation_length_lat_m"] = relax
     low_rng = np.random.default_rng([plan["seed"], 0x1CE])  # likewise its own stream
     if float(low_rng.random()) < recipe.low_mu_share:
         plan["mu"], mode = _mu_profile(low_rng, T, low=True)

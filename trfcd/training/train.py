@@ -557,6 +557,12 @@ RECIPE_KNOBS = (
         "those ramps at a road-wheel steer rate drawn within 5x either side of this, rad/s, instead of a drawn "
         "duration (0: off), so that the rate does not follow the road's mu",
     ),
+    (
+        "relaxation_share",
+        1.0,
+        "share of scenarios whose tire's lateral relaxation length is drawn log-uniform in 0.05-1 m instead of the "
+        "data sheet's (default 0)",
+    ),
 )
 
 

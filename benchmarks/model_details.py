@@ -1,0 +1,106 @@
+# ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
+"""The chain on a simulated car that differs from the data sheet in a modelling detail the estimator is not told.
+
+    .venv/bin/python benchmarks/model_details.py [--details relax_0.05,...] [--model M.npz,...] [--per-scenario]
+
+An independent vehicle model differs from trfcd's simulator in more than its parameters: how far the tire's force
+lags its slip angle (the lateral relaxation length; many simulators model none), the unsprung masses, the tire's
+vertical stiffness, the steering geometry. Each detail below changes the simulated car only; the estimator keeps
+`configs/vehicle.toml`. The 12 evaluation scenarios of `trfcd evaluate --generalisation` (11 scored) are driven
+with it, and the mean front-wheel RMS of the published mu and of NLS-Dugoff is printed, as `trfcd evaluate`
+scores them, for each model given (docs/evaluation.md, "Measured at stop 25: modelling details").
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+# name -> (the data sheet's section, field, value): the simulated car's change
+DETAILS: dict[str, tuple[str, str, float]] = {
+    "nominal": ("tire", "relaxation_length_lat_m", 0.45),
+    "relax_0.05": ("tire", "relaxation_length_lat_m", 0.05),
+    "relax_0.25": ("tire", "relaxation_length_lat_m", 0.25),
+    "relax_0.65": ("tire", "relaxation_length_lat_m", 0.65),
+    "relax_0.9": ("tire", "relaxation_length_lat_m", 0.9),
+    "unsprung_x1.5": ("wheel", "unsprung_mass", 1.5),
+    "tire_kz_x0.6": ("tire", "vertical_stiffness_n_m", 120000.0),
+    "parallel_steer": ("steering", "ackermann", 0.0),
+}
+
+
+def _car(detail: str) -> Any:
+    from trfcd.params import load_vehicle
+
+    v = load_vehicle()
+    section, field, value = DETAILS[detail]
+    if field == "unsprung_mass":
+        w = dataclasses.replace(
+            v.wheel,
+            unsprung_mass_front_kg=v.wheel.unsprung_mass_front_kg * value,
+            unsprung_mass_rear_kg=v.wheel.unsprung_mass_rear_kg * value,
+        )
+        return dataclasses.replace(v, wheel=w)
+    part = dataclasses.replace(getattr(v, section), **{field: value})
+    return dataclasses.replace(v, **{section: part})
+
+
+def _one(job: tuple[str, int, str]) -> tuple[str, list[float | None], list[float | None]]:
+    from sim_bridge.simulate import simulate
+    from trfcd.estimation.tdnn import TdnnModel
+    from trfcd.evaluate import _load_scenarios, rms_from_first_active, run_chain
+    from trfcd.params import load_vehicle
+
+    detail, index, model_path = job
+    sc = _load_scenarios([], generalisation=True)[index]
+    run = run_chain(sc, simulate(sc, _car(detail)), TdnnModel.load(model_path), vehicle=load_vehicle())
+    published = rms_from_first_active(run.mu_published, run.mu_true, run.status)
+    nls = rms_from_first_active(run.mu["nls_dugoff"], run.mu_true, run.status)
+    return sc.name, published, nls
+
+
+def _front(r: list[float | None]) -> float | None:
+    return None if r[0] is None else float(np.mean(r[:2]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from trfcd.evaluate import _load_scenarios
+    from trfcd.training.export import default_model_path
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--details", default=",".join(DETAILS), help="comma-separated, of: " + ", ".join(DETAILS))
+    ap.add_argument("--model", default=str(default_model_path()), help="comma-separated weight files")
+    ap.add_argument("--per-scenario", action="store_true")
+    args = ap.parse_args(argv)
+    details = args.details.split(",")
+    for d in details:
+        if d not in DETAILS:
+            ap.error(f"unknown detail {d!r} (known: {', '.join(DETAILS)})")
+    models = args.model.split(",")
+    n = len(_load_scenarios([], generalisation=True))
+    jobs = [(d, i, m) for m in models for d in details for i in range(n)]
+    with ProcessPoolExecutor(2) as ex:  # this machine's two cores
+        results = list(ex.map(_one, jobs))
+    print("| model | detail | published mu, mean front RMS | NLS-Dugoff |")
+    print("|---|---|---|---|")
+    rows: dict[tuple[str, str], list[tuple[str, float, float]]] = {}
+    for (d, _, m), (name, pub, nls) in zip(jobs, results):
+        f, g = _front(pub), _front(nls)
+        if f is not None and g is not None:
+            rows.setdefault((m, d), []).append((name, f, g))
+    for (m, d), r in rows.items():
+        print(f"| {m} | {d} | {np.mean([x[1] for x in r]):.4f} | {np.mean([x[2] for x in r]):.4f} |")
+    if args.per_scenario:
+        for (m, d), r in rows.items():
+            print(f"\n{m}, {d}:")
+            for name, f, g in r:
+                print(f"  {name:32s} {f:.3f}  (NLS {g:.3f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
