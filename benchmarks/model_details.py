@@ -49,15 +49,17 @@ def _car(detail: str) -> Any:
     return dataclasses.replace(v, **{section: part})
 
 
-def _one(job: tuple[str, int, str]) -> tuple[str, list[float | None], list[float | None]]:
+def _one(job: tuple[str, int, str, str]) -> tuple[str, list[float | None], list[float | None]]:
     from sim_bridge.simulate import simulate
     from trfcd.estimation.tdnn import TdnnModel
-    from trfcd.evaluate import _load_scenarios, rms_from_first_active, run_chain
+    from trfcd.evaluate import PAPER_SCENARIOS, _load_scenarios, rms_from_first_active, run_chain
     from trfcd.params import load_vehicle
 
-    detail, index, model_path = job
-    sc = _load_scenarios([], generalisation=True)[index]
-    run = run_chain(sc, simulate(sc, _car(detail)), TdnnModel.load(model_path), vehicle=load_vehicle())
+    detail, index, model_path, where = job
+    sc = _load_scenarios(list(PAPER_SCENARIOS), generalisation=True)[index]
+    sim_car = _car(detail) if where in ("car", "both") else load_vehicle()
+    estimator_car = _car(detail) if where in ("estimator", "both") else load_vehicle()
+    run = run_chain(sc, simulate(sc, sim_car), TdnnModel.load(model_path), vehicle=estimator_car)
     published = rms_from_first_active(run.mu_published, run.mu_true, run.status)
     nls = rms_from_first_active(run.mu["nls_dugoff"], run.mu_true, run.status)
     return sc.name, published, nls
@@ -68,27 +70,34 @@ def _front(r: list[float | None]) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from trfcd.evaluate import _load_scenarios
+    from trfcd.evaluate import PAPER_SCENARIOS, _load_scenarios
     from trfcd.training.export import default_model_path
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--details", default=",".join(DETAILS), help="comma-separated, of: " + ", ".join(DETAILS))
     ap.add_argument("--model", default=str(default_model_path()), help="comma-separated weight files")
     ap.add_argument("--per-scenario", action="store_true")
+    ap.add_argument(
+        "--where",
+        choices=("car", "both", "estimator"),
+        default="car",
+        help="the detail in the simulated car alone (default); in the estimator's data sheet too, to tell what the "
+        "observer's knowledge of it fixes from what the net learned; or in the estimator's alone",
+    )
     args = ap.parse_args(argv)
     details = args.details.split(",")
     for d in details:
         if d not in DETAILS:
             ap.error(f"unknown detail {d!r} (known: {', '.join(DETAILS)})")
     models = args.model.split(",")
-    n = len(_load_scenarios([], generalisation=True))
-    jobs = [(d, i, m) for m in models for d in details for i in range(n)]
+    n = len(_load_scenarios(list(PAPER_SCENARIOS), generalisation=True))
+    jobs = [(d, i, m, args.where) for m in models for d in details for i in range(n)]
     with ProcessPoolExecutor(2) as ex:  # this machine's two cores
         results = list(ex.map(_one, jobs))
     print("| model | detail | published mu, mean front RMS | NLS-Dugoff |")
     print("|---|---|---|---|")
     rows: dict[tuple[str, str], list[tuple[str, float, float]]] = {}
-    for (d, _, m), (name, pub, nls) in zip(jobs, results):
+    for (d, _, m, _), (name, pub, nls) in zip(jobs, results):
         f, g = _front(pub), _front(nls)
         if f is not None and g is not None:
             rows.setdefault((m, d), []).append((name, f, g))

@@ -1,13 +1,16 @@
 # ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
 """Slip-angle and Fy/Fz accuracy of the observer on the held-out test scenarios of the training recipe.
 
-    .venv/bin/python benchmarks/slip_accuracy.py [--per-scenario] [--json]
+    .venv/bin/python benchmarks/slip_accuracy.py [--per-scenario] [--json] [--relaxation-m L]
 
 Every test-split scenario of `trfcd train`'s recipe (never trained on) is simulated and run through the
 estimator's feature path (EKF cascade, eq. 1 slip, 5 Hz filter: `Estimator.features`; no TDNN or NLS). Scored
 against the simulator's truth through the same 5 Hz filter, front wheels, from the third second on (the
 observer's start-up left out): the RMS error of the filtered slip angle (degree) and of Fy/Fz, per scenario, then
 over the scenarios grouped by the run's mean mu. Only bus signals enter the estimator; truth only scores.
+
+`--relaxation-m L` gives the estimator's data sheet a lateral relaxation length of L m (the simulated cars keep
+the data sheet's 0.45 m): the observer's Fy prior lags with it (docs/evaluation.md, "Measured at stop 25").
 
 To compare with another tree (e.g. the observer before a change), put it first on the path:
 `git worktree add /tmp/old REV && PYTHONPATH=/tmp/old .venv/bin/python benchmarks/slip_accuracy.py`.
@@ -16,6 +19,7 @@ To compare with another tree (e.g. the observer before a change), put it first o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -34,9 +38,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-scenario", action="store_true", help="print one line per scenario too")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    ap.add_argument("--relaxation-m", type=float, default=None, help="the estimator's lateral relaxation length, m")
     args = ap.parse_args(argv)
     recipe = ds.DatasetRecipe()
     vehicle = load_vehicle()
+    if args.relaxation_m is not None:
+        vehicle = dataclasses.replace(
+            vehicle, tire=dataclasses.replace(vehicle.tire, relaxation_length_lat_m=args.relaxation_m)
+        )
     rows = []
     for plan in ds.split_plans(recipe, 2):
         res, smp = ds.simulate_plan(plan, source="benchmark")
