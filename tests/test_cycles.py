@@ -8,7 +8,7 @@ import pytest
 
 from tests.busgen import ORDER, T0, FrameGen, values_at
 from trfcd.estimation.types import Input
-from trfcd.io.codec import InputDecoder, load_dbc
+from trfcd.io.codec import InputDecoder, load_dbc, values_from_sample
 from trfcd.io.cycles import CycleAssembler
 
 
@@ -145,15 +145,70 @@ def test_timestamps_jumping_backward_and_forward_are_rebased():
     assert asm.health.time_jumps["backward"] == 1
 
 
-def test_error_unknown_and_remote_frames_are_counted():
+def _differing_cycles(out: list, ref: list) -> list[int]:
+    """Indices of the cycles whose signals differ from the clean run's (same count of cycles asserted)."""
+    assert [s.t for s in out] == [s.t for s in ref]
+    return [
+        k for k, (a, b) in enumerate(zip(out, ref)) if not np.allclose(values_from_sample(a), values_from_sample(b))
+    ]
+
+
+@pytest.mark.parametrize("name", ["Wheel_Speed", "Suspension_Deflection", "Wheel_Torque", "IMU_Accel"])
+def test_a_duplicated_frame_is_dropped_and_the_grid_holds(name):
+    """A gateway repeats one frame (the same bytes, microseconds later). It is counted and dropped, and every cycle
+    keeps its own frames: before, a message without a rolling counter ran a cycle late from then on."""
+    ref_asm = _asm()
+    ref = _run(ref_asm, FrameGen().cycles(60)) + ref_asm.flush()
+    frames = list(FrameGen().cycles(60))
+    j = 30 * len(ORDER) + ORDER.index(name)
+    dup = can.Message(
+        arbitration_id=frames[j].arbitration_id,
+        data=frames[j].data,
+        is_extended_id=frames[j].is_extended_id,
+        timestamp=frames[j].timestamp + 20e-6,
+    )
+    asm = _asm()
+    out = _run(asm, [*frames[: j + 1], dup, *frames[j + 1 :]]) + asm.flush()
+    assert asm.health.bad_frames == {"duplicate": 1}
+    assert _differing_cycles(out, ref) == []
+
+
+def test_a_late_frame_gives_its_value_to_the_open_cycle_and_the_grid_holds():
+    """One frame delivered a cycle late (after the next cycle's first frame). It is a reordering, not a clock
+    jump: its own cycle holds the last value, and every later cycle is the clean run's."""
+    ref_asm = _asm()
+    ref = _run(ref_asm, FrameGen().cycles(60)) + ref_asm.flush()
+    frames = list(FrameGen().cycles(60))
+    a, b = 30 * len(ORDER) + len(ORDER) - 1, 31 * len(ORDER)  # cycle 30's last frame, cycle 31's first
+    frames[a], frames[b] = frames[b], frames[a]
+    asm = _asm()
+    out = _run(asm, frames) + asm.flush()
+    assert dict(asm.health.time_jumps) == {} and dict(asm.health.bad_frames) == {}
+    assert set(_differing_cycles(out, ref)) <= {30}  # cycle 30 holds the value of 29 (the same, if it did not change)
+
+
+def test_a_frame_stamped_ahead_of_the_wall_clock_adds_no_cycles():
+    """Live, one frame stamped 5 s ahead, received 10 ms after the last: a clock jump (counted, re-based both
+    ways), not 5 s of silence to fill with 500 cycles. In a log (no wall clock) a 5 s gap is a gap."""
+    frames = list(FrameGen().cycles(40))
+    frames[20 * len(ORDER) + 2].timestamp += 5.0
+    asm = _asm()
+    out = [s for m in frames for s in asm.feed(m, max_forward_s=0.01 + 0.5)] + asm.flush()
+    assert dict(asm.health.time_jumps) == {"forward": 1, "backward": 1}
+    assert 40 <= len(out) <= 42  # the two re-bases each close the open cycle early
+    assert [round((s.t - T0) / 0.01) for s in out] == list(range(len(out)))
+
+
+def test_error_unknown_remote_and_fd_frames_are_counted():
     gen, asm = FrameGen(), _asm()
     _run(asm, gen.cycles(2))
     asm.feed(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False, timestamp=T0 + 0.02))
     asm.feed(can.Message(arbitration_id=0, is_error_frame=True, timestamp=T0 + 0.02))
     asm.feed(can.Message(arbitration_id=0x100, is_remote_frame=True, is_extended_id=False, dlc=8, timestamp=T0 + 0.02))
     asm.feed(can.Message(arbitration_id=0x100, data=bytes(3), is_extended_id=False, timestamp=T0 + 0.02))
+    asm.feed(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False, is_fd=True, timestamp=T0 + 0.02))
     h = asm.health.bad_frames
-    assert (h["unknown_id"], h["error_frame"], h["remote_frame"], h["dlc"]) == (1, 1, 1, 1)
+    assert (h["unknown_id"], h["error_frame"], h["remote_frame"], h["dlc"], h["fd_frame"]) == (1, 1, 1, 1, 1)
     out = _run(asm, gen.cycles(3, k0=2))
     assert [round((s.t - T0) / 0.01) for s in out] == [2, 3, 4]
 

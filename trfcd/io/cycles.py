@@ -20,12 +20,16 @@ simulator's t0, so the times match its truth CSV).
 
 Gating like a production ECU: an input silent for more than ``stale_periods`` of its DBC periods (it missed that
 many frames: with 3 and 10 ms, the third missed cycle is stale) sets its Input bit in the Sample's stale mask; its
-last value is held. A frame whose value is NaN or out of the DBC range, with a wrong DLC, or whose rolling counter
-repeats (a frozen sender) is rejected: counted by cause, logged once then rate-limited, and otherwise ignored (it
-neither refreshes the input nor opens or closes a cycle, so junk between good frames changes nothing). A
-counter that skips (lost frames) is counted but the value is used. Unknown IDs, error and remote frames are
-counted. Bus timestamps that jump backwards (more than half a cycle) or forwards (more than ``max_gap_s``) are
-counted and re-based, so the cycle grid continues; smaller reorderings are clamped.
+last value is held. A frame whose value is NaN or out of the DBC range, with a wrong DLC, a CAN FD frame (the contract is classic
+CAN), a duplicate (the same bytes as its message's last frame, less than a quarter period after it: a gateway or
+a log that repeats a frame), or whose rolling counter repeats (a frozen sender) is rejected: counted by cause,
+logged once then rate-limited, and otherwise ignored (it neither refreshes the input nor opens or closes a cycle,
+so junk between good frames changes nothing). A counter that skips (lost frames) is counted but the value is
+used. Unknown IDs, error and remote frames are counted. Bus timestamps that jump backwards by more than
+``REORDER_S`` or forwards by more than ``max_gap_s`` (or than the ``max_forward_s`` the live daemon gives from the
+wall clock) are counted and re-based, so the cycle grid continues. A smaller step back is a reordering: the bus
+clock is held where it was, and the frame is placed by its own timestamp among its message's frames, so one late
+frame does not shift the others.
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ from trfcd.io.health import Health, RateLimitedLog
 log = logging.getLogger("trfcd.cycles")
 
 _NEVER = -(1 << 60)  # cycle index of a message never received
+REORDER_S = 0.1  # a bus timestamp up to this much behind the last frame's is a reordering, not a clock jump
+DUPLICATE_PERIODS = 0.25  # the same bytes again within this share of the message's period: a duplicate
 
 
 class CycleAssembler:
@@ -83,6 +89,8 @@ class CycleAssembler:
         self._pred_k = [_NEVER] * n  # cycle index / bus time of the last frame of the id (accepted or not)
         self._pred_t = [-math.inf] * n
         self._last_counter: list[int | None] = [None] * n
+        self._last_data: list[bytes] = [b""] * n  # bytes and raw timestamp of the last frame of the id
+        self._last_raw_ts = [-math.inf] * n
         self._values = np.zeros(len(SIGNAL_NAMES))
         self._anchor: float | None = None
         self._offset = 0.0  # raw timestamp - bus time, changed by re-basing on a clock jump
@@ -101,8 +109,11 @@ class CycleAssembler:
         """Bus time of the last frame (re-based), None before the first."""
         return self._last_ts
 
-    def feed(self, msg: can.Message) -> list[Sample]:
-        """One received frame; returns the Samples it closed (usually none or one; more after a gap)."""
+    def feed(self, msg: can.Message, max_forward_s: float | None = None) -> list[Sample]:
+        """One received frame; returns the Samples it closed (usually none or one; more after a gap).
+
+        max_forward_s: how far the frame's bus time may lie ahead of the last frame's before it counts as a clock
+        jump (live: the wall time between their receptions plus a margin; default ``max_gap_s``, as in a log)."""
         health = self.health
         health.frames_in += 1
         if msg.is_error_frame:
@@ -116,10 +127,31 @@ class CycleAssembler:
         if msg.is_remote_frame:
             self._bad("remote_frame", "remote frame on input %s", self._names[i])
             return []
+        if msg.is_fd:
+            self._bad("fd_frame", "CAN FD frame on input %s (the inputs are classic CAN)", self._names[i])
+            return []
         raw_ts = float(msg.timestamp)
         if not math.isfinite(raw_ts):
             self._bad("timestamp", "non-finite timestamp on %s", self._names[i])
             return []
+        data = bytes(msg.data)
+        # a duplicate: the same bytes again, soon, and its message's last frame is in the cycle being assembled (or
+        # the one just closed). In a burst of cycles after a stall the next frame is a cycle later than that.
+        current = self._open_k if self._open_k is not None else self._k_closed
+        if (
+            data == self._last_data[i]
+            and 0.0 <= raw_ts - self._last_raw_ts[i] < DUPLICATE_PERIODS * self._periods[i]
+            and self._pred_k[i] == current
+        ):
+            self._bad(
+                "duplicate",
+                "%s: the same frame again %.1f ms later",
+                self._names[i],
+                1e3 * (raw_ts - self._last_raw_ts[i]),
+            )
+            return []
+        self._last_data[i] = data
+        self._last_raw_ts[i] = raw_ts
         # an unusable frame is counted and then ignored: it neither opens nor closes a cycle, nor moves the clock
         try:
             _, values, counter = self.decoder.decode(msg)
@@ -139,9 +171,12 @@ class CycleAssembler:
 
         out: list[Sample] = []
         ts = raw_ts - self._offset
+        frame_ts = ts  # the frame's own time, for its place among its message's frames
+        late = False
         if self._last_ts is not None:
             dt = ts - self._last_ts
-            if dt < -0.5 * self.cycle_s or dt > self.max_gap_s:
+            ahead = self.max_gap_s if max_forward_s is None else min(self.max_gap_s, max_forward_s)
+            if dt < -REORDER_S or dt > ahead:
                 direction = "backward" if dt < 0 else "forward"
                 health.time_jumps[direction] += 1
                 self.rate_log(f"time_{direction}", "bus time jumped %+.3f s; re-based", dt)
@@ -151,15 +186,16 @@ class CycleAssembler:
                 target = self._pred_t[i] + self._periods[i] if self._pred_t[i] > -math.inf else self._last_ts
                 target = max(target, self._last_ts)
                 self._offset += ts - target
-                ts = target
+                ts = frame_ts = target
             elif dt < 0:
-                ts = self._last_ts  # a small reordering: keep bus time monotonic
+                ts = self._last_ts  # a reordering: keep bus time monotonic
+                late = True
         self._last_ts = ts
         if self._anchor is None:
             self._anchor = ts
 
         # which cycle does the frame belong to?
-        k_frame = self._predict(i, ts)
+        k_frame = self._predict(i, frame_ts)
         if self._open_k is not None and k_frame > self._open_k:
             out.append(self._close())
         if self._open_k is None:
@@ -168,10 +204,15 @@ class CycleAssembler:
             out.extend(self._fill_until(k_new))
             self._open(k_new, ts)
         assert self._open_k is not None
-        bit = 1 << i
-        self._got |= bit
-        self._pred_k[i] = self._open_k
-        self._pred_t[i] = ts
+        # A frame re-syncs its message to the cycle it joined. A late one (stamped before the last frame) of an
+        # older cycle joins the open cycle too, its value being the freshest, but it does not complete that
+        # cycle, and its message's next frame is predicted from the late frame's own cycle and time: else that
+        # frame would close the open cycle early, and the message would run a cycle ahead from then on.
+        behind = late and k_frame < self._open_k
+        if not behind:
+            self._got |= 1 << i
+        self._pred_k[i] = k_frame if behind else self._open_k
+        self._pred_t[i] = frame_ts
         vals = self._values
         for index, value in values.items():
             vals[index] = value
@@ -275,7 +316,8 @@ class CycleAssembler:
             self.rate_log(f"stale_{Input(new).name}", "input stale: %s", Input(new).name)
         recovered = self._stale_mask & ~mask
         if recovered and self.health.cycles > 0:
-            log.info("input recovered: %s", Input(recovered).name)
+            name = Input(recovered).name
+            self.rate_log(f"recovered_{name}", "input recovered: %s", name, level=logging.INFO)
         self._stale_mask = mask
         self.health.input_faults = mask
         self.health.cycles += 1

@@ -25,7 +25,8 @@ class DaemonState(enum.IntEnum):
 
 
 class RateLimitedLog:
-    """Logs a fault's first occurrence at WARNING, then once per `interval_s` (wall clock) with the count since."""
+    """Logs a fault's first occurrence at WARNING (or `level`), then once per `interval_s` (wall clock) with the
+    count since."""
 
     def __init__(self, logger: logging.Logger, interval_s: float = 10.0) -> None:
         self.logger = logger
@@ -33,16 +34,18 @@ class RateLimitedLog:
         self._last: dict[str, float] = {}
         self._since: Counter[str] = Counter()
 
-    def __call__(self, cause: str, message: str, *args: Any) -> None:
+    def __call__(self, cause: str, message: str, *args: Any, level: int = logging.WARNING) -> None:
         now = time.monotonic()
         last = self._last.get(cause)
         if last is None:
             self._last[cause] = now
-            self.logger.warning("%s: " + message + " (logged once, then every %.0f s)", cause, *args, self.interval_s)
+            self.logger.log(
+                level, "%s: " + message + " (logged once, then every %.0f s)", cause, *args, self.interval_s
+            )
         elif now - last >= self.interval_s:
             n = self._since.pop(cause, 0) + 1
             self._last[cause] = now
-            self.logger.warning("%s: " + message + " (%d since last report)", cause, *args, n)
+            self.logger.log(level, "%s: " + message + " (%d since last report)", cause, *args, n)
         else:
             self._since[cause] += 1
 
@@ -62,8 +65,8 @@ ASSEMBLER_COUNTS = (
 
 @dataclass
 class Health:
-    """Counters since start. bad_frames: by cause (unknown_id, dlc, decode, nan, range, counter, error_frame,
-    remote_frame, rx_overflow); time_jumps: by direction (backward, forward)."""
+    """Counters since start. bad_frames: by cause (unknown_id, dlc, decode, nan, range, counter, duplicate,
+    error_frame, remote_frame, fd_frame, rx_overflow); time_jumps: by direction (backward, forward)."""
 
     cycles: int = 0
     timer_cycles: int = 0  # cycles closed by the wall-clock timer on a silent bus (live only)

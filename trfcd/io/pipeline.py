@@ -75,9 +75,11 @@ class Pipeline:
         self.last_estimate: Estimate | None = None
         self.on_cycle: Callable[[Estimate, Sample], None] | None = None
 
-    def feed(self, msg: can.Message) -> int:
-        """One frame in; returns the number of cycles it closed (each stepped and sent to the sinks)."""
-        samples = self.assembler.feed(msg)
+    def feed(self, msg: can.Message, max_forward_s: float | None = None) -> int:
+        """One frame in; returns the number of cycles it closed (each stepped and sent to the sinks).
+
+        max_forward_s: live, how far ahead of the last frame's its bus time may be (CycleAssembler.feed)."""
+        samples = self.assembler.feed(msg, max_forward_s)
         for sample in samples:
             self._step(sample)
         return len(samples)
