@@ -70,6 +70,8 @@ async def test_bus_closed_mid_run_reconnects(drive):
     run = await run_live(list(iter_frames(drive)), speed=4.0, during=close_bus, tail_s=0.3)
     h = run.daemon.health
     assert h.reconnects == 1
+    assert h.bus_errors >= 1  # the receive side's failure is counted, not only the reopen
+    assert not h.bus_down
     ks = [_k(e.t, t0) for e in run.estimates]
     assert ks == list(range(len(ks)))  # no cycle lost or duplicated across the outage
     after = [m for m in run.by_id(0x300) if _k(m.timestamp, t0) > 250 and _k(m.timestamp, t0) < drive.n]
@@ -180,3 +182,45 @@ def test_a_failing_checker_is_counted_logged_and_resets_the_estimator(drive, cap
             pipe.run_checker()
     assert len(out) > n0 + 50 and health.dropped_cycles == 1
     assert np.isfinite(out[-1].mu).all()
+
+
+async def test_a_bus_that_stays_down_is_logged_once_and_shown_in_the_status_line(caplog):
+    """Reopening fails five times: one warning when lost, one while it stays down, one when back; the status
+    line says the bus is down meanwhile."""
+    import logging
+
+    from trfcd.io.bus import BusLink
+
+    attempts = {"n": 0}
+
+    def factory():
+        attempts["n"] += 1
+        if 1 < attempts["n"] <= 6:
+            raise can.CanInterfaceNotImplementedError("no such interface")
+        return can.Bus(interface="virtual", channel="trfcd-test-down", receive_own_messages=False)
+
+    health = Health()
+    link = BusLink(factory, health, reconnect_initial_s=0.01, reconnect_max_s=0.02)
+    link.on_change = lambda bus: setattr(health, "bus_down", bus is None)
+    caplog.set_level(logging.INFO, logger="trfcd")
+    link.open(asyncio.get_running_loop())
+    link.fail(can.CanOperationError("interface went away"))
+    assert health.bus_down and "CAN bus down" in health.summary()
+    for _ in range(200):
+        await asyncio.sleep(0.01)
+        if not link.down:
+            break
+    assert not link.down and attempts["n"] == 7 and health.reconnects == 1
+    assert "CAN bus down" not in health.summary()
+    texts = [r.getMessage() for r in caplog.records if r.name.startswith("trfcd")]
+    assert sum("still down" in t for t in texts) == 1
+    assert sum("reopened" in t and "5 failed attempts" in t for t in texts) == 1
+    await link.close()
+
+
+def test_the_status_line_names_an_unreachable_mqtt_broker():
+    h = Health()
+    assert "MQTT" not in h.summary()  # MQTT off
+    h.mqtt = {"mqtt_connected": False, "mqtt_connect_failures": 4, "mqtt_queue_drops": 12}
+    assert "MQTT not connected (4 failed connects, 12 dropped)" in h.summary()
+    assert h.as_dict()["mqtt_connect_failures"] == 4

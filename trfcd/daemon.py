@@ -190,7 +190,9 @@ class Daemon:
     def _on_bus_change(self, bus: can.BusABC | None) -> None:
         assert self.sender is not None
         self.sender.bus = bus
-        self.health.state = DaemonState.DEGRADED if bus is None else DaemonState.RUNNING
+        self.health.bus_down = bus is None
+        if self.health.state is not DaemonState.STOPPING:  # a bus lost while stopping leaves the state STOPPING
+            self.health.state = DaemonState.DEGRADED if bus is None else DaemonState.RUNNING
         if bus is not None and self.link is not None and self.link.reader is not None:
             self.link.reader.event.set()
 
@@ -340,6 +342,8 @@ class Daemon:
                     notifier.watchdog()
                 next_wd = now + wd_interval
             if now >= next_status:
+                if self.mqtt is not None:
+                    self.health.mqtt = self.mqtt.counters()
                 summary = self.health.summary()
                 notifier.status(summary)
                 log.info("%s", summary)
@@ -369,6 +373,7 @@ class Daemon:
             with contextlib.suppress(Exception):
                 self.mqtt.submit_health(health.as_dict(), force=True)
                 await self.mqtt.stop(timeout_s=0.5)
+            health.mqtt = self.mqtt.counters()
         if self.link is not None:
             await self.link.close()
         log.info("stopped: %s", health.summary())

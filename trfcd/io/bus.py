@@ -220,6 +220,7 @@ class BoundedReader(can.Listener):
         self.event.set()
 
     def on_error(self, exc: Exception) -> None:
+        self.health.bus_errors += 1  # a receive error (a send error is counted by BusSender)
         self.error = exc
         if self._on_error_cb is not None:
             self._on_error_cb(exc)
@@ -255,6 +256,7 @@ class BusLink:
         self.reader: BoundedReader | None = None
         self.down = True
         self._reconnect_task: asyncio.Task[None] | None = None
+        self._closing = False
         self.on_change: Callable[[can.BusABC | None], None] | None = None
 
     def open(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -281,8 +283,8 @@ class BusLink:
             self.bus = None
 
     def fail(self, exc: BaseException) -> None:
-        """The bus failed (receive or send error): close it and reconnect in the background."""
-        if self.down:
+        """The bus failed (receive or send error): close it and reconnect in the background (not once closing)."""
+        if self.down or self._closing:
             return
         log.warning("CAN bus failed: %s; reconnecting", str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
         self.down = True
@@ -295,18 +297,23 @@ class BusLink:
 
     async def _reconnect(self, loop: asyncio.AbstractEventLoop) -> None:
         delay = self.initial_s
+        failed = 0
         while self.down:
             await asyncio.sleep(delay)
             try:
                 self.open(loop)
             except Exception as exc:  # InterfaceError and anything the interface raises
-                log.info("reconnect failed: %s; next try in %.1f s", exc, min(delay * 2, self.max_s))
+                failed += 1
+                if failed == 1:  # once per outage: the attempts go on every reconnect_max_s at most
+                    log.warning("CAN bus still down: %s; retrying with backoff up to %.1f s", exc, self.max_s)
                 delay = min(delay * 2, self.max_s)
                 continue
             self.health.reconnects += 1
-            log.warning("CAN bus reopened (reconnect %d)", self.health.reconnects)
+            after = f", after {failed} failed attempts" if failed else ""
+            log.warning("CAN bus reopened (reconnect %d%s)", self.health.reconnects, after)
 
     async def close(self) -> None:
+        self._closing = True
         if self._reconnect_task is not None:
             self._reconnect_task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):

@@ -87,6 +87,10 @@ class Health:
     last_cycle_us: float = 0.0  # processing time of the last cycle, frame in to frames out
     state: DaemonState = DaemonState.STARTING
     model_id: int = 0
+    bus_down: bool = False  # the CAN bus failed and is being reopened
+    # the MQTT publisher's counters (mqtt_connected, ...), when MQTT is on: shown here, since its own health topic
+    # cannot reach a broker that is down
+    mqtt: dict[str, Any] = field(default_factory=dict)
     started_monotonic: float = field(default_factory=time.monotonic)
 
     def count_bad(self, cause: str) -> None:
@@ -121,13 +125,24 @@ class Health:
             "dropped_cycles": self.dropped_cycles,
             "late_cycles": self.late_cycles,
             "tx_bus_down": self.tx_bus_down,
+            "bus_down": self.bus_down,
             "last_cycle_us": round(self.last_cycle_us, 1),
+            **self.mqtt,
         }
 
     def summary(self) -> str:
         """One line for STATUS= and the periodic log."""
-        return (
+        line = (
             f"{self.state.name.lower()}: {self.cycles} cycles, stale mask 0x{self.input_faults:02x}, "
             f"{sum(self.bad_frames.values())} bad frames, {self.queue_drops} queue drops, "
-            f"{self.reconnects} reconnects, {self.dropped_cycles} dropped cycles"
+            f"{self.bus_errors} bus errors, {self.reconnects} reconnects, {self.dropped_cycles} dropped cycles"
         )
+        if self.bus_down:
+            line += ", CAN bus down"
+        if self.mqtt:
+            m = self.mqtt
+            line += (
+                f", MQTT {'connected' if m.get('mqtt_connected') else 'not connected'}"
+                f" ({m.get('mqtt_connect_failures', 0)} failed connects, {m.get('mqtt_queue_drops', 0)} dropped)"
+            )
+        return line

@@ -302,6 +302,7 @@ class MqttPublisher:
         """This publisher's own counters (also merged into every health message)."""
         return {
             "mqtt_connected": self.connected,
+            "mqtt_connect_failures": self.connect_failures,
             "mqtt_queue_drops": self.drops,
             "mqtt_reconnects": self.reconnects,
             "mqtt_published": self.published,
