@@ -172,3 +172,28 @@ def test_password_in_url_cli_exit_2(capsys):
     errors = [ln for ln in lines if ln.startswith("trfcd: ")]
     assert len(errors) == 1 and "must not contain a password" in errors[0], lines
     assert not any("hunter2" in ln or "Traceback" in ln for ln in lines)
+
+
+def test_a_config_that_is_not_utf8_text_is_a_one_line_error(tmp_path):
+    bad = tmp_path / "binary.toml"
+    bad.write_bytes(b"\xff\xfe[bus]\n")
+    with pytest.raises(ConfigError, match="not a UTF-8 text file"):
+        load_config(bad)
+
+
+def test_file_keys_of_a_relative_config_path_resolve_once(tmp_path, monkeypatch):
+    """`--config rel/a.toml` naming `vehicle = "myveh.toml"` beside it: the key is made absolute from the config's
+    folder, so the estimator does not join that folder a second time (rel/rel/myveh.toml)."""
+    import shutil
+
+    from trfcd.params import DEFAULT_VEHICLE_FILE
+
+    (tmp_path / "rel").mkdir()
+    shutil.copy(DEFAULT_VEHICLE_FILE, tmp_path / "rel" / "myveh.toml")
+    (tmp_path / "rel" / "a.toml").write_text('[estimator]\nvehicle = "myveh.toml"\n')
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config("rel/a.toml")
+    assert Path(cfg.estimator.vehicle) == (tmp_path / "rel" / "myveh.toml")
+    from trfcd.io.pipeline import build_components
+
+    build_components(cfg, config_file=Path("rel/a.toml"))  # used to fail: rel/rel/myveh.toml not found

@@ -187,16 +187,35 @@ def test_a_late_frame_gives_its_value_to_the_open_cycle_and_the_grid_holds():
     assert set(_differing_cycles(out, ref)) <= {30}  # cycle 30 holds the value of 29 (the same, if it did not change)
 
 
-def test_a_frame_stamped_ahead_of_the_wall_clock_adds_no_cycles():
-    """Live, one frame stamped 5 s ahead, received 10 ms after the last: a clock jump (counted, re-based both
-    ways), not 5 s of silence to fill with 500 cycles. In a log (no wall clock) a 5 s gap is a gap."""
+@pytest.mark.parametrize(("shift_s", "live"), [(5.0, True), (5.0, False), (-1.0, False), (3600.0, False)])
+def test_one_frame_stamped_off_the_clock_is_dropped_and_adds_no_cycles(shift_s, live):
+    """One frame stamped seconds off the bus clock, its neighbours on it (live, received 10 ms after the last; or
+    in a log). It is held until the next frame shows the clock did not move, then counted and dropped: before, a
+    frame 5 s ahead opened 500 filler cycles (or re-based the clock twice), and one 1 s behind shifted the rest
+    of a replay by a second."""
+    ref_asm = _asm()
+    ref = _run(ref_asm, FrameGen().cycles(40)) + ref_asm.flush()
     frames = list(FrameGen().cycles(40))
-    frames[20 * len(ORDER) + 2].timestamp += 5.0
+    frames[20 * len(ORDER) + 2].timestamp += shift_s
     asm = _asm()
-    out = [s for m in frames for s in asm.feed(m, max_forward_s=0.01 + 0.5)] + asm.flush()
-    assert dict(asm.health.time_jumps) == {"forward": 1, "backward": 1}
-    assert 40 <= len(out) <= 42  # the two re-bases each close the open cycle early
-    assert [round((s.t - T0) / 0.01) for s in out] == list(range(len(out)))
+    kw = {"max_forward_s": 0.01 + 0.5} if live else {}
+    out = [s for m in frames for s in asm.feed(m, **kw)] + asm.flush()
+    assert dict(asm.health.time_jumps) == {} and dict(asm.health.bad_frames) == {"timestamp": 1}
+    assert set(_differing_cycles(out, ref)) <= {20}  # cycle 20 holds that message's value of 19
+
+
+def test_a_clock_jump_is_confirmed_by_the_next_frame_and_loses_none():
+    """The whole clock steps (a log spliced from two recordings, an NTP step): the first frame after the step is
+    held, the second confirms it, and both are placed: the same values as without the step."""
+    ref_asm = _asm()
+    ref = _run(ref_asm, FrameGen().cycles(40)) + ref_asm.flush()
+    frames = list(FrameGen().cycles(40))
+    for m in frames[20 * len(ORDER) :]:
+        m.timestamp += 7200.0
+    asm = _asm()
+    out = _run(asm, frames) + asm.flush()
+    assert dict(asm.health.time_jumps) == {"forward": 1} and dict(asm.health.bad_frames) == {}
+    assert _differing_cycles(out, ref) == []
 
 
 def test_error_unknown_remote_and_fd_frames_are_counted():

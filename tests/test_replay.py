@@ -65,7 +65,14 @@ async def test_replay_equals_live_on_the_same_frames(recorded):
 def test_broken_lines_are_skipped_counted_and_lose_no_cycle(recorded, tmp_path):
     _, log, _ = recorded
     lines = log.read_text().splitlines()
-    junk = ["garbage", "(1700000000.5) vcan0 12G#00", "(17000.0) vcan0 100#0011223", "(x) vcan0 100#00", ""]
+    junk = [
+        "garbage",
+        "(1700000000.5) vcan0 12G#00",
+        "(17000.0) vcan0 100#0011223",
+        "(x) vcan0 100#00",
+        "",
+        "(1700000000.5) vcan0 100##F",  # FD flags python-can cannot parse: it used to end the whole replay
+    ]
     bad_lines = []
     out = []
     for i, line in enumerate(lines):
@@ -220,6 +227,32 @@ def test_replay_cli_outputs(recorded, tmp_path, capsys):
 def test_missing_log_is_one_line_error(tmp_path, capsys):
     assert trfcd_main(["replay", str(tmp_path / "nope.log")]) == 2
     assert "log file not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--out", "{log}"], "is the log this replay reads"),
+        (["--log-out", "{log}"], "is the log this replay reads"),
+        (["--truth", "{truth}", "--out", "{truth}"], "is --truth this replay reads"),
+        (["--out", "{dir}"], "is a directory"),
+        (["--out", "{tmp}/a.csv", "--log-out", "{tmp}/a.csv"], "also given to --out"),
+        (["--log-out", "{tmp}/out.xyz"], "not a log format python-can writes"),
+        (["--plot", "{tmp}/mu.txt"], "the plot is written as"),
+        (["--truth", "{tmp}/none.csv"], "--truth"),
+    ],
+)
+def test_bad_output_paths_are_refused_before_the_replay(recorded, tmp_path, capsys, flags, message):
+    """An output that would overwrite an input, or could not be written, is a one-line error before any work,
+    and the log is left as it was."""
+    _, log, truth = recorded
+    before = log.read_bytes()
+    (tmp_path / "adir").mkdir()
+    args = [f.format(log=log, truth=truth, dir=tmp_path / "adir", tmp=tmp_path) for f in flags]
+    assert trfcd_main(["replay", str(log), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert log.read_bytes() == before
 
 
 async def test_realtime_playback_is_paced_and_does_not_block_the_loop(recorded, tmp_path):

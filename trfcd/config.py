@@ -209,7 +209,7 @@ def _resolve_files(cfg: Config, file: Path) -> Config:
         value = getattr(getattr(cfg, section), key)
         if not value:
             continue  # empty = the built-in default
-        path = resolve_path(value, Path(), file.parent)
+        path = resolve_path(value, Path(), file.parent).absolute()  # absolute, as load_config promises
         if not path.is_file():
             what = "not a file" if path.exists() else "file not found"
             raise ConfigError(f"{file}: {section}.{key}: {what}: {path}")

@@ -32,6 +32,7 @@ from typing import Any
 
 import can
 
+from trfcd.argtypes import positive_int
 from trfcd.config import DEFAULT_CONFIG_FILE, Config, load_config
 from trfcd.io.bus import BusLink, BusSender, default_interface, open_bus
 from trfcd.io.health import DaemonState, Health
@@ -78,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "own config, then socketcan",
     )
     parser.add_argument("--channel", default=None, help="python-can channel (vcan0, can0, ...)")
-    parser.add_argument("--bitrate", type=int, default=None, help="bit/s (only for interfaces that set it)")
+    parser.add_argument("--bitrate", type=positive_int, default=None, help="bit/s (only for interfaces that set it)")
     parser.add_argument("--config", default=None, help="daemon config TOML (default configs/trfcd.toml)")
     parser.add_argument("--dbc", default=None, help="DBC of the input frames (default [inputs].dbc or dbc/trfcd.dbc)")
     parser.add_argument("--mqtt", default=None, help="mqtt://[user@]host[:port][/prefix] (secrets from the config)")

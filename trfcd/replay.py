@@ -31,6 +31,7 @@ from typing import IO, Any
 import can
 import numpy as np
 
+from trfcd.argtypes import positive_int
 from trfcd.config import DEFAULT_CONFIG_FILE, load_config
 from trfcd.errors import TrfcdError
 from trfcd.estimation.types import WHEELS, Estimate, Sample, Status
@@ -45,7 +46,8 @@ log = logging.getLogger("trfcd.replay")
 MAX_REPORTED_LINES = 5
 _CANDUMP_LINE = re.compile(
     r"^\(\d+(?:\.\d+)?\)\s+\S+\s+(?:[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#"
-    r"(?:(?:[0-9A-Fa-f]{2}){0,8}|[Rr]\d?|#[0-9A-Fa-f](?:[0-9A-Fa-f]{2}){0,64})(?:\s+[RrTt])?$"
+    # the CAN FD flags digit as python-can's reader parses it (int(), decimal: candump writes 0-7, BRS | ESI)
+    r"(?:(?:[0-9A-Fa-f]{2}){0,8}|[Rr]\d?|#[0-9](?:[0-9A-Fa-f]{2}){0,64})(?:\s+[RrTt])?$"
 )
 
 
@@ -371,7 +373,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime", action="store_true", help="play the log onto a bus, paced by its timestamps")
     parser.add_argument("--interface", default=None, help="with --realtime: python-can interface")
     parser.add_argument("--channel", default=None, help="with --realtime: python-can channel")
-    parser.add_argument("--bitrate", type=int, default=None, help="with --realtime: bit/s")
+    parser.add_argument("--bitrate", type=positive_int, default=None, help="with --realtime: bit/s")
 
 
 def _play(path: str, bus: can.BusABC, stats: LogStats) -> int:
@@ -393,7 +395,50 @@ async def play_realtime(path: str, bus: can.BusABC) -> tuple[int, LogStats]:
     return sent, stats
 
 
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def check_paths(log_path: str | Path, truth: str | Path | None, outputs: dict[str, str | Path | None]) -> None:
+    """Before any work: each output (flag -> path) is a writable kind of file that is neither an input nor another
+    output; TrfcdError with one line otherwise (a replay must never write over the log it reads)."""
+    from can.io.logger import MESSAGE_WRITERS
+
+    inputs = {"the log": Path(log_path), "--truth": Path(truth) if truth else None}
+    seen: dict[Path, str] = {}
+    for flag, value in outputs.items():
+        if not value:
+            continue
+        path = Path(value)
+        if path.is_dir():
+            raise TrfcdError(f"{flag} {path}: is a directory")
+        for what, other in inputs.items():
+            if other is not None and other.exists() and path.exists() and path.samefile(other):
+                raise TrfcdError(f"{flag} {path}: is {what} this replay reads; name another file")
+        key = path.absolute()
+        if key in seen:
+            raise TrfcdError(f"{flag} {path}: also given to {seen[key]}")
+        seen[key] = flag
+        suffixes = [x.lower() for x in path.suffixes]
+        if suffixes and suffixes[-1] == ".gz":
+            suffixes = suffixes[:-1]
+        if flag == "--log-out" and (not suffixes or suffixes[-1] not in MESSAGE_WRITERS):
+            raise TrfcdError(
+                f"{flag} {path}: not a log format python-can writes ({', '.join(sorted(MESSAGE_WRITERS))})"
+            )
+        if flag == "--plot" and path.suffix.lower() not in PLOT_SUFFIXES:
+            raise TrfcdError(f"{flag} {path}: the plot is written as {', '.join(PLOT_SUFFIXES)}")
+        try:  # the writers would create it too, after the whole replay
+            path.absolute().parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise TrfcdError(f"{flag} {path}: cannot create its folder: {exc.strerror or exc}") from None
+        if not os.access(path.absolute().parent, os.W_OK):
+            raise TrfcdError(f"{flag} {path}: its folder is not writable")
+    if truth and not Path(truth).is_file():
+        raise TrfcdError(f"--truth {truth}: file not found")
+
+
 def run(args: argparse.Namespace) -> int:
+    check_paths(args.log, args.truth, {"--out": args.out, "--log-out": args.log_out, "--plot": args.plot})
     if args.realtime:
         from trfcd.io.bus import open_bus
 

@@ -48,6 +48,8 @@ log = logging.getLogger("trfcd.cycles")
 
 _NEVER = -(1 << 60)  # cycle index of a message never received
 REORDER_S = 0.1  # a bus timestamp up to this much behind the last frame's is a reordering, not a clock jump
+CONFIRM_GAP_S = 0.5  # a frame this far ahead of the bus clock (or REORDER_S behind) waits for the next frame
+CONFIRM_S = 0.1  # which confirms the new clock if it is stamped within this of the frame held
 DUPLICATE_PERIODS = 0.25  # the same bytes again within this share of the message's period: a duplicate
 
 
@@ -101,6 +103,9 @@ class CycleAssembler:
         self._got = 0  # bit i: message i seen in the open cycle
         self._expected = 0  # bit i: message i expected in the open cycle
         self._stale_mask = 0
+        # a frame off the bus clock, held until the next frame says whether the clock moved (i, values, raw
+        # timestamp, max_forward_s)
+        self._held: tuple[int, dict[int, float], float, float | None] | None = None
 
     # ------------------------------------------------------------------ public
 
@@ -170,6 +175,39 @@ class CycleAssembler:
                     self._bad("counter", "%s: rolling counter skipped %d -> %d", self._names[i], prev, counter)
 
         out: list[Sample] = []
+        if self._last_ts is not None:
+            dt = raw_ts - self._offset - self._last_ts
+            ahead = self.max_gap_s if max_forward_s is None else min(self.max_gap_s, max_forward_s)
+            held = self._held
+            if dt < -REORDER_S or dt > min(ahead, CONFIRM_GAP_S):
+                # a jump of the clock, or the end of a silence, or one frame stamped wrongly: the next frame tells
+                if held is None or abs(raw_ts - held[2]) > CONFIRM_S:
+                    if held is not None:
+                        self._outlier(held)
+                    self._held = (i, values, raw_ts, max_forward_s)
+                    return out
+                self._held = None  # confirmed: the frame held is placed first, then this one
+                self._place(held[0], held[1], held[2], held[3], out)
+            elif held is not None:  # the clock stayed: the frame held was stamped alone
+                self._held = None
+                self._outlier(held)
+        self._place(i, values, raw_ts, max_forward_s, out)
+        return out
+
+    def _outlier(self, held: tuple[int, dict[int, float], float, float | None]) -> None:
+        i, _, raw_ts, _ = held
+        self._bad(
+            "timestamp",
+            "%s: a frame stamped %+.3f s off the bus clock, alone: dropped",
+            self._names[i],
+            raw_ts - self._offset - (self._last_ts or 0.0),
+        )
+
+    def _place(
+        self, i: int, values: dict[int, float], raw_ts: float, max_forward_s: float | None, out: list[Sample]
+    ) -> None:
+        """Put an accepted frame into its cycle (re-basing a clock jump), closing the cycles it completes."""
+        health = self.health
         ts = raw_ts - self._offset
         frame_ts = ts  # the frame's own time, for its place among its message's frames
         late = False
@@ -220,7 +258,6 @@ class CycleAssembler:
         self._exp_k[i] = self._open_k
         if self._got & self._expected == self._expected and self._expected:
             out.append(self._close())
-        return out
 
     def close_due(self, bus_now: float, grace_cycles: float = 0.5) -> list[Sample]:
         """Live timer: close the open cycle and emit filler cycles whose end (+ grace) is before `bus_now`."""
@@ -245,6 +282,9 @@ class CycleAssembler:
 
     def flush(self) -> list[Sample]:
         """End of input (a log): close the open cycle."""
+        if self._held is not None:  # the log's last frame jumped, and nothing came after it to confirm it
+            self._outlier(self._held)
+            self._held = None
         return [self._close()] if self._open_k is not None else []
 
     # ----------------------------------------------------------------- private

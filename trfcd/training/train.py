@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from trfcd.argtypes import positive_int
 from trfcd.errors import TrfcdError
 from trfcd.estimation.tdnn import DEFAULT_INPUTS, INPUT_BLOCKS, canonical_rows, input_layout, odd_columns
 from trfcd.params import stiffness_mismatch
@@ -429,7 +430,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenarios", type=int, default=d.n_scenarios, help="number of generated scenarios")
     parser.add_argument("--duration", type=float, default=d.duration_s, help="seconds per generated scenario")
     parser.add_argument(
-        "--stride", type=_positive_int, default=d.stride, help="cycles between the windows taken from a scenario"
+        "--stride", type=positive_int, default=d.stride, help="cycles between the windows taken from a scenario"
     )
     for field, high, text in RECIPE_KNOBS:
         flag = "--" + field.replace("_", "-")
@@ -462,14 +463,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adam-epochs", type=int, default=c.adam_epochs)
     parser.add_argument(
         "--lbfgs-iters",
-        type=_positive_int,
+        type=positive_int,
         default=c.lbfgs_iters,
         metavar="N",
         help=f"at most N L-BFGS steps (default {c.lbfgs_iters}): a cap on the work, the same on every machine",
     )
     parser.add_argument(
         "--patience",
-        type=_positive_int,
+        type=positive_int,
         default=c.patience,
         help="L-BFGS steps without a better validation mse before stopping",
     )
@@ -588,17 +589,6 @@ def loss_weights(data: Any, limit_weight: float) -> np.ndarray:
         return data.weight
     near = np.nan_to_num(data.sat, nan=0.0) >= LIMIT_SATURATION
     return np.where(near, limit_weight, 1.0) * data.weight
-
-
-def _positive_int(text: str) -> int:
-    """An argparse type: an integer >= 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return v
 
 
 def _inputs_arg(text: str) -> tuple[str, ...]:
