@@ -37,10 +37,12 @@ def _load(args: argparse.Namespace):
     sc = load_scenario(args.scenario)
     changes = {}
     if args.seed is not None:
+        if args.seed < 0:
+            raise TrfcdError(f"--seed: must be >= 0, got {args.seed}")
         changes["seed"] = args.seed
     if args.noise_scale is not None:
-        if args.noise_scale < 0:
-            raise TrfcdError(f"--noise-scale: must be >= 0, got {args.noise_scale}")
+        if not 0 <= args.noise_scale <= 100:  # NaN fails too
+            raise TrfcdError(f"--noise-scale: must be a number in [0, 100], got {args.noise_scale}")
         changes["noise_scale"] = args.noise_scale
     if changes:
         sc = dataclasses.replace(sc, **changes)
@@ -141,6 +143,8 @@ def cmd_info(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from sim_bridge.bench import run_bench
 
+    if not 0 < args.batch_s <= 1e6:  # NaN fails too
+        raise TrfcdError(f"--batch-s: must be in (0, 1e6] vehicle seconds, got {args.batch_s}")
     print(run_bench(json_out=args.json, batch_s=args.batch_s))
     return 0
 

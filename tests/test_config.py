@@ -197,3 +197,24 @@ def test_file_keys_of_a_relative_config_path_resolve_once(tmp_path, monkeypatch)
     from trfcd.io.pipeline import build_components
 
     build_components(cfg, config_file=Path("rel/a.toml"))  # used to fail: rel/rel/myveh.toml not found
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "word"),
+    [
+        ("mass_kg = 1100.0", "mass_kg = inf", "body.mass_kg: expected a finite number"),
+        ("relaxation_length_lat_m = 0.45", "relaxation_length_lat_m = nan", "expected a finite number"),
+        ("stiffness_c2 = 1.6", "stiffness_c2 = 0.0", "tire.lateral.stiffness_c2: must be > 0"),
+        ("ratio = 16.0", "ratio = 0.0", "steering.ratio: must be > 0"),
+    ],
+)
+def test_a_vehicle_file_with_non_finite_or_zero_divisors_is_refused(tmp_path, old, new, word):
+    """inf and nan pass a "> 0" check, and C, c2 or the steering ratio of 0 divide by zero in the simulator."""
+    from trfcd.params import DEFAULT_VEHICLE_FILE, load_vehicle
+
+    text = DEFAULT_VEHICLE_FILE.read_text()
+    assert old in text
+    bad = tmp_path / "car.toml"
+    bad.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError, match=re.escape(word)):
+        load_vehicle(bad)

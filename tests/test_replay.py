@@ -282,3 +282,21 @@ async def test_realtime_playback_is_paced_and_does_not_block_the_loop(recorded, 
     assert sent == len(got) == 210 and stats.broken == 0
     assert 0.27 <= wall < 2.0  # paced by the log's 0.29 s of timestamps
     assert ticks >= 10  # the event loop kept running meanwhile
+
+
+def test_a_log_that_cannot_be_read_to_its_end_exits_1(recorded, tmp_path, capsys):
+    """A truncated .gz keeps the frames before the cut (written to --out), warns, and exits 1; so does a log with no
+    frames at all."""
+    _, log, _ = recorded
+    gz = tmp_path / "cut.log.gz"
+    data = gzip.compress(log.read_bytes())
+    gz.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "est.csv"
+    assert trfcd_main(["replay", str(gz), "--out", str(out)]) == 1
+    text = capsys.readouterr().out
+    assert "warning:" in text and "read error after" in text
+    assert sum(1 for _ in out.open()) > 100  # the cycles before the cut were kept
+    empty = tmp_path / "empty.log"
+    empty.write_text("# nothing here\n")
+    assert trfcd_main(["replay", str(empty)]) == 1
+    assert "no frames could be read" in capsys.readouterr().out

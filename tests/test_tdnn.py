@@ -166,6 +166,7 @@ def test_bad_files_raise_config_error(tmp_path):
         "unknown TDNN input block": {**_good_arrays(rng), "inputs": np.array(["fy_fz", "alpha", "speed"])},
         "inputs must be": {**_good_arrays(rng), "inputs": np.array([1, 2])},
         "x_mean has shape": {**_good_arrays(rng), "inputs": np.array(["fy_fz", "alpha", "fz"])},  # 8 + 1 columns
+        "sign_canonical must be a boolean scalar": {**_good_arrays(rng), "sign_canonical": np.array([1, 0])},
     }
     for word, arrays in cases.items():
         p = _write(tmp_path / f"{word}.npz", **arrays)
@@ -179,6 +180,17 @@ def test_bad_files_raise_config_error(tmp_path):
         TdnnModel.load(badcard)
     _one_line_naming(e, card_path(badcard))
     assert zipfile.is_zipfile(badcard)
+    # a card of the right JSON but the wrong shapes: one line naming the key, not an AttributeError later
+    for text, word in (
+        ('{"data": "x"}', "data must be a JSON object"),
+        ('{"input_ranges": "x"}', "input_ranges must be a JSON object"),
+        ('{"input_ranges": {"mass_scale": "ab"}}', "input_ranges.mass_scale must be [low, high]"),
+        ('{"arbiter": 3}', "arbiter must be a JSON object"),
+    ):
+        card_path(badcard).write_text(text)
+        with pytest.raises(ConfigError) as e:
+            TdnnModel.load(badcard)
+        assert word in _one_line_naming(e, card_path(badcard))
 
 
 @pytest.mark.parametrize(

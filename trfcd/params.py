@@ -109,7 +109,7 @@ class TireLateral:
     def validate(self) -> list[tuple[str, str]]:
         if self.model not in TIRE_LATERAL_MODELS:
             return [("model", f"must be one of {', '.join(map(repr, TIRE_LATERAL_MODELS))}, got {self.model!r}")]
-        return []
+        return _positive(self, "C", "stiffness_c1", "stiffness_c2")  # the Magic Formula divides by each
 
 
 @dataclass(frozen=True)
@@ -117,6 +117,9 @@ class TireLongitudinal:
     C: float
     E: float
     stiffness_per_load: float
+
+    def validate(self) -> list[tuple[str, str]]:
+        return _positive(self, "C", "stiffness_per_load")
 
 
 @dataclass(frozen=True)
@@ -148,6 +151,9 @@ class Tire:
 class Steering:
     ratio: float = 16.0
     ackermann: float = 1.0
+
+    def validate(self) -> list[tuple[str, str]]:
+        return _positive(self, "ratio")
 
 
 @dataclass(frozen=True)

@@ -123,8 +123,10 @@ def iter_log(path: str | Path, stats: LogStats | None = None) -> Iterator[can.Me
         return
     try:
         reader = can.LogReader(str(path))
-    except (ValueError, OSError) as exc:
-        raise TrfcdError(f"{path}: cannot read log: {exc}") from None
+    except Exception as exc:  # ValueError, OSError, and each reader's own (BLFParseError, struct.error, ...)
+        raise TrfcdError(
+            f"{path}: cannot read log: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+        ) from None
     try:
         for msg in reader:
             stats.frames += 1
@@ -477,6 +479,8 @@ def run(args: argparse.Namespace) -> int:
         _out(f"skipped {st.broken} broken log lines (first: {where})")
     if st.aborted:
         _out(f"warning: {st.aborted}")
+    elif st.frames == 0:
+        _out(f"warning: {args.log}: no frames could be read")
     if args.out:
         _out(f"estimates: {args.out}")
     if args.log_out:
@@ -496,4 +500,4 @@ def run(args: argparse.Namespace) -> int:
 
         path = plot_mu(args.plot, t, mu, status, truth_mu, title=Path(args.log).name, extra={"NLS": nls})
         _out(f"plot: {path}")
-    return 0
+    return 1 if st.aborted or st.frames == 0 else 0  # what could be read was written; the log was not all there

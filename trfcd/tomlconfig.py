@@ -8,6 +8,7 @@ keys and types (int is accepted for float; nested dataclasses are tables), so a 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -17,6 +18,9 @@ from typing import Any, TypeVar
 from trfcd.errors import ConfigError
 
 T = TypeVar("T")
+
+
+MAX_INT = 2**31 - 1  # an integer setting beyond this is a typo (and overflows a C size)
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -93,10 +97,14 @@ def _convert(value: Any, tp: Any, where: str, file: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{file}: {where}: expected a number, got {value!r}")
+        if not math.isfinite(value):  # TOML's nan and inf: no parameter or setting takes them
+            raise ConfigError(f"{file}: {where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{file}: {where}: expected an integer, got {value!r}")
+        if abs(value) > MAX_INT:
+            raise ConfigError(f"{file}: {where}: {value} is out of range (at most {MAX_INT} in size)")
         return value
     if tp is bool:
         if not isinstance(value, bool):

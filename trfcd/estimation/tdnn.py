@@ -41,6 +41,7 @@ import hashlib
 import io
 import json
 import logging
+import math
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -352,6 +353,16 @@ class TdnnModel:
                 raise ConfigError(f"{cpath}: unreadable model card: {str(exc).splitlines()[0]}") from None
             if not isinstance(card, dict):
                 raise ConfigError(f"{cpath}: the model card must be a JSON object")
+            for section in CARD_SECTIONS:  # the estimator reads these as objects
+                if section in card and not isinstance(card[section], dict):
+                    raise ConfigError(f"{cpath}: {section} must be a JSON object, got {card[section]!r:.40}")
+            ranges = card.get("input_ranges", {})
+            if "mass_scale" in ranges and not (
+                isinstance(ranges["mass_scale"], list)
+                and len(ranges["mass_scale"]) == 2
+                and all(isinstance(v, int | float) and math.isfinite(v) for v in ranges["mass_scale"])
+            ):
+                raise ConfigError(f"{cpath}: input_ranges.mass_scale must be [low, high], got {ranges['mass_scale']!r}")
         else:
             log.debug("no model card beside %s", path)
         return cls(
@@ -365,7 +376,7 @@ class TdnnModel:
             data["y_std"],
             taps=taps,
             inputs=_inputs(data, path),
-            sign_canonical=bool(data["sign_canonical"]) if "sign_canonical" in data else False,
+            sign_canonical=_flag(data, "sign_canonical", path),
             domain_fyfz=data.get("domain_fyfz", (-np.inf, np.inf)),
             domain_alpha=data.get("domain_alpha", (-np.inf, np.inf)),
             domain_fz=data.get("domain_fz"),
@@ -417,6 +428,20 @@ def _channel_weights(own: np.ndarray | None, partner: np.ndarray | None) -> tupl
     if own is None:
         own = np.zeros_like(partner)
     return np.ascontiguousarray(np.block([[own, partner], [partner, own]])), True
+
+
+# the model card's objects the estimator reads (trfcd/estimation/pipeline.py, arbiter.py, fusion.py)
+CARD_SECTIONS = ("data", "input_ranges", "arbiter", "fusion")
+
+
+def _flag(data: dict[str, np.ndarray], key: str, path: Path) -> bool:
+    """A boolean scalar of the weights file (False when absent)."""
+    if key not in data:
+        return False
+    value = np.asarray(data[key])
+    if value.shape != () or value.dtype.kind not in "biu":
+        raise ConfigError(f"{path}: {key} must be a boolean scalar, got shape {value.shape} of {value.dtype}")
+    return bool(value)
 
 
 def _inputs(data: dict[str, np.ndarray], path: Path) -> tuple[str, ...]:
