@@ -86,8 +86,15 @@ def record(scenario, vehicle, log_path: Path | None, truth_path: Path | None, pr
 
 
 def cmd_record(args: argparse.Namespace) -> int:
+    from trfcd.io.outputs import check_output_paths
+
     if args.log is None and args.truth is None:
         raise TrfcdError("record: give --log and/or --truth")
+    check_output_paths(
+        {"the scenario": args.scenario, "--vehicle": args.vehicle},
+        {"--log": args.log, "--truth": args.truth},
+        logs=("--log",),
+    )
     sc, vehicle = _load(args)
     figs = record(sc, vehicle, args.log, args.truth, progress=not args.quiet and sys.stderr.isatty())
     print(

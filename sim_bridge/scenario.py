@@ -223,6 +223,9 @@ _TOP_KEYS = {
 }
 
 
+MAX_SETTLE_S = 600.0  # a longer hidden pre-roll is a typo: its arrays would not fit in memory
+
+
 def _num(d: dict[str, Any], key: str, file: str, where: str, default: float | None = None) -> float:
     if key not in d:
         if default is None:
@@ -298,9 +301,11 @@ def scenario_from_dict(data: dict[str, Any], *, name: str = "scenario", source: 
     settle = data.get("settle_s")
     if settle is not None:
         settle = _num(data, "settle_s", file, "")
-        if settle < 0:
-            raise ConfigError(f"{file}: settle_s: must be >= 0, got {settle}")
+        if not 0 <= settle <= MAX_SETTLE_S:
+            raise ConfigError(f"{file}: settle_s: must be in [0, {MAX_SETTLE_S:g}] s, got {settle}")
     t0 = _num(data, "t0_s", file, "", DEFAULT_T0_S)
+    if t0 < 0:  # a candump log's timestamps are seconds since the epoch, never negative
+        raise ConfigError(f"{file}: t0_s: must be >= 0, got {t0}")
 
     speed_profile = None
     if "speed_profile" in data:

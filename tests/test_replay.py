@@ -232,9 +232,9 @@ def test_missing_log_is_one_line_error(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("flags", "message"),
     [
-        (["--out", "{log}"], "is the log this replay reads"),
-        (["--log-out", "{log}"], "is the log this replay reads"),
-        (["--truth", "{truth}", "--out", "{truth}"], "is --truth this replay reads"),
+        (["--out", "{log}"], "is the log, which this command reads"),
+        (["--log-out", "{log}"], "is the log, which this command reads"),
+        (["--truth", "{truth}", "--out", "{truth}"], "is --truth, which this command reads"),
         (["--out", "{dir}"], "is a directory"),
         (["--out", "{tmp}/a.csv", "--log-out", "{tmp}/a.csv"], "also given to --out"),
         (["--log-out", "{tmp}/out.xyz"], "not a log format python-can writes"),

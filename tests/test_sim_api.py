@@ -167,6 +167,24 @@ def test_record_writes_candump_log_readable_by_python_can(tmp_path):
     assert truth_path.read_text().startswith("t,mu_fl,fx_fl")
 
 
+def test_record_refuses_outputs_it_cannot_write_before_simulating(tmp_path, capsys):
+    """--log naming the scenario file, a directory, or a format python-can cannot write: one line, exit 2, the
+    scenario file untouched; and a scenario whose settle_s would not fit in memory is refused."""
+    from sim_bridge.cli import main
+
+    sc_path = tmp_path / "s.toml"
+    text = "duration_s = 0.3\nspeed_m_s = 12.0\n[steering]\ntype = 'constant'\nvalue = -2.0\n[mu]\nall = 0.7\n"
+    sc_path.write_text(text)
+    for log, word in ((sc_path, "is the scenario"), (tmp_path, "is a directory"), (tmp_path / "x.xyz", "not a log")):
+        assert main(["record", str(sc_path), "--log", str(log), "-q"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert word in err and len(err.splitlines()) == 1
+    assert sc_path.read_text() == text
+    sc_path.write_text("settle_s = 1e9\n" + text)
+    assert main(["record", str(sc_path), "--log", str(tmp_path / "x.log"), "-q"]) == 2
+    assert "settle_s: must be in [0, 600]" in capsys.readouterr().err
+
+
 def test_scenario_from_dict_roundtrip():
     sc = scenario_from_dict(
         {"duration_s": 2.0, "speed_m_s": 15.0, "mu": {"all": 0.6, "fl": [[0.0, 0.6], [1.0, 0.4]]}}, name="x"

@@ -529,6 +529,10 @@ def run(args: argparse.Namespace) -> int:
     names = list(args.scenarios) if args.only else [*PAPER_SCENARIOS, *(s for s in args.scenarios)]
     if not names and not args.generalisation:
         raise TrfcdError("no scenario to evaluate")
+    if args.plots:  # before the scenarios run, not after
+        from trfcd.io.outputs import check_output_paths
+
+        check_output_paths({}, {"--plots": args.plots}, folders=("--plots",))
     t0 = time.perf_counter()
     report, runs, card = evaluate(
         names,

@@ -38,7 +38,7 @@ from trfcd.estimation.types import WHEELS, Estimate, Sample, Status
 from trfcd.io.codec import sample_from_values, values_from_sample
 from trfcd.io.cycles import CycleAssembler
 from trfcd.io.health import Health
-from trfcd.io.outputs import CandumpWriter, CanOutput, CsvWriter, EstimateRecorder
+from trfcd.io.outputs import CandumpWriter, CanOutput, CsvWriter, EstimateRecorder, check_output_paths
 from trfcd.io.pipeline import Components, Pipeline, build_components
 
 log = logging.getLogger("trfcd.replay")
@@ -106,7 +106,7 @@ def iter_log(path: str | Path, stats: LogStats | None = None) -> Iterator[can.Me
     path = Path(path)
     stats = stats if stats is not None else LogStats()
     if not path.is_file():
-        raise TrfcdError(f"{path}: log file not found")
+        raise TrfcdError(f"{path}: {'is a directory, not a log file' if path.is_dir() else 'log file not found'}")
     if _is_candump(path):
         opener = gzip.open if path.suffix.lower() == ".gz" else open
         fh = opener(path, "rt", encoding="ascii", errors="replace")
@@ -183,7 +183,7 @@ def replay(
     the work, benchmarks/profile_hotspots.py replay). The counters of both stages end in the result's health."""
     path = Path(path)
     if not path.is_file():
-        raise TrfcdError(f"{path}: log file not found")
+        raise TrfcdError(f"{path}: {'is a directory, not a log file' if path.is_dir() else 'log file not found'}")
     if reader_process is None:
         reader_process = reader_process_default()
     health = Health()
@@ -397,50 +397,15 @@ async def play_realtime(path: str, bus: can.BusABC) -> tuple[int, LogStats]:
     return sent, stats
 
 
-PLOT_SUFFIXES = (".png", ".pdf", ".svg")
-
-
-def check_paths(log_path: str | Path, truth: str | Path | None, outputs: dict[str, str | Path | None]) -> None:
-    """Before any work: each output (flag -> path) is a writable kind of file that is neither an input nor another
-    output; TrfcdError with one line otherwise (a replay must never write over the log it reads)."""
-    from can.io.logger import MESSAGE_WRITERS
-
-    inputs = {"the log": Path(log_path), "--truth": Path(truth) if truth else None}
-    seen: dict[Path, str] = {}
-    for flag, value in outputs.items():
-        if not value:
-            continue
-        path = Path(value)
-        if path.is_dir():
-            raise TrfcdError(f"{flag} {path}: is a directory")
-        for what, other in inputs.items():
-            if other is not None and other.exists() and path.exists() and path.samefile(other):
-                raise TrfcdError(f"{flag} {path}: is {what} this replay reads; name another file")
-        key = path.absolute()
-        if key in seen:
-            raise TrfcdError(f"{flag} {path}: also given to {seen[key]}")
-        seen[key] = flag
-        suffixes = [x.lower() for x in path.suffixes]
-        if suffixes and suffixes[-1] == ".gz":
-            suffixes = suffixes[:-1]
-        if flag == "--log-out" and (not suffixes or suffixes[-1] not in MESSAGE_WRITERS):
-            raise TrfcdError(
-                f"{flag} {path}: not a log format python-can writes ({', '.join(sorted(MESSAGE_WRITERS))})"
-            )
-        if flag == "--plot" and path.suffix.lower() not in PLOT_SUFFIXES:
-            raise TrfcdError(f"{flag} {path}: the plot is written as {', '.join(PLOT_SUFFIXES)}")
-        try:  # the writers would create it too, after the whole replay
-            path.absolute().parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise TrfcdError(f"{flag} {path}: cannot create its folder: {exc.strerror or exc}") from None
-        if not os.access(path.absolute().parent, os.W_OK):
-            raise TrfcdError(f"{flag} {path}: its folder is not writable")
-    if truth and not Path(truth).is_file():
-        raise TrfcdError(f"--truth {truth}: file not found")
-
-
 def run(args: argparse.Namespace) -> int:
-    check_paths(args.log, args.truth, {"--out": args.out, "--log-out": args.log_out, "--plot": args.plot})
+    check_output_paths(
+        {"the log": args.log, "--truth": args.truth},
+        {"--out": args.out, "--log-out": args.log_out, "--plot": args.plot},
+        logs=("--log-out",),
+        plots=("--plot",),
+    )
+    if args.truth and not Path(args.truth).is_file():
+        raise TrfcdError(f"--truth {args.truth}: file not found")
     if args.realtime:
         from trfcd.io.bus import open_bus
 

@@ -195,3 +195,60 @@ class MqttSink:
 
     def close(self) -> None:
         pass
+
+
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def check_output_paths(
+    inputs: dict[str, str | Path | None],
+    outputs: dict[str, str | Path | None],
+    *,
+    logs: tuple[str, ...] = (),
+    plots: tuple[str, ...] = (),
+    folders: tuple[str, ...] = (),
+) -> None:
+    """Before a command's work: each output (flag -> path) is a writable file that is neither one of its inputs
+    (what -> path) nor another output, of a kind it can be written as (`logs`: a format python-can writes; `plots`:
+    PLOT_SUFFIXES; `folders`: a directory, created). TrfcdError with one line otherwise: a command must never
+    write over what it reads, nor fail on its output after all its work. Creates the outputs' folders."""
+    import os
+
+    from can.io.logger import MESSAGE_WRITERS
+
+    from trfcd.errors import TrfcdError
+
+    seen: dict[Path, str] = {}
+    for flag, value in outputs.items():
+        if not value:
+            continue
+        path = Path(value)
+        if flag in folders:
+            if path.exists() and not path.is_dir():
+                raise TrfcdError(f"{flag} {path}: exists and is not a directory")
+            folder = path
+        else:
+            if path.is_dir():
+                raise TrfcdError(f"{flag} {path}: is a directory")
+            for what, other in inputs.items():
+                if other and Path(other).exists() and path.exists() and path.samefile(other):
+                    raise TrfcdError(f"{flag} {path}: is {what}, which this command reads; name another file")
+            suffixes = [x.lower() for x in path.suffixes]
+            if suffixes and suffixes[-1] == ".gz":
+                suffixes = suffixes[:-1]
+            if flag in logs and (not suffixes or suffixes[-1] not in MESSAGE_WRITERS):
+                known = ", ".join(sorted(MESSAGE_WRITERS))
+                raise TrfcdError(f"{flag} {path}: not a log format python-can writes ({known})")
+            if flag in plots and path.suffix.lower() not in PLOT_SUFFIXES:
+                raise TrfcdError(f"{flag} {path}: the plot is written as {', '.join(PLOT_SUFFIXES)}")
+            folder = path.absolute().parent
+        key = path.absolute()
+        if key in seen:
+            raise TrfcdError(f"{flag} {path}: also given to {seen[key]}")
+        seen[key] = flag
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise TrfcdError(f"{flag} {path}: cannot create {folder}: {exc.strerror or exc}") from None
+        if not os.access(folder, os.W_OK):
+            raise TrfcdError(f"{flag} {path}: {folder} is not writable")
