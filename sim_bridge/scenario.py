@@ -153,7 +153,10 @@ class SensorParams:
     def validate(self) -> list[tuple[str, str]]:
         bad = ["accel_bias_tau_s", "gyro_bias_tau_s", "gnss_velocity_tau_s", "attitude_error_tau_s"]
         bad.append("encoder_counts_per_rev")
-        return [(n, f"must be > 0, got {getattr(self, n)!r}") for n in bad if not getattr(self, n) > 0]
+        out = [(n, f"must be > 0, got {getattr(self, n)!r}") for n in bad if not getattr(self, n) > 0]
+        # every other field is a standard deviation (or a density of one)
+        sigmas = [f.name for f in dataclasses.fields(self) if f.name not in bad]
+        return out + [(n, f"must be >= 0, got {getattr(self, n)!r}") for n in sigmas if getattr(self, n) < 0]
 
 
 MuSchedule = tuple[tuple[float, float], ...]
