@@ -146,6 +146,24 @@ def test_payload_shape():
     json.dumps(p, allow_nan=False)  # strict JSON: no NaN
 
 
+def test_health_goes_out_at_health_rate_hz():
+    """The sink offers the health counters whenever they are due, so health_rate_hz above 2 Hz is kept (it used to
+    offer them every 50th estimate: 2 Hz at 100 Hz at most)."""
+    from trfcd.io.health import Health
+    from trfcd.io.outputs import MqttSink
+
+    pub = MqttPublisher(settings_for("mqtt://127.0.0.1:1", queue_size=10_000, rate_hz=100, health_rate_hz=10))
+    sink = MqttSink(pub, Health())
+    t0 = time.monotonic()
+    k = 0
+    while time.monotonic() - t0 < 1.0:
+        sink.on_estimate(make_estimate(1700000000.0 + k * 0.01), None)
+        k += 1
+        time.sleep(0.01)
+    n_health = sum(1 for topic, _ in pub._queue if topic == pub.topic_health)
+    assert 8 <= n_health <= 11  # 10 Hz over 1 s of wall clock
+
+
 async def test_queue_bounded_drop_oldest_without_broker():
     # nothing listens on this port: submit must still be instant and bounded
     from tests.conftest import free_port

@@ -34,7 +34,9 @@ def _build_parser(command: str) -> argparse.ArgumentParser:
     module_name, help_text = COMMANDS[command]
     prog = "trfcd" if command == "run" else f"trfcd {command}"
     parser = argparse.ArgumentParser(prog=prog, description=help_text)
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="debug log output (-vv: the MQTT client's packets too)"
+    )
     module = importlib.import_module(module_name)
     module.add_arguments(parser)
     return parser

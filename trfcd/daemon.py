@@ -330,6 +330,9 @@ class Daemon:
             waiting = reader is not None and bool(reader.queue)  # frames received, not yet consumed: not silent
             if last_ts is not None and silent >= self.silent_timeout_s and not waiting:
                 self.pipeline.tick(last_ts + silent)
+            if self.mqtt is not None and self.mqtt.health_due():  # at health_rate_hz, on a silent bus too
+                self.health.mqtt = self.mqtt.counters()
+                self.mqtt.submit_health(self.health.as_dict())
             if self.can_out is not None and now - self._last_status_wall >= STATUS_FALLBACK_S:
                 # no cycle sent a status frame (due every 100 ms): a bus silent since start-up, or the bus is down
                 state = DaemonState.DEGRADED if self.link.down or last_ts is None else self.health.state

@@ -64,4 +64,5 @@ def setup_logging(verbosity: int = 0, level: str | None = None) -> None:
     root.addHandler(handler)
     root.setLevel(level.upper())
     # the MQTT client library logs every packet at DEBUG; keep it quiet unless asked for explicitly
-    logging.getLogger("trfcd.io.mqtt.paho").setLevel(logging.WARNING if verbosity < 2 else logging.DEBUG)
+    # (and not its per-attempt socket errors either: trfcd.io.mqtt logs a lost or refused broker once, with the cause)
+    logging.getLogger("trfcd.io.mqtt.paho").setLevel(logging.CRITICAL if verbosity < 2 else logging.DEBUG)

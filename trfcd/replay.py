@@ -21,6 +21,7 @@ import multiprocessing
 import os
 import re
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -378,10 +379,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bitrate", type=positive_int, default=None, help="with --realtime: bit/s")
 
 
-def _play(path: str, bus: can.BusABC, stats: LogStats) -> int:
-    """Send the log's frames paced by their timestamps (python-can MessageSync); runs in a worker thread."""
+def _play(path: str, bus: can.BusABC, stats: LogStats, stop: threading.Event | None = None) -> int:
+    """Send the log's frames paced by their timestamps (python-can MessageSync); runs in a worker thread, and
+    ends at the next frame once `stop` is set."""
     sent = 0
     for msg in can.MessageSync(iter_log(path, stats), timestamps=True, skip=1.0):
+        if stop is not None and stop.is_set():
+            break
         try:
             bus.send(msg, timeout=0.05)
             sent += 1
@@ -391,9 +395,14 @@ def _play(path: str, bus: can.BusABC, stats: LogStats) -> int:
 
 
 async def play_realtime(path: str, bus: can.BusABC) -> tuple[int, LogStats]:
-    """Play a log onto `bus` in real time without blocking the event loop."""
+    """Play a log onto `bus` in real time without blocking the event loop. Cancelled (Ctrl-C), the worker thread
+    stops at its next frame instead of playing the log to its end."""
     stats = LogStats()
-    sent = await asyncio.to_thread(_play, path, bus, stats)
+    stop = threading.Event()
+    try:
+        sent = await asyncio.to_thread(_play, path, bus, stats, stop)
+    finally:
+        stop.set()
     return sent, stats
 
 

@@ -289,6 +289,10 @@ class MqttPublisher:
         self._put(self.topic_mu, json.dumps(estimate_payload(est), separators=(",", ":")).encode())
         return True
 
+    def health_due(self) -> bool:
+        """Whether health counters would go out now (health_rate_hz of wall clock)."""
+        return time.monotonic() - self._last_health_mono >= self._health_period_s
+
     def submit_health(self, counters: Mapping[str, Any], *, force: bool = False) -> bool:
         """Queue the health counters, at most health_rate_hz per second of wall clock; True if queued."""
         now = time.monotonic()
@@ -340,9 +344,12 @@ class MqttPublisher:
         try:
             await asyncio.wait_for(asyncio.shield(self._task), timeout_s)
         except (TimeoutError, asyncio.CancelledError):
-            log.warning(
-                "MQTT: clean stop did not finish within %.1f s; the broker will publish the last will", timeout_s
-            )
+            if self.connected:
+                log.warning(
+                    "MQTT: clean stop did not finish within %.1f s; the broker will publish the last will", timeout_s
+                )
+            else:  # never connected (or lost): there is no session, so no will either
+                log.warning("MQTT: stopped while not connected to the broker; nothing more was sent")
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await self._task

@@ -185,12 +185,10 @@ class MqttSink:
     def __init__(self, publisher: Any, health: Health) -> None:
         self.publisher = publisher
         self.health = health
-        self._n = 0
 
     def on_estimate(self, est: Estimate, sample: Sample) -> None:
         self.publisher.submit(est)
-        self._n += 1
-        if self._n % 50 == 1:  # the publisher rate-limits health itself; don't build the dict every cycle
+        if self.publisher.health_due():  # (the dict is built only when it goes out, at health_rate_hz)
             self.publisher.submit_health(self.health.as_dict())
 
     def close(self) -> None:
