@@ -20,16 +20,20 @@ simulator's t0, so the times match its truth CSV).
 
 Gating like a production ECU: an input silent for more than ``stale_periods`` of its DBC periods (it missed that
 many frames: with 3 and 10 ms, the third missed cycle is stale) sets its Input bit in the Sample's stale mask; its
-last value is held. A frame whose value is NaN or out of the DBC range, with a wrong DLC, a CAN FD frame (the contract is classic
-CAN), a duplicate (the same bytes as its message's last frame, less than a quarter period after it: a gateway or
-a log that repeats a frame), or whose rolling counter repeats (a frozen sender) is rejected: counted by cause,
-logged once then rate-limited, and otherwise ignored (it neither refreshes the input nor opens or closes a cycle,
-so junk between good frames changes nothing). A counter that skips (lost frames) is counted but the value is
-used. Unknown IDs, error and remote frames are counted. Bus timestamps that jump backwards by more than
-``REORDER_S`` or forwards by more than ``max_gap_s`` (or than the ``max_forward_s`` the live daemon gives from the
-wall clock) are counted and re-based, so the cycle grid continues. A smaller step back is a reordering: the bus
-clock is held where it was, and the frame is placed by its own timestamp among its message's frames, so one late
-frame does not shift the others.
+last value is held. A frame is rejected if its value is NaN or out of the DBC range, its DLC is wrong, it is a CAN
+FD frame (the contract is classic CAN), it is a duplicate (its message's last bytes again within a quarter period,
+while that frame is still in the cycle being assembled: a gateway or a log that repeats a frame), or its rolling
+counter repeats (a frozen sender). A rejected frame is counted by cause, logged once then rate-limited, and
+otherwise ignored: it neither refreshes the input nor opens or closes a cycle, so junk between good frames
+changes nothing. A counter that skips (lost frames) is counted but the value is used. Unknown IDs, error and
+remote frames are counted.
+
+Bus time: a frame stamped more than ``REORDER_S`` behind the bus clock or ``CONFIRM_GAP_S`` ahead of it is held
+until the next frame. Stamped near it, that one confirms the step: a clock jump, re-based and counted when beyond
+``REORDER_S`` back or ``max_gap_s`` forward (live: the ``max_forward_s`` the daemon gives from the wall clock), or
+else a silence, filled with cycles. Otherwise the held frame was stamped wrongly on its own, and is counted and
+dropped. A smaller step back is a reordering: the bus clock holds, and the frame is placed by its own timestamp
+among its message's frames, so one late frame does not shift the others.
 """
 
 from __future__ import annotations
@@ -106,6 +110,9 @@ class CycleAssembler:
         # a frame off the bus clock, held until the next frame says whether the clock moved (i, values, raw
         # timestamp, max_forward_s)
         self._held: tuple[int, dict[int, float], float, float | None] | None = None
+        # the next frame confirms a step if stamped this near the frame held (the slowest message's period more, so
+        # that a bus left with only slow messages is not taken for a run of outliers)
+        self._confirm_s = CONFIRM_S + max(self._periods, default=0.0)
 
     # ------------------------------------------------------------------ public
 
@@ -177,11 +184,10 @@ class CycleAssembler:
         out: list[Sample] = []
         if self._last_ts is not None:
             dt = raw_ts - self._offset - self._last_ts
-            ahead = self.max_gap_s if max_forward_s is None else min(self.max_gap_s, max_forward_s)
             held = self._held
-            if dt < -REORDER_S or dt > min(ahead, CONFIRM_GAP_S):
+            if dt < -REORDER_S or dt > min(self._ahead(max_forward_s), CONFIRM_GAP_S):
                 # a jump of the clock, or the end of a silence, or one frame stamped wrongly: the next frame tells
-                if held is None or abs(raw_ts - held[2]) > CONFIRM_S:
+                if held is None or abs(raw_ts - held[2]) > self._confirm_s:
                     if held is not None:
                         self._outlier(held)
                     self._held = (i, values, raw_ts, max_forward_s)
@@ -193,6 +199,10 @@ class CycleAssembler:
                 self._outlier(held)
         self._place(i, values, raw_ts, max_forward_s, out)
         return out
+
+    def _ahead(self, max_forward_s: float | None) -> float:
+        """How far ahead of the bus clock a frame may be stamped before it is a clock jump, s."""
+        return self.max_gap_s if max_forward_s is None else min(self.max_gap_s, max_forward_s)
 
     def _outlier(self, held: tuple[int, dict[int, float], float, float | None]) -> None:
         i, _, raw_ts, _ = held
@@ -213,8 +223,7 @@ class CycleAssembler:
         late = False
         if self._last_ts is not None:
             dt = ts - self._last_ts
-            ahead = self.max_gap_s if max_forward_s is None else min(self.max_gap_s, max_forward_s)
-            if dt < -REORDER_S or dt > ahead:
+            if dt < -REORDER_S or dt > self._ahead(max_forward_s):
                 direction = "backward" if dt < 0 else "forward"
                 health.time_jumps[direction] += 1
                 self.rate_log(f"time_{direction}", "bus time jumped %+.3f s; re-based", dt)

@@ -8,12 +8,14 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import IO, Any, Protocol
 
 import can
 
+from trfcd.errors import TrfcdError
 from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, WHEELS, Estimate, Sample, Status
 from trfcd.io.codec import OutputEncoder
 from trfcd.io.health import DaemonState, Health
@@ -210,11 +212,7 @@ def check_output_paths(
     (what -> path) nor another output, of a kind it can be written as (`logs`: a format python-can writes; `plots`:
     PLOT_SUFFIXES; `folders`: a directory, created). TrfcdError with one line otherwise: a command must never
     write over what it reads, nor fail on its output after all its work. Creates the outputs' folders."""
-    import os
-
     from can.io.logger import MESSAGE_WRITERS
-
-    from trfcd.errors import TrfcdError
 
     seen: dict[Path, str] = {}
     for flag, value in outputs.items():
