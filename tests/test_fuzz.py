@@ -69,15 +69,24 @@ def test_fuzzed_frames_are_counted_by_cause_and_never_raise(frames):
     expected: dict[str, int] = {}
     last_counter = {0x100: 2, 0x101: 2, 0x102: 2, 0x120: 2}  # FrameGen's counters after 3 cycles
     ts = T0 + 0.03
+    top = ts
+    last_data: dict[int, bytes] = {}
     for frame_id, dlc, payload, kind, step in frames:
-        ts += step
+        # within REORDER_S of the latest stamp: a reordering, never a held clock step (tested in test_cycles)
+        ts = max(ts + step, top - 0.09)
+        top = max(top, ts)
+        data = payload[:dlc]
+        if kind == "data" and data and last_data.get(frame_id) == data:
+            data = data[:-1] + bytes([data[-1] ^ 1])  # no exact repeat: duplicates are tested in test_cycles
+        if kind == "data":
+            last_data[frame_id] = data
         if kind == "error":
             msg = can.Message(timestamp=ts, is_error_frame=True, arbitration_id=frame_id)
         elif kind == "remote":
             msg = can.Message(timestamp=ts, is_remote_frame=True, arbitration_id=frame_id, dlc=dlc,
                               is_extended_id=False)  # fmt: skip
         else:
-            msg = can.Message(timestamp=ts, arbitration_id=frame_id, data=payload[:dlc], is_extended_id=False)
+            msg = can.Message(timestamp=ts, arbitration_id=frame_id, data=data, is_extended_id=False)
         cause = _expected_cause(msg, last_counter)
         if cause:
             expected[cause] = expected.get(cause, 0) + 1

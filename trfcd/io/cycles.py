@@ -146,6 +146,12 @@ class CycleAssembler:
         if not math.isfinite(raw_ts):
             self._bad("timestamp", "non-finite timestamp on %s", self._names[i])
             return []
+        # an unusable frame is counted and then ignored: it neither opens nor closes a cycle, nor moves the clock
+        try:
+            _, values, counter = self.decoder.decode(msg)
+        except DecodeError as exc:
+            self._bad(exc.cause, "%s", exc)
+            return []
         data = bytes(msg.data)
         # a duplicate: the same bytes again, soon, and its message's last frame is in the cycle being assembled (or
         # the one just closed). In a burst of cycles after a stall the next frame is a cycle later than that.
@@ -164,12 +170,6 @@ class CycleAssembler:
             return []
         self._last_data[i] = data
         self._last_raw_ts[i] = raw_ts
-        # an unusable frame is counted and then ignored: it neither opens nor closes a cycle, nor moves the clock
-        try:
-            _, values, counter = self.decoder.decode(msg)
-        except DecodeError as exc:
-            self._bad(exc.cause, "%s", exc)
-            return []
         if counter is not None and self.check_counters:
             prev = self._last_counter[i]
             self._last_counter[i] = counter
