@@ -224,3 +224,13 @@ def test_the_status_line_names_an_unreachable_mqtt_broker():
     h.mqtt = {"mqtt_connected": False, "mqtt_connect_failures": 4, "mqtt_queue_drops": 12}
     assert "MQTT not connected (4 failed connects, 12 dropped)" in h.summary()
     assert h.as_dict()["mqtt_connect_failures"] == 4
+
+
+async def test_a_bus_silent_since_start_up_gets_the_status_frame_at_its_dbc_period():
+    """No input at all: TRFC_Status still goes out, DEGRADED with every input faulted, first after the fallback's
+    0.25 s and then every 100 ms (its GenMsgCycleTime), not every 0.25 s."""
+    run = await run_live([], tail_s=1.25)
+    status = [m for m in run.frames if m.arbitration_id == 0x310]
+    decoded = [DB.decode_message(0x310, m.data, decode_choices=False) for m in status]
+    assert 7 <= len(status) <= 13  # 1.25 s: at 0.25 s, then about every 0.1 s (the stop sends one more)
+    assert all(d["input_faults"] == 0x7F for d in decoded[:-1])

@@ -98,8 +98,9 @@ def test_mapping_to_missing_signal_names_the_key(tmp_path):
     (tmp_path / "other_car.dbc").write_text((DATA / "other_car.dbc").read_text())
     f = tmp_path / "c.toml"
     f.write_text(text)
-    with pytest.raises(ConfigError, match=r"inputs\.mapping\.r: signal 'Yaw_Rate'"):
+    with pytest.raises(ConfigError, match=r"inputs\.mapping\.r: signal 'Yaw_Rate'") as e:
         build_components(load_config(f), config_file=f, estimator=object())
+    assert str(e.value).startswith(f"{f}: ")  # the line names the config file the key is in
     # without a mapping, trfcd's names are looked up in the car's DBC and are missing there
     g = tmp_path / "d.toml"
     g.write_text('[inputs]\ndbc = "other_car.dbc"\n')

@@ -339,7 +339,8 @@ class Daemon:
                 if last_ts is None:
                     self.health.input_faults = 0x7F
                 self._transmit([self.can_out.status_frame(time.time(), state=state)])
-                self._last_status_wall = now
+                # while no cycle sends one, the next goes out at the DBC's period, not after the fallback's wait
+                self._last_status_wall = now - STATUS_FALLBACK_S + self.components.encoder.status_period_s
             if wd_interval is not None and now >= next_wd:
                 # from the loop itself: a blocked loop or a dead consumer stops it; a silent bus does not
                 if self._consumer_task is not None and not self._consumer_task.done():

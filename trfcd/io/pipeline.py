@@ -26,7 +26,7 @@ import can
 import numpy as np
 
 from trfcd.config import DEFAULT_DBC_FILE, Config, resolve_path
-from trfcd.errors import TrfcdError
+from trfcd.errors import ConfigError, TrfcdError
 from trfcd.estimation.types import Estimate, Sample, Status
 from trfcd.io.codec import InputDecoder, OutputEncoder, load_dbc
 from trfcd.io.cycles import CycleAssembler
@@ -204,7 +204,12 @@ def build_components(
     in_path = Path(dbc) if dbc else resolve_path(cfg.inputs.dbc, DEFAULT_DBC_FILE, base)
     out_path = resolve_path(cfg.outputs.dbc, DEFAULT_DBC_FILE, base)
     in_db = load_dbc(in_path)
-    decoder = InputDecoder(in_db, cfg.inputs.mapping, dbc_name=str(in_path))
+    try:
+        decoder = InputDecoder(in_db, cfg.inputs.mapping, dbc_name=str(in_path))
+    except ConfigError as exc:  # a mapping problem: the key is in the config file, so name it first
+        if config_file is None or str(exc).startswith(str(config_file)):
+            raise
+        raise ConfigError(f"{config_file}: {exc}") from None
     encoder = OutputEncoder(in_db if out_path == in_path else load_dbc(out_path))
     if estimator is None:
         try:
