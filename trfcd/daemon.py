@@ -42,7 +42,10 @@ from trfcd.io.pipeline import Components, Pipeline, build_components
 log = logging.getLogger("trfcd.daemon")
 
 STATUS_EVERY_S = 15.0  # STATUS= and the INFO summary line
-FORWARD_MARGIN_S = 0.5  # bus time may run this far ahead of the wall clock between two frames (see _consume)
+# between two frames, bus time may run ahead by FORWARD_RATE times the wall time plus FORWARD_MARGIN_S before it is a
+# clock jump (see _consume): a log played onto the bus faster than real time is not one
+FORWARD_RATE = 10.0
+FORWARD_MARGIN_S = 0.5
 SILENT_TIMEOUT_S = 0.05  # wall time without any frame before the timer closes cycles on bus-time estimates
 TIMER_PERIOD_S = 0.01
 STATUS_FALLBACK_S = 0.25  # send TRFC_Status from the timer when no cycle sent one for this long
@@ -290,9 +293,10 @@ class Daemon:
             while queue:
                 msg, t_in = queue.popleft()
                 self._last_frame_wall = time.monotonic()
-                # a frame stamped further ahead of the last one than the wall clock moved between their receptions
-                # is a clock jump (re-based, counted), not a silence to fill with cycles: the timer fills those
-                max_forward_s = None if last_t_in is None else t_in - last_t_in + FORWARD_MARGIN_S
+                # a frame stamped much further ahead of the last one than the wall clock moved between their
+                # receptions is a clock jump (re-based, counted), not a silence to fill with cycles: the timer fills
+                # those
+                max_forward_s = None if last_t_in is None else FORWARD_RATE * (t_in - last_t_in) + FORWARD_MARGIN_S
                 last_t_in = t_in
                 if pipeline.feed(msg, max_forward_s):
                     lat_us = (time.perf_counter() - t_in) * 1e6
