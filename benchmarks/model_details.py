@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-# name -> (the data sheet's section, field, value): the simulated car's change
-DETAILS: dict[str, tuple[str, str, float]] = {
-    "nominal": ("tire", "relaxation_length_lat_m", 0.45),
+# name -> (the data sheet's section, field, value): the simulated car's change (None: the data sheet's car)
+DETAILS: dict[str, tuple[str, str, float] | None] = {
+    "nominal": None,
     "relax_0.05": ("tire", "relaxation_length_lat_m", 0.05),
     "relax_0.25": ("tire", "relaxation_length_lat_m", 0.25),
     "relax_0.65": ("tire", "relaxation_length_lat_m", 0.65),
@@ -37,7 +37,10 @@ def _car(detail: str) -> Any:
     from trfcd.params import load_vehicle
 
     v = load_vehicle()
-    section, field, value = DETAILS[detail]
+    change = DETAILS[detail]
+    if change is None:
+        return v
+    section, field, value = change
     if field == "unsprung_mass":
         w = dataclasses.replace(
             v.wheel,

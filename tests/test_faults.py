@@ -221,7 +221,7 @@ async def test_a_bus_that_stays_down_is_logged_once_and_shown_in_the_status_line
 def test_the_status_line_names_an_unreachable_mqtt_broker():
     h = Health()
     assert "MQTT" not in h.summary()  # MQTT off
-    h.mqtt = {"mqtt_connected": False, "mqtt_connect_failures": 4, "mqtt_queue_drops": 12}
+    h.mqtt_counters = lambda: {"mqtt_connected": False, "mqtt_connect_failures": 4, "mqtt_queue_drops": 12}
     assert "MQTT not connected (4 failed connects, 12 dropped)" in h.summary()
     assert h.as_dict()["mqtt_connect_failures"] == 4
 

@@ -206,6 +206,7 @@ class Daemon:
         settings = MqttSettings.resolve(self.cfg.mqtt, self.mqtt_url, config_file=self.config_file)
         if settings is not None:
             self.mqtt = MqttPublisher(settings)
+            self.health.mqtt_counters = self.mqtt.counters
             self.mqtt.start()
             log.info("MQTT publishing to %s", settings.broker)
 
@@ -335,7 +336,6 @@ class Daemon:
             if last_ts is not None and silent >= self.silent_timeout_s and not waiting:
                 self.pipeline.tick(last_ts + silent)
             if self.mqtt is not None and self.mqtt.health_due():  # at health_rate_hz, on a silent bus too
-                self.health.mqtt = self.mqtt.counters()
                 self.mqtt.submit_health(self.health.as_dict())
             if self.can_out is not None and now - self._last_status_wall >= STATUS_FALLBACK_S:
                 # no cycle sent a status frame (due every 100 ms): a bus silent since start-up, or the bus is down
@@ -351,8 +351,6 @@ class Daemon:
                     notifier.watchdog()
                 next_wd = now + wd_interval
             if now >= next_status:
-                if self.mqtt is not None:
-                    self.health.mqtt = self.mqtt.counters()
                 summary = self.health.summary()
                 notifier.status(summary)
                 log.info("%s", summary)
@@ -382,7 +380,6 @@ class Daemon:
             with contextlib.suppress(Exception):
                 self.mqtt.submit_health(health.as_dict(), force=True)
                 await self.mqtt.stop(timeout_s=0.5)
-            health.mqtt = self.mqtt.counters()
         if self.link is not None:
             await self.link.close()
         log.info("stopped: %s", health.summary())

@@ -95,6 +95,12 @@ class _ValidCandumpLines(io.TextIOBase):
         super().close()
 
 
+def _check_log(path: Path) -> None:
+    """TrfcdError with one line unless `path` is a file to read."""
+    if not path.is_file():
+        raise TrfcdError(f"{path}: {'is a directory, not a log file' if path.is_dir() else 'log file not found'}")
+
+
 def _is_candump(path: Path) -> bool:
     suffixes = [s.lower() for s in path.suffixes]
     if suffixes and suffixes[-1] == ".gz":
@@ -106,8 +112,7 @@ def iter_log(path: str | Path, stats: LogStats | None = None) -> Iterator[can.Me
     """Frames of a log file, in file order. candump logs skip broken lines; other formats use can.LogReader."""
     path = Path(path)
     stats = stats if stats is not None else LogStats()
-    if not path.is_file():
-        raise TrfcdError(f"{path}: {'is a directory, not a log file' if path.is_dir() else 'log file not found'}")
+    _check_log(path)
     if _is_candump(path):
         opener = gzip.open if path.suffix.lower() == ".gz" else open
         fh = opener(path, "rt", encoding="ascii", errors="replace")
@@ -183,8 +188,7 @@ def replay(
     replay runs at the pace of the estimator alone (trfcd bench's replay figure; the reading is about a quarter of
     the work, benchmarks/profile_hotspots.py replay). The counters of both stages end in the result's health."""
     path = Path(path)
-    if not path.is_file():
-        raise TrfcdError(f"{path}: {'is a directory, not a log file' if path.is_dir() else 'log file not found'}")
+    _check_log(path)
     if reader_process is None:
         reader_process = reader_process_default()
     health = Health()
@@ -418,8 +422,7 @@ def run(args: argparse.Namespace) -> int:
     if args.realtime:
         from trfcd.io.bus import open_bus
 
-        if not Path(args.log).is_file():
-            raise TrfcdError(f"{args.log}: log file not found")
+        _check_log(Path(args.log))
         bus = open_bus(args.interface or "", args.channel or "", args.bitrate or 0)
         try:
             t0 = time.perf_counter()

@@ -9,6 +9,7 @@ import enum
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,9 +89,9 @@ class Health:
     state: DaemonState = DaemonState.STARTING
     model_id: int = 0
     bus_down: bool = False  # the CAN bus failed and is being reopened
-    # the MQTT publisher's counters (mqtt_connected, ...), when MQTT is on: shown here, since its own health topic
-    # cannot reach a broker that is down
-    mqtt: dict[str, Any] = field(default_factory=dict)
+    # the MQTT publisher's counters (MqttPublisher.counters: mqtt_connected, ...) when MQTT is on, read when the
+    # health is reported: shown here, since its own health topic cannot reach a broker that is down
+    mqtt_counters: Callable[[], Mapping[str, Any]] | None = None
     started_monotonic: float = field(default_factory=time.monotonic)
 
     def count_bad(self, cause: str) -> None:
@@ -127,7 +128,7 @@ class Health:
             "tx_bus_down": self.tx_bus_down,
             "bus_down": self.bus_down,
             "last_cycle_us": round(self.last_cycle_us, 1),
-            **self.mqtt,
+            **(self.mqtt_counters() if self.mqtt_counters is not None else {}),
         }
 
     def summary(self) -> str:
@@ -139,8 +140,8 @@ class Health:
         )
         if self.bus_down:
             line += ", CAN bus down"
-        if self.mqtt:
-            m = self.mqtt
+        if self.mqtt_counters is not None:
+            m = self.mqtt_counters()
             line += (
                 f", MQTT {'connected' if m.get('mqtt_connected') else 'not connected'}"
                 f" ({m.get('mqtt_connect_failures', 0)} failed connects, {m.get('mqtt_queue_drops', 0)} dropped)"
