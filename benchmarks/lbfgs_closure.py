@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     torch = tr._setup_torch(0, args.threads)
+    tr._blas_threads(args.threads)  # FullBatchLoss runs in numpy, on its BLAS: the same thread count as torch's
     recipe = ds.DatasetRecipe(n_scenarios=args.scenarios)
     data = ds.build_dataset(recipe, progress=False, reuse_stale_cache=True)
     data = data.subset(~data.mirrored)

@@ -397,6 +397,42 @@ def test_full_batch_loss_equals_autograd():
     assert float(torch.max(torch.abs(ref_grads[0]))) > 1e-3  # a real gradient, not a vanishing one
 
 
+def test_full_batch_loss_float32_is_repeatable_and_leaves_its_inputs():
+    """In float32 (the shipped precision) the numpy closure gives the same bits on every call at a fixed BLAS thread
+    count (the training's determinism rests on it), agrees with float32 autograd to float32 rounding, and does not
+    write into the weights or the data it was given."""
+    torch = pytest.importorskip("torch")
+    gen = torch.Generator().manual_seed(3)
+    n, n_in, hidden = 5000, 30, 9
+    x = torch.randn(n, n_in, generator=gen)
+    y = torch.randn(n, generator=gen)
+    w = torch.rand(n, generator=gen) + 0.5
+    model = torch.nn.Sequential(torch.nn.Linear(n_in, hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, 1))
+    x0, w1_0 = x.clone(), model[0].weight.detach().clone()
+    limits = tr._blas_threads(2)
+    try:
+        fb = tr.FullBatchLoss(model, x, y, w, 1e-4)
+        first = float(fb())
+        grads = [p.grad.clone() for p in model.parameters()]
+        again = float(fb())
+        assert again == first
+        assert all(torch.equal(p.grad, g) for p, g in zip(model.parameters(), grads))
+    finally:
+        limits.restore_original_limits()
+    assert torch.equal(x, x0) and torch.equal(model[0].weight.detach(), w1_0)
+    assert all(p.grad.dtype == torch.float32 for p in model.parameters())
+    for p in model.parameters():
+        p.grad = None
+    out = model(x).squeeze(-1)
+    ref = torch.sum(w * (out - y) ** 2) / torch.sum(w) + 1e-4 * (
+        model[0].weight.pow(2).sum() + model[2].weight.pow(2).sum()
+    )
+    ref.backward()
+    assert abs(first - float(ref.detach())) < 1e-5 * abs(first)
+    for p, g in zip(model.parameters(), grads):
+        assert torch.max(torch.abs(p.grad - g)) < 1e-4 * torch.max(torch.abs(p.grad))
+
+
 @pytest.mark.parametrize("inputs", [PAPER, EXTENDED], ids=["paper", "extended"])
 @pytest.mark.parametrize("canonical", [False, True])
 def test_runtime_numpy_equals_torch(canonical, inputs):

@@ -169,39 +169,82 @@ def metrics(y: np.ndarray, yhat: np.ndarray) -> dict[str, float]:
 class FullBatchLoss:
     """The training loss (train_network's loss_fn) over the whole split, its gradient written to the parameters' .grad.
 
-    Hand-written rather than autograd: the L-BFGS closure is nearly all of the training time, and autograd keeps
-    and walks a separate (n, hidden) buffer for each op (addmm, tanh, the output layer, the residual). This does
-    the same arithmetic in place on one (n, hidden) buffer: 0.13-0.14 s per call against 0.19-0.20 s for 185k
-    windows x 202 inputs x 50 hidden on this machine, float64, 2 threads (benchmarks/lbfgs_closure.py). It equals autograd's loss and gradient to rounding
-    (tests/test_training.py).
+    Hand-written rather than autograd: the L-BFGS closure is nearly all of the training time. It works in place on
+    one (n, hidden) buffer, and in numpy rather than torch: on the AMD EPYC VM of stops 18-26 torch's MKL runs the
+    two big products on a generic code path (MKL keeps its AVX2/AVX-512 branches for Intel processors) and torch's
+    float32 tanh is five times numpy's. Measured at stop 26 on the recipe's 301,384 training windows x 202 inputs x
+    50 hidden, float32, 2 threads (benchmarks/lbfgs_closure.py): 0.35 s per call in torch, about 0.2 s here
+    (numpy's OpenBLAS picks its kernels by CPU feature). It equals autograd's loss and gradient to rounding
+    (tests/test_training.py). The BLAS thread count is the caller's (`blas_threads`): fixed, for determinism.
 
-    Model: Sequential(Linear(n_in, hidden), Tanh(), Linear(hidden, 1)); x (n, n_in), y (n,), w (n,) weights.
-    Loss: sum(w (out - y)^2) / sum(w) + weight_decay (|W1|^2 + |W2|^2), the biases not decayed.
+    Model: Sequential(Linear(n_in, hidden), Tanh(), Linear(hidden, 1)); x (n, n_in), y (n,), w (n,) weights
+    (torch tensors or numpy arrays, all of the parameters' dtype). Loss: sum(w (out - y)^2) / sum(w) +
+    weight_decay (|W1|^2 + |W2|^2), the biases not decayed; the loss's sums in float64.
     """
 
     def __init__(self, model: Any, x: Any, y: Any, w: Any, weight_decay: float) -> None:
         self.w1, self.b1 = model[0].weight, model[0].bias
         self.w2, self.b2 = model[2].weight, model[2].bias
-        self.x, self.y, self.w = x, y, w
-        self.w_sum = float(w.sum())
+        dt = self.w1.detach().numpy().dtype
+        x = _as_numpy(x)
+        n, n_in = x.shape
+        hidden = self.w1.shape[0]
+        # x with a column of ones, in both layouts: the first layer's bias rides in its product, and each product
+        # reads its operands in the layout OpenBLAS is fastest with (x1 @ W.T forward, x1.T @ dh backward)
+        self.x1 = np.empty((n, n_in + 1), dtype=dt)
+        self.x1[:, :n_in] = x
+        self.x1[:, n_in] = 1.0
+        self.x1t = np.ascontiguousarray(self.x1.T)
+        self.y, self.w = (np.ascontiguousarray(_as_numpy(v), dtype=dt) for v in (y, w))
+        self.w_sum = float(self.w.sum(dtype=np.float64))
         self.weight_decay = float(weight_decay)
+        self._wb = np.empty((hidden, n_in + 1), dtype=dt)  # [W1 b1]
+        self._a = np.empty((n, hidden), dtype=dt)  # activations, then d loss / d (a W2) times tanh'
+        self._r = np.empty(n, dtype=dt)
 
     def __call__(self) -> Any:
         import torch
 
-        w1, b1, w2, b2, lam = self.w1, self.b1, self.w2, self.b2, self.weight_decay
-        with torch.no_grad():
-            a = torch.addmm(b1, self.x, w1.T).tanh_()  # hidden activations (n, hidden)
-            r = torch.addmv(b2, a, w2[0]).sub_(self.y)  # residual (n,)
-            wr = r * self.w
-            loss = torch.dot(wr, r) / self.w_sum + lam * (w1.pow(2).sum() + w2.pow(2).sum())
-            g = wr.mul_(2.0 / self.w_sum)  # d loss / d out
-            w2.grad = torch.mv(a.T, g).unsqueeze(0).add_(w2, alpha=2.0 * lam)
-            b2.grad = g.sum().reshape(1)
-            dh = a.mul_(a).neg_().add_(1.0).mul_(g.unsqueeze(1)).mul_(w2)  # d loss / d (W1 x + b1), in place of a
-            w1.grad = torch.mm(dh.T, self.x).add_(w1, alpha=2.0 * lam)
-            b1.grad = dh.sum(0)
-        return loss
+        lam = self.weight_decay
+        w1, b1, w2, b2 = (p.detach().numpy() for p in (self.w1, self.b1, self.w2, self.b2))  # views, no copies
+        a, r, wb = self._a, self._r, self._wb
+        wb[:, :-1] = w1
+        wb[:, -1] = b1
+        np.matmul(self.x1, wb.T, out=a)
+        np.tanh(a, out=a)  # hidden activations (n, hidden)
+        np.matmul(a, w2[0], out=r)
+        r += b2[0]
+        r -= self.y  # residual (n,)
+        wr = r * self.w
+        reg = float(np.square(w1, dtype=np.float64).sum()) + float(np.square(w2, dtype=np.float64).sum())
+        loss = float(np.dot(wr.astype(np.float64), r.astype(np.float64))) / self.w_sum + lam * reg
+        g = np.multiply(wr, 2.0 / self.w_sum, out=wr)  # d loss / d out
+        gw2 = (g @ a)[None, :] + (2.0 * lam) * w2
+        gb2 = np.array([g.sum()], dtype=g.dtype)
+        np.multiply(a, a, out=a)
+        np.subtract(1.0, a, out=a)
+        a *= g[:, None]  # d loss / d (W1 x + b1) is this times W2 (per column): W2 is applied to the small product
+        gwb = np.matmul(self.x1t, a).T  # (hidden, n_in + 1)
+        gwb *= w2.T
+        gw1 = gwb[:, :-1] + (2.0 * lam) * w1
+        for p, grad in ((self.w1, gw1), (self.b1, gwb[:, -1]), (self.w2, gw2), (self.b2, gb2)):
+            p.grad = torch.from_numpy(np.ascontiguousarray(grad, dtype=a.dtype))
+        return torch.tensor(loss, dtype=torch.float64)
+
+
+def _blas_threads(threads: int) -> Any:
+    """Fix numpy's BLAS (OpenBLAS) to `threads` threads for FullBatchLoss, as torch's are fixed: its products then
+    sum in the same order on every run. Returns threadpoolctl's limiter (`restore_original_limits()` undoes it)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise TrfcdError("trfcd train needs threadpoolctl: pip install -e '.[train]'") from exc
+    return threadpool_limits(limits=max(1, threads), user_api="blas")
+
+
+def _as_numpy(v: Any) -> np.ndarray:
+    """A CPU torch tensor's memory as numpy (no copy), or the array itself."""
+    return v.detach().numpy() if hasattr(v, "detach") else np.asarray(v)
 
 
 def _setup_torch(seed: int, threads: int) -> Any:
@@ -334,6 +377,7 @@ def train_network(
     stale = 0
     stop_reason = "iterations"
     steps_run = 0
+    blas = _blas_threads(cfg.threads)
     for it in range(cfg.lbfgs_iters):
         steps_run = it + 1
         loss = lbfgs.step(closure)
@@ -354,6 +398,7 @@ def train_network(
             stop_reason = "non-finite loss"
             break
     bar.close()
+    blas.restore_original_limits()
     model.load_state_dict(best["state"])
     w1n = model[0].weight.detach().numpy().astype(np.float64)
     b1n = model[0].bias.detach().numpy().astype(np.float64)
@@ -456,7 +501,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"input blocks, in order (default {','.join(d.inputs)}; the paper's: fy_fz,alpha)",
     )
     parser.add_argument("--hidden", type=int, default=c.hidden, help="hidden tanh neurons")
-    parser.add_argument("--threads", type=int, default=c.threads, help="torch threads (fixed for determinism)")
+    parser.add_argument(
+        "--threads", type=int, default=c.threads, help="torch and numpy BLAS threads (fixed for determinism)"
+    )
     parser.add_argument(
         "--workers", type=int, default=d.workers, help="processes for data generation and the run-time tuning searches"
     )
