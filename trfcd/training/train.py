@@ -175,7 +175,7 @@ class FullBatchLoss:
     float32 tanh is five times numpy's. Measured at stop 26 on the recipe's 301,384 training windows x 202 inputs x
     50 hidden, float32, 2 threads (benchmarks/lbfgs_closure.py): 0.35 s per call in torch, about 0.2 s here
     (numpy's OpenBLAS picks its kernels by CPU feature). It equals autograd's loss and gradient to rounding
-    (tests/test_training.py). The BLAS thread count is the caller's (`blas_threads`): fixed, for determinism.
+    (tests/test_training.py). The BLAS thread count is the caller's (`_blas_threads`): fixed, for determinism.
 
     Model: Sequential(Linear(n_in, hidden), Tanh(), Linear(hidden, 1)); x (n, n_in), y (n,), w (n,) weights
     (torch tensors or numpy arrays, all of the parameters' dtype). Loss: sum(w (out - y)^2) / sum(w) +
@@ -378,27 +378,29 @@ def train_network(
     stop_reason = "iterations"
     steps_run = 0
     blas = _blas_threads(cfg.threads)
-    for it in range(cfg.lbfgs_iters):
-        steps_run = it + 1
-        loss = lbfgs.step(closure)
-        improved = snapshot(cfg.adam_epochs + it)
-        stale = 0 if improved else stale + 1
-        if it % 10 == 9 or it == 0:
-            curve["lbfgs_step"].append(it + 1)
-            curve["best_mse"].append(best["val"] * norm.y_scale**2)
-        bar.update(1)
-        bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="lbfgs")
-        if stale >= cfg.patience and it + 1 >= cfg.min_lbfgs_steps:
-            stop_reason = "validation patience"
-            break
-        if cfg.time_budget_s is not None and time.perf_counter() - t_start > cfg.time_budget_s:
-            stop_reason = "time budget"
-            break
-        if not np.isfinite(float(loss.detach())):
-            stop_reason = "non-finite loss"
-            break
+    try:
+        for it in range(cfg.lbfgs_iters):
+            steps_run = it + 1
+            loss = lbfgs.step(closure)
+            improved = snapshot(cfg.adam_epochs + it)
+            stale = 0 if improved else stale + 1
+            if it % 10 == 9 or it == 0:
+                curve["lbfgs_step"].append(it + 1)
+                curve["best_mse"].append(best["val"] * norm.y_scale**2)
+            bar.update(1)
+            bar.set_postfix(val_mse=f"{best['val'] * norm.y_scale**2:.2e}", phase="lbfgs")
+            if stale >= cfg.patience and it + 1 >= cfg.min_lbfgs_steps:
+                stop_reason = "validation patience"
+                break
+            if cfg.time_budget_s is not None and time.perf_counter() - t_start > cfg.time_budget_s:
+                stop_reason = "time budget"
+                break
+            if not np.isfinite(float(loss.detach())):
+                stop_reason = "non-finite loss"
+                break
+    finally:
+        blas.restore_original_limits()
     bar.close()
-    blas.restore_original_limits()
     model.load_state_dict(best["state"])
     w1n = model[0].weight.detach().numpy().astype(np.float64)
     b1n = model[0].bias.detach().numpy().astype(np.float64)
