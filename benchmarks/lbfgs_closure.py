@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     torch = tr._setup_torch(0, args.threads)
-    tr._blas_threads(args.threads)  # FullBatchLoss runs in numpy, on its BLAS: the same thread count as torch's
+    blas = tr._blas_threads(args.threads)  # FullBatchLoss runs in numpy, on its BLAS: torch's thread count
     recipe = ds.DatasetRecipe(n_scenarios=args.scenarios)
     data = ds.build_dataset(recipe, progress=False, reuse_stale_cache=True)
     data = data.subset(~data.mirrored)
@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(args.calls):
             fn()
         sys.stdout.write(f"  {name:>14}: {(time.perf_counter() - t0) / args.calls:.3f} s per call\n")
+    blas.restore_original_limits()
     return 0
 
 

@@ -173,8 +173,8 @@ class FullBatchLoss:
     one (n, hidden) buffer, and in numpy rather than torch: on the AMD EPYC VM of stops 18-26 torch's MKL runs the
     two big products on a generic code path (MKL keeps its AVX2/AVX-512 branches for Intel processors) and torch's
     float32 tanh is five times numpy's. Measured at stop 26 on the recipe's 301,384 training windows x 202 inputs x
-    50 hidden, float32, 2 threads (benchmarks/lbfgs_closure.py): 0.35 s per call in torch, about 0.2 s here
-    (numpy's OpenBLAS picks its kernels by CPU feature). It equals autograd's loss and gradient to rounding
+    50 hidden, float32, 2 threads: 0.31 s per call in torch, 0.16 s here, back to back (benchmarks/lbfgs_closure.py;
+    numpy's OpenBLAS picks its kernels by CPU feature). It equals autograd's loss and gradient to rounding
     (tests/test_training.py). The BLAS thread count is the caller's (`_blas_threads`): fixed, for determinism.
 
     Model: Sequential(Linear(n_in, hidden), Tanh(), Linear(hidden, 1)); x (n, n_in), y (n,), w (n,) weights
@@ -199,7 +199,7 @@ class FullBatchLoss:
         self.w_sum = float(self.w.sum(dtype=np.float64))
         self.weight_decay = float(weight_decay)
         self._wb = np.empty((hidden, n_in + 1), dtype=dt)  # [W1 b1]
-        self._a = np.empty((n, hidden), dtype=dt)  # activations, then d loss / d (a W2) times tanh'
+        self._a = np.empty((n, hidden), dtype=dt)  # activations, then d loss / d (W1 x + b1) without its W2 factor
         self._r = np.empty(n, dtype=dt)
 
     def __call__(self) -> Any:
