@@ -679,6 +679,23 @@ def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
     assert max(scales) > 1.5  # 40 draws in [0.7, 3.0]: P(none above 1.5) = (0.8 / 2.3)^40, nil
 
 
+def test_noise_scale_log_draws_log_uniform_from_the_same_stream():
+    """--noise-scale-log takes the same one draw as the uniform scale, mapped log-uniform onto [0.7, max]: every
+    other part of every plan is the uniform recipe's, the default cache key holds, and the draws lean low (the
+    log-uniform median of [0.7, 3.0] is 1.45, the uniform's 1.85)."""
+    uni = ds.DatasetRecipe(n_scenarios=200, seed=3, noise_scale_max=3.0)
+    assert ds.DatasetRecipe().key() == dataclasses.replace(ds.DatasetRecipe(), noise_scale_log=False).key()
+    log_ = dataclasses.replace(uni, noise_scale_log=True)
+    assert log_.key() != uni.key()
+    a, b = ds.generate_plans(uni), ds.generate_plans(log_)
+    for pa, pb in zip(a, b):
+        assert 0.7 <= pb["noise_scale"] <= 3.0
+        assert _without(pa, "noise_scale") == _without(pb, "noise_scale")
+        u = (pa["noise_scale"] - 0.7) / 2.3  # the uniform draw behind both
+        assert pb["noise_scale"] == pytest.approx(0.7 * (3.0 / 0.7) ** u, abs=2e-3)
+    assert np.median([p["noise_scale"] for p in b]) < np.median([p["noise_scale"] for p in a]) - 0.2
+
+
 def test_low_mu_share_puts_runs_on_ice_at_the_same_demand_and_keeps_the_rest():
     """--low-mu-share S moves S of the scenarios to roads of mu 0.1-0.3 (with patches of the usual range) and
     scales their steering to the same demand ratio on the new road; every other scenario, every other part of a

@@ -75,6 +75,7 @@ class DatasetRecipe:
     # [0.7, noise_scale_max]: more for a car whose sensors are noisier than the MTi-100 class the simulator models
     # (docs/evaluation.md, "Tried at stop 22, not shipped: training on up to three times the sensor noise")
     noise_scale_max: float = 1.5
+    noise_scale_log: bool = False  # that draw log-uniform instead (the same one number from the plan's stream)
     # share of scenarios on ice and packed snow (LOW_MU_RANGE), below the paper's 0.3-1.2, with patches of that
     # range (_low_mu_level): the net learns those roads instead of the arbiter replacing it there
     low_mu_share: float = 0.0
@@ -115,6 +116,8 @@ class DatasetRecipe:
                 d.pop(knob)
         if d["noise_scale_max"] == 1.5:  # likewise (the range was fixed before stop 22)
             d.pop("noise_scale_max")
+        if not d["noise_scale_log"]:
+            d.pop("noise_scale_log")
         if d["vehicle_file"]:  # the car by its parameters: the file may move, or its comments change
             from trfcd.params import vehicle_digest
 
@@ -564,7 +567,7 @@ def random_scenario(
         "steer_table": [(t, turn * d) for t, d in table],
         "mu": mu_wheels,
         "seed": int(rng.integers(0, 2**31 - 1)),
-        "noise_scale": float(np.round(rng.uniform(0.7, recipe.noise_scale_max), 3)),
+        "noise_scale": _noise_scale(rng, recipe),
         "vehicle": _vehicle_overrides(rng, base, recipe.tire_spread) if recipe.perturb_vehicle else {},
         "kind": kind,
         "mu_mode": mu_mode,
@@ -626,6 +629,15 @@ def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
     if plan["vehicle"]:
         d["vehicle"] = plan["vehicle"]
     return d
+
+
+def _noise_scale(rng: np.random.Generator, recipe: DatasetRecipe) -> float:
+    """A run's sensor noise scale: uniform in [0.7, noise_scale_max], or log-uniform there (noise_scale_log), from
+    one draw of the plan's stream either way (the rest of the plan is the same)."""
+    lo, hi = 0.7, recipe.noise_scale_max
+    if recipe.noise_scale_log:
+        return float(np.round(math.exp(rng.uniform(math.log(lo), math.log(hi))), 3))
+    return float(np.round(rng.uniform(lo, hi), 3))
 
 
 def generate_plans(recipe: DatasetRecipe) -> list[dict[str, Any]]:

@@ -483,6 +483,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         flag = "--" + field.replace("_", "-")
         parser.add_argument(flag, type=_bounded(0.0, high), default=getattr(d, field), help=text)
     parser.add_argument(
+        "--noise-scale-log",
+        action="store_true",
+        help="draw each run's noise scale log-uniform in 0.7 to --noise-scale-max, not uniform",
+    )
+    parser.add_argument(
         "--vehicle",
         type=Path,
         default=None,
@@ -677,6 +682,7 @@ def recipe_from_args(args: argparse.Namespace) -> Any:
         workers=args.workers,
         inputs=args.inputs,
         **{field: getattr(args, field) for field, _, _ in RECIPE_KNOBS},
+        noise_scale_log=args.noise_scale_log,
         vehicle_file=str(args.vehicle.resolve()) if args.vehicle else "",
     )
 
