@@ -42,10 +42,13 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(default_model_path()), help="weights files, comma-separated")
-    for field, _, text in RECIPE_KNOBS:  # the recipe's knobs, as `trfcd train` takes them
-        ap.add_argument(
-            "--" + field.replace("_", "-"), type=float, default=getattr(ds.DatasetRecipe(), field), help=text
-        )
+    # the recipe's knobs, as `trfcd train` takes them; the sensor noise at ds.HELD_OUT_NOISE unless asked
+    base = dataclasses.replace(ds.DatasetRecipe(), **ds.HELD_OUT_NOISE)
+    for field, _, text in RECIPE_KNOBS:
+        ap.add_argument("--" + field.replace("_", "-"), type=float, default=getattr(base, field), help=text)
+    ap.add_argument(
+        "--noise-scale-log", action="store_true", help="draw the noise scale log-uniform, as the recipe since stop 26"
+    )
     ap.add_argument(
         "--scenarios",
         type=int,
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
     knobs = {field: getattr(args, field) for field, _, _ in RECIPE_KNOBS}  # how the held-out scenarios are driven
-    recipe = dataclasses.replace(ds.DatasetRecipe(), **knobs, n_scenarios=args.scenarios)
+    recipe = dataclasses.replace(base, **knobs, noise_scale_log=args.noise_scale_log, n_scenarios=args.scenarios)
     test = [p for _, p in ds.held_out_plans(recipe, args.also_held_out_at)]
     vehicle = load_vehicle()
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}

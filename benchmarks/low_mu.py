@@ -122,7 +122,11 @@ def held_out_table(model: str, brush_share: float, stiffness_mu_share: float) ->
         path = Path(__file__).resolve().parent / "scenarios" / f"{name}.toml"
         _candidates(name, samples(simulate(load_scenario(path), vehicle)), net)
     recipe = dataclasses.replace(
-        ds.DatasetRecipe(), n_scenarios=1000, brush_share=brush_share, stiffness_mu_share=stiffness_mu_share
+        ds.DatasetRecipe(),
+        n_scenarios=1000,
+        brush_share=brush_share,
+        stiffness_mu_share=stiffness_mu_share,
+        **ds.HELD_OUT_NOISE,
     )
     for i, plan in ds.held_out_plans(recipe, (800, 600)):
         res, smp = ds.simulate_plan(plan, source="benchmark")

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--relaxation-m", type=float, default=None, help="the estimator's lateral relaxation length, m")
     args = ap.parse_args(argv)
-    recipe = ds.DatasetRecipe()
+    recipe = dataclasses.replace(ds.DatasetRecipe(), **ds.HELD_OUT_NOISE)
     vehicle = load_vehicle()
     if args.relaxation_m is not None:
         vehicle = dataclasses.replace(

@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed-change-share", type=float, default=0.35)
     ap.add_argument("--split", type=int, default=2, help="0 training, 1 validation, 2 test")
     args = ap.parse_args(argv)
-    recipe = dataclasses.replace(ds.DatasetRecipe(), speed_change_share=args.speed_change_share)
+    recipe = dataclasses.replace(ds.DatasetRecipe(), speed_change_share=args.speed_change_share, **ds.HELD_OUT_NOISE)
     vehicle = load_vehicle()
     rows: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
     for plan in ds.split_plans(recipe, args.split):

@@ -657,10 +657,10 @@ def _without(plan: dict, *keys: str) -> dict:
     return {k: v for k, v in plan.items() if k not in keys}
 
 
-def _knob_recipes(n: int, seed: int, knob: str, default: float, value: float):
-    """The default recipe and one with `knob` at `value`: the knob at its default keeps the cache key (the recipes
-    before the knob keep their cache entries), another value makes a new one."""
-    base = ds.DatasetRecipe(n_scenarios=n, seed=seed)
+def _knob_recipes(n: int, seed: int, knob: str, default: float, value: float, **base_kw):
+    """The default recipe (with `base_kw`) and one with `knob` at `value`: the knob at its default keeps the cache
+    key (the recipes before the knob keep their cache entries), another value makes a new one."""
+    base = ds.DatasetRecipe(n_scenarios=n, seed=seed, **base_kw)
     assert base.key() == dataclasses.replace(base, **{knob: default}).key()
     other = dataclasses.replace(base, **{knob: value})
     assert other.key() != base.key()
@@ -670,7 +670,7 @@ def _knob_recipes(n: int, seed: int, knob: str, default: float, value: float):
 def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
     """--noise-scale-max M draws each run's sensor noise scale in [0.7, M]; every other part of every plan, and the
     default recipe's cache key (M = 1.5, the range before the knob), stay as they were."""
-    base, wide = _knob_recipes(40, 3, "noise_scale_max", 1.5, 3.0)
+    base, wide = _knob_recipes(40, 3, "noise_scale_max", 1.5, 3.0, **ds.HELD_OUT_NOISE)
     scales = []
     for pa, pb in zip(ds.generate_plans(base), ds.generate_plans(wide)):
         assert 0.7 <= pa["noise_scale"] <= 1.5 and 0.7 <= pb["noise_scale"] <= 3.0
@@ -682,9 +682,11 @@ def test_noise_scale_max_widens_only_the_noise_and_keeps_the_default_recipe():
 def test_noise_scale_log_draws_log_uniform_from_the_same_stream():
     """--noise-scale-log takes the same one draw as the uniform scale, mapped log-uniform onto [0.7, max]: every
     other part of every plan is the uniform recipe's, the default cache key holds, and the draws lean low (the
-    log-uniform median of [0.7, 3.0] is 1.45, the uniform's 1.85)."""
-    uni = ds.DatasetRecipe(n_scenarios=200, seed=3, noise_scale_max=3.0)
-    assert ds.DatasetRecipe().key() == dataclasses.replace(ds.DatasetRecipe(), noise_scale_log=False).key()
+    log-uniform median of [0.7, 3.0] is 1.45, the uniform's 1.85). The recipe before stop 26 (0.7-1.5, uniform)
+    keeps its cache key; the shipped one (0.7-3, log-uniform) is the default."""
+    assert dataclasses.replace(ds.DatasetRecipe(), **ds.HELD_OUT_NOISE).key() == "d20f0e3676bd6906"
+    assert (ds.DatasetRecipe().noise_scale_max, ds.DatasetRecipe().noise_scale_log) == (3.0, True)
+    uni = ds.DatasetRecipe(n_scenarios=200, seed=3, noise_scale_max=3.0, noise_scale_log=False)
     log_ = dataclasses.replace(uni, noise_scale_log=True)
     assert log_.key() != uni.key()
     a, b = ds.generate_plans(uni), ds.generate_plans(log_)

@@ -71,11 +71,12 @@ class DatasetRecipe:
     # (docs/evaluation.md, "Tires of other kinds")
     stiffness_mu_share: float = 0.25
     brush_share: float = 0.2
-    # each run's sensor noise scale (every sigma of sim_bridge.scenario.SensorParams times it) is drawn uniform in
-    # [0.7, noise_scale_max]: more for a car whose sensors are noisier than the MTi-100 class the simulator models
-    # (docs/evaluation.md, "Tried at stop 22, not shipped: training on up to three times the sensor noise")
-    noise_scale_max: float = 1.5
-    noise_scale_log: bool = False  # that draw log-uniform instead (the same one number from the plan's stream)
+    # each run's sensor noise scale (every sigma of sim_bridge.scenario.SensorParams times it) is drawn in
+    # [0.7, noise_scale_max], log-uniform (noise_scale_log; else uniform, as before stop 26, when the range was
+    # 0.7-1.5): up to three times the MTi-100 class the simulator models, since a car's sensors may be noisier
+    # (docs/evaluation.md, "Shipped at stop 26: training on up to three times the sensor noise")
+    noise_scale_max: float = 3.0
+    noise_scale_log: bool = True  # the same one number from the plan's stream either way
     # share of scenarios on ice and packed snow (LOW_MU_RANGE), below the paper's 0.3-1.2, with patches of that
     # range (_low_mu_level): the net learns those roads instead of the arbiter replacing it there
     low_mu_share: float = 0.0
@@ -629,6 +630,11 @@ def to_sim_dict(plan: dict[str, Any]) -> dict[str, Any]:
     if plan["vehicle"]:
         d["vehicle"] = plan["vehicle"]
     return d
+
+
+# The sensor noise the held-out benchmarks drive their scenarios at (benchmarks/chain_test_split.py and its kin):
+# the recipe's range before stop 26, so that their figures compare across recipes and stops.
+HELD_OUT_NOISE = {"noise_scale_max": 1.5, "noise_scale_log": False}
 
 
 def _noise_scale(rng: np.random.Generator, recipe: DatasetRecipe) -> float:

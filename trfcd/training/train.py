@@ -483,9 +483,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         flag = "--" + field.replace("_", "-")
         parser.add_argument(flag, type=_bounded(0.0, high), default=getattr(d, field), help=text)
     parser.add_argument(
-        "--noise-scale-log",
-        action="store_true",
-        help="draw each run's noise scale log-uniform in 0.7 to --noise-scale-max, not uniform",
+        "--noise-scale-uniform",
+        dest="noise_scale_log",
+        action="store_false",
+        help="draw each run's noise scale uniform in 0.7 to --noise-scale-max (before stop 26: uniform in 0.7-1.5)",
     )
     parser.add_argument(
         "--vehicle",
@@ -593,8 +594,8 @@ RECIPE_KNOBS = (
     (
         "noise_scale_max",
         10.0,
-        "each run's sensor noise scale is drawn uniform in 0.7 to this (1.5; more for noisier sensors than the "
-        "simulator's MTi-100 class)",
+        "each run's sensor noise scale is drawn in 0.7 to this (3: up to three times the simulator's MTi-100 "
+        "class), log-uniform unless --noise-scale-uniform",
     ),
     (
         "low_mu_share",
