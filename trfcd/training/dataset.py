@@ -74,7 +74,7 @@ class DatasetRecipe:
     # each run's sensor noise scale (every sigma of sim_bridge.scenario.SensorParams times it) is drawn in
     # [0.7, noise_scale_max], log-uniform (noise_scale_log; else uniform, as before stop 26, when the range was
     # 0.7-1.5): up to three times the MTi-100 class the simulator models, since a car's sensors may be noisier
-    # (docs/evaluation.md, "Shipped at stop 26: training on up to three times the sensor noise")
+    # (docs/evaluation.md, "Shipped at stop 26")
     noise_scale_max: float = 3.0
     noise_scale_log: bool = True  # the same one number from the plan's stream either way
     # share of scenarios on ice and packed snow (LOW_MU_RANGE), below the paper's 0.3-1.2, with patches of that
