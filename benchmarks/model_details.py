@@ -5,7 +5,8 @@
 
 An independent vehicle model differs from trfcd's simulator in more than its parameters: how far the tire's force
 lags its slip angle (the lateral relaxation length; many simulators model none), the unsprung masses, the tire's
-vertical stiffness, the steering geometry. Each detail below changes the simulated car only; the estimator keeps
+vertical stiffness, the steering geometry, where the IMU and GNSS/INS unit sits (a car's is rarely at its CG;
+`[mounting]` in the data sheet, trfcd.estimation.mounting). Each detail below changes the simulated car only; the estimator keeps
 `configs/vehicle.toml`. The 12 evaluation scenarios of `trfcd evaluate --generalisation` (11 scored) are driven
 with it, and the mean front-wheel RMS of the published mu and of NLS-Dugoff is printed, as `trfcd evaluate`
 scores them, for each model given (docs/evaluation.md, "Measured at stop 25: modelling details").
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 
 # name -> (the data sheet's section, field, value): the simulated car's change (None: the data sheet's car)
-DETAILS: dict[str, tuple[str, str, float] | None] = {
+DETAILS: dict[str, tuple[str, str, Any] | None] = {
     "nominal": None,
     "relax_0.05": ("tire", "relaxation_length_lat_m", 0.05),
     "relax_0.25": ("tire", "relaxation_length_lat_m", 0.25),
@@ -30,17 +31,24 @@ DETAILS: dict[str, tuple[str, str, float] | None] = {
     "unsprung_x1.5": ("wheel", "unsprung_mass", 1.5),
     "tire_kz_x0.6": ("tire", "vertical_stiffness_n_m", 120000.0),
     "parallel_steer": ("steering", "ackermann", 0.0),
+    # an IMU + GNSS/INS unit (accelerometer and velocity at the same point) away from the CG, SAE axes (x forward,
+    # y right, z down), m: under the rear seat; ahead and right of the CG; in the boot, high
+    "unit_rear": ("mounting", "unit_position", (-0.5, 0.0, 0.2)),
+    "unit_front_right": ("mounting", "unit_position", (0.8, 0.3, 0.0)),
+    "unit_boot_high": ("mounting", "unit_position", (-1.2, 0.0, -0.5)),
 }
 
 
 def _car(detail: str) -> Any:
-    from trfcd.params import load_vehicle
+    from trfcd.params import Mounting, load_vehicle
 
     v = load_vehicle()
     change = DETAILS[detail]
     if change is None:
         return v
     section, field, value = change
+    if field == "unit_position":
+        return dataclasses.replace(v, mounting=Mounting(imu_position_m=value, velocity_position_m=value))
     if field == "unsprung_mass":
         w = dataclasses.replace(
             v.wheel,

@@ -8,6 +8,8 @@
 - Wheel encoders: the count difference over each 10 ms window (quantisation of the wheel angle, so the error
   does not accumulate), from a random initial phase.
 - Steering, suspension and torque sensors: white noise.
+- The IMU and the GNSS/INS velocity are read where the car's [mounting] puts them (`at_mounting`; the CG by
+  default): the rigid body's specific force and velocity at that point.
 - Then every signal is rounded to its DBC resolution and clipped to its DBC range.
 
 One numpy Generator per scenario, seeded with the scenario's seed and drawn in a fixed order: the same seed gives
@@ -27,7 +29,7 @@ from trfcd.estimation.types import CYCLE_S, WHEELS
 
 if TYPE_CHECKING:
     from sim_bridge.scenario import Scenario
-    from trfcd.params import VehicleParams
+    from trfcd.params import Mounting, VehicleParams
 
 
 def gauss_markov(rng: np.random.Generator, n: int, k: int, sigma: float, tau_s: float, dt_s: float) -> np.ndarray:
@@ -59,6 +61,23 @@ def encoder_speed(
     return np.diff(counts, axis=0) * quantum / dt_s
 
 
+def at_mounting(
+    accel: np.ndarray, gyro: np.ndarray, vel: np.ndarray, mounting: Mounting
+) -> tuple[np.ndarray, np.ndarray]:
+    """The CG's specific force and velocity (N, 3), body axes, moved to the sensors' positions: f + omega_dot x
+    rho + omega x (omega x rho) at the IMU, v + omega x rho at the velocity's reference point. omega_dot is the
+    central difference of the 100 Hz body rates (np.gradient; exact to O(dt^2) on the simulator's smooth truth,
+    whose body motions lie far below 50 Hz)."""
+    if mounting.at_cg:
+        return accel, vel
+    rho_a = np.asarray(mounting.imu_position_m, dtype=float)[None, :]
+    rho_v = np.asarray(mounting.velocity_position_m, dtype=float)[None, :]
+    omega_dot = np.gradient(gyro, CYCLE_S, axis=0) if gyro.shape[0] > 1 else np.zeros_like(gyro)
+    accel = accel + np.cross(omega_dot, rho_a) + np.cross(gyro, np.cross(gyro, rho_a))
+    vel = vel + np.cross(gyro, rho_v)
+    return accel, vel
+
+
 def apply_sensors(
     truth: dict[str, np.ndarray], scenario: Scenario, vehicle: VehicleParams, hz_offset_m: np.ndarray | None = None
 ) -> dict[str, np.ndarray]:
@@ -77,6 +96,7 @@ def apply_sensors(
     accel = np.stack([truth["ax"], truth["ay"], truth["az"]], axis=1)
     gyro = np.stack([truth["p"], truth["q"], truth["r"]], axis=1)
     vel = np.stack([truth["u"], truth["v"], truth["w"]], axis=1)
+    accel, vel = at_mounting(accel, gyro, vel, vehicle.mounting)
     omega = truth["omega"].copy()
     delta = truth["delta"].copy()
     hz = truth["hz"].copy()

@@ -197,6 +197,36 @@ class EstimatorTire:
         )
 
 
+MOUNTING_MAX_M = 5.0  # no point of a road car's body is farther than this from its CG
+
+
+@dataclass(frozen=True)
+class Mounting:
+    """Where the motion sensors sit, from the CG in body axes (SAE: x forward, y right, z down), m.
+
+    imu_position_m: the IMU's accelerometer (its specific force depends on where it is: ax, ay, az). The gyro reads
+    the same rates anywhere on the body. velocity_position_m: the point whose velocity the GNSS/INS reports (u, v,
+    w); an INS usually reports it at its own IMU unless it is configured with a lever arm to another point. The
+    estimator moves both to the CG (trfcd.estimation.mounting); the simulator puts its sensors there.
+    """
+
+    imu_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def validate(self) -> list[tuple[str, str]]:
+        out = []
+        for name in ("imu_position_m", "velocity_position_m"):
+            v = getattr(self, name)
+            if not all(np.isfinite(c) and abs(c) <= MOUNTING_MAX_M for c in v):
+                out.append((name, f"each component must be finite and within +-{MOUNTING_MAX_M:g} m, got {list(v)}"))
+        return out
+
+    @property
+    def at_cg(self) -> bool:
+        """Both sensors at the CG: nothing to move."""
+        return not any(self.imu_position_m) and not any(self.velocity_position_m)
+
+
 @dataclass(frozen=True)
 class VehicleParams:
     body: Body
@@ -206,6 +236,7 @@ class VehicleParams:
     steering: Steering
     drivetrain: Drivetrain
     estimator: EstimatorTire
+    mounting: Mounting = Mounting()
 
 
 def vehicle_from_dict(data: dict[str, Any], *, file: str | Path = "<vehicle>") -> VehicleParams:
@@ -257,8 +288,13 @@ _DIGEST_LATER = (
 
 
 def vehicle_digest(vehicle: VehicleParams) -> str:
-    """A short hash of every parameter of a car's data sheet: a TDNN's card names the car it was trained for."""
+    """A short hash of every parameter of a car's data sheet: a TDNN's card names the car it was trained for.
+
+    Where its sensors sit ([mounting]) is left out: the estimator moves their signals to the CG, so a net trained
+    for the car serves it with its IMU anywhere (and older cards, written before the section, keep their digest).
+    """
     d = dataclasses.asdict(vehicle)
+    del d["mounting"]
     for path, key, default in _DIGEST_LATER:
         sec = d
         for name in path:

@@ -1,6 +1,7 @@
 """The estimator: one `Estimator.step(sample) -> Estimate` per 10 ms cycle, the paper's whole chain.
 
-    Sample -> ForceObserver (EKF cascade: Fx, Fy, Fz)       trfcd.estimation.forces
+    Sample -> accelerations and velocity moved to the CG    trfcd.estimation.mounting  (sensors off the CG only)
+           -> ForceObserver (EKF cascade: Fx, Fy, Fz)       trfcd.estimation.forces
            -> slip angles (eq. 1, measured u, v, r, delta)  trfcd.estimation.slip
            -> 5 Hz low-pass on Fy, Fz and alpha             trfcd.estimation.lowpass   (Fy/Fz = Fy_f / Fz_f)
            -> 50-tap windows (ring buffer)                  (Fy/Fz, alpha, Fy, Fz) per wheel
@@ -47,6 +48,7 @@ from trfcd.errors import ConfigError
 from trfcd.estimation.arbiter import DOMAIN_INPUTS, Arbiter, ArbiterParams
 from trfcd.estimation.fusion import FusionParams, MuFusion
 from trfcd.estimation.lowpass import LowPass
+from trfcd.estimation.mounting import LeverArm
 from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
 from trfcd.estimation.slip import SlipAngles
 from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, PARTNER, TdnnModel, canonical_sign, card_path
@@ -156,6 +158,8 @@ class Estimator:
         self.c_alpha = np.array([cf, cf, cr, cr])
         self.slip = SlipAngles(body.a_m, body.b_m, body.half_track_m)
         self.lowpass = LowPass(12)
+        mnt = vehicle.mounting
+        self.mounting = None if mnt.at_cg else LeverArm(mnt.imu_position_m, mnt.velocity_position_m)
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
@@ -238,6 +242,8 @@ class Estimator:
         """Restart the signal chain (observer, filter, windows) but keep what was estimated."""
         self.observer.reset()
         self.lowpass.reset()
+        if self.mounting is not None:
+            self.mounting.reset()
         self._checker_due = None  # its windows are gone
         self.nls.cold_start()
         for e in self.extra_nls.values():
@@ -290,6 +296,8 @@ class Estimator:
             self._reset_chain()
             dt = CYCLE_S
         self._t_last = t if math.isfinite(t) else self._t_last
+        if self.mounting is not None:
+            sample = self.mounting.to_cg(sample, dt)
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
         # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw

@@ -122,7 +122,10 @@ class DatasetRecipe:
         if d["vehicle_file"]:  # the car by its parameters: the file may move, or its comments change
             from trfcd.params import vehicle_digest
 
-            d["vehicle_file"] = vehicle_digest(recipe_vehicle(self))
+            car = recipe_vehicle(self)
+            d["vehicle_file"] = vehicle_digest(car)
+            if not car.mounting.at_cg:  # the digest leaves the sensors' place out; the simulated signals do not
+                d["mounting"] = asdict(car.mounting)
         else:
             d.pop("vehicle_file")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
