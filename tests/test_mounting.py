@@ -1,0 +1,158 @@
+"""Sensors off the CG ([mounting]): the rigid-body lever arm in the simulator's sensors and in the estimator."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sim_bridge.scenario import load_scenario
+from sim_bridge.sensors import at_mounting
+from sim_bridge.simulate import simulate
+from trfcd.errors import ConfigError
+from trfcd.estimation.mounting import LeverArm
+from trfcd.estimation.pipeline import Estimator
+from trfcd.estimation.tdnn import TdnnModel
+from trfcd.estimation.types import CYCLE_S, Sample
+from trfcd.evaluate import rms_from_first_active, run_chain
+from trfcd.params import Mounting, load_vehicle, vehicle_digest
+from trfcd.training import dataset as ds
+
+VEHICLE = load_vehicle()
+BOOT_HIGH = (-1.2, 0.0, -0.5)  # in the boot, above the CG (SAE: z down): 1.3 m from it
+
+
+def rigid_motion(n: int, rho: tuple[float, float, float]):
+    """A rigid body's body rates (roll 1.5 Hz, pitch 1 Hz, yaw 0.5 Hz, handling-sized), its CG's specific force
+    and velocity, and the same at the point rho, with omega_dot taken analytically."""
+    t = np.arange(n) * CYCLE_S
+    amp = np.array([0.1, 0.05, 0.4])  # rad/s
+    f = np.array([1.5, 1.0, 0.5])  # Hz
+    w = amp * np.sin(2 * np.pi * f * t[:, None])
+    wd = amp * 2 * np.pi * f * np.cos(2 * np.pi * f * t[:, None])
+    a_cg = np.stack([0.5 * np.sin(t), 6.0 * np.sin(2 * np.pi * 0.5 * t), -9.81 + 0.2 * np.cos(3 * t)], axis=1)
+    v_cg = np.stack([15.0 + 0.0 * t, 0.3 * np.sin(2 * np.pi * 0.5 * t), 0.0 * t], axis=1)
+    r = np.asarray(rho)[None, :]
+    a_s = a_cg + np.cross(wd, r) + np.cross(w, np.cross(w, r))
+    v_s = v_cg + np.cross(w, r)
+    return t, w, a_cg, v_cg, a_s, v_s
+
+
+def test_lever_arm_takes_a_rigid_body_s_sensor_signals_back_to_the_cg():
+    t, w, a_cg, v_cg, a_s, v_s = rigid_motion(1000, BOOT_HIGH)
+    arm = LeverArm(BOOT_HIGH, BOOT_HIGH)
+    acc, vel = [], []
+    for k in range(t.size):
+        out = arm.to_cg(Sample(t=float(t[k]), accel=a_s[k], gyro=w[k], velocity=v_s[k]), CYCLE_S)
+        acc.append(out.accel)
+        vel.append(out.velocity)
+    acc, vel = np.array(acc)[50:], np.array(vel)[50:]  # after the low-pass's first half second
+    np.testing.assert_allclose(vel, v_cg[50:], atol=1e-12)  # omega x rho needs no derivative: exact
+    before = np.sqrt(np.mean((a_s[50:] - a_cg[50:]) ** 2, axis=0))
+    after = np.sqrt(np.mean((acc - a_cg[50:]) ** 2, axis=0))
+    # what is left is omega_dot's delay (about 12 ms): at most a fifth of the lever arm's own error per axis,
+    # and below 0.05 m/s^2 (the accelerometer's own bias class is 0.01-0.05 m/s^2)
+    assert (after < 0.2 * before).all() and (after < 0.05).all(), (before, after)
+
+
+def test_lever_arm_leaves_the_other_signals_and_its_input_alone_and_resets():
+    arm = LeverArm((0.5, 0.1, 0.0), (0.5, 0.1, 0.0))
+    s = Sample(t=1.0, accel=np.array([0.1, 2.0, -9.8]), gyro=np.array([0.0, 0.0, 0.3]), velocity=np.array([10, 0, 0.0]))
+    s.omega[:] = 40.0
+    s.stale = 8
+    before = (s.accel.copy(), s.velocity.copy())
+    out = arm.to_cg(s)
+    assert out is not s and out.omega is s.omega and out.stale == 8 and out.gyro is s.gyro
+    np.testing.assert_array_equal(s.accel, before[0])
+    np.testing.assert_array_equal(s.velocity, before[1])
+    # yaw 0.3 rad/s at 0.5 m ahead, 0.1 m right: the centripetal term points to the CG, v_y gains r x
+    np.testing.assert_allclose(out.accel, [0.1 + 0.09 * 0.5, 2.0 + 0.09 * 0.1, -9.8], atol=1e-12)
+    np.testing.assert_allclose(out.velocity, [10.0 + 0.3 * 0.1, -0.3 * 0.5, 0.0], atol=1e-12)
+    arm.to_cg(Sample(t=1.01, gyro=np.array([0.0, 0.0, 0.31])))
+    assert arm.omega_dot[2] != 0.0
+    arm.reset()
+    assert arm.omega_dot == (0.0, 0.0, 0.0)
+    arm.to_cg(Sample(t=2.0, gyro=np.array([0.0, 0.0, 5.0])))  # the first cycle after a reset: no derivative
+    assert arm.omega_dot == (0.0, 0.0, 0.0)
+
+
+def test_a_non_finite_gyro_does_not_poison_the_next_cycles():
+    arm = LeverArm(BOOT_HIGH, BOOT_HIGH)
+    for k in range(20):
+        arm.to_cg(Sample(t=k * CYCLE_S, gyro=np.array([0.0, 0.0, 0.2])))
+    bad = arm.to_cg(Sample(t=0.2, gyro=np.array([np.nan, 0.0, 0.2])))
+    assert not np.isfinite(bad.accel).all()  # this cycle is a fault for the observer ...
+    good = arm.to_cg(Sample(t=0.21, gyro=np.array([0.0, 0.0, 0.2])))
+    assert np.isfinite(good.accel).all() and np.isfinite(arm.omega_dot).all()  # ... the next one is not
+
+
+def test_simulated_sensors_sit_where_the_mounting_says():
+    sc = dataclasses.replace(load_scenario("slalom"), duration_s=6.0, noise_scale=0.0)
+    car = dataclasses.replace(VEHICLE, mounting=Mounting(BOOT_HIGH, (0.3, -0.2, 0.0)))
+    at_cg, off = simulate(sc), simulate(sc, car)
+    tr = off.truth
+    np.testing.assert_array_equal(at_cg.truth["ay"], tr["ay"])  # the same car and drive: only the sensors moved
+    w = np.stack([tr["p"], tr["q"], tr["r"]], axis=1)
+    a = np.stack([tr["ax"], tr["ay"], tr["az"]], axis=1)
+    v = np.stack([tr["u"], tr["v"], tr["w"]], axis=1)
+    a_s, v_s = at_mounting(a, w, v, car.mounting)
+    for i, name in enumerate(("ax", "ay", "az")):
+        np.testing.assert_allclose(off.signals[name], a_s[:, i], atol=0.001 + 1e-9)  # half the DBC's resolution
+    np.testing.assert_allclose(off.signals["v"], v_s[:, 1], atol=0.0025 + 1e-9)
+    lever = np.abs(off.signals["ay"] - at_cg.signals["ay"]).max()
+    assert lever > 0.3  # m/s^2: the slalom's yaw acceleration at 1.2 m
+    assert at_mounting(a, w, v, Mounting())[0] is a  # at the CG the signals are the truth's, untouched
+
+
+def test_the_estimator_told_where_the_unit_sits_reads_as_if_it_sat_at_the_cg():
+    sc = load_scenario("sine_steer")
+    model = TdnnModel.load()
+    car = dataclasses.replace(VEHICLE, mounting=Mounting(BOOT_HIGH, BOOT_HIGH))
+    res_cg, res_off = simulate(sc), simulate(sc, car)
+
+    def front_rms(res, vehicle):
+        run = run_chain(sc, res, model, vehicle=vehicle)
+        return float(np.mean(rms_from_first_active(run.mu_published, run.mu_true, run.status)[:2]))
+
+    nominal = front_rms(res_cg, VEHICLE)
+    told = front_rms(res_off, car)
+    not_told = front_rms(res_off, VEHICLE)
+    # measured 0.055 at the CG, 0.09 with the unit 1.3 m away and the estimator not told, 0.066 told
+    assert told < nominal + 0.02 and not_told > told + 0.015, (nominal, told, not_told)
+
+
+def test_estimator_skips_the_lever_arm_at_the_cg_and_resets_it_with_the_chain():
+    assert Estimator(VEHICLE, model=False).mounting is None
+    est = Estimator(dataclasses.replace(VEHICLE, mounting=Mounting(imu_position_m=(0.2, 0.0, 0.0))), model=False)
+    assert est.mounting is not None and est.mounting.rho_vel == (0.0, 0.0, 0.0)
+    est.mounting.omega_dot = (1.0, 2.0, 3.0)
+    est.reset()
+    assert est.mounting.omega_dot == (0.0, 0.0, 0.0)
+
+
+def test_mounting_is_checked_with_the_key_and_the_file(tmp_path):
+    from trfcd.resources import CONFIG_DIR
+
+    base = (CONFIG_DIR / "vehicle.toml").read_text().split("[mounting]")[0]  # the data sheet without its own
+    for bad, needle in (
+        ("imu_position_m = [0.0, 0.0]", "mounting.imu_position_m"),
+        ("imu_position_m = [0.0, 9.0, 0.0]", "mounting.imu_position_m: each component"),
+        ("velocity_position_m = [0.0, nan, 0.0]", "mounting.velocity_position_m"),
+        ("imu_positon_m = [0.0, 0.0, 0.0]", "mounting.imu_positon_m: unknown key"),
+    ):
+        f = tmp_path / "car.toml"
+        f.write_text(base + f"\n[mounting]\n{bad}\n")
+        with pytest.raises(ConfigError, match=needle) as exc:
+            load_vehicle(f)
+        assert str(f) in str(exc.value)
+
+
+def test_the_sensors_place_is_not_part_of_the_car_but_is_part_of_its_training_data(tmp_path):
+    from trfcd.resources import CONFIG_DIR
+
+    car = dataclasses.replace(VEHICLE, mounting=Mounting(BOOT_HIGH, BOOT_HIGH))
+    assert vehicle_digest(car) == vehicle_digest(VEHICLE)  # a net trained for the car serves it with any mounting
+    plain = tmp_path / "plain.toml"
+    moved = tmp_path / "moved.toml"
+    plain.write_text((CONFIG_DIR / "vehicle.toml").read_text().split("[mounting]")[0])
+    moved.write_text(plain.read_text() + "\n[mounting]\nimu_position_m = [-1.2, 0.0, -0.5]\n")
+    assert ds.DatasetRecipe(vehicle_file=str(plain)).key() != ds.DatasetRecipe(vehicle_file=str(moved)).key()
