@@ -9,7 +9,7 @@ from sim_bridge.scenario import load_scenario
 from sim_bridge.sensors import at_mounting
 from sim_bridge.simulate import simulate
 from trfcd.errors import ConfigError
-from trfcd.estimation.mounting import LeverArm
+from trfcd.estimation.mounting import GYRO_NOISE_RAD_S, LeverArm, RateDerivative
 from trfcd.estimation.pipeline import Estimator
 from trfcd.estimation.tdnn import TdnnModel
 from trfcd.estimation.types import CYCLE_S, Sample
@@ -42,7 +42,7 @@ def test_lever_arm_takes_a_rigid_body_s_sensor_signals_back_to_the_cg():
     arm = LeverArm(BOOT_HIGH, BOOT_HIGH)
     acc, vel = [], []
     for k in range(t.size):
-        out = arm.to_cg(Sample(t=float(t[k]), accel=a_s[k], gyro=w[k], velocity=v_s[k]), CYCLE_S)
+        out = arm.to_cg(Sample(t=float(t[k]), accel=a_s[k], gyro=w[k], velocity=v_s[k]))
         acc.append(out.accel)
         vel.append(out.velocity)
     acc, vel = np.array(acc)[50:], np.array(vel)[50:]  # after the low-pass's first half second
@@ -52,6 +52,23 @@ def test_lever_arm_takes_a_rigid_body_s_sensor_signals_back_to_the_cg():
     # what is left is omega_dot's delay (about 12 ms): at most a fifth of the lever arm's own error per axis,
     # and below 0.05 m/s^2 (the accelerometer's own bias class is 0.01-0.05 m/s^2)
     assert (after < 0.2 * before).all() and (after < 0.05).all(), (before, after)
+
+
+def test_rate_derivative_tracks_without_delay_and_tames_the_gyro_noise():
+    rd = RateDerivative()
+    t = np.arange(3000) * CYCLE_S
+    est = np.array([rd.step([0.5 * np.sin(2 * np.pi * tk), 0.0, 0.0])[0] for tk in t])
+    true = 0.5 * 2 * np.pi * np.cos(2 * np.pi * t)
+    # a 1 Hz yaw weave: RMS within 3 % of its yaw acceleration (the 12 ms delay of a low-pass and a difference
+    # leaves 5.3 %)
+    assert np.sqrt(np.mean((est - true)[500:] ** 2)) < 0.03 * 0.5 * 2 * np.pi
+    rd.reset()
+    rng = np.random.default_rng(1)
+    noise = [rd.step([0.1 + GYRO_NOISE_RAD_S * rng.standard_normal(), 0.0, 0.0])[0] for _ in range(5000)]
+    # the backward difference of the raw gyro has sqrt(2) 1.2e-3 / 0.01 = 0.17 rad/s^2 of noise
+    assert np.std(noise[500:]) < 0.1
+    assert rd.step([np.nan, 0.0, 0.0])[0] == pytest.approx(noise[-1], abs=0.5)  # skipped: predicted only
+    assert all(np.isfinite(rd.step([0.1, 0.0, 0.0])))
 
 
 def test_lever_arm_leaves_the_other_signals_and_its_input_alone_and_resets():

@@ -249,6 +249,13 @@ class Daemon:
             len(self.components.decoder.frames),
             self.components.model_id,
         )
+        arm = getattr(self.components.estimator, "mounting", None)
+        if arm is not None:
+            log.info(
+                "sensors off the CG ([mounting]): IMU at %s m, velocity at %s m; their signals are moved to the CG",
+                list(arm.rho_imu),
+                list(arm.rho_vel),
+            )
         self.notifier.ready(status="running: waiting for frames")
         self.ready.set()
         installed = []

@@ -7,14 +7,13 @@ velocity of the CG). A car's IMU is rarely there. At a point rho from the CG (bo
     v_sensor = v_cg + omega x rho                                 (velocity, m/s)
 
 with omega the body rates (rad/s), the same anywhere on the body. So the CG's values are the sensor's less those
-terms. omega_dot (rad/s^2) is not on the bus: it is the backward difference of the gyro after a 2nd-order
-Butterworth low-pass at `RATE_CUTOFF_HZ`. The difference of the raw gyro at 100 Hz amplifies its white noise (1.2e-3
-rad/s at the MTi-100 class density: about 0.17 rad/s^2), and a low-pass delays omega_dot (at 30 Hz: about 7.5 ms,
-plus 5 ms for the difference). The delay costs more than the noise. With the unit 1.3 m from the CG, the
-evaluation set's sine, lane change and slalom read (front RMS of the published mu) 0.085 / 0.065 / 0.116 through
-a 10 Hz low-pass, 0.073 / 0.055 / 0.118 at 20 Hz, 0.066 / 0.051 / 0.120 at 35 Hz and 0.061 / 0.049 / 0.121
-with none; with the simulator's true omega_dot 0.055 / 0.048 / 0.125. A three-point difference, lag-free to second
-order, read 0.16 at three times the sensor noise. At 30 Hz the difference keeps 0.56 of its raw noise.
+terms. omega_dot (rad/s^2) is not on the bus. `RateDerivative` estimates it from the gyro: a steady-state Kalman
+filter per axis on (omega, omega_dot, omega_ddot), driven by a white third derivative of omega, of sd 316 rad/s^4
+(the body's handling and suspension motions, 0.1-0.5 rad/s at 0.5-2 Hz, have third derivatives of 100-300). It
+estimates the current omega_dot without the delay of a low-pass and a backward difference. That delay is what
+costs: with the unit 1.3 m from the CG, a 1 Hz weave at 20 m/s reads 0.087 at the CG, 0.128 through a 30 Hz
+low-pass and a difference, 0.105 through the difference alone, 0.076 through this filter, and 0.087 with the
+simulator's own omega_dot (front RMS of the fused mu; benchmarks/scenarios/fast_weave.toml).
 
 Measured on the 12 evaluation scenarios with the unit 0.5-1.3 m from the CG: `benchmarks/model_details.py
 --details nominal,unit_rear,unit_front_right,unit_boot_high [--where both]`.
@@ -25,11 +24,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import scipy.linalg
 
-from trfcd.estimation.lowpass import LowPass
 from trfcd.estimation.types import CYCLE_S, Sample
 
-RATE_CUTOFF_HZ = 30.0  # the gyro's low-pass before it is differentiated into omega_dot (see the module doc)
+GYRO_NOISE_RAD_S = 1.2e-3  # R = this^2: the gyro's white noise per 100 Hz sample (MTi-100 class density)
+JERK_SD_RAD_S4 = 316.0  # Q: sd of the rates' third derivative over a cycle (module doc)
 
 
 def _cross(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -37,46 +37,85 @@ def _cross(a: tuple[float, float, float], b: tuple[float, float, float]) -> tupl
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
+class RateDerivative:
+    """omega_dot of the three body rates: a steady-state Kalman filter per axis (filterpy's names).
+
+    State x (3 axes, 3) = (omega rad/s, omega_dot rad/s^2, omega_ddot rad/s^3); F the constant-omega_ddot
+    transition over dt; Q = q G G^T with G = (dt^3/6, dt^2/2, dt) and q = JERK_SD_RAD_S4^2; H = (1, 0, 0), R the gyro's
+    variance. The gain K is the steady state of the Riccati equation (scipy.linalg.solve_discrete_are), computed
+    once: the cycle is fixed. The first gyro sample sets omega (omega_dot 0); a non-finite one is skipped (predict
+    only), and a non-finite state resets the filter.
+    """
+
+    def __init__(
+        self, dt_s: float = CYCLE_S, gyro_noise_rad_s: float = GYRO_NOISE_RAD_S, jerk_sd: float = JERK_SD_RAD_S4
+    ) -> None:
+        dt = float(dt_s)
+        self.F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        G = np.array([[dt**3 / 6.0], [0.5 * dt * dt], [dt]])
+        self.Q = jerk_sd**2 * (G @ G.T)
+        self.H = np.array([[1.0, 0.0, 0.0]])
+        self.R = np.array([[gyro_noise_rad_s**2]])
+        P = scipy.linalg.solve_discrete_are(self.F.T, self.H.T, self.Q, self.R)
+        self.K = (P @ self.H.T / (self.H @ P @ self.H.T + self.R))[:, 0]
+        self.dt = dt
+        self.reset()
+
+    def reset(self) -> None:
+        self.x: list[list[float]] | None = None  # per axis [omega, omega_dot, omega_ddot]
+
+    def step(self, gyro: list[float]) -> tuple[float, float, float]:
+        """One cycle's gyro (p, q, r) rad/s -> the current (p_dot, q_dot, r_dot) rad/s^2."""
+        # python floats: three 3-state filters cost ~3 us this way against ~15 us in numpy calls on (3, 3) arrays
+        if self.x is None:
+            if not all(math.isfinite(g) for g in gyro):
+                return (0.0, 0.0, 0.0)
+            self.x = [[g, 0.0, 0.0] for g in gyro]
+            return (0.0, 0.0, 0.0)
+        dt = self.dt
+        k0, k1, k2 = self.K.tolist()
+        out = []
+        for x, z in zip(self.x, gyro):
+            w, wd, wdd = x[0] + dt * x[1] + 0.5 * dt * dt * x[2], x[1] + dt * x[2], x[2]  # x = F x
+            if math.isfinite(z):
+                e = z - w  # innovation z - H x
+                w, wd, wdd = w + k0 * e, wd + k1 * e, wdd + k2 * e
+            x[0], x[1], x[2] = w, wd, wdd
+            out.append(wd)
+        if not all(math.isfinite(v) for v in out):
+            self.reset()
+            return (0.0, 0.0, 0.0)
+        return (out[0], out[1], out[2])
+
+
 class LeverArm:
     """Moves a Sample's specific force and velocity from the sensors' positions to the CG.
 
-    imu_position_m, velocity_position_m: from the CG, body axes (SAE), m. State: the low-passed gyro of the last
-    cycle (for omega_dot); `reset` forgets it (a chain restart), and the first cycle after it takes omega_dot = 0.
-    A non-finite gyro value is held by the low-pass, so one bad sample does not poison omega_dot; the cycle's own
-    signals stay non-finite and the observer treats the cycle as a fault.
+    imu_position_m, velocity_position_m: from the CG, body axes (SAE), m. State: the `RateDerivative`; `reset`
+    forgets it (a chain restart), and the first cycle after it takes omega_dot = 0. A non-finite gyro value is
+    skipped by it, so one bad sample does not poison omega_dot; the cycle's own signals stay non-finite and the
+    observer treats the cycle as a fault.
     """
 
     def __init__(
         self,
         imu_position_m: tuple[float, float, float],
         velocity_position_m: tuple[float, float, float],
-        cutoff_hz: float = RATE_CUTOFF_HZ,
     ) -> None:
         self.rho_imu = tuple(float(c) for c in imu_position_m)
         self.rho_vel = tuple(float(c) for c in velocity_position_m)
-        self._lp = LowPass(3, cutoff_hz)
-        self._last: tuple[float, float, float] | None = None
+        self.rates = RateDerivative()
         self.omega_dot: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad/s^2, the last cycle's estimate
 
     def reset(self) -> None:
-        self._lp.reset()
-        self._last = None
+        self.rates.reset()
         self.omega_dot = (0.0, 0.0, 0.0)
 
-    def _omega_dot(self, gyro: np.ndarray, dt_s: float) -> tuple[float, float, float]:
-        y = self._lp.step(gyro).tolist()
-        last, self._last = self._last, (y[0], y[1], y[2])
-        if last is None or not (dt_s > 0.0 and math.isfinite(dt_s)):
-            return (0.0, 0.0, 0.0)
-        return ((y[0] - last[0]) / dt_s, (y[1] - last[1]) / dt_s, (y[2] - last[2]) / dt_s)
-
-    def to_cg(self, sample: Sample, dt_s: float = CYCLE_S) -> Sample:
-        """The sample as sensors at the CG would have read it (a new Sample; the input is not changed).
-
-        dt_s: the bus time since the last cycle passed here (s)."""
+    def to_cg(self, sample: Sample) -> Sample:
+        """The sample as sensors at the CG would have read it (a new Sample; the input is not changed)."""
         g = sample.gyro.tolist()
         w = (g[0], g[1], g[2])
-        wd = self.omega_dot = self._omega_dot(sample.gyro, dt_s)
+        wd = self.omega_dot = self.rates.step(g)
         ri, rv = self.rho_imu, self.rho_vel
         tang = _cross(wd, ri)
         cent = _cross(w, _cross(w, ri))

@@ -297,7 +297,7 @@ class Estimator:
             dt = CYCLE_S
         self._t_last = t if math.isfinite(t) else self._t_last
         if self.mounting is not None:
-            sample = self.mounting.to_cg(sample, dt)
+            sample = self.mounting.to_cg(sample)
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
         # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw
