@@ -5,9 +5,9 @@
 
 An independent vehicle model differs from trfcd's simulator in more than its parameters: how far the tire's force
 lags its slip angle (the lateral relaxation length; many simulators model none), the unsprung masses, the tire's
-vertical stiffness, the steering geometry, where the IMU and GNSS/INS unit sits (a car's is rarely at its CG;
-`[mounting]` in the data sheet, trfcd.estimation.mounting). Each detail below changes the simulated car only; the estimator keeps
-`configs/vehicle.toml`. The 12 evaluation scenarios of `trfcd evaluate --generalisation` (11 scored) are driven
+vertical stiffness, the steering geometry, where the IMU and GNSS/INS unit sits and how it is turned on the body
+(a car's is rarely at its CG; `[mounting]` in the data sheet, trfcd.estimation.mounting). Each detail below
+changes the simulated car only (`--where car`); the estimator keeps `configs/vehicle.toml`. The 12 evaluation scenarios of `trfcd evaluate --generalisation` (11 scored) are driven
 with it, and the mean front-wheel RMS of the published mu and of NLS-Dugoff is printed, as `trfcd evaluate`
 scores them, for each model given (docs/evaluation.md, "Measured at stop 25: modelling details").
 """
@@ -36,6 +36,9 @@ DETAILS: dict[str, tuple[str, str, Any] | None] = {
     "unit_rear": ("mounting", "unit_position", (-0.5, 0.0, 0.2)),
     "unit_front_right": ("mounting", "unit_position", (0.8, 0.3, 0.0)),
     "unit_boot_high": ("mounting", "unit_position", (-1.2, 0.0, -0.5)),
+    # the unit at the CG but turned on the body: 2 degrees of yaw; 1 of roll and 1 of pitch (roll, pitch, yaw)
+    "unit_yaw_2deg": ("mounting", "imu_rotation_deg", (0.0, 0.0, 2.0)),
+    "unit_tilt_1deg": ("mounting", "imu_rotation_deg", (1.0, 1.0, 0.0)),
 }
 
 
@@ -49,6 +52,8 @@ def _car(detail: str) -> Any:
     section, field, value = change
     if field == "unit_position":
         return dataclasses.replace(v, mounting=Mounting(imu_position_m=value, velocity_position_m=value))
+    if field == "imu_rotation_deg":
+        return dataclasses.replace(v, mounting=Mounting(imu_rotation_deg=value))
     if field == "unsprung_mass":
         w = dataclasses.replace(
             v.wheel,

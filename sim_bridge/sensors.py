@@ -8,8 +8,8 @@
 - Wheel encoders: the count difference over each 10 ms window (quantisation of the wheel angle, so the error
   does not accumulate), from a random initial phase.
 - Steering, suspension and torque sensors: white noise.
-- The IMU and the GNSS/INS velocity are read where the car's [mounting] puts them (`at_mounting`; the CG by
-  default): the rigid body's specific force and velocity at that point.
+- The IMU and the GNSS/INS velocity are read where the car's [mounting] puts them, in the unit's axes
+  (`at_mounting`; at the CG and aligned with the body by default).
 - Then every signal is rounded to its DBC resolution and clipped to its DBC range.
 
 One numpy Generator per scenario, seeded with the scenario's seed and drawn in a fixed order: the same seed gives
@@ -63,19 +63,23 @@ def encoder_speed(
 
 def at_mounting(
     accel: np.ndarray, gyro: np.ndarray, vel: np.ndarray, mounting: Mounting
-) -> tuple[np.ndarray, np.ndarray]:
-    """The CG's specific force and velocity (N, 3), body axes, moved to the sensors' positions: f + omega_dot x
-    rho + omega x (omega x rho) at the IMU, v + omega x rho at the velocity's reference point. omega_dot is the
-    central difference of the 100 Hz body rates (np.gradient; exact to O(dt^2) on the simulator's smooth truth,
-    whose body motions lie far below 50 Hz)."""
-    if mounting.at_cg:
-        return accel, vel
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The CG's specific force, the body rates and the CG's velocity (N, 3), body axes, as the car's IMU/INS unit
+    reads them: the force at the IMU, f + omega_dot x rho + omega x (omega x rho), and the velocity at its
+    reference point, v + omega x rho, then all three in the unit's axes, R^T x (`Mounting.rotation`). omega_dot is
+    the central difference of the 100 Hz body rates (np.gradient; exact to O(dt^2) on the simulator's smooth
+    truth, whose body motions lie far below 50 Hz)."""
+    if mounting.neutral:
+        return accel, gyro, vel
     rho_a = np.asarray(mounting.imu_position_m, dtype=float)[None, :]
     rho_v = np.asarray(mounting.velocity_position_m, dtype=float)[None, :]
     omega_dot = np.gradient(gyro, CYCLE_S, axis=0) if gyro.shape[0] > 1 else np.zeros_like(gyro)
     accel = accel + np.cross(omega_dot, rho_a) + np.cross(gyro, np.cross(gyro, rho_a))
     vel = vel + np.cross(gyro, rho_v)
-    return accel, vel
+    if any(mounting.imu_rotation_deg):
+        R = mounting.rotation()  # x_unit = R^T x_body; on rows: x @ R
+        accel, gyro, vel = accel @ R, gyro @ R, vel @ R
+    return accel, gyro, vel
 
 
 def apply_sensors(
@@ -96,7 +100,7 @@ def apply_sensors(
     accel = np.stack([truth["ax"], truth["ay"], truth["az"]], axis=1)
     gyro = np.stack([truth["p"], truth["q"], truth["r"]], axis=1)
     vel = np.stack([truth["u"], truth["v"], truth["w"]], axis=1)
-    accel, vel = at_mounting(accel, gyro, vel, vehicle.mounting)
+    accel, gyro, vel = at_mounting(accel, gyro, vel, vehicle.mounting)
     omega = truth["omega"].copy()
     delta = truth["delta"].copy()
     hz = truth["hz"].copy()

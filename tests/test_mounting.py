@@ -92,6 +92,27 @@ def test_lever_arm_leaves_the_other_signals_and_its_input_alone_and_resets():
     assert arm.omega_dot == (0.0, 0.0, 0.0)
 
 
+def test_a_turned_unit_is_turned_back_to_the_body_s_axes():
+    m = Mounting(imu_rotation_deg=(0.0, 0.0, 90.0))  # the unit's x points to the body's right (SAE y)
+    R = m.rotation()
+    np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
+    arm = LeverArm(m.imu_position_m, m.velocity_position_m, R)
+    # driving forward at 10 m/s with 2 m/s^2 to the right, yawing right: the unit reads it all along its -x / +y
+    s = Sample(
+        t=0.0, accel=np.array([2.0, 0.0, -9.81]), gyro=np.array([0.0, 0.0, 0.3]), velocity=np.array([0.0, -10.0, 0.0])
+    )
+    out = arm.to_cg(s)
+    np.testing.assert_allclose(out.accel, [0.0, 2.0, -9.81], atol=1e-12)
+    np.testing.assert_allclose(out.velocity, [10.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out.gyro, [0.0, 0.0, 0.3], atol=1e-12)
+    # roll, pitch, yaw compose in the yaw-pitch-roll order, and the simulator's sensors read R^T x
+    m = Mounting((0.4, -0.1, 0.2), (0.4, -0.1, 0.2), (3.0, -2.0, 5.0))
+    rng = np.random.default_rng(0)
+    a, w, v = rng.normal(size=(3, 200, 3))
+    _, w_u, _ = at_mounting(a, w, v, m)
+    np.testing.assert_allclose(w_u @ m.rotation().T, w, atol=1e-12)
+
+
 def test_a_non_finite_gyro_does_not_poison_the_next_cycles():
     arm = LeverArm(BOOT_HIGH, BOOT_HIGH)
     for k in range(20):
@@ -111,7 +132,7 @@ def test_simulated_sensors_sit_where_the_mounting_says():
     w = np.stack([tr["p"], tr["q"], tr["r"]], axis=1)
     a = np.stack([tr["ax"], tr["ay"], tr["az"]], axis=1)
     v = np.stack([tr["u"], tr["v"], tr["w"]], axis=1)
-    a_s, v_s = at_mounting(a, w, v, car.mounting)
+    a_s, _, v_s = at_mounting(a, w, v, car.mounting)
     for i, name in enumerate(("ax", "ay", "az")):
         np.testing.assert_allclose(off.signals[name], a_s[:, i], atol=0.001 + 1e-9)  # half the DBC's resolution
     np.testing.assert_allclose(off.signals["v"], v_s[:, 1], atol=0.0025 + 1e-9)
@@ -137,6 +158,21 @@ def test_the_estimator_told_where_the_unit_sits_reads_as_if_it_sat_at_the_cg():
     assert told < nominal + 0.02 and not_told > told + 0.015, (nominal, told, not_told)
 
 
+def test_the_estimator_told_how_the_unit_is_turned_reads_as_if_it_were_aligned():
+    sc = dataclasses.replace(load_scenario("constant_steer_case1"), duration_s=20.0)
+    model = TdnnModel.load()
+    car = dataclasses.replace(VEHICLE, mounting=Mounting(imu_rotation_deg=(0.0, 0.0, 2.0)))
+    res_cg, res_off = simulate(sc), simulate(sc, car)
+
+    def front_rms(res, vehicle):
+        run = run_chain(sc, res, model, vehicle=vehicle)
+        return float(np.mean(rms_from_first_active(run.mu_published, run.mu_true, run.status)[:2]))
+
+    nominal, told, not_told = front_rms(res_cg, VEHICLE), front_rms(res_off, car), front_rms(res_off, VEHICLE)
+    # 2 degrees of yaw turn 15 m/s of forward speed into 0.5 m/s of lateral velocity: 2 degrees of slip
+    assert abs(told - nominal) < 0.01 and not_told > told + 0.015, (nominal, told, not_told)
+
+
 def test_estimator_skips_the_lever_arm_at_the_cg_and_resets_it_with_the_chain():
     assert Estimator(VEHICLE, model=False).mounting is None
     est = Estimator(dataclasses.replace(VEHICLE, mounting=Mounting(imu_position_m=(0.2, 0.0, 0.0))), model=False)
@@ -154,6 +190,7 @@ def test_mounting_is_checked_with_the_key_and_the_file(tmp_path):
         ("imu_position_m = [0.0, 0.0]", "mounting.imu_position_m"),
         ("imu_position_m = [0.0, 9.0, 0.0]", "mounting.imu_position_m: each component"),
         ("velocity_position_m = [0.0, nan, 0.0]", "mounting.velocity_position_m"),
+        ("imu_rotation_deg = [0.0, 0.0, 270.0]", "mounting.imu_rotation_deg: each angle"),
         ("imu_positon_m = [0.0, 0.0, 0.0]", "mounting.imu_positon_m: unknown key"),
     ):
         f = tmp_path / "car.toml"

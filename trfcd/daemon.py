@@ -249,12 +249,15 @@ class Daemon:
             len(self.components.decoder.frames),
             self.components.model_id,
         )
-        arm = getattr(self.components.estimator, "mounting", None)
-        if arm is not None:
+        est = self.components.estimator
+        mnt = getattr(getattr(est, "vehicle", None), "mounting", None)
+        if getattr(est, "mounting", None) is not None and mnt is not None:
             log.info(
-                "sensors off the CG ([mounting]): IMU at %s m, velocity at %s m; their signals are moved to the CG",
-                list(arm.rho_imu),
-                list(arm.rho_vel),
+                "[mounting]: IMU at %s m, velocity at %s m from the CG, the unit turned %s deg (roll, pitch, yaw); "
+                "its signals are turned to the body's axes and moved to the CG",
+                list(mnt.imu_position_m),
+                list(mnt.velocity_position_m),
+                list(mnt.imu_rotation_deg),
             )
         self.notifier.ready(status="running: waiting for frames")
         self.ready.set()

@@ -202,16 +202,20 @@ MOUNTING_MAX_M = 5.0  # no point of a road car's body is farther than this from 
 
 @dataclass(frozen=True)
 class Mounting:
-    """Where the motion sensors sit, from the CG in body axes (SAE: x forward, y right, z down), m.
+    """Where the motion sensors sit, from the CG in body axes (SAE: x forward, y right, z down), m, and how the
+    IMU/INS unit is turned on the body.
 
     imu_position_m: the IMU's accelerometer (its specific force depends on where it is: ax, ay, az). The gyro reads
     the same rates anywhere on the body. velocity_position_m: the point whose velocity the GNSS/INS reports (u, v,
-    w); an INS usually reports it at its own IMU unless it is configured with a lever arm to another point. The
-    estimator moves both to the CG (trfcd.estimation.mounting); the simulator puts its sensors there.
+    w); an INS usually reports it at its own IMU unless it is configured with a lever arm to another point.
+    imu_rotation_deg: the unit's axes against the body's as roll, pitch, yaw (deg; yaw-pitch-roll order, the
+    aerospace convention): its accelerations, rates and velocity are read in its own axes. The estimator turns and
+    moves them to the body's axes at the CG (trfcd.estimation.mounting); the simulator puts its sensors there.
     """
 
     imu_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     velocity_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    imu_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -219,12 +223,27 @@ class Mounting:
             v = getattr(self, name)
             if not all(np.isfinite(c) and abs(c) <= MOUNTING_MAX_M for c in v):
                 out.append((name, f"each component must be finite and within +-{MOUNTING_MAX_M:g} m, got {list(v)}"))
+        if not all(np.isfinite(c) and abs(c) <= 180.0 for c in self.imu_rotation_deg):
+            out.append(
+                (
+                    "imu_rotation_deg",
+                    f"each angle must be finite and within +-180 deg, got {list(self.imu_rotation_deg)}",
+                )
+            )
         return out
 
     @property
-    def at_cg(self) -> bool:
-        """Both sensors at the CG: nothing to move."""
-        return not any(self.imu_position_m) and not any(self.velocity_position_m)
+    def neutral(self) -> bool:
+        """The sensors at the CG and the unit aligned with the body: nothing to turn or move."""
+        return not any(self.imu_position_m) and not any(self.velocity_position_m) and not any(self.imu_rotation_deg)
+
+    def rotation(self) -> np.ndarray:
+        """R (3, 3): body-axis vector = R @ the unit's vector (scipy's intrinsic "ZYX" Euler angles: yaw, pitch,
+        roll)."""
+        from scipy.spatial.transform import Rotation
+
+        roll, pitch, yaw = self.imu_rotation_deg
+        return Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_matrix()
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,7 @@
-"""The motion sensors' signals moved from where they sit on the body to the CG (rigid-body kinematics).
+"""The motion sensors' signals turned to the body's axes and moved from where they sit to the CG (rigid body).
+
+A unit turned on the body (`[mounting] imu_rotation_deg`) reads its accelerations, rates and velocity in its own
+axes: they are turned to the body's first, x_body = R x_unit (`trfcd.params.Mounting.rotation`).
 
 The observer's models are written at the CG (DESIGN.md: the accelerometer's specific force and the GNSS/INS
 velocity of the CG). A car's IMU is rarely there. At a point rho from the CG (body axes, m), a rigid body gives
@@ -89,9 +92,11 @@ class RateDerivative:
 
 
 class LeverArm:
-    """Moves a Sample's specific force and velocity from the sensors' positions to the CG.
+    """Turns a Sample's specific force, rates and velocity from the unit's axes to the body's, and moves the force
+    and the velocity from the sensors' positions to the CG.
 
-    imu_position_m, velocity_position_m: from the CG, body axes (SAE), m. State: the `RateDerivative`; `reset`
+    imu_position_m, velocity_position_m: from the CG, body axes (SAE), m; rotation: R, body vector = R @ the unit's
+    (`trfcd.params.Mounting.rotation`; None: aligned). State: the `RateDerivative`; `reset`
     forgets it (a chain restart), and the first cycle after it takes omega_dot = 0. A non-finite gyro value is
     skipped by it, so one bad sample does not poison omega_dot; the cycle's own signals stay non-finite and the
     observer treats the cycle as a fault.
@@ -101,9 +106,13 @@ class LeverArm:
         self,
         imu_position_m: tuple[float, float, float],
         velocity_position_m: tuple[float, float, float],
+        rotation: np.ndarray | None = None,
     ) -> None:
         self.rho_imu = tuple(float(c) for c in imu_position_m)
         self.rho_vel = tuple(float(c) for c in velocity_position_m)
+        R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=float)
+        # None when the unit is aligned with the body (the usual case: no matrix product per cycle)
+        self.R: tuple[tuple[float, ...], ...] | None = None if np.array_equal(R, np.eye(3)) else tuple(map(tuple, R))
         self.rates = RateDerivative()
         self.omega_dot: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad/s^2, the last cycle's estimate
 
@@ -111,23 +120,30 @@ class LeverArm:
         self.rates.reset()
         self.omega_dot = (0.0, 0.0, 0.0)
 
+    def _turn(self, x: list[float]) -> tuple[float, float, float]:
+        """The unit's vector in the body's axes: R x."""
+        R = self.R
+        if R is None:
+            return (x[0], x[1], x[2])
+        return tuple(r[0] * x[0] + r[1] * x[1] + r[2] * x[2] for r in R)  # type: ignore[return-value]
+
     def to_cg(self, sample: Sample) -> Sample:
-        """The sample as sensors at the CG would have read it (a new Sample; the input is not changed)."""
-        g = sample.gyro.tolist()
-        w = (g[0], g[1], g[2])
-        wd = self.omega_dot = self.rates.step(g)
+        """The sample as sensors at the CG, aligned with the body, would have read it (a new Sample; the input is
+        not changed)."""
+        w = self._turn(sample.gyro.tolist())
+        a = self._turn(sample.accel.tolist())
+        v = self._turn(sample.velocity.tolist())
+        wd = self.omega_dot = self.rates.step(w)
         ri, rv = self.rho_imu, self.rho_vel
         tang = _cross(wd, ri)
         cent = _cross(w, _cross(w, ri))
         rot = _cross(w, rv)
-        a = sample.accel.tolist()
-        v = sample.velocity.tolist()
         accel = np.array([a[0] - tang[0] - cent[0], a[1] - tang[1] - cent[1], a[2] - tang[2] - cent[2]])
         velocity = np.array([v[0] - rot[0], v[1] - rot[1], v[2] - rot[2]])
         return Sample(
             t=sample.t,
             accel=accel,
-            gyro=sample.gyro,
+            gyro=sample.gyro if self.R is None else np.array(w),
             velocity=velocity,
             omega=sample.omega,
             delta=sample.delta,

@@ -1,6 +1,6 @@
 """The estimator: one `Estimator.step(sample) -> Estimate` per 10 ms cycle, the paper's whole chain.
 
-    Sample -> accelerations and velocity moved to the CG    trfcd.estimation.mounting  (sensors off the CG only)
+    Sample -> the IMU/INS signals turned to the body's axes and moved to the CG  trfcd.estimation.mounting
            -> ForceObserver (EKF cascade: Fx, Fy, Fz)       trfcd.estimation.forces
            -> slip angles (eq. 1, measured u, v, r, delta)  trfcd.estimation.slip
            -> 5 Hz low-pass on Fy, Fz and alpha             trfcd.estimation.lowpass   (Fy/Fz = Fy_f / Fz_f)
@@ -159,7 +159,7 @@ class Estimator:
         self.slip = SlipAngles(body.a_m, body.b_m, body.half_track_m)
         self.lowpass = LowPass(12)
         mnt = vehicle.mounting
-        self.mounting = None if mnt.at_cg else LeverArm(mnt.imu_position_m, mnt.velocity_position_m)
+        self.mounting = None if mnt.neutral else LeverArm(mnt.imu_position_m, mnt.velocity_position_m, mnt.rotation())
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {

@@ -124,7 +124,7 @@ class DatasetRecipe:
 
             car = recipe_vehicle(self)
             d["vehicle_file"] = vehicle_digest(car)
-            if not car.mounting.at_cg:  # the digest leaves the sensors' place out; the simulated signals do not
+            if not car.mounting.neutral:  # the digest leaves the sensors' place out; the simulated signals do not
                 d["mounting"] = asdict(car.mounting)
         else:
             d.pop("vehicle_file")
