@@ -96,7 +96,8 @@ class LeverArm:
     and the velocity from the sensors' positions to the CG.
 
     imu_position_m, velocity_position_m: from the CG, body axes (SAE), m; rotation: R, body vector = R @ the unit's
-    (`trfcd.params.Mounting.rotation`; None: aligned). State: the `RateDerivative`; `reset`
+    (`trfcd.params.Mounting.rotation`; None: aligned). Cost per cycle (timeit, the AMD VM of stop 27): about 7 us,
+    15 us with a turned unit; nothing at the CG, where the Estimator does not build one. State: the `RateDerivative`; `reset`
     forgets it (a chain restart), and the first cycle after it takes omega_dot = 0. A non-finite gyro value is
     skipped by it, so one bad sample does not poison omega_dot; the cycle's own signals stay non-finite and the
     observer treats the cycle as a fault.
@@ -123,9 +124,11 @@ class LeverArm:
     def _turn(self, x: list[float]) -> tuple[float, float, float]:
         """The unit's vector in the body's axes: R x."""
         R = self.R
+        x0, x1, x2 = x
         if R is None:
-            return (x[0], x[1], x[2])
-        return tuple(r[0] * x[0] + r[1] * x[1] + r[2] * x[2] for r in R)  # type: ignore[return-value]
+            return (x0, x1, x2)
+        (a, b, c), (d, e, f), (g, h, i) = R  # written out: a generator over the rows costs 4 us a vector
+        return (a * x0 + b * x1 + c * x2, d * x0 + e * x1 + f * x2, g * x0 + h * x1 + i * x2)
 
     def to_cg(self, sample: Sample) -> Sample:
         """The sample as sensors at the CG, aligned with the body, would have read it (a new Sample; the input is
