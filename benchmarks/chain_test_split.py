@@ -16,7 +16,9 @@ exist or how they are split, so the same held-out scenarios (driven either way, 
 both. The scenario count is the exception: a recipe of N scenarios splits them anew, so a net trained on 800
 scenarios has trained or validated on 72 of the 600-scenario recipe's 90 test scenarios. `--scenarios 800
 --also-held-out-at 600` keeps the 800-scenario recipe's test scenarios that neither recipe trained or validated
-on (49); `--scenarios 1000 --also-held-out-at 800,600` those that none of the three did.
+on (49); `--scenarios 1000 --also-held-out-at 800,600` those that none of the three did. `--vehicle CAR.toml
+[--car-only]` drives them on another car (e.g. `benchmarks/cars/imu_boot.toml`, the unit off the CG), with the
+estimator told or not.
 """
 
 from __future__ import annotations
@@ -67,13 +69,22 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="run each model with its card's arbiter but mu_trained_min = 0 (the arbiter's low-mu check off)",
     )
+    ap.add_argument(
+        "--vehicle",
+        help="drive the held-out scenarios on this data sheet's car (its [mounting] too) instead of "
+        "configs/vehicle.toml, and give it to the estimator unless --car-only",
+    )
+    ap.add_argument(
+        "--car-only", action="store_true", help="with --vehicle: the estimator keeps configs/vehicle.toml (not told)"
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     models = [m for m in args.model.split(",") if m]
     knobs = {field: getattr(args, field) for field, _, _ in RECIPE_KNOBS}  # how the held-out scenarios are driven
     recipe = dataclasses.replace(base, **knobs, noise_scale_log=args.noise_scale_log, n_scenarios=args.scenarios)
     test = [p for _, p in ds.held_out_plans(recipe, args.also_held_out_at)]
-    vehicle = load_vehicle()
+    car = load_vehicle(args.vehicle) if args.vehicle else None  # the simulated base car (None: the data sheet's)
+    vehicle = load_vehicle() if car is None or args.car_only else car  # the estimator's data sheet
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
     fallback: dict[str, list[float]] = {m: [] for m in models}  # share of front-wheel cycles in NLS_FALLBACK
@@ -82,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     # the tire: "K fixed" (the data sheet's kind), "K(mu)" (--stiffness-mu-share), "brush" (--brush-share)
     tires: list[str] = []
     for plan in test:
-        res, smp = ds.simulate_plan(plan, source="benchmark")
+        res, smp = ds.simulate_plan(plan, car, source="benchmark")
         n = len(smp)
         if n < 100:  # spun out at once: nothing to score
             continue

@@ -169,7 +169,7 @@ def test_the_estimator_told_how_the_unit_is_turned_reads_as_if_it_were_aligned()
         return float(np.mean(rms_from_first_active(run.mu_published, run.mu_true, run.status)[:2]))
 
     nominal, told, not_told = front_rms(res_cg, VEHICLE), front_rms(res_off, car), front_rms(res_off, VEHICLE)
-    # 2 degrees of yaw turn 15 m/s of forward speed into 0.5 m/s of lateral velocity: 2 degrees of slip
+    # 2 degrees of yaw turn 3.5 % of the forward speed into lateral velocity: 2 degrees of slip at every wheel
     assert abs(told - nominal) < 0.01 and not_told > told + 0.015, (nominal, told, not_told)
 
 
