@@ -1,6 +1,7 @@
 """Sensors off the CG ([mounting]): the rigid-body lever arm in the simulator's sensors and in the estimator."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -210,3 +211,36 @@ def test_the_sensors_place_is_not_part_of_the_car_but_is_part_of_its_training_da
     plain.write_text((CONFIG_DIR / "vehicle.toml").read_text().split("[mounting]")[0])
     moved.write_text(plain.read_text() + "\n[mounting]\nimu_position_m = [-1.2, 0.0, -0.5]\n")
     assert ds.DatasetRecipe(vehicle_file=str(plain)).key() != ds.DatasetRecipe(vehicle_file=str(moved)).key()
+
+
+def test_straight_running_tells_a_unit_turned_in_yaw_and_the_estimator_says_so_once(caplog):
+    from sim_bridge.frames import samples
+    from trfcd.estimation.alignment import YawAlignment
+
+    def straight(yaw_deg: float, seed: int) -> Estimator:
+        car = dataclasses.replace(VEHICLE, mounting=Mounting(imu_rotation_deg=(0.0, 0.0, yaw_deg)))
+        sc = dataclasses.replace(load_scenario("straight_line"), seed=seed, duration_s=65.0, speed_m_s=15.0)
+        est = Estimator(VEHICLE, model=False)  # the data sheet does not know the turn
+        for s in samples(simulate(sc, car)):
+            est.step(s)
+        return est
+
+    caplog.set_level("WARNING", logger="trfcd.estimation.pipeline")
+    aligned = straight(0.0, 3)
+    yaw, _ = aligned.alignment.estimate_deg()
+    # the simulated INS's heading error (0.2 deg, 20 s correlation) leaves about 0.2 deg over a minute
+    assert abs(yaw) < 0.4 and not aligned.alignment.suspect
+    assert not [r for r in caplog.records if "straight running" in r.getMessage()]
+    turned = straight(2.0, 1)
+    yaw, _ = turned.alignment.estimate_deg()
+    assert abs(yaw - 2.0) < 0.4 and turned.alignment.suspect and turned.alignment.straight_s == 60.0
+    said = [r.getMessage() for r in caplog.records if "straight running" in r.getMessage()]
+    assert len(said) == 1
+    told = re.search(r"imu_rotation_deg = \[0, 0, (-?[0-9.]+)\]", said[0])
+    assert told and abs(float(told.group(1)) - 2.0) < 0.4
+    # only straight running counts: a turn, slow running or steering add nothing
+    al = YawAlignment()
+    for args in ((5.0, 0.0, 0.0, 0.0, 0.0), (15.0, 0.5, 0.1, 0.0, 0.0), (15.0, 0.5, 0.0, 0.02, 0.0)):
+        for _ in range(2000):
+            al.step(*args)
+    assert al.blocks == [] and al.estimate_deg() is None

@@ -458,6 +458,14 @@ def run(args: argparse.Namespace) -> int:
         _out(f"warning: {st.aborted}")
     elif st.frames == 0:
         _out(f"warning: {args.log}: no frames could be read")
+    al = getattr(components.estimator, "alignment", None)
+    est = al.estimate_deg() if al is not None else None
+    if est is not None:  # a check of [mounting] imu_rotation_deg (trfcd/estimation/alignment.py)
+        flag = ": check [mounting] imu_rotation_deg" if al.suspect else ""
+        _out(
+            f"straight running {al.straight_s:.0f} s: the unit's yaw not in [mounting] reads {est[0]:+.2f} deg "
+            f"(+- {est[1]:.2f}){flag}"
+        )
     if args.out:
         _out(f"estimates: {args.out}")
     if args.log_out:

@@ -45,6 +45,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from trfcd.errors import ConfigError
+from trfcd.estimation.alignment import YawAlignment
 from trfcd.estimation.arbiter import DOMAIN_INPUTS, Arbiter, ArbiterParams
 from trfcd.estimation.fusion import FusionParams, MuFusion
 from trfcd.estimation.lowpass import LowPass
@@ -160,6 +161,7 @@ class Estimator:
         self.lowpass = LowPass(12)
         mnt = vehicle.mounting
         self.mounting = None if mnt.neutral else LeverArm(mnt.imu_position_m, mnt.velocity_position_m, mnt.rotation())
+        self.alignment = YawAlignment()  # a check of [mounting]'s yaw from straight running (logged once if off)
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
@@ -228,6 +230,9 @@ class Estimator:
             e.reset()
         self.arbiter.reset()
         self.fusion.reset()
+        self.alignment.reset()
+        self._alignment_blocks = 0
+        self._alignment_logged = False
         self.mu_tdnn = np.full(4, self.mu0)
         self.mu_window = np.full(4, self.mu0)
         self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
@@ -298,6 +303,11 @@ class Estimator:
         self._t_last = t if math.isfinite(t) else self._t_last
         if self.mounting is not None:
             sample = self.mounting.to_cg(sample)
+        vel, dl = sample.velocity, sample.delta
+        al = self.alignment
+        al.step(float(vel[0]), float(vel[1]), float(sample.gyro[2]), 0.5 * float(dl[0] + dl[1]), float(sample.accel[1]))
+        if len(al.blocks) != self._alignment_blocks:
+            self._alignment_check()
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
         # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw
@@ -406,6 +416,27 @@ class Estimator:
         self._nls_pushes = self._pushes
         self._checker_due = (p, af.copy(), excited, shifted, self._pushes)
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
+
+    def _alignment_check(self) -> None:
+        """After each block of straight running: log once when the unit's yaw looks unaccounted for."""
+        al = self.alignment
+        self._alignment_blocks = len(al.blocks)
+        if self._alignment_logged or not al.suspect:
+            return
+        self._alignment_logged = True
+        yaw, se = al.estimate_deg()  # type: ignore[misc]
+        now = self.vehicle.mounting.imu_rotation_deg
+        log.warning(
+            "over %.0f s of straight running the GNSS/INS velocity points %.2f deg (+- %.2f) off the body's x axis: "
+            "if the IMU/INS unit is turned on the body, set [mounting] imu_rotation_deg = [%g, %g, %.2f] in the "
+            "vehicle file (a turned unit reads lateral velocity that is not there; trfcd/estimation/alignment.py)",
+            al.straight_s,
+            yaw,
+            se,
+            now[0],
+            now[1],
+            now[2] + yaw,
+        )
 
     def run_checker(self) -> None:
         """The NLS fits (and those of `extra_nls`) of the last estimating cycle's windows, for the next cycle's
