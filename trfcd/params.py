@@ -309,8 +309,9 @@ _DIGEST_LATER = (
 def vehicle_digest(vehicle: VehicleParams) -> str:
     """A short hash of every parameter of a car's data sheet: a TDNN's card names the car it was trained for.
 
-    Where its sensors sit ([mounting]) is left out: the estimator moves their signals to the CG, so a net trained
-    for the car serves it with its IMU anywhere (and older cards, written before the section, keep their digest).
+    How its sensors are mounted ([mounting]) is left out: the estimator turns and moves their signals to the body's
+    axes at the CG, so a net trained for the car serves it however its unit is mounted (and older cards, written
+    before the section, keep their digest).
     """
     d = dataclasses.asdict(vehicle)
     del d["mounting"]

@@ -41,9 +41,9 @@ class YawAlignment:
         self._n = 0
         self.blocks: list[float] = []  # each block's mean yaw, rad
 
-    def step(self, u: float, v: float, r: float, steer_rad: float, ay: float) -> None:
+    def step(self, u: float, v: float, r: float, steer_rad: float, ay: float) -> bool:
         """One cycle: u, v the CG's velocity in body axes (m/s), r the yaw rate (rad/s), steer_rad the front
-        road-wheel angles' mean (rad), ay the lateral specific force (m/s^2)."""
+        road-wheel angles' mean (rad), ay the lateral specific force (m/s^2). True when it closed a block."""
         if not (
             u > STRAIGHT_MIN_SPEED_M_S
             and abs(r) < STRAIGHT_MAX_YAW_RATE_RAD_S
@@ -51,12 +51,14 @@ class YawAlignment:
             and abs(ay) < STRAIGHT_MAX_AY_M_S2
             and math.isfinite(v)
         ):
-            return
+            return False
         self._sum -= math.atan2(v, u)
         self._n += 1
-        if self._n == BLOCK_CYCLES:
-            self.blocks.append(self._sum / BLOCK_CYCLES)
-            self._sum, self._n = 0.0, 0
+        if self._n < BLOCK_CYCLES:
+            return False
+        self.blocks.append(self._sum / BLOCK_CYCLES)
+        self._sum, self._n = 0.0, 0
+        return True
 
     @property
     def straight_s(self) -> float:

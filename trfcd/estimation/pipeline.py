@@ -231,7 +231,6 @@ class Estimator:
         self.arbiter.reset()
         self.fusion.reset()
         self.alignment.reset()
-        self._alignment_blocks = 0
         self._alignment_logged = False
         self.mu_tdnn = np.full(4, self.mu0)
         self.mu_window = np.full(4, self.mu0)
@@ -304,9 +303,9 @@ class Estimator:
         if self.mounting is not None:
             sample = self.mounting.to_cg(sample)
         vel, dl = sample.velocity, sample.delta
-        al = self.alignment
-        al.step(float(vel[0]), float(vel[1]), float(sample.gyro[2]), 0.5 * float(dl[0] + dl[1]), float(sample.accel[1]))
-        if len(al.blocks) != self._alignment_blocks:
+        if self.alignment.step(
+            float(vel[0]), float(vel[1]), float(sample.gyro[2]), 0.5 * float(dl[0] + dl[1]), float(sample.accel[1])
+        ):
             self._alignment_check()
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
@@ -420,7 +419,6 @@ class Estimator:
     def _alignment_check(self) -> None:
         """After each block of straight running: log once when the unit's yaw looks unaccounted for."""
         al = self.alignment
-        self._alignment_blocks = len(al.blocks)
         if self._alignment_logged or not al.suspect:
             return
         self._alignment_logged = True
