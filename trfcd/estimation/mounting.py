@@ -61,6 +61,7 @@ class RateDerivative:
         self.R = np.array([[gyro_noise_rad_s**2]])
         P = scipy.linalg.solve_discrete_are(self.F.T, self.H.T, self.Q, self.R)
         self.K = (P @ self.H.T / (self.H @ P @ self.H.T + self.R))[:, 0]
+        self._k = tuple(self.K.tolist())
         self.dt = dt
         self.reset()
 
@@ -76,7 +77,7 @@ class RateDerivative:
             self.x = [[g, 0.0, 0.0] for g in gyro]
             return (0.0, 0.0, 0.0)
         dt = self.dt
-        k0, k1, k2 = self.K.tolist()
+        k0, k1, k2 = self._k
         out = []
         for x, z in zip(self.x, gyro):
             w, wd, wdd = x[0] + dt * x[1] + 0.5 * dt * dt * x[2], x[1] + dt * x[2], x[2]  # x = F x
@@ -97,10 +98,10 @@ class LeverArm:
 
     imu_position_m, velocity_position_m: from the CG, body axes (SAE), m; rotation: R, body vector = R @ the unit's
     (`trfcd.params.Mounting.rotation`; None: aligned). Cost per cycle (timeit, the AMD VM of stop 27): about 7 us,
-    15 us with a turned unit; nothing at the CG, where the Estimator does not build one. State: the `RateDerivative`; `reset`
-    forgets it (a chain restart), and the first cycle after it takes omega_dot = 0. A non-finite gyro value is
-    skipped by it, so one bad sample does not poison omega_dot; the cycle's own signals stay non-finite and the
-    observer treats the cycle as a fault.
+    15 us with a turned unit; nothing at the CG, where the Estimator does not build one. State: the
+    `RateDerivative`; `reset` forgets it (a chain restart), and the first cycle after it takes omega_dot = 0. A
+    non-finite gyro value is skipped by it, so one bad sample does not poison omega_dot; the cycle's own signals
+    stay non-finite and the observer treats the cycle as a fault.
     """
 
     def __init__(
