@@ -11,9 +11,9 @@ Straight running: forward speed above STRAIGHT_MIN_SPEED_M_S, |yaw rate| below S
 the front road-wheel angles' mean below STRAIGHT_MAX_STEER_RAD and |lateral specific force| below
 STRAIGHT_MAX_AY_M_S2. The GNSS/INS velocity's own error wanders (a heading error with a correlation time of tens
 of seconds), so the standard error is taken from the means of BLOCK_CYCLES-cycle blocks; with the simulator's 20 s
-correlation that is optimistic by 2-3x, hence the SUSPECT_DEG floor. Measured over 70 s of straight running at 12
-and 25 m/s, four noise seeds: an aligned unit reads -0.17 to +0.12 deg, one turned 2 degrees 1.83 to 2.12
-(tests/test_mounting.py). The estimate is a check, not a correction: the estimator logs it once when it is clear
+correlation that is optimistic by 2-3x, hence the SUSPECT_DEG floor. Measured over a minute of straight running at
+25 m/s, four noise seeds: an aligned unit reads -0.15 to +0.25 deg, one turned 2 degrees 1.83 to 2.12 (README,
+"Where the IMU sits"; tests/test_mounting.py). The estimate is a check, not a correction: the estimator logs it once when it is clear
 (`suspect`), `trfcd replay` prints it, and neither applies it.
 """
 
