@@ -39,6 +39,11 @@ DETAILS: dict[str, tuple[str, str, Any] | None] = {
     # the unit at the CG but turned on the body: 2 degrees of yaw; 1 of roll and 1 of pitch (roll, pitch, yaw)
     "unit_yaw_2deg": ("mounting", "imu_rotation_deg", (0.0, 0.0, 2.0)),
     "unit_tilt_1deg": ("mounting", "imu_rotation_deg", (1.0, 1.0, 0.0)),
+    # both front road-wheel angle sensors reading off their zero (the scenario's [sensors]; the estimator has no
+    # setting for it: `--where` does not apply)
+    "steer_offset_0.25deg": ("sensors", "steering_offset_rad", (0.0043633, 0.0043633, 0.0, 0.0)),
+    "steer_offset_0.5deg": ("sensors", "steering_offset_rad", (0.0087266, 0.0087266, 0.0, 0.0)),
+    "steer_offset_1deg": ("sensors", "steering_offset_rad", (0.0174533, 0.0174533, 0.0, 0.0)),
 }
 
 
@@ -47,7 +52,7 @@ def _car(detail: str) -> Any:
 
     v = load_vehicle()
     change = DETAILS[detail]
-    if change is None:
+    if change is None or change[0] == "sensors":
         return v
     section, field, value = change
     if field == "unit_position":
@@ -73,6 +78,9 @@ def _one(job: tuple[str, int, str, str]) -> tuple[str, list[float | None], list[
 
     detail, index, model_path, where = job
     sc = _load_scenarios(list(PAPER_SCENARIOS), generalisation=True)[index]
+    change = DETAILS[detail]
+    if change is not None and change[0] == "sensors":  # the scenario's sensors, not the car
+        sc = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, **{change[1]: change[2]}))
     sim_car = _car(detail) if where in ("car", "both") else load_vehicle()
     estimator_car = _car(detail) if where in ("estimator", "both") else load_vehicle()
     run = run_chain(sc, simulate(sc, sim_car), TdnnModel.load(model_path), vehicle=estimator_car)

@@ -146,6 +146,9 @@ class SensorParams:
     attitude_error_tau_s: float = 20.0
     encoder_counts_per_rev: float = 2048.0  # wheel encoder / motor resolver counts per wheel revolution
     steering_sigma_rad: float = 1e-4  # road-wheel angle sensor noise (0.1 deg steering-wheel sensor / ratio)
+    # each road-wheel angle sensor's zero offset (fl, fr, rl, rr), rad: a calibration error, not noise (noise_scale
+    # leaves it); the wheels still steer as commanded
+    steering_offset_rad: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     suspension_sigma_m: float = 1e-4  # suspension potentiometer noise
     torque_sigma_n_m: float = 2.0  # motor torque estimate noise
     torque_rel_sigma: float = 0.01  # plus 1 % of the torque (motor model error, white)
@@ -154,8 +157,12 @@ class SensorParams:
         bad = ["accel_bias_tau_s", "gyro_bias_tau_s", "gnss_velocity_tau_s", "attitude_error_tau_s"]
         bad.append("encoder_counts_per_rev")
         out = [(n, f"must be > 0, got {getattr(self, n)!r}") for n in bad if not getattr(self, n) > 0]
+        if not all(math.isfinite(x) and abs(x) <= 0.1 for x in self.steering_offset_rad):
+            out.append(
+                ("steering_offset_rad", f"each must be finite and within +-0.1 rad, got {self.steering_offset_rad}")
+            )
         # every other field is a standard deviation (or a density of one)
-        sigmas = [f.name for f in dataclasses.fields(self) if f.name not in bad]
+        sigmas = [f.name for f in dataclasses.fields(self) if f.name not in bad and f.name != "steering_offset_rad"]
         return out + [(n, f"must be >= 0, got {getattr(self, n)!r}") for n in sigmas if getattr(self, n) < 0]
 
 

@@ -7,7 +7,8 @@
   part, and the speed projected through a slowly wandering heading/pitch error (0.2 deg): ~0.1 m/s at 30 m/s.
 - Wheel encoders: the count difference over each 10 ms window (quantisation of the wheel angle, so the error
   does not accumulate), from a random initial phase.
-- Steering, suspension and torque sensors: white noise.
+- Steering, suspension and torque sensors: white noise; the road-wheel angle sensors also a zero offset each
+  (`steering_offset_rad`, 0 by default).
 - The IMU and the GNSS/INS velocity are read where the car's [mounting] puts them, in the unit's axes
   (`at_mounting`; at the CG and aligned with the body by default).
 - Then every signal is rounded to its DBC resolution and clipped to its DBC range.
@@ -103,6 +104,8 @@ def apply_sensors(
     accel, gyro, vel = at_mounting(accel, gyro, vel, vehicle.mounting)
     omega = truth["omega"].copy()
     delta = truth["delta"].copy()
+    if any(sp.steering_offset_rad):
+        delta += np.asarray(sp.steering_offset_rad, dtype=float)[None, :]
     hz = truth["hz"].copy()
     if hz_offset_m is not None:
         hz += hz_offset_m

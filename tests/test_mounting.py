@@ -215,7 +215,7 @@ def test_the_sensors_place_is_not_part_of_the_car_but_is_part_of_its_training_da
 
 def test_straight_running_tells_a_unit_turned_in_yaw_and_the_estimator_says_so_once(caplog):
     from sim_bridge.frames import samples
-    from trfcd.estimation.alignment import YawAlignment
+    from trfcd.estimation.alignment import StraightRunning
 
     def straight(yaw_deg: float, seed: int) -> Estimator:
         car = dataclasses.replace(VEHICLE, mounting=Mounting(imu_rotation_deg=(0.0, 0.0, yaw_deg)))
@@ -229,18 +229,50 @@ def test_straight_running_tells_a_unit_turned_in_yaw_and_the_estimator_says_so_o
     aligned = straight(0.0, 3)
     yaw, _ = aligned.alignment.estimate_deg()
     # the simulated INS's heading error (0.2 deg, 20 s correlation) leaves about 0.2 deg over a minute
-    assert abs(yaw) < 0.4 and not aligned.alignment.suspect
+    assert abs(yaw) < 0.4 and not aligned.alignment.yaw_suspect
     assert not [r for r in caplog.records if "straight running" in r.getMessage()]
     turned = straight(2.0, 1)
     yaw, _ = turned.alignment.estimate_deg()
-    assert abs(yaw - 2.0) < 0.4 and turned.alignment.suspect and turned.alignment.straight_s == 60.0
+    assert abs(yaw - 2.0) < 0.4 and turned.alignment.yaw_suspect and turned.alignment.straight_s == 60.0
     said = [r.getMessage() for r in caplog.records if "straight running" in r.getMessage()]
     assert len(said) == 1
     told = re.search(r"imu_rotation_deg = \[0, 0, (-?[0-9.]+)\]", said[0])
     assert told and abs(float(told.group(1)) - 2.0) < 0.4
     # only straight running counts: a turn, slow running or steering add nothing
-    al = YawAlignment()
-    for args in ((5.0, 0.0, 0.0, 0.0, 0.0), (15.0, 0.5, 0.1, 0.0, 0.0), (15.0, 0.5, 0.0, 0.02, 0.0)):
+    al = StraightRunning(VEHICLE.body.a_m)
+    for args in ((5.0, 0.0, 0.0, 0.0, 0.0, 0.0), (15.0, 0.5, 0.1, 0.0, 0.0, 0.0), (15.0, 0.0, 0.0, 0.0, 0.0, 2.0)):
         for _ in range(2000):
             al.step(*args)
-    assert al.blocks == [] and al.estimate_deg() is None
+    assert al.blocks == [] and al.estimate_deg() is None and al.steer_zero_deg() is None
+
+
+def test_straight_running_tells_the_front_steer_sensors_zero_offsets(caplog):
+    from sim_bridge.frames import samples
+
+    caplog.set_level("WARNING", logger="trfcd.estimation.pipeline")
+    sc = dataclasses.replace(load_scenario("straight_line"), seed=2, duration_s=65.0, speed_m_s=15.0)
+    smp = samples(simulate(sc))
+    est = Estimator(VEHICLE, model=False)
+    for s in smp:
+        est.step(s)
+    (fl, fr), _ = est.alignment.steer_zero_deg()
+    assert abs(fl) < 0.1 and abs(fr) < 0.1 and not est.alignment.steer_suspect  # the simulator's sensors: zero
+    est = Estimator(VEHICLE, model=False)
+    for s in smp:  # the same drive, read by front sensors 0.5 and 0.3 degrees off (the car still runs straight)
+        est.step(dataclasses.replace(s, delta=s.delta + np.radians([0.5, 0.3, 0.0, 0.0])))
+    (fl, fr), _ = est.alignment.steer_zero_deg()
+    assert abs(fl - 0.5) < 0.1 and abs(fr - 0.3) < 0.1 and est.alignment.steer_suspect
+    said = [r.getMessage() for r in caplog.records if "road-wheel angles" in r.getMessage()]
+    assert len(said) == 1 and "+0.50 / +0.30 deg" in said[0], said
+
+
+def test_the_simulator_s_steering_sensors_read_their_zero_offsets():
+    sc = dataclasses.replace(load_scenario("slalom"), duration_s=2.0, noise_scale=0.0)
+    off = (0.01, -0.005, 0.0, 0.002)
+    plain = simulate(sc)
+    shifted = simulate(dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, steering_offset_rad=off)))
+    np.testing.assert_array_equal(plain.truth["delta"], shifted.truth["delta"])  # the wheels steer as before
+    for i, w in enumerate(("fl", "fr", "rl", "rr")):
+        np.testing.assert_allclose(shifted.signals[f"delta_{w}"] - plain.signals[f"delta_{w}"], off[i], atol=1.5e-4)
+    bad = dataclasses.replace(sc.sensors, steering_offset_rad=(0.5, 0.0, 0.0, 0.0))
+    assert bad.validate() and "steering_offset_rad" in bad.validate()[0][0]

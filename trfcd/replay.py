@@ -460,11 +460,17 @@ def run(args: argparse.Namespace) -> int:
         _out(f"warning: {args.log}: no frames could be read")
     al = getattr(components.estimator, "alignment", None)
     est = al.estimate_deg() if al is not None else None
-    if est is not None:  # a check of [mounting] imu_rotation_deg (trfcd/estimation/alignment.py)
-        flag = ": check [mounting] imu_rotation_deg" if al.suspect else ""
+    if est is not None:  # straight running's checks of the sensors' zeros (trfcd/estimation/alignment.py)
+        (fl, fr), (se_fl, se_fr) = al.steer_zero_deg()
+        flag = ": check [mounting] imu_rotation_deg" if al.yaw_suspect else ""
         _out(
             f"straight running {al.straight_s:.0f} s: the unit's yaw not in [mounting] reads {est[0]:+.2f} deg "
             f"(+- {est[1]:.2f}){flag}"
+        )
+        flag = ": check the steering sensors' zeros" if al.steer_suspect else ""
+        _out(
+            f"straight running: the front road-wheel angles' offsets read {fl:+.3f} / {fr:+.3f} deg "
+            f"(+- {se_fl:.3f} / {se_fr:.3f}){flag}"
         )
     if args.out:
         _out(f"estimates: {args.out}")

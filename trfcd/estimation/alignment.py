@@ -1,20 +1,25 @@
-"""The IMU/INS unit's yaw on the body, read from straight running: a check of `[mounting] imu_rotation_deg`.
+"""What straight running tells about the sensors' zeros: the IMU/INS unit's yaw on the body, and the front
+road-wheel angle sensors' offsets. A check of `[mounting] imu_rotation_deg` and of the steering inputs.
 
-In straight running the tires carry no lateral force, so the body does not slip sideways and the CG's velocity
-points along the body's x axis. A unit turned by psi in yaw reads that velocity as (u cos psi, -u sin psi): the
-mean of -atan2(v, u) over straight running is the yaw the data sheet has not accounted for (after `[mounting]`
-is applied, trfcd.estimation.mounting). 2 degrees of it cost 0.017 in mu RMS on the evaluation scenarios
-(docs/evaluation.md, "Shipped at stop 27"), and a unit's yaw on the body is hard to measure to better than a
-degree by hand.
+In straight running the tires carry no lateral force, so the body does not slip sideways and the front wheels
+point the way the car goes:
+- the CG's velocity points along the body's x axis. A unit turned by psi in yaw reads it as (u cos psi,
+  -u sin psi): the mean of -atan2(v, u) is the yaw the data sheet has not accounted for (after `[mounting]` is
+  applied, trfcd.estimation.mounting). 2 degrees of it cost 0.017 in mu RMS on the evaluation scenarios
+  (docs/evaluation.md, "Shipped at stop 27"), and a unit's yaw is hard to measure to better than a degree by hand;
+- each front wheel's angle is its kinematic one, a r / u (eq. 1 with no slip and no lateral velocity): the mean of
+  delta - a r / u is the sensor's zero offset. 0.5 degrees of road-wheel angle on both front sensors cost 0.015,
+  1 degree 0.047 (the 12 evaluation scenarios: 0.0751 -> 0.0905, 0.1219; docs/evaluation.md).
 
-Straight running: forward speed above STRAIGHT_MIN_SPEED_M_S, |yaw rate| below STRAIGHT_MAX_YAW_RATE_RAD_S,
-the front road-wheel angles' mean below STRAIGHT_MAX_STEER_RAD and |lateral specific force| below
-STRAIGHT_MAX_AY_M_S2. The GNSS/INS velocity's own error wanders (a heading error with a correlation time of tens
-of seconds), so the standard error is taken from the means of BLOCK_CYCLES-cycle blocks; with the simulator's 20 s
-correlation that is optimistic by 2-3x, hence the SUSPECT_DEG floor. Measured over a minute of straight running at
-25 m/s, four noise seeds: an aligned unit reads -0.15 to +0.25 deg, one turned 2 degrees 1.83 to 2.12 (README,
-"Where the IMU sits"; tests/test_mounting.py). The estimate is a check, not a correction: the estimator logs it once when it is clear
-(`suspect`), `trfcd replay` prints it, and neither applies it.
+Straight running: forward speed above STRAIGHT_MIN_SPEED_M_S, |yaw rate| below STRAIGHT_MAX_YAW_RATE_RAD_S and
+|lateral specific force| below STRAIGHT_MAX_AY_M_S2 (the steer is not gated: an offset sensor reads a steer while
+the car runs straight). The GNSS/INS velocity's own error wanders (a heading error with a correlation time of tens
+of seconds), so the standard errors are taken from the means of BLOCK_CYCLES-cycle blocks; with the simulator's
+20 s correlation that is optimistic by 2-3x for the yaw, hence the YAW_SUSPECT_DEG floor. Measured over a minute of
+straight running at 25 m/s, four noise seeds: README, "Where the IMU sits"; tests/test_mounting.py. The estimates
+are a check, not a correction: the estimator logs each once when it is clear (`yaw_suspect`, `steer_suspect`),
+`trfcd replay` prints them, and neither applies them. A road's crown or a crosswind also needs a small steer and a
+small lateral force to run straight, so a real drive's figures include those.
 """
 
 from __future__ import annotations
@@ -23,41 +28,54 @@ import math
 
 STRAIGHT_MIN_SPEED_M_S = 8.0
 STRAIGHT_MAX_YAW_RATE_RAD_S = 0.02
-STRAIGHT_MAX_STEER_RAD = math.radians(0.5)
 STRAIGHT_MAX_AY_M_S2 = 0.5
 BLOCK_CYCLES = 1000  # 10 s of straight running per block mean
 MIN_BLOCKS = 6  # a minute of straight running before anything is said
-SUSPECT_DEG = 0.5  # a yaw this large (and 3 standard errors) is worth a line in the log
+YAW_SUSPECT_DEG = 0.5  # a unit's yaw this large (and 3 standard errors) is worth a line in the log
+STEER_SUSPECT_DEG = 0.2  # a road-wheel angle offset this large (and 3 standard errors): 0.25 deg cost 0.005
 
 
-class YawAlignment:
-    """Block means of -atan2(v, u) over straight-running cycles (rad). Explicit state; `reset` forgets it."""
+def _mean_se_deg(values: list[float]) -> tuple[float, float]:
+    """Mean and its standard error of block means (rad), in degrees."""
+    n = len(values)
+    mean = sum(values) / n
+    var = sum((x - mean) ** 2 for x in values) / (n - 1)
+    return math.degrees(mean), math.degrees(math.sqrt(var / n))
 
-    def __init__(self) -> None:
+
+class StraightRunning:
+    """Block means over straight-running cycles (rad) of the unit's yaw, -atan2(v, u), and of each front wheel's
+    angle less its kinematic one, delta - a r / u. a_m: CG to front axle (m). Explicit state; `reset` forgets it."""
+
+    def __init__(self, a_m: float) -> None:
+        self.a_m = float(a_m)
         self.reset()
 
     def reset(self) -> None:
-        self._sum = 0.0
+        self._sums = [0.0, 0.0, 0.0]  # yaw, fl, fr
         self._n = 0
-        self.blocks: list[float] = []  # each block's mean yaw, rad
+        self.blocks: list[tuple[float, float, float]] = []  # each block's mean (yaw, fl offset, fr offset), rad
 
-    def step(self, u: float, v: float, r: float, steer_rad: float, ay: float) -> bool:
-        """One cycle: u, v the CG's velocity in body axes (m/s), r the yaw rate (rad/s), steer_rad the front
-        road-wheel angles' mean (rad), ay the lateral specific force (m/s^2). True when it closed a block."""
+    def step(self, u: float, v: float, r: float, delta_fl: float, delta_fr: float, ay: float) -> bool:
+        """One cycle: u, v the CG's velocity in body axes (m/s), r the yaw rate (rad/s), the front road-wheel
+        angles (rad), ay the lateral specific force (m/s^2). True when it closed a block."""
         if not (
             u > STRAIGHT_MIN_SPEED_M_S
             and abs(r) < STRAIGHT_MAX_YAW_RATE_RAD_S
-            and abs(steer_rad) < STRAIGHT_MAX_STEER_RAD
             and abs(ay) < STRAIGHT_MAX_AY_M_S2
-            and math.isfinite(v)
+            and math.isfinite(v + delta_fl + delta_fr)
         ):
             return False
-        self._sum -= math.atan2(v, u)
+        kin = self.a_m * r / u
+        sums = self._sums
+        sums[0] -= math.atan2(v, u)
+        sums[1] += delta_fl - kin
+        sums[2] += delta_fr - kin
         self._n += 1
         if self._n < BLOCK_CYCLES:
             return False
-        self.blocks.append(self._sum / BLOCK_CYCLES)
-        self._sum, self._n = 0.0, 0
+        self.blocks.append((sums[0] / BLOCK_CYCLES, sums[1] / BLOCK_CYCLES, sums[2] / BLOCK_CYCLES))
+        self._sums, self._n = [0.0, 0.0, 0.0], 0
         return True
 
     @property
@@ -66,19 +84,32 @@ class YawAlignment:
         return len(self.blocks) * BLOCK_CYCLES * 0.01
 
     def estimate_deg(self) -> tuple[float, float] | None:
-        """(the unit's unaccounted yaw, its standard error), deg; None before two blocks."""
-        b = self.blocks
-        if len(b) < 2:
+        """(the unit's yaw that [mounting] lacks, its standard error), deg; None before two blocks."""
+        if len(self.blocks) < 2:
             return None
-        mean = sum(b) / len(b)
-        var = sum((x - mean) ** 2 for x in b) / (len(b) - 1)
-        return math.degrees(mean), math.degrees(math.sqrt(var / len(b)))
+        return _mean_se_deg([b[0] for b in self.blocks])
+
+    def steer_zero_deg(self) -> tuple[tuple[float, float], tuple[float, float]] | None:
+        """((fl, fr) road-wheel angle offsets, (their standard errors)), deg; None before two blocks."""
+        if len(self.blocks) < 2:
+            return None
+        fl, fr = (_mean_se_deg([b[k] for b in self.blocks]) for k in (1, 2))
+        return (fl[0], fr[0]), (fl[1], fr[1])
 
     @property
-    def suspect(self) -> bool:
-        """A minute of straight running or more, and a yaw over SUSPECT_DEG and 3 standard errors."""
+    def yaw_suspect(self) -> bool:
+        """A minute of straight running or more, and a yaw over YAW_SUSPECT_DEG and 3 standard errors."""
         est = self.estimate_deg()
         if est is None or len(self.blocks) < MIN_BLOCKS:
             return False
         yaw, se = est
-        return abs(yaw) > max(SUSPECT_DEG, 3.0 * se)
+        return abs(yaw) > max(YAW_SUSPECT_DEG, 3.0 * se)
+
+    @property
+    def steer_suspect(self) -> bool:
+        """A minute of straight running or more, and a front wheel's offset over STEER_SUSPECT_DEG and 3 standard
+        errors."""
+        est = self.steer_zero_deg()
+        if est is None or len(self.blocks) < MIN_BLOCKS:
+            return False
+        return any(abs(o) > max(STEER_SUSPECT_DEG, 3.0 * se) for o, se in zip(*est))

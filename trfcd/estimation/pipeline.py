@@ -45,7 +45,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from trfcd.errors import ConfigError
-from trfcd.estimation.alignment import YawAlignment
+from trfcd.estimation.alignment import StraightRunning
 from trfcd.estimation.arbiter import DOMAIN_INPUTS, Arbiter, ArbiterParams
 from trfcd.estimation.fusion import FusionParams, MuFusion
 from trfcd.estimation.lowpass import LowPass
@@ -161,7 +161,7 @@ class Estimator:
         self.lowpass = LowPass(12)
         mnt = vehicle.mounting
         self.mounting = None if mnt.neutral else LeverArm(mnt.imu_position_m, mnt.velocity_position_m, mnt.rotation())
-        self.alignment = YawAlignment()  # a check of [mounting]'s yaw from straight running (logged once if off)
+        self.alignment = StraightRunning(body.a_m)  # straight running's check of the unit's yaw and steer zeros
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
@@ -231,7 +231,7 @@ class Estimator:
         self.arbiter.reset()
         self.fusion.reset()
         self.alignment.reset()
-        self._alignment_logged = False
+        self._alignment_logged: set[str] = set()  # the checks already logged ("yaw", "steer")
         self.mu_tdnn = np.full(4, self.mu0)
         self.mu_window = np.full(4, self.mu0)
         self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
@@ -304,7 +304,7 @@ class Estimator:
             sample = self.mounting.to_cg(sample)
         vel, dl = sample.velocity, sample.delta
         if self.alignment.step(
-            float(vel[0]), float(vel[1]), float(sample.gyro[2]), 0.5 * float(dl[0] + dl[1]), float(sample.accel[1])
+            float(vel[0]), float(vel[1]), float(sample.gyro[2]), float(dl[0]), float(dl[1]), float(sample.accel[1])
         ):
             self._alignment_check()
         forces = self.observer.step(sample, dt)
@@ -417,24 +417,40 @@ class Estimator:
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 
     def _alignment_check(self) -> None:
-        """After each block of straight running: log once when the unit's yaw looks unaccounted for."""
-        al = self.alignment
-        if self._alignment_logged or not al.suspect:
-            return
-        self._alignment_logged = True
-        yaw, se = al.estimate_deg()  # type: ignore[misc]
-        now = self.vehicle.mounting.imu_rotation_deg
-        log.warning(
-            "over %.0f s of straight running the GNSS/INS velocity points %.2f deg (+- %.2f) off the body's x axis: "
-            "if the IMU/INS unit is turned on the body, set [mounting] imu_rotation_deg = [%g, %g, %.2f] in the "
-            "vehicle file (a turned unit reads lateral velocity that is not there; trfcd/estimation/alignment.py)",
-            al.straight_s,
-            yaw,
-            se,
-            now[0],
-            now[1],
-            now[2] + yaw,
-        )
+        """After each block of straight running: log once each check that looks off."""
+        al, done = self.alignment, self._alignment_logged
+        if "yaw" not in done and al.yaw_suspect:
+            done.add("yaw")
+            yaw, se = al.estimate_deg()  # type: ignore[misc]
+            now = self.vehicle.mounting.imu_rotation_deg
+            log.warning(
+                "over %.0f s of straight running the GNSS/INS velocity points %.2f deg (+- %.2f) off the body's x "
+                "axis: if the IMU/INS unit is turned on the body, set [mounting] imu_rotation_deg = [%g, %g, %.2f] "
+                "in the vehicle file (a turned unit reads lateral velocity that is not there; "
+                "trfcd/estimation/alignment.py)",
+                al.straight_s,
+                yaw,
+                se,
+                now[0],
+                now[1],
+                now[2] + yaw,
+            )
+        if "steer" not in done and al.steer_suspect:
+            done.add("steer")
+            (fl, fr), (se_fl, se_fr) = al.steer_zero_deg()  # type: ignore[misc]
+            log.warning(
+                "over %.0f s of straight running the front road-wheel angles read %+.2f / %+.2f deg (fl / fr; +- "
+                "%.2f / %.2f) beyond their kinematic angle: if those are the sensors' zero offsets, correct them "
+                "(e.g. [inputs.mapping] delta_fl / delta_fr offset %+.5f / %+.5f rad); every 0.5 deg of it reads as "
+                "front slip and costs about 0.015 in mu (trfcd/estimation/alignment.py)",
+                al.straight_s,
+                fl,
+                fr,
+                se_fl,
+                se_fr,
+                -math.radians(fl),
+                -math.radians(fr),
+            )
 
     def run_checker(self) -> None:
         """The NLS fits (and those of `extra_nls`) of the last estimating cycle's windows, for the next cycle's
