@@ -239,7 +239,7 @@ def test_straight_running_tells_a_unit_turned_in_yaw_and_the_estimator_says_so_o
     told = re.search(r"imu_rotation_deg = \[0, 0, (-?[0-9.]+)\]", said[0])
     assert told and abs(float(told.group(1)) - 2.0) < 0.4
     # only straight running counts: a turn, slow running or steering add nothing
-    al = StraightRunning(VEHICLE.body.a_m)
+    al = StraightRunning(VEHICLE.body.wheelbase_m)
     for args in ((5.0, 0.0, 0.0, 0.0, 0.0, 0.0), (15.0, 0.5, 0.1, 0.0, 0.0, 0.0), (15.0, 0.0, 0.0, 0.0, 0.0, 2.0)):
         for _ in range(2000):
             al.step(*args)

@@ -7,9 +7,10 @@ point the way the car goes:
   -u sin psi): the mean of -atan2(v, u) is the yaw the data sheet has not accounted for (after `[mounting]` is
   applied, trfcd.estimation.mounting). 2 degrees of it cost 0.017 in mu RMS on the evaluation scenarios
   (docs/evaluation.md, "Shipped at stop 27"), and a unit's yaw is hard to measure to better than a degree by hand;
-- each front wheel's angle is its kinematic one, a r / u (eq. 1 with no slip and no lateral velocity): the mean of
-  delta - a r / u is the sensor's zero offset. 0.5 degrees of road-wheel angle on both front sensors cost 0.015,
-  1 degree 0.047 (the 12 evaluation scenarios: 0.0751 -> 0.0905, 0.1219; docs/evaluation.md).
+- each front wheel's angle is its kinematic one, L r / u (L the wheelbase: the steer of a turn of radius u / r with
+  no slip at either axle): the mean of delta - L r / u is the sensor's zero offset. On a gentle curve that passes
+  the gates below (0.25 m/s^2 at 20 m/s), it reads 0.01 degree, the car's understeer. 0.5 degrees of road-wheel angle on both
+  front sensors cost 0.015, 1 degree 0.047 (the 12 evaluation scenarios: 0.0751 -> 0.0905, 0.1219; docs/evaluation.md).
 
 Straight running: forward speed above STRAIGHT_MIN_SPEED_M_S, |yaw rate| below STRAIGHT_MAX_YAW_RATE_RAD_S and
 |lateral specific force| below STRAIGHT_MAX_AY_M_S2 (the steer is not gated: an offset sensor reads a steer while
@@ -28,7 +29,7 @@ import math
 
 STRAIGHT_MIN_SPEED_M_S = 8.0
 STRAIGHT_MAX_YAW_RATE_RAD_S = 0.02
-STRAIGHT_MAX_AY_M_S2 = 0.5
+STRAIGHT_MAX_AY_M_S2 = 0.3
 BLOCK_CYCLES = 1000  # 10 s of straight running per block mean
 MIN_BLOCKS = 6  # a minute of straight running before anything is said
 YAW_SUSPECT_DEG = 0.5  # a unit's yaw this large (and 3 standard errors) is worth a line in the log
@@ -45,10 +46,10 @@ def _mean_se_deg(values: list[float]) -> tuple[float, float]:
 
 class StraightRunning:
     """Block means over straight-running cycles (rad) of the unit's yaw, -atan2(v, u), and of each front wheel's
-    angle less its kinematic one, delta - a r / u. a_m: CG to front axle (m). Explicit state; `reset` forgets it."""
+    angle less its kinematic one, delta - L r / u. wheelbase_m: L (m). Explicit state; `reset` forgets it."""
 
-    def __init__(self, a_m: float) -> None:
-        self.a_m = float(a_m)
+    def __init__(self, wheelbase_m: float) -> None:
+        self.wheelbase_m = float(wheelbase_m)
         self.reset()
 
     def reset(self) -> None:
@@ -66,7 +67,7 @@ class StraightRunning:
             and math.isfinite(v + delta_fl + delta_fr)
         ):
             return False
-        kin = self.a_m * r / u
+        kin = self.wheelbase_m * r / u
         sums = self._sums
         sums[0] -= math.atan2(v, u)
         sums[1] += delta_fl - kin

@@ -161,7 +161,7 @@ class Estimator:
         self.lowpass = LowPass(12)
         mnt = vehicle.mounting
         self.mounting = None if mnt.neutral else LeverArm(mnt.imu_position_m, mnt.velocity_position_m, mnt.rotation())
-        self.alignment = StraightRunning(body.a_m)  # straight running's check of the unit's yaw and steer zeros
+        self.alignment = StraightRunning(body.wheelbase_m)  # straight running's check of the unit's yaw and steer zeros
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
