@@ -276,3 +276,22 @@ def test_the_simulator_s_steering_sensors_read_their_zero_offsets():
         np.testing.assert_allclose(shifted.signals[f"delta_{w}"] - plain.signals[f"delta_{w}"], off[i], atol=1.5e-4)
     bad = dataclasses.replace(sc.sensors, steering_offset_rad=(0.5, 0.0, 0.0, 0.0))
     assert bad.validate() and "steering_offset_rad" in bad.validate()[0][0]
+
+
+def test_the_checks_are_in_the_daemon_s_health_report():
+    import json
+
+    from trfcd.estimation.alignment import BLOCK_CYCLES, StraightRunning
+    from trfcd.io.health import Health
+
+    al = StraightRunning(VEHICLE.body.wheelbase_m)
+    h = Health()
+    assert "sensor_checks" not in h.as_dict()
+    h.sensor_checks = al.report
+    assert h.as_dict()["sensor_checks"] == {"straight_s": 0.0}
+    for _ in range(7 * BLOCK_CYCLES):  # 70 s straight at 20 m/s, the unit turned 1 degree, fl's sensor 0.3 off
+        al.step(20.0, -20.0 * np.tan(np.radians(1.0)), 0.0, np.radians(0.3), 0.0, 0.0)
+    rep = json.loads(json.dumps(h.as_dict()))["sensor_checks"]  # JSON-ready, as the MQTT health topic sends it
+    assert rep["straight_s"] == 70.0 and rep["unit_yaw_deg"] == pytest.approx(1.0, abs=1e-3)
+    assert rep["unit_yaw_suspect"] and rep["steer_zero_suspect"]
+    assert rep["steer_zero_deg"] == pytest.approx([0.3, 0.0], abs=1e-4)

@@ -114,3 +114,20 @@ class StraightRunning:
         if est is None or len(self.blocks) < MIN_BLOCKS:
             return False
         return any(abs(o) > max(STEER_SUSPECT_DEG, 3.0 * se) for o, se in zip(*est))
+
+    def report(self) -> dict[str, object]:
+        """The checks as a JSON-ready dict (the daemon's MQTT health): the straight running seen (s), and once two
+        blocks exist the unit's yaw and the front steer offsets (deg, with standard errors) and whether each is
+        suspect."""
+        out: dict[str, object] = {"straight_s": self.straight_s}
+        yaw, steer = self.estimate_deg(), self.steer_zero_deg()
+        if yaw is not None and steer is not None:
+            out.update(
+                unit_yaw_deg=round(yaw[0], 3),
+                unit_yaw_se_deg=round(yaw[1], 3),
+                unit_yaw_suspect=self.yaw_suspect,
+                steer_zero_deg=[round(x, 4) for x in steer[0]],
+                steer_zero_se_deg=[round(x, 4) for x in steer[1]],
+                steer_zero_suspect=self.steer_suspect,
+            )
+        return out

@@ -92,6 +92,8 @@ class Health:
     # the MQTT publisher's counters (MqttPublisher.counters: mqtt_connected, ...) when MQTT is on, read when the
     # health is reported: shown here, since its own health topic cannot reach a broker that is down
     mqtt_counters: Callable[[], Mapping[str, Any]] | None = None
+    # the estimator's straight-running checks of the sensors' zeros (StraightRunning.report), read when reported
+    sensor_checks: Callable[[], Mapping[str, Any]] | None = None
     started_monotonic: float = field(default_factory=time.monotonic)
 
     def count_bad(self, cause: str) -> None:
@@ -129,6 +131,7 @@ class Health:
             "bus_down": self.bus_down,
             "last_cycle_us": round(self.last_cycle_us, 1),
             **(self.mqtt_counters() if self.mqtt_counters is not None else {}),
+            **({"sensor_checks": dict(self.sensor_checks())} if self.sensor_checks is not None else {}),
         }
 
     def summary(self) -> str:
