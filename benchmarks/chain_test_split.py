@@ -79,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
+    if args.car_only and not args.vehicle:
+        ap.error("--car-only needs --vehicle")
     models = [m for m in args.model.split(",") if m]
     knobs = {field: getattr(args, field) for field, _, _ in RECIPE_KNOBS}  # how the held-out scenarios are driven
     recipe = dataclasses.replace(base, **knobs, noise_scale_log=args.noise_scale_log, n_scenarios=args.scenarios)

@@ -161,8 +161,8 @@ class SensorParams:
             out.append(
                 ("steering_offset_rad", f"each must be finite and within +-0.1 rad, got {self.steering_offset_rad}")
             )
-        # every other field is a standard deviation (or a density of one)
-        sigmas = [f.name for f in dataclasses.fields(self) if f.name not in bad and f.name != "steering_offset_rad"]
+        # every other field but the offsets is a standard deviation (or a density of one)
+        sigmas = [f.name for f in dataclasses.fields(self) if f.name not in (*bad, "steering_offset_rad")]
         return out + [(n, f"must be >= 0, got {getattr(self, n)!r}") for n in sigmas if getattr(self, n) < 0]
 
 

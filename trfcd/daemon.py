@@ -253,8 +253,8 @@ class Daemon:
             self.components.model_id,
         )
         est = self.components.estimator
-        mnt = getattr(getattr(est, "vehicle", None), "mounting", None)
-        if getattr(est, "mounting", None) is not None and mnt is not None:
+        if getattr(est, "mounting", None) is not None:  # an Estimator whose data sheet's unit is off the CG
+            mnt = est.vehicle.mounting
             log.info(
                 "[mounting]: IMU at %s m, velocity at %s m from the CG, the unit turned %s deg (roll, pitch, yaw); "
                 "its signals are turned to the body's axes and moved to the CG",

@@ -459,15 +459,15 @@ def run(args: argparse.Namespace) -> int:
     elif st.frames == 0:
         _out(f"warning: {args.log}: no frames could be read")
     al = getattr(components.estimator, "alignment", None)
-    est = al.estimate_deg() if al is not None else None
-    if est is not None:  # straight running's checks of the sensors' zeros (trfcd/estimation/alignment.py)
-        (fl, fr), (se_fl, se_fr) = al.steer_zero_deg()
-        flag = ": check [mounting] imu_rotation_deg" if al.yaw_suspect else ""
+    rep = al.report() if al is not None else {}
+    if "unit_yaw_deg" in rep:  # straight running's checks of the sensors' zeros (trfcd/estimation/alignment.py)
+        (fl, fr), (se_fl, se_fr) = rep["steer_zero_deg"], rep["steer_zero_se_deg"]
+        flag = ": check [mounting] imu_rotation_deg" if rep["unit_yaw_suspect"] else ""
         _out(
-            f"straight running {al.straight_s:.0f} s: the unit's yaw not in [mounting] reads {est[0]:+.2f} deg "
-            f"(+- {est[1]:.2f}){flag}"
+            f"straight running {rep['straight_s']:.0f} s: the unit's yaw not in [mounting] reads "
+            f"{rep['unit_yaw_deg']:+.2f} deg (+- {rep['unit_yaw_se_deg']:.2f}){flag}"
         )
-        flag = ": check the steering sensors' zeros" if al.steer_suspect else ""
+        flag = ": check the steering sensors' zeros" if rep["steer_zero_suspect"] else ""
         _out(
             f"straight running: the front road-wheel angles' offsets read {fl:+.3f} / {fr:+.3f} deg "
             f"(+- {se_fl:.3f} / {se_fr:.3f}){flag}"

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import math
 
+from trfcd.estimation.types import CYCLE_S
+
 STRAIGHT_MIN_SPEED_M_S = 8.0
 STRAIGHT_MAX_YAW_RATE_RAD_S = 0.02
 STRAIGHT_MAX_AY_M_S2 = 0.3
@@ -82,38 +84,36 @@ class StraightRunning:
     @property
     def straight_s(self) -> float:
         """Straight running seen so far, in whole blocks (s)."""
-        return len(self.blocks) * BLOCK_CYCLES * 0.01
+        return len(self.blocks) * BLOCK_CYCLES * CYCLE_S
+
+    def _column_deg(self, k: int) -> tuple[float, float] | None:
+        """(mean, standard error) of the blocks' column k, deg; None before two blocks."""
+        return _mean_se_deg([b[k] for b in self.blocks]) if len(self.blocks) >= 2 else None
+
+    def _suspect(self, k: int, floor_deg: float) -> bool:
+        """A minute of straight running or more, and column k over floor_deg and 3 standard errors."""
+        est = self._column_deg(k)
+        return est is not None and len(self.blocks) >= MIN_BLOCKS and abs(est[0]) > max(floor_deg, 3.0 * est[1])
 
     def estimate_deg(self) -> tuple[float, float] | None:
         """(the unit's yaw that [mounting] lacks, its standard error), deg; None before two blocks."""
-        if len(self.blocks) < 2:
-            return None
-        return _mean_se_deg([b[0] for b in self.blocks])
+        return self._column_deg(0)
 
     def steer_zero_deg(self) -> tuple[tuple[float, float], tuple[float, float]] | None:
         """((fl, fr) road-wheel angle offsets, (their standard errors)), deg; None before two blocks."""
-        if len(self.blocks) < 2:
-            return None
-        fl, fr = (_mean_se_deg([b[k] for b in self.blocks]) for k in (1, 2))
-        return (fl[0], fr[0]), (fl[1], fr[1])
+        fl, fr = self._column_deg(1), self._column_deg(2)
+        return None if fl is None or fr is None else ((fl[0], fr[0]), (fl[1], fr[1]))
 
     @property
     def yaw_suspect(self) -> bool:
         """A minute of straight running or more, and a yaw over YAW_SUSPECT_DEG and 3 standard errors."""
-        est = self.estimate_deg()
-        if est is None or len(self.blocks) < MIN_BLOCKS:
-            return False
-        yaw, se = est
-        return abs(yaw) > max(YAW_SUSPECT_DEG, 3.0 * se)
+        return self._suspect(0, YAW_SUSPECT_DEG)
 
     @property
     def steer_suspect(self) -> bool:
         """A minute of straight running or more, and a front wheel's offset over STEER_SUSPECT_DEG and 3 standard
         errors."""
-        est = self.steer_zero_deg()
-        if est is None or len(self.blocks) < MIN_BLOCKS:
-            return False
-        return any(abs(o) > max(STEER_SUSPECT_DEG, 3.0 * se) for o, se in zip(*est))
+        return self._suspect(1, STEER_SUSPECT_DEG) or self._suspect(2, STEER_SUSPECT_DEG)
 
     def report(self) -> dict[str, object]:
         """The checks as a JSON-ready dict (the daemon's MQTT health): the straight running seen (s), and once two

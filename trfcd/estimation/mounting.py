@@ -97,11 +97,11 @@ class LeverArm:
     and the velocity from the sensors' positions to the CG.
 
     imu_position_m, velocity_position_m: from the CG, body axes (SAE), m; rotation: R, body vector = R @ the unit's
-    (`trfcd.params.Mounting.rotation`; None: aligned). Cost per cycle (timeit, the AMD VM of stop 27): about 7 us,
-    15 us with a turned unit; nothing at the CG, where the Estimator does not build one. State: the
-    `RateDerivative`; `reset` forgets it (a chain restart), and the first cycle after it takes omega_dot = 0. A
-    non-finite gyro value is skipped by it, so one bad sample does not poison omega_dot; the cycle's own signals
-    stay non-finite and the observer treats the cycle as a fault.
+    (`trfcd.params.Mounting.rotation`; None: aligned). Cost per cycle (`python -m timeit` of `to_cg`, the AMD VM
+    of stop 27, two runs): 5-7 us, 11-15 us with a turned unit; nothing at the CG, where the Estimator does not
+    build one. State: the `RateDerivative`; `reset` forgets it (a chain restart), and the first cycle after it
+    takes omega_dot = 0. A non-finite gyro value is skipped by it, so one bad sample does not poison omega_dot;
+    the cycle's own signals stay non-finite and the observer treats the cycle as a fault.
     """
 
     def __init__(
