@@ -295,3 +295,23 @@ def test_the_checks_are_in_the_daemon_s_health_report():
     assert rep["straight_s"] == 70.0 and rep["unit_yaw_deg"] == pytest.approx(1.0, abs=1e-3)
     assert rep["unit_yaw_suspect"] and rep["steer_zero_suspect"]
     assert rep["steer_zero_deg"] == pytest.approx([0.3, 0.0], abs=1e-4)
+
+
+def test_the_yaw_s_standard_error_carries_the_heading_error_s_correlation_between_blocks():
+    from scipy.signal import lfilter
+
+    from trfcd.estimation.alignment import BLOCK_CYCLES, HEADING_ERROR_TAU_S, correlated_se_factor
+
+    # 4000 minutes of a unit-variance Gauss-Markov error at 100 Hz with the INS's correlation time, cut into
+    # 6 blocks of 10 s per minute: the scatter of each minute's mean over the block means' standard error
+    n_blocks, runs = 6, 4000
+    phi = np.exp(-CYCLE_S / HEADING_ERROR_TAU_S)
+    rng = np.random.default_rng(5)
+    x = lfilter([np.sqrt(1 - phi**2)], [1.0, -phi], rng.standard_normal(runs * n_blocks * BLOCK_CYCLES))
+    blocks = x.reshape(runs, n_blocks, BLOCK_CYCLES).mean(axis=2)
+    ratio = blocks.mean(axis=1).std() / np.sqrt((blocks.var(axis=1, ddof=1) / n_blocks).mean())
+    assert ratio > 2.0  # the naive block standard error is well short of the truth ...
+    assert correlated_se_factor(n_blocks) == pytest.approx(ratio, rel=0.05)  # ... and the factor is what it lacks
+    assert correlated_se_factor(n_blocks, tau_s=1e-4) == pytest.approx(1.0, abs=1e-3)  # white: no correction
+    with pytest.raises(ValueError):
+        correlated_se_factor(1)

@@ -14,10 +14,14 @@ point the way the car goes:
 
 Straight running: forward speed above STRAIGHT_MIN_SPEED_M_S, |yaw rate| below STRAIGHT_MAX_YAW_RATE_RAD_S and
 |lateral specific force| below STRAIGHT_MAX_AY_M_S2 (the steer is not gated: an offset sensor reads a steer while
-the car runs straight). The GNSS/INS velocity's own error wanders (a heading error with a correlation time of tens
-of seconds), so the standard errors are taken from the means of BLOCK_CYCLES-cycle blocks; with the simulator's
-20 s correlation that is optimistic by 2-3x for the yaw, hence the YAW_SUSPECT_DEG floor. Measured over a minute of
-straight running at 25 m/s, four noise seeds: README, "Where the IMU sits"; tests/test_mounting.py. The estimates
+the car runs straight). The standard errors are taken from the means of BLOCK_CYCLES-cycle blocks. The GNSS/INS
+velocity's own error wanders, though: its heading error is correlated over tens of seconds, so neighbouring
+blocks share it and their scatter understates the mean's. The yaw's standard error is therefore scaled by
+`correlated_se_factor`, what an exponentially correlated error with HEADING_ERROR_TAU_S makes of block means
+(2.4 at a minute). Measured over 20 noise seeds of two minutes at 25 m/s (an experiment script, not kept): the
+mean's true scatter over the block means' standard error was 2.60 after a minute and 2.16 after two, the factor
+2.40 and 2.31. Measured over a minute of straight running at 25 m/s, four noise seeds: README, "Where the IMU
+sits"; tests/test_mounting.py. The estimates
 are a check, not a correction: the estimator logs each once when it is clear (`yaw_suspect`, `steer_suspect`),
 `trfcd replay` prints them, and neither applies them. A road's crown or a crosswind also needs a small steer and a
 small lateral force to run straight, so a real drive's figures include those.
@@ -25,6 +29,7 @@ small lateral force to run straight, so a real drive's figures include those.
 
 from __future__ import annotations
 
+import functools
 import math
 
 from trfcd.estimation.types import CYCLE_S
@@ -36,6 +41,29 @@ BLOCK_CYCLES = 1000  # 10 s of straight running per block mean
 MIN_BLOCKS = 6  # a minute of straight running before anything is said
 YAW_SUSPECT_DEG = 0.5  # a unit's yaw this large (and 3 standard errors) is worth a line in the log
 STEER_SUSPECT_DEG = 0.2  # a road-wheel angle offset this large (and 3 standard errors): 0.25 deg cost 0.005
+# the INS heading error's correlation time (s): the MTi class's, as the simulator draws it (sim_bridge.scenario)
+HEADING_ERROR_TAU_S = 20.0
+
+
+@functools.cache
+def correlated_se_factor(
+    n_blocks: int, block_s: float = BLOCK_CYCLES * CYCLE_S, tau_s: float = HEADING_ERROR_TAU_S
+) -> float:
+    """How much the standard error of n_blocks block means (each block_s long) understates that of their mean, when
+    the error is exponentially correlated with time constant tau_s: sqrt(Var(mean) / E[s^2 / n]).
+
+    Var(mean) sums the block means' covariances (per unit variance): c0 = 2 (tau/B) (1 - (tau/B)(1 - e^(-B/tau)))
+    for a block with itself, (tau/B)^2 (1 - e^(-B/tau))^2 e^(-(k-1) B/tau) for blocks k apart; E[s^2] is
+    n (c0 - Var(mean)) / (n - 1). 1 for an uncorrelated error (tau_s -> 0).
+    """
+    n, x = int(n_blocks), block_s / tau_s
+    if n < 2:
+        raise ValueError(f"need two blocks or more, got {n_blocks!r}")
+    e = math.exp(-x)
+    c0 = 2.0 / x * (1.0 - (1.0 - e) / x)
+    near = (1.0 - e) ** 2 / x**2  # blocks next to each other; each further block multiplies by e
+    var_mean = (n * c0 + 2.0 * sum((n - k) * near * e ** (k - 1) for k in range(1, n))) / n**2
+    return math.sqrt(var_mean * (n - 1) / (c0 - var_mean))
 
 
 def _mean_se_deg(values: list[float]) -> tuple[float, float]:
@@ -87,8 +115,13 @@ class StraightRunning:
         return len(self.blocks) * BLOCK_CYCLES * CYCLE_S
 
     def _column_deg(self, k: int) -> tuple[float, float] | None:
-        """(mean, standard error) of the blocks' column k, deg; None before two blocks."""
-        return _mean_se_deg([b[k] for b in self.blocks]) if len(self.blocks) >= 2 else None
+        """(mean, standard error) of the blocks' column k, deg; None before two blocks. The yaw's (k = 0) carries
+        the INS heading error's correlation between blocks (correlated_se_factor)."""
+        n = len(self.blocks)
+        if n < 2:
+            return None
+        mean, se = _mean_se_deg([b[k] for b in self.blocks])
+        return (mean, se * correlated_se_factor(n)) if k == 0 else (mean, se)
 
     def _suspect(self, k: int, floor_deg: float) -> bool:
         """A minute of straight running or more, and column k over floor_deg and 3 standard errors."""
