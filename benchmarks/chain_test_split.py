@@ -18,7 +18,8 @@ scenarios has trained or validated on 72 of the 600-scenario recipe's 90 test sc
 --also-held-out-at 600` keeps the 800-scenario recipe's test scenarios that neither recipe trained or validated
 on (49); `--scenarios 1000 --also-held-out-at 800,600` those that none of the three did. `--vehicle CAR.toml
 [--car-only]` drives them on another car (e.g. `benchmarks/cars/imu_boot.toml`, the unit off the CG), with the
-estimator told or not.
+estimator told or not. `--without suspension` runs the estimator without the suspension sensors (their input
+stale on every cycle; likewise wheel_speed, torque).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     from scipy.stats import spearmanr
 
     from trfcd.estimation.pipeline import Estimator
-    from trfcd.estimation.types import Status
+    from trfcd.estimation.types import REQUIRED_INPUTS, Input, Status
     from trfcd.evaluate import ACTIVE, rms_from_first_active
     from trfcd.params import load_vehicle
     from trfcd.training import dataset as ds
@@ -77,8 +78,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--car-only", action="store_true", help="with --vehicle: the estimator keeps configs/vehicle.toml (not told)"
     )
+    ap.add_argument(
+        "--without",
+        type=lambda text: [x for x in text.split(",") if x],
+        default=[],
+        metavar="INPUT[,INPUT...]",
+        help="inputs the estimator runs without, stale on every cycle: suspension, wheel_speed, torque (the ones "
+        "not in REQUIRED_INPUTS)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
+    out_bits = 0
+    for name in args.without:
+        if name.upper() not in Input.__members__ or Input[name.upper()] & REQUIRED_INPUTS:
+            ap.error(
+                f"--without: {name!r} is not an input the estimator can go without (suspension, wheel_speed, torque)"
+            )
+        out_bits |= int(Input[name.upper()])
     if args.car_only and not args.vehicle:
         ap.error("--car-only needs --vehicle")
     models = [m for m in args.model.split(",") if m]
@@ -100,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         if n < 100:  # spun out at once: nothing to score
             continue
         mu = np.asarray(res.truth["mu"][:n], dtype=float)
+        if out_bits:  # never received: marked stale on every cycle (the cycle assembly holds zeros)
+            smp = [dataclasses.replace(q, stale=int(q.stale) | out_bits) for q in smp]
         kinds.append(plan["kind"])
         changes.append(plan.get("speed_change") or "steady")
         lat = plan["vehicle"].get("tire", {}).get("lateral", {})

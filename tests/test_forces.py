@@ -294,3 +294,38 @@ def test_missing_torque_degrades_gracefully():
     back = run(obs, [sample] * 100)
     assert obs.resets == 0 and back[-1].valid
     np.testing.assert_allclose(back[-1].fx, truth["fx"], atol=25.0)
+
+
+def test_without_the_suspension_the_loads_come_from_the_quasi_static_load_transfer(caplog):
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    caplog.set_level(logging.INFO, logger="trfcd.estimation.forces")
+    res = simulate(load_scenario("sine_steer"))
+    smp = samples(res)
+    fz_true = np.asarray(res.truth["fz"])[: len(smp)]
+    out_bit = int(Input.SUSPENSION)
+    obs = ForceObserver(VEH)
+    fz = []
+    for k, s in enumerate(smp):
+        if 300 <= k < 1500:  # the sensors fall silent mid-drive: the cycles hold their last value, marked stale
+            s = dataclasses.replace(s, stale=int(s.stale) | out_bit, hz=smp[299].hz)
+        f = obs.step(s, CYCLE_S)
+        assert f.valid or k == 0
+        fz.append(f.fz)
+    err = np.abs(np.array(fz) - fz_true)[400:1500]  # after the outage's first second
+    # the bound for the observer with its sensors (3 % of the static load, RMS) holds without them too
+    rms = np.sqrt((err**2).mean(axis=0)) / STATIC
+    assert np.all(rms < 0.03) and rms.max() > 0.01  # ... and the outage shows: with them it is 0.5 %
+    assert obs.mass_kg == pytest.approx(M, rel=0.01)  # the weighed car is held, not re-weighed from nothing
+    said = [r.getMessage() for r in caplog.records]
+    assert sum("no suspension deflections" in m for m in said) == 1 and sum("back" in m for m in said) == 1
+    # a turn the quasi-static transfer states exactly: 4 m/s^2 to the left, steady, no suspension at all
+    obs = ForceObserver(VEH)
+    turn = Sample(t=0.0, accel=np.array([0.0, -4.0, -G]), stale=out_bit)
+    f = run(obs, [turn] * 500)[-1]
+    transfer = M * 4.0 * VEH.body.cg_height_m / C  # the roll moment m h f_y over the half track c, both axles
+    left_minus_right = (f.fz[0] - f.fz[1]) + (f.fz[2] - f.fz[3])
+    assert left_minus_right == pytest.approx(-transfer, rel=0.05)  # the outer (right) wheels carry it
+    assert f.fz.sum() == pytest.approx(STATIC.sum(), rel=0.01)

@@ -241,6 +241,7 @@ def test_stale_required_input_holds_and_resumes():
     for k in range(200, 240):  # 0.4 s without the steering message
         samples[k].stale = int(Input.STEERING)
     samples[300].stale = int(Input.WHEEL_SPEED)  # not a required input: estimation goes on
+    samples[310].stale = int(Input.SUSPENSION)  # nor is the suspension (the loads are then quasi-static)
     obs = TireObserver()
     est = _est(_model(np.random.default_rng(6)), observer=obs)
     out = est.run(samples)
@@ -249,7 +250,7 @@ def test_stale_required_input_holds_and_resumes():
     assert np.all(np.diff(out["confidence"][200:240], axis=0) <= 0)  # decaying
     assert obs.calls == 400 - 40  # the chain did not step while stale
     assert np.all(np.isin(out["status"][240:, :2], [Status.TDNN, Status.NLS_FALLBACK]))  # short gap: no restart
-    assert out["status"][300, 0] != Status.STALE_INPUT
+    assert out["status"][300, 0] != Status.STALE_INPUT and out["status"][310, 0] != Status.STALE_INPUT
 
 
 def test_long_gap_restarts_chain_and_refills():
@@ -639,3 +640,29 @@ def test_on_ice_the_nls_is_published_where_the_net_reads_its_training_floor():
     assert (front == int(Status.NLS_FALLBACK)).all()
     assert np.abs(rec["mu"][last, :2] - 0.1).max() < 0.03  # within 0.03 of the true 0.1
     assert rec["mu_tdnn"][last, :2].min() > 0.18  # the net alone: about twice the truth
+
+
+def test_the_whole_chain_goes_on_without_the_suspension_sensors():
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+    from trfcd.evaluate import rms_from_first_active
+
+    res = simulate(load_scenario("sine_steer"))
+    smp = samples(res)
+    mu_true = np.asarray(res.truth["mu"])[: len(smp)]
+    rms = {}
+    for out in (False, True):
+        est = Estimator(VEHICLE)  # the shipped net
+        cycles = []
+        for s in smp:
+            if out:  # never received: the cycle assembly's zeros, marked stale
+                s = dataclasses.replace(s, stale=int(s.stale) | int(Input.SUSPENSION), hz=np.zeros(4))
+            cycles.append(est.step(s))
+        status = np.array([e.status for e in cycles])
+        assert not np.any(status == Status.STALE_INPUT) and np.any(status == Status.TDNN)
+        assert all(bool(e.stale & Input.SUSPENSION) == out for e in cycles)  # the outage is on every estimate
+        mu = np.array([e.mu for e in cycles])
+        rms[out] = np.mean(rms_from_first_active(mu, mu_true, status)[:2])
+    # the quasi-static loads cost little: 0.055 -> 0.063 here (0.0751 -> 0.0795 on the 12 evaluation scenarios)
+    assert rms[True] < rms[False] + 0.02 and rms[True] < 0.1

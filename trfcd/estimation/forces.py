@@ -13,6 +13,12 @@ Two stages run every 10 ms cycle, in cascade:
    Prediction: planar rigid body + wheel spin dynamics + the Dugoff tire at the fixed mu = 0.8 (paper);
    correction: IMU specific force (gravity removed through roll/pitch), yaw rate, GNSS velocity, wheel speeds.
 
+Without the suspension deflections (the input stale: held, or never received) the vertical stage takes the
+deflections of the quasi-static load transfer of the measured specific force instead, and the car's last weighed
+mass is held. The 12 evaluation scenarios with the suspension out read 0.0795 instead of 0.0751 (published mu, mean
+front RMS; docs/evaluation.md, "Shipped at stop 28"), so the suspension is not a required input: its outage is
+logged and shown in TRFC_Status.input_faults, and the estimate goes on.
+
 The state vectors and the reason for every noise value are tabulated in the two modules' docstrings (README-ready).
 Only `Sample` (bus signals) enters; simulator truth never does.
 
@@ -29,7 +35,7 @@ import math
 import numpy as np
 
 from trfcd.estimation.planar import FX, FY, PlanarEKF
-from trfcd.estimation.types import Sample
+from trfcd.estimation.types import Input, Sample
 from trfcd.estimation.vertical import VerticalEKF
 from trfcd.params import VehicleParams
 
@@ -39,6 +45,7 @@ __all__ = ["ForceObserver", "Forces"]
 
 MASS_TAU_S = 2.0  # low-pass of the mass estimate: slower than body heave/pitch (1.4 Hz), faster than loading
 MASS_RANGE = (0.7, 1.6)  # plausible mass / data-sheet mass (empty car with a light driver .. full payload)
+_SUSPENSION_BIT = int(Input.SUSPENSION)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
 CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 
@@ -117,6 +124,8 @@ class ForceObserver:
         self.resets = 0
         self.mass_kg = vehicle.body.mass_kg  # weighed from the static loads (_weigh)
         self.cg_a_m = vehicle.body.a_m  # CG to front axle, from the static front/rear split (_weigh)
+        self._without_suspension = False  # the suspension input is stale: the loads are quasi-static
+        self.suspension_outages = 0
 
     def reset(self) -> None:
         """Forget the state; the next step initialises from its measurements."""
@@ -169,14 +178,29 @@ class ForceObserver:
         """Advance both filters by one cycle of dt_s seconds with the bus signals of `sample`."""
         acc, gyro, vel = sample.accel, sample.gyro, sample.velocity
         omega, delta, hz, torque = sample.omega, sample.delta, sample.hz, sample.torque
+        hz_valid = not (int(sample.stale) & _SUSPENSION_BIT)  # held or never received: VerticalEKF goes without
+        if hz_valid == self._without_suspension:
+            self._without_suspension = not hz_valid
+            if not hz_valid:
+                self.suspension_outages += 1
+            if self.suspension_outages == 1 or hz_valid:  # the first outage, then each end (not every flap)
+                log.log(
+                    logging.INFO if hz_valid else logging.WARNING,
+                    "suspension deflections back: loads measured again"
+                    if hz_valid
+                    else "no suspension deflections: wheel loads from the quasi-static load transfer of the "
+                    "accelerometer, the car's mass held (about 0.004 more mu RMS; trfcd/estimation/vertical.py)",
+                )
         # one finiteness test over all inputs (a NaN/inf anywhere makes the sum non-finite)
-        if not (math.isfinite(float(np.concatenate((acc, gyro, vel, omega, delta, hz, torque)).sum())) and dt_s > 0.0):
+        used = (acc, gyro, vel, omega, delta, hz, torque) if hz_valid else (acc, gyro, vel, omega, delta, torque)
+        if not (math.isfinite(float(np.concatenate(used).sum())) and dt_s > 0.0):
             return self._invalid("non-finite input")
         vf, pf = self.vertical, self.planar
         first = not (vf.initialised and pf.initialised)
-        vf.step(hz, acc, gyro, dt_s, float(vel[0]))
+        vf.step(hz, acc, gyro, dt_s, float(vel[0]), hz_valid)
         fz = vf.fz()
-        self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)
+        if hz_valid:  # without the suspension the loads hold no payload: the last weighed car is kept
+            self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")

@@ -41,9 +41,13 @@ class Input(enum.IntFlag):
 ALL_INPUTS = Input(127)
 
 # Which inputs each wheel's estimate needs; a stale one puts the wheel in STALE_INPUT and the estimator holds.
-# Every wheel needs the body motion (IMU, velocity), its steering angle and the suspension (vertical loads).
-# Wheel speeds and torques refine Fx; the EKF degrades gracefully without them, so they do not stale the mu.
-REQUIRED_INPUTS = Input.IMU_ACCEL | Input.IMU_GYRO | Input.GNSS_VELOCITY | Input.STEERING | Input.SUSPENSION
+# Every wheel needs the body motion (IMU, velocity) and its steering angle. Without the suspension the loads come
+# from the quasi-static load transfer (trfcd.estimation.vertical; 0.0795 against 0.0751 on the 12 evaluation
+# scenarios), and wheel speeds and torques only refine Fx, so none of these stale the mu.
+REQUIRED_INPUTS = Input.IMU_ACCEL | Input.IMU_GYRO | Input.GNSS_VELOCITY | Input.STEERING
+# Inputs whose outage the daemon shows as DEGRADED (TRFC_Status.daemon_state): the required ones, and the
+# suspension, without which the estimate goes on from a coarser load model.
+DEGRADING_INPUTS = REQUIRED_INPUTS | Input.SUSPENSION
 
 
 def _zeros4() -> np.ndarray:

@@ -33,6 +33,10 @@ roll / pitch angular acceleration                | 3 rad/s^2     | a 0.05 rad ro
 Measurement noise R                           | sigma              | reason
 ----------------------------------------------|--------------------|----------------------------------------------
 hz_i (potentiometer)                          | 2e-4 m             | 1e-4 m sensor noise (sim/data sheet) x2
+hz_i quasi-static, without the potentiometers | 3e-3 m             | the roll and pitch dynamics it leaves out:
+  (the suspension input stale)                |                    | against the simulator's deflections, RMS
+                                              |                    | 0.4-0.6 mm in case 1, 1.0 / 1.7 / 2.7 mm in
+                                              |                    | the lane change / slalom / sine (max 5.5 mm)
 p, q gyro (through the Euler rates)           | 3e-3 rad/s         | 1.2e-3 rad/s white at 100 Hz + bias wander
 roll / pitch kinematics (pseudo-measurement)  | 1.5e-3 rad         | tire-deflection and unsprung-mass lag residual
 roll moment (above)                           | 20 % + 400 N m     | CG height and mass known to ~10-20 %; a payload
@@ -64,6 +68,7 @@ SIGMA_DDHZ_M_S2 = 1.0
 SIGMA_DDPHI_RAD_S2 = 3.0
 # Measurement noise (1 sigma).
 SIGMA_HZ_M = 2e-4
+SIGMA_HZ_QUASI_STATIC_M = 3e-3  # the quasi-static deflections' error in a transient (no suspension sensors)
 SIGMA_GYRO_RAD_S = 3e-3
 SIGMA_KINEMATIC_RAD = 1.5e-3
 MOMENT_REL = 0.20
@@ -136,6 +141,17 @@ class VerticalEKF:
         H[9] = np.array([self.a, self.a, -self.b, -self.b]) @ A
         self._H0 = H
         self.H = H.copy()
+        # Without the suspension sensors (stale or never received), the deflections are replaced by their
+        # quasi-static values for the measured specific force: the pitch transfer -m h f_x / L split equally over
+        # an axle's wheels, the roll transfer m h f_y / c split between the axles by their roll stiffness
+        # (k + 2 k_arb: a pure roll of +-d moves the loads by +-(k + 2 k_arb) d), then hz = A_k^-1 dFz with A_k
+        # the springs and bars of A. A pseudo-measurement with SIGMA_HZ_QUASI_STATIC_M: the roll and pitch
+        # dynamics, the moment balances and the kinematics still act, but a payload does not show.
+        roll_k = k + 2.0 * karb
+        share = np.array([roll_k[0], roll_k[0], roll_k[2], roll_k[2]]) / (roll_k[0] + roll_k[2])
+        self._qs_fx = np.array([-1.0, -1.0, 1.0, 1.0]) * self.m * self.h / (2.0 * L)  # dFz per m/s^2 of f_x
+        self._qs_fy = (-lr) * share * self.m * self.h / (2.0 * self.c)  # dFz per m/s^2 of f_y (left: +)
+        self._qs_inv = np.linalg.inv(A[:, HZ])
         self.R = np.zeros((N_MEAS, N_MEAS))
         self._r_diag_fixed = np.array(
             [SIGMA_HZ_M**2] * 4 + [SIGMA_GYRO_RAD_S**2] * 2 + [SIGMA_KINEMATIC_RAD**2] * 2 + [0.0, 0.0]
@@ -158,6 +174,7 @@ class VerticalEKF:
         self._I = np.eye(N_STATE)
         self._prev_gyro: list[float] = [0.0, 0.0, 0.0]
         self.initialised = False
+        self._hz_valid = True
 
     # ---- model --------------------------------------------------------------------------------------------
     def _set_dt(self, dt: float) -> None:
@@ -203,9 +220,21 @@ class VerticalEKF:
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = True
 
-    def step(self, hz: np.ndarray, accel: np.ndarray, gyro: np.ndarray, dt: float, u: float = 0.0) -> None:
+    def quasi_static_hz(self, accel: np.ndarray) -> np.ndarray:
+        """The deflections (4,) m that carry the quasi-static load transfer of the specific force accel (m/s^2)."""
+        return self._qs_inv @ (self._qs_fx * float(accel[0]) + self._qs_fy * float(accel[1]))
+
+    def step(
+        self, hz: np.ndarray, accel: np.ndarray, gyro: np.ndarray, dt: float, u: float = 0.0, hz_valid: bool = True
+    ) -> None:
         """One predict + correct cycle. hz (4,) m, accel (3,) specific force m/s^2, gyro (3,) p q r rad/s, u m/s
-        (forward speed, for the aerodynamic drag in the pitch balance)."""
+        (forward speed, for the aerodynamic drag in the pitch balance). hz_valid False: the suspension sensors are
+        out, and hz is ignored for the quasi-static deflections (quasi_static_hz)."""
+        if hz_valid != self._hz_valid:
+            self._hz_valid = hz_valid
+            self.R[HZ, HZ] = np.diag([SIGMA_HZ_M**2 if hz_valid else SIGMA_HZ_QUASI_STATIC_M**2] * 4)
+        if not hz_valid:
+            hz = self.quasi_static_hz(accel)
         if not self.initialised:
             self.initialise(hz)
             self._prev_gyro = gyro.tolist()

@@ -16,7 +16,7 @@ from typing import IO, Any, Protocol
 import can
 
 from trfcd.errors import TrfcdError
-from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, WHEELS, Estimate, Sample, Status
+from trfcd.estimation.types import CYCLE_S, DEGRADING_INPUTS, WHEELS, Estimate, Sample, Status
 from trfcd.io.codec import OutputEncoder
 from trfcd.io.health import DaemonState, Health
 
@@ -71,10 +71,11 @@ class CanOutput:
         self._n = 0
 
     def status_frame(self, timestamp: float = 0.0, state: int | None = None) -> can.Message:
-        """TRFC_Status from the health counters; RUNNING reads DEGRADED while a required input is stale."""
+        """TRFC_Status from the health counters; RUNNING reads DEGRADED while a required input or the suspension is
+        stale (DEGRADING_INPUTS)."""
         h = self.health
         st = int(h.state if state is None else state)
-        if st == DaemonState.RUNNING and h.input_faults & REQUIRED_INPUTS:
+        if st == DaemonState.RUNNING and h.input_faults & DEGRADING_INPUTS:
             st = int(DaemonState.DEGRADED)
         return self.encoder.encode_status(
             cycle_time_ms=h.last_cycle_us / 1000.0,
