@@ -85,6 +85,7 @@ BAD_CASES = {
     "range": ("[outputs]\nrate_hz = 500\n", r"outputs\.rate_hz: must be within 0\.\.100"),
     "range_stale": ("[inputs]\nstale_periods = 0.5\n", r"inputs\.stale_periods: must be within 1\.\.1000"),
     "choice": ("[estimator]\nnls_model = 'pacejka'\n", r"estimator\.nls_model: expected one of 'dugoff', 'brush'"),
+    "wheel_loads": ("[estimator]\nwheel_loads = 'springs'\n", r"estimator\.wheel_loads: expected one of 'suspension'"),
     "level": ("[logging]\nlevel = 'LOUD'\n", r"logging\.level: expected one of"),
     "mqtt_url": ("[mqtt]\nurl = 'http://broker'\n", r"mqtt\.url: must start with mqtt:// or mqtts://"),
     "mapping_target": ("[inputs.mapping]\nyaw = {message='A', signal='B'}\n", r"inputs\.mapping\.yaw: unknown trfcd"),

@@ -329,3 +329,14 @@ def test_without_the_suspension_the_loads_come_from_the_quasi_static_load_transf
     left_minus_right = (f.fz[0] - f.fz[1]) + (f.fz[2] - f.fz[3])
     assert left_minus_right == pytest.approx(-transfer, rel=0.05)  # the outer (right) wheels carry it
     assert f.fz.sum() == pytest.approx(STATIC.sum(), rel=0.01)
+
+
+def test_an_observer_told_to_do_without_the_suspension_ignores_it_and_says_nothing(caplog):
+    caplog.set_level(logging.INFO, logger="trfcd.estimation.forces")
+    turn = Sample(t=0.0, accel=np.array([0.0, -4.0, -G]), hz=np.full(4, 0.03))  # a 3 cm squat the observer must not see
+    told = run(ForceObserver(VEH, use_suspension=False), [turn] * 300)[-1]
+    assert not caplog.records  # configured, not an outage: nothing to log
+    stale = run(ForceObserver(VEH), [dataclasses.replace(turn, stale=int(Input.SUSPENSION))] * 300)[-1]
+    used = run(ForceObserver(VEH), [turn] * 300)[-1]
+    np.testing.assert_allclose(told.fz, stale.fz, rtol=1e-9)  # the same loads as an outage's ...
+    assert told.fz.sum() == pytest.approx(STATIC.sum(), rel=0.01) and used.fz.sum() > 1.2 * STATIC.sum()

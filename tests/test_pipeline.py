@@ -315,7 +315,9 @@ def test_from_config_and_model_errors(tmp_path):
     est = Estimator.from_config(Config(estimator=EstimatorConfig(model=str(path), nls_model="brush", mu0=0.4)))
     assert est.model is not None and est.model_id == est.model.model_id != 0
     assert est.nls.fitter.model == "brush" and est.mu0 == 0.4
-    assert est.alpha_threshold_rad == pytest.approx(THR)
+    assert est.alpha_threshold_rad == pytest.approx(THR) and est.observer.use_suspension
+    qs = Estimator.from_config(Config(estimator=EstimatorConfig(model=str(path), wheel_loads="quasi_static")))
+    assert not qs.observer.use_suspension
     with pytest.raises(ConfigError, match=r"missing\.npz"):
         Estimator.from_config(Config(estimator=EstimatorConfig(model=str(tmp_path / "missing.npz"))))
     rel = Estimator.from_config(Config(estimator=EstimatorConfig(model="tdnn.npz")), config_file=tmp_path / "x.toml")

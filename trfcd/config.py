@@ -111,6 +111,9 @@ class EstimatorConfig:
     nls_model: Literal["dugoff", "brush"] = "dugoff"
     alpha_threshold_deg: float = 1.0
     mu0: float = 0.5
+    # where the wheel loads come from: the suspension deflections through the data sheet's wheel rates, or the
+    # quasi-static load transfer of the accelerometer (for a car whose wheel rates or design position are unsure)
+    wheel_loads: Literal["suspension", "quasi_static"] = "suspension"
 
     def validate(self) -> list[tuple[str, str]]:
         out = []

@@ -262,6 +262,10 @@ class Daemon:
                 list(mnt.velocity_position_m),
                 list(mnt.imu_rotation_deg),
             )
+        if not getattr(getattr(est, "observer", None), "use_suspension", True):
+            log.info(
+                '[estimator] wheel_loads = "quasi_static": the loads come from the accelerometer, not the suspension'
+            )
         self.notifier.ready(status="running: waiting for frames")
         self.ready.set()
         installed = []

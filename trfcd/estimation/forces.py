@@ -115,8 +115,11 @@ class Forces:
 class ForceObserver:
     """The EKF cascade: `step(sample, dt_s) -> Forces` once per cycle; `reset()` to start over."""
 
-    def __init__(self, vehicle: VehicleParams) -> None:
+    def __init__(self, vehicle: VehicleParams, use_suspension: bool = True) -> None:
+        """use_suspension False: the loads always come from the quasi-static load transfer, as while the
+        suspension input is stale ([estimator] wheel_loads = "quasi_static"), with nothing logged for it."""
         self.vehicle = vehicle
+        self.use_suspension = bool(use_suspension)
         self.vertical = VerticalEKF(vehicle)
         self.planar = PlanarEKF(vehicle)
         self._failing = False
@@ -179,11 +182,13 @@ class ForceObserver:
         acc, gyro, vel = sample.accel, sample.gyro, sample.velocity
         omega, delta, hz, torque = sample.omega, sample.delta, sample.hz, sample.torque
         hz_valid = not (int(sample.stale) & _SUSPENSION_BIT)  # held or never received: VerticalEKF goes without
-        if hz_valid == self._without_suspension:
+        if not self.use_suspension:
+            hz_valid = False
+        elif hz_valid == self._without_suspension:
             self._without_suspension = not hz_valid
             if not hz_valid:
                 self.suspension_outages += 1
-            if self.suspension_outages == 1 or hz_valid:  # the first outage, then each end (not every flap)
+            if self.suspension_outages == 1:  # the first outage and its end (later ones: the daemon counts them)
                 log.log(
                     logging.INFO if hz_valid else logging.WARNING,
                     "suspension deflections back: loads measured again"

@@ -137,11 +137,12 @@ class Estimator:
         max_gap_s: float = MAX_GAP_S,
         min_speed_m_s: float = MIN_SPEED_M_S,
         car_scaling: bool = True,
+        use_suspension: bool = True,
     ) -> None:
         if observer is None:
             from trfcd.estimation.forces import ForceObserver
 
-            observer = ForceObserver(vehicle)
+            observer = ForceObserver(vehicle, use_suspension=use_suspension)
         self.vehicle = vehicle
         self.model = resolve_model(model)
         if self.model is not None and taps is not None and taps != self.model.taps:
@@ -208,7 +209,8 @@ class Estimator:
 
     @classmethod
     def from_config(cls, cfg: Any, config_file: str | Path | None = None) -> Estimator:
-        """Build from trfcd.config.Config ([estimator]: vehicle, model, nls_model, alpha_threshold_deg, mu0).
+        """Build from trfcd.config.Config ([estimator]: vehicle, model, nls_model, alpha_threshold_deg, mu0,
+        wheel_loads).
 
         Relative paths are taken from the config file's folder when `config_file` is given.
         """
@@ -219,7 +221,14 @@ class Estimator:
         base = Path(config_file).resolve().parent if config_file else None
         vehicle = load_vehicle(resolve_path(e.vehicle, DEFAULT_VEHICLE_FILE, base))
         model: Path | None = resolve_path(e.model, DEFAULT_MODEL_FILE, base) if e.model else None
-        return cls(vehicle, model, e.nls_model, float(np.deg2rad(e.alpha_threshold_deg)), e.mu0)
+        return cls(
+            vehicle,
+            model,
+            e.nls_model,
+            float(np.deg2rad(e.alpha_threshold_deg)),
+            e.mu0,
+            use_suspension=e.wheel_loads == "suspension",
+        )
 
     # -- state -------------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -532,7 +541,8 @@ class Estimator:
             else:
                 log.warning(
                     "weighed mass %.0f kg is outside the TDNN's training range %.0f-%.0f kg: its confidence is scaled"
-                    " by %.2f",
+                    " by %.2f (not so loaded? the vehicle file's wheel rates or design position may be off: [estimator]"
+                    ' wheel_loads = "quasi_static" does without the suspension)',
                     mass,
                     dom[0],
                     dom[1],
