@@ -18,8 +18,8 @@ scenarios has trained or validated on 72 of the 600-scenario recipe's 90 test sc
 --also-held-out-at 600` keeps the 800-scenario recipe's test scenarios that neither recipe trained or validated
 on (49); `--scenarios 1000 --also-held-out-at 800,600` those that none of the three did. `--vehicle CAR.toml
 [--car-only]` drives them on another car (e.g. `benchmarks/cars/imu_boot.toml`, the unit off the CG), with the
-estimator told or not. `--without suspension` runs the estimator without the suspension sensors (their input
-stale on every cycle; likewise wheel_speed, torque).
+estimator told or not. `--without suspension[,gnss_velocity]` runs the estimator as on a car without those
+sensors (`Sample.without`; as `trfcd evaluate --without`).
 """
 
 from __future__ import annotations
@@ -35,8 +35,9 @@ import numpy as np
 def main(argv: list[str] | None = None) -> int:
     from scipy.stats import spearmanr
 
+    from trfcd.argtypes import optional_inputs
     from trfcd.estimation.pipeline import Estimator
-    from trfcd.estimation.types import REQUIRED_INPUTS, Input, Status
+    from trfcd.estimation.types import Status
     from trfcd.evaluate import ACTIVE, rms_from_first_active
     from trfcd.params import load_vehicle
     from trfcd.training import dataset as ds
@@ -80,21 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--without",
-        type=lambda text: [x for x in text.split(",") if x],
-        default=[],
+        type=optional_inputs,
+        default=0,
         metavar="INPUT[,INPUT...]",
-        help="inputs the estimator runs without, stale on every cycle: suspension, wheel_speed, torque (the ones "
-        "not in REQUIRED_INPUTS)",
+        help="a car without these sensors (never received): suspension, gnss_velocity, wheel_speed, torque",
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
-    out_bits = 0
-    for name in args.without:
-        if name.upper() not in Input.__members__ or Input[name.upper()] & REQUIRED_INPUTS:
-            ap.error(
-                f"--without: {name!r} is not an input the estimator can go without (suspension, wheel_speed, torque)"
-            )
-        out_bits |= int(Input[name.upper()])
     if args.car_only and not args.vehicle:
         ap.error("--car-only needs --vehicle")
     models = [m for m in args.model.split(",") if m]
@@ -116,8 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         if n < 100:  # spun out at once: nothing to score
             continue
         mu = np.asarray(res.truth["mu"][:n], dtype=float)
-        if out_bits:  # never received: marked stale on every cycle (the cycle assembly holds zeros)
-            smp = [dataclasses.replace(q, stale=int(q.stale) | out_bits) for q in smp]
+        if args.without:  # never received: zeros, marked stale on every cycle
+            smp = [q.without(args.without) for q in smp]
         kinds.append(plan["kind"])
         changes.append(plan.get("speed_change") or "steady")
         lat = plan["vehicle"].get("tire", {}).get("lateral", {})

@@ -15,7 +15,8 @@ slip angle and, through it, the TDNN's inputs. `--bank A` adds A m/s^2 to the la
 enter the estimator; truth scores. The first second is left out (initialisation). `--gnss-sigma` / `--gnss-tau`
 replace the simulated GNSS/INS velocity error (Gauss-Markov sigma per axis, m/s, and correlation time, s; the
 heading part is left as it is): the filter's tuning assumes 0.05 m/s over 1 s, a real receiver may differ.
-`--vehicle JSON` simulates a car that differs from the data sheet the estimator knows (scenario [vehicle]
+`--without-gnss` marks the GNSS/INS velocity stale on every cycle: u then comes from the wheel speeds and v from
+the accelerometer and the Fy prior (planar.PlanarEKF). `--vehicle JSON` simulates a car that differs from the data sheet the estimator knows (scenario [vehicle]
 overrides, e.g. `{"tire": {"lateral": {"C": 1.45, "E": -0.2, "stiffness_c1": 13.0, "stiffness_c2": 1.3}}}`).
 """
 
@@ -32,6 +33,7 @@ from sim_bridge.scenario import load_scenario
 from sim_bridge.simulate import simulate
 from trfcd.estimation import planar
 from trfcd.estimation.pipeline import Estimator
+from trfcd.estimation.types import Input
 from trfcd.params import load_vehicle
 
 SCENARIOS = ("constant_steer_case1", "slalom", "double_lane_change", "ramp_steer", "sine_steer")
@@ -52,6 +54,9 @@ def main() -> None:
     ap.add_argument("--gnss-sigma", type=float, default=None, help="GNSS velocity Gauss-Markov sigma, m/s")
     ap.add_argument("--gnss-tau", type=float, default=None, help="GNSS velocity error correlation time, s")
     ap.add_argument("--vehicle", type=json.loads, default=None, help="simulated car's overrides (JSON)")
+    ap.add_argument(
+        "--without-gnss", action="store_true", help="the GNSS/INS velocity stale on every cycle (never received)"
+    )
     args = ap.parse_args()
     if args.legacy:
         planar.P0_SIGMA[planar.BX] = planar.P0_SIGMA[planar.BY] = 0.0
@@ -80,6 +85,8 @@ def main() -> None:
             _legacy(pf)
         xs = []
         for s in samples(res):
+            if args.without_gnss:
+                s.stale = int(s.stale) | int(Input.GNSS_VELOCITY)
             est.step(s)
             xs.append(pf.x[[planar.U, planar.V, planar.BY]].copy())
         x = np.array(xs)[100:]

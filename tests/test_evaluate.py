@@ -143,12 +143,17 @@ def test_bus_path_gives_the_same_estimates_as_samples(tmp_path, tiny_model):
     sc = scenario_from_dict(d, name="short")
     res = simulate(sc)
     model = TdnnModel.load(tiny_model)
-    a = ev.run_chain(sc, res, model, bus=False)
-    b = ev.run_chain(sc, res, model, bus=True)
-    assert a.mu_true.shape == b.mu_true.shape
-    assert np.allclose(a.fz, b.fz, atol=1e-6) and np.allclose(a.alpha, b.alpha, atol=1e-9, equal_nan=True)
-    assert np.allclose(a.mu["tdnn"], b.mu["tdnn"], atol=1e-9, equal_nan=True)
-    assert np.array_equal(a.status, b.status)
+    from trfcd.estimation.types import Input
+
+    # and a car without GNSS/INS and suspension sensors: their frames never sent, or the Samples marked so
+    for without in (0, int(Input.GNSS_VELOCITY | Input.SUSPENSION)):
+        a = ev.run_chain(sc, res, model, bus=False, without=without)
+        b = ev.run_chain(sc, res, model, bus=True, without=without)
+        assert a.mu_true.shape == b.mu_true.shape
+        assert np.allclose(a.fz, b.fz, atol=1e-6) and np.allclose(a.alpha, b.alpha, atol=1e-9, equal_nan=True)
+        assert np.allclose(a.mu["tdnn"], b.mu["tdnn"], atol=1e-9, equal_nan=True)
+        assert np.array_equal(a.status, b.status)
+    assert not np.allclose(a.fz, ev.run_chain(sc, res, model).fz, atol=1.0)  # (the loads differ without the sensors)
 
 
 @pytest.mark.slow

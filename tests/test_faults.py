@@ -59,23 +59,27 @@ async def test_silent_sensor_goes_stale_within_3_cycles_then_recovers(drive):
     assert run.daemon.health.stale_inputs == 1
 
 
-async def test_a_silent_suspension_degrades_the_daemon_but_not_the_estimates(drive):
+@pytest.mark.parametrize(
+    ("message", "bit"), [("Suspension_Deflection", Input.SUSPENSION), ("GNSS_Velocity", Input.GNSS_VELOCITY)]
+)
+async def test_a_silent_suspension_or_gnss_degrades_the_daemon_but_not_the_estimates(drive, message, bit):
     t0 = drive.t[0]
-    susp = DB.get_message_by_name("Suspension_Deflection").frame_id
-    silent = range(150, 250)  # the suspension potentiometers silent for 1 s mid-drive
-    frames = [m for m in iter_frames(drive) if not (m.arbitration_id == susp and _k(m.timestamp, t0) in silent)]
+    frame_id = DB.get_message_by_name(message).frame_id
+    silent = range(150, 250)  # the suspension potentiometers or the GNSS/INS silent for 1 s mid-drive
+    frames = [m for m in iter_frames(drive) if not (m.arbitration_id == frame_id and _k(m.timestamp, t0) in silent)]
     run = await run_live(frames, speed=10.0, silent_timeout_s=2.0)
-    # the estimator goes on with quasi-static loads: no wheel holds for it, the estimates carry the input's bit
+    # the estimator goes on with quasi-static loads, or the wheel speeds' u: no wheel holds for it, the estimates
+    # carry the input's bit
     assert not any(Status.STALE_INPUT in e.status for e in run.estimates)
-    out = [k for k, e in enumerate(run.estimates) if e.stale & Input.SUSPENSION]
+    out = [k for k, e in enumerate(run.estimates) if e.stale & bit]
     assert out and out[0] <= silent[0] + 2 and out[-1] == silent[-1]
     during = [
         DB.decode_message(0x310, m.data, decode_choices=False)
         for m in run.by_id(0x310)
         if _k(m.timestamp, t0) in silent[3:]
     ]
-    assert during and all(x["input_faults"] == int(Input.SUSPENSION) for x in during)
-    assert all(x["daemon_state"] == 2 for x in during)  # DEGRADED: the loads are coarser meanwhile
+    assert during and all(x["input_faults"] == int(bit) for x in during)
+    assert all(x["daemon_state"] == 2 for x in during)  # DEGRADED: the loads or the velocity are coarser meanwhile
     assert run.daemon.health.stale_inputs == 1
 
 

@@ -340,3 +340,35 @@ def test_an_observer_told_to_do_without_the_suspension_ignores_it_and_says_nothi
     used = run(ForceObserver(VEH), [turn] * 300)[-1]
     np.testing.assert_allclose(told.fz, stale.fz, rtol=1e-9)  # the same loads as an outage's ...
     assert told.fz.sum() == pytest.approx(STATIC.sum(), rel=0.01) and used.fz.sum() > 1.2 * STATIC.sum()
+
+
+@pytest.mark.parametrize("name", ["constant_steer_case1", "sine_steer"])
+def test_without_the_gnss_the_wheel_speeds_carry_u_and_the_models_v(name):
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    res = simulate(load_scenario(name))  # case 1 starts in its turn: v -0.93 m/s, which the first cycle cannot see
+    obs = ForceObserver(VEH)
+    vel = np.array([obs.step(s.without(Input.GNSS_VELOCITY), CYCLE_S).velocity for s in samples(res)])[100:]
+    n = len(vel) + 100
+    eu = vel[:, 0] - np.asarray(res.truth["u"])[100:n]
+    ev = vel[:, 1] - np.asarray(res.truth["v"])[100:n]
+    # 0.02 m/s of v at 9 m/s is 0.13 degree of slip angle (benchmarks/velocity_accuracy.py --without-gnss: u
+    # 0.015 / 0.021, v 0.010 / 0.008 m/s; with the GNSS 0.038 / 0.017 and 0.027 / 0.006)
+    assert np.sqrt(np.mean(eu**2)) < 0.05 and np.sqrt(np.mean(ev**2)) < 0.02
+
+
+def test_a_sample_without_an_input_is_what_the_bus_gives_for_a_message_never_received():
+    from trfcd.argtypes import optional_inputs
+
+    s = Sample(t=1.0, velocity=np.array([20.0, 0.1, 0.0]), hz=np.full(4, 0.01), stale=int(Input.TORQUE))
+    w = s.without(Input.GNSS_VELOCITY | Input.SUSPENSION)
+    assert w.stale == int(Input.GNSS_VELOCITY | Input.SUSPENSION | Input.TORQUE)
+    assert not w.velocity.any() and not w.hz.any() and s.velocity[0] == 20.0 and s.hz[0] == 0.01  # a copy
+    assert optional_inputs("suspension, gnss_velocity") == int(Input.SUSPENSION | Input.GNSS_VELOCITY)
+    import argparse
+
+    for bad in ("steering", "imu_accel", "gnss_velocity,wheel_speed", "gps"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            optional_inputs(bad)

@@ -242,15 +242,19 @@ def test_stale_required_input_holds_and_resumes():
         samples[k].stale = int(Input.STEERING)
     samples[300].stale = int(Input.WHEEL_SPEED)  # not a required input: estimation goes on
     samples[310].stale = int(Input.SUSPENSION)  # nor is the suspension (the loads are then quasi-static)
+    samples[320].stale = int(Input.GNSS_VELOCITY)  # nor the GNSS/INS velocity (u from the wheel speeds) ...
+    samples[330].stale = int(Input.GNSS_VELOCITY | Input.WHEEL_SPEED)  # ... but one of them must give the speed
     obs = TireObserver()
     est = _est(_model(np.random.default_rng(6)), observer=obs)
     out = est.run(samples)
     assert np.all(out["status"][200:240] == Status.STALE_INPUT)
     np.testing.assert_array_equal(out["mu"][239], out["mu"][199])
     assert np.all(np.diff(out["confidence"][200:240], axis=0) <= 0)  # decaying
-    assert obs.calls == 400 - 40  # the chain did not step while stale
-    assert np.all(np.isin(out["status"][240:, :2], [Status.TDNN, Status.NLS_FALLBACK]))  # short gap: no restart
-    assert out["status"][300, 0] != Status.STALE_INPUT and out["status"][310, 0] != Status.STALE_INPUT
+    assert obs.calls == 400 - 41  # the chain did not step while stale
+    live = np.r_[240:330, 331:400]  # (cycle 330 had no speed: below)
+    assert np.all(np.isin(out["status"][live, :2], [Status.TDNN, Status.NLS_FALLBACK]))  # short gap: no restart
+    assert all(out["status"][k, 0] != Status.STALE_INPUT for k in (300, 310, 320))
+    assert np.all(out["status"][330] == Status.STALE_INPUT)
 
 
 def test_long_gap_restarts_chain_and_refills():
@@ -644,7 +648,8 @@ def test_on_ice_the_nls_is_published_where_the_net_reads_its_training_floor():
     assert rec["mu_tdnn"][last, :2].min() > 0.18  # the net alone: about twice the truth
 
 
-def test_the_whole_chain_goes_on_without_the_suspension_sensors():
+@pytest.mark.parametrize("lacks", [Input.SUSPENSION, Input.GNSS_VELOCITY, Input.SUSPENSION | Input.GNSS_VELOCITY])
+def test_the_whole_chain_goes_on_without_the_suspension_sensors_or_the_gnss(lacks):
     from sim_bridge.frames import samples
     from sim_bridge.scenario import load_scenario
     from sim_bridge.simulate import simulate
@@ -656,15 +661,12 @@ def test_the_whole_chain_goes_on_without_the_suspension_sensors():
     rms = {}
     for out in (False, True):
         est = Estimator(VEHICLE)  # the shipped net
-        cycles = []
-        for s in smp:
-            if out:  # never received: the cycle assembly's zeros, marked stale
-                s = dataclasses.replace(s, stale=int(s.stale) | int(Input.SUSPENSION), hz=np.zeros(4))
-            cycles.append(est.step(s))
+        cycles = [est.step(s.without(lacks) if out else s) for s in smp]  # never received: zeros, stale
         status = np.array([e.status for e in cycles])
         assert not np.any(status == Status.STALE_INPUT) and np.any(status == Status.TDNN)
-        assert all(bool(e.stale & Input.SUSPENSION) == out for e in cycles)  # the outage is on every estimate
+        assert all((e.stale & lacks == lacks) == out for e in cycles)  # the outage is on every estimate
         mu = np.array([e.mu for e in cycles])
         rms[out] = np.mean(rms_from_first_active(mu, mu_true, status)[:2])
-    # the quasi-static loads cost little: 0.055 -> 0.063 here (0.0751 -> 0.0795 on the 12 evaluation scenarios)
+    # the quasi-static loads and the wheel speeds' u cost little: 0.055 here, 0.063 without the suspension (0.0751
+    # -> 0.0795 on the 12 evaluation scenarios), 0.053 without the GNSS (0.0736)
     assert rms[True] < rms[False] + 0.02 and rms[True] < 0.1

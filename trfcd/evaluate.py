@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from trfcd.argtypes import optional_inputs
 from trfcd.errors import TrfcdError
 from trfcd.estimation.types import WHEELS, Status
 
@@ -247,15 +248,20 @@ def _load_scenarios(names: list[str], generalisation: bool) -> list[Any]:
     return out
 
 
-def _samples_from_bus(result: Any) -> list[Any]:
-    """The run's DBC-encoded CAN frames, decoded and assembled into Samples by the daemon's own code."""
+def _samples_from_bus(result: Any, without: int = 0) -> list[Any]:
+    """The run's DBC-encoded CAN frames, decoded and assembled into Samples by the daemon's own code; the frames of
+    the `without` inputs' messages (Input bits) are left out, as on a car without those sensors."""
     from sim_bridge.frames import iter_frames
-    from trfcd.io.codec import InputDecoder, load_dbc
+    from trfcd.io.codec import INPUT_MESSAGES, InputDecoder, load_dbc
     from trfcd.io.cycles import CycleAssembler
 
-    assembler = CycleAssembler(InputDecoder(load_dbc()))
+    db = load_dbc()
+    assembler = CycleAssembler(InputDecoder(db))
+    dropped = {db.get_message_by_name(name).frame_id for name, (bit, _) in INPUT_MESSAGES.items() if bit & without}
     out: list[Any] = []
     for msg in iter_frames(result):
+        if msg.arbitration_id in dropped:
+            continue
         out.extend(assembler.feed(msg))
     out.extend(assembler.flush())
     return out
@@ -269,11 +275,13 @@ def run_chain(
     card: dict[str, Any] | None = None,
     vehicle: Any = None,
     car_scaling: bool = True,
+    without: int = 0,
 ) -> ChainRun:
     """The full estimator (TDNN + Dugoff NLS, with a Brush NLS beside it) over one simulated scenario.
 
     vehicle: the estimator's data sheet (default configs/vehicle.toml); never the scenario's overrides.
-    car_scaling: scale the net's inputs for a car it was not trained for (`Estimator`'s, the default)."""
+    car_scaling: scale the net's inputs for a car it was not trained for (`Estimator`'s, the default).
+    without: Input bits of sensors the car lacks (`Sample.without`; on the bus path their frames are not sent)."""
     from sim_bridge.frames import samples
     from trfcd.estimation.pipeline import Estimator
     from trfcd.params import load_vehicle
@@ -281,7 +289,9 @@ def run_chain(
     if vehicle is None:
         vehicle = load_vehicle()
     sim_vehicle = result.vehicle
-    smp = _samples_from_bus(result) if bus else samples(result)
+    smp = _samples_from_bus(result, without) if bus else samples(result)
+    if without and not bus:
+        smp = [s.without(without) for s in smp]
     spin_s = (getattr(result, "meta", None) or {}).get("spin_s")
     if spin_s is not None:  # a spinning car tells nothing about the estimator: score up to the spin only
         log.warning("%s: the car spins out at t = %.2f s; scored up to there", scenario.name, spin_s)
@@ -332,11 +342,12 @@ def evaluate(
     progress: bool = True,
     vehicle_file: Path | None = None,
     car_scaling: bool = True,
+    without: int = 0,
 ) -> tuple[dict[str, Any], list[ChainRun], dict[str, Any]]:
     """Simulate, run, score. Returns (the DESIGN.md report + extras, the runs, the model card).
 
     vehicle_file: the car's data sheet (default configs/vehicle.toml): the estimator's parameters, and the car
-    each scenario's [vehicle] overrides apply to. car_scaling: see `run_chain`."""
+    each scenario's [vehicle] overrides apply to. car_scaling, without: see `run_chain`."""
     from sim_bridge.simulate import simulate_batch
     from trfcd.estimation.pipeline import car_input_scales, trained_car_record
     from trfcd.estimation.tdnn import TdnnModel
@@ -357,8 +368,14 @@ def evaluate(
     for sc, res in tqdm(
         list(zip(scenarios, results)), desc="evaluate", unit="scenario", disable=not progress, leave=False
     ):
-        runs.append(run_chain(sc, res, model, bus=bus, card=card, vehicle=vehicle, car_scaling=car_scaling))
+        runs.append(
+            run_chain(sc, res, model, bus=bus, card=card, vehicle=vehicle, car_scaling=car_scaling, without=without)
+        )
     report: dict[str, Any] = {"scenarios": {r.name: scenario_report(r) for r in runs}}
+    if without:  # beside the contract: the sensors the evaluated car lacks
+        from trfcd.estimation.types import Input
+
+        report["without"] = [b.name.lower() for b in Input if b & without and b.name]
     # beside the contract: the TDNN on its latest window alone, without the fusion over time
     report["tdnn_window_rms"] = {
         r.name: dict(zip(WHEELS, rms_from_first_active(r.mu["tdnn_window"], r.mu_true, r.status))) for r in runs
@@ -522,6 +539,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="hand a net trained for another car this car's slip angles and loads unscaled (as before stop 16)",
     )
     parser.add_argument("--bus", action="store_true", help="go through DBC-encoded CAN frames and the decoder")
+    parser.add_argument(
+        "--without",
+        type=optional_inputs,
+        default=0,
+        metavar="INPUT[,INPUT]",
+        help="a car without these sensors: suspension, gnss_velocity, wheel_speed, torque (never received)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -542,6 +566,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress and not args.json,
         vehicle_file=args.vehicle,
         car_scaling=not args.no_car_scaling,
+        without=args.without,
     )
     if args.plots:
         paths = write_plots(Path(args.plots), runs, card, report)

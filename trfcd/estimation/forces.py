@@ -46,6 +46,7 @@ __all__ = ["ForceObserver", "Forces"]
 MASS_TAU_S = 2.0  # low-pass of the mass estimate: slower than body heave/pitch (1.4 Hz), faster than loading
 MASS_RANGE = (0.7, 1.6)  # plausible mass / data-sheet mass (empty car with a light driver .. full payload)
 _SUSPENSION_BIT = int(Input.SUSPENSION)
+_VELOCITY_BIT = int(Input.GNSS_VELOCITY)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
 CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 
@@ -197,7 +198,11 @@ class ForceObserver:
                     "accelerometer, the car's mass held (about 0.004 more mu RMS; trfcd/estimation/vertical.py)",
                 )
         # one finiteness test over all inputs (a NaN/inf anywhere makes the sum non-finite)
-        used = (acc, gyro, vel, omega, delta, hz, torque) if hz_valid else (acc, gyro, vel, omega, delta, torque)
+        used = [acc, gyro, omega, delta, torque]
+        if hz_valid:
+            used.append(hz)
+        if not int(sample.stale) & _VELOCITY_BIT:  # a held velocity is not used (PlanarEKF)
+            used.append(vel)
         if not (math.isfinite(float(np.concatenate(used).sum())) and dt_s > 0.0):
             return self._invalid("non-finite input")
         vf, pf = self.vertical, self.planar

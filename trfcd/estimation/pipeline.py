@@ -54,7 +54,7 @@ from trfcd.estimation.mounting import LeverArm
 from trfcd.estimation.nls import NlsEstimator, NlsFitter, NlsModel
 from trfcd.estimation.slip import SlipAngles
 from trfcd.estimation.tdnn import DEFAULT_MODEL_FILE, PARTNER, TdnnModel, canonical_sign, card_path
-from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, Estimate, Sample, Status
+from trfcd.estimation.types import CYCLE_S, REQUIRED_INPUTS, VELOCITY_INPUTS, Estimate, Input, Sample, Status
 from trfcd.params import VehicleParams, static_wheel_loads_n, vehicle_digest
 from trfcd.tomlconfig import load_dataclass
 
@@ -69,6 +69,8 @@ MAX_GAP_S = 0.5  # a longer gap in bus time restarts the observer, the filter an
 MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral excitation
 
 _REQUIRED = int(REQUIRED_INPUTS)
+_VELOCITY = int(VELOCITY_INPUTS)
+_GNSS = int(Input.GNSS_VELOCITY)
 
 # ring channels
 _FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
@@ -298,7 +300,8 @@ class Estimator:
         self.pushed = False
         arb = self.arbiter
         t = float(sample.t)
-        if int(sample.stale) & _REQUIRED:
+        stale = int(sample.stale)
+        if stale & _REQUIRED or stale & _VELOCITY == _VELOCITY:
             arb.stale()
             return self._estimate(t, sample.stale, *self._last_forces)
         dt = CYCLE_S if self._t_last is None else t - self._t_last
@@ -313,7 +316,7 @@ class Estimator:
         if self.mounting is not None:
             sample = self.mounting.to_cg(sample)
         vel, dl = sample.velocity, sample.delta
-        if self.alignment.step(
+        if not stale & _GNSS and self.alignment.step(  # (a held velocity is no straight running's)
             float(vel[0]), float(vel[1]), float(sample.gyro[2]), float(dl[0]), float(dl[1]), float(sample.accel[1])
         ):
             self._alignment_check()

@@ -111,6 +111,7 @@ N_MEAS = 9  # u, v, r, omega x4, f_x, f_y
 
 _TORQUE_BIT = int(Input.TORQUE)  # plain ints: IntFlag arithmetic costs ~3 us per operation
 _WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
+_VELOCITY_BIT = int(Input.GNSS_VELOCITY)
 DT_TOL_S = 1e-6  # dt changes smaller than this reuse the cached F entries
 V_MIN_M_S = 1.0  # slip kinematics use at least this speed (standstill has no slip angle)
 KAPPA_MAX = 0.9
@@ -132,6 +133,11 @@ SIGMA_BIAS_M_S2 = 1e-3  # specific-force offsets b_x, b_y (road bank/grade, acce
 SIGMA_GNSS_M_S = 0.7
 SIGMA_GYRO_RAD_S = 2e-3
 SIGMA_WHEEL_RAD_S = 0.12
+# Without the GNSS/INS velocity: each wheel's R omega as a measurement of its hub's speed along the wheel, with
+# this floor (encoder quantum, rolling-radius error) plus SPEED_SLIP_REL of the speed (cruise slip) plus twice the
+# slip its torque asks for, T / (R C_sigma)
+SIGMA_WHEEL_SPEED_M_S = 0.05
+SPEED_SLIP_REL = 0.01
 SIGMA_ACCEL_M_S2 = 0.04
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
@@ -299,10 +305,15 @@ class PlanarEKF:
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = False
 
-    def initialise(self, vel, gyro, omega, delta, torque, fz) -> None:
-        """Start from the measured velocities/rates, Fx from the wheel balance and Fy from the Dugoff prior."""
+    def initialise(self, vel, gyro, omega, delta, torque, fz, stale: int = 0) -> None:
+        """Start from the measured velocities/rates, Fx from the wheel balance and Fy from the Dugoff prior. Without
+        the GNSS/INS velocity (stale), u from the wheel speeds (their mean times the radius) and v = 0."""
         x = self.x
-        x[U], x[V], x[R_] = float(vel[0]), float(vel[1]), float(gyro[2])
+        if stale & _VELOCITY_BIT:
+            x[U], x[V] = self.rw * float(np.mean(omega)), 0.0
+        else:
+            x[U], x[V] = float(vel[0]), float(vel[1])
+        x[R_] = float(gyro[2])
         x[OMEGA] = omega
         cd, sd = np.cos(delta), np.sin(delta)
         tan_a, kappa, _ = self.slips(x[U], x[V], x[R_], omega, cd, sd, np.tan(delta))
@@ -310,6 +321,31 @@ class PlanarEKF:
         x[FY] = dugoff_combined(tan_a, kappa, fz, self.mu, self.c_alpha, self.c_sigma)[0]
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = True
+
+    def _wheel_speed_row(self, H, R, z, hx, omega, cosd, sind, torque, x) -> None:
+        """Row 0 without the GNSS/INS velocity: the wheels' R omega_i, each a measurement of its hub's speed along
+        the wheel, (u - y_i r) cos(delta_i) + (v + x_i r) sin(delta_i), up to its slip; pooled by inverse variance
+        (sigma_i = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL |u| + 2 |T_i| |u| / (R C_sigma): a braked or driven wheel
+        slips, a free-rolling one barely)."""
+        u, v, r = float(x[0]), float(x[1]), float(x[2])
+        rw, cs = self.rw, self.c_sigma
+        au = abs(u)
+        om = omega.tolist()
+        sw = zw = hw = du = dv = dr = 0.0
+        for i in range(4):
+            sig = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rw * cs)
+            w = 1.0 / (sig * sig)
+            xi, yi, c, s = self._xw_l[i], self._yw_l[i], cosd[i], sind[i]
+            sw += w
+            zw += w * rw * om[i]
+            hw += w * ((u - yi * r) * c + (v + xi * r) * s)
+            du += w * c
+            dv += w * s
+            dr += w * (xi * s - yi * c)
+        H[0, :] = 0.0
+        H[0, U], H[0, V], H[0, R_] = du / sw, dv / sw, dr / sw
+        z[0], hx[0] = zw / sw, hw / sw
+        R[0, 0] = 1.0 / sw
 
     def _set_dt(self, dt: float) -> None:
         """The entries of F that depend only on dt."""
@@ -339,7 +375,8 @@ class PlanarEKF:
     ) -> None:
         """One predict + correct cycle (SI units; arrays of 4 in wheel order fl fr rl rr).
 
-        stale: `Input` bits of held (not fresh) inputs. A held wheel speed is not used as a measurement; with a
+        stale: `Input` bits of held (not fresh) inputs. A held wheel speed or GNSS/INS velocity is not used as a
+        measurement (without the velocity, the wheel speeds carry u, and the accelerometer with the Fy prior v); with a
         held torque the wheel balance is switched off (the Fx prior and the spin dynamics) and Fx is a random walk
         that only the body balances inform.
 
@@ -348,7 +385,7 @@ class PlanarEKF:
         and numpy is kept for the 15 x 15 covariance algebra (benchmarks/forces_accuracy.py prints the step time).
         """
         if not self.initialised:
-            self.initialise(vel, gyro, omega, delta, torque, fz)
+            self.initialise(vel, gyro, omega, delta, torque, fz, stale)
             return
         torque_stale = bool(stale & _TORQUE_BIT)
         if abs(dt - self._dt) > DT_TOL_S or torque_stale != self._torque_stale:  # dt jitters in the last bits
@@ -536,9 +573,17 @@ class PlanarEKF:
 
         # correction (kalman.correct: Cholesky solve of S = H P H^T + R)
         R = self.R
-        if stale & _WHEEL_SPEED_BIT:
+        if stale & (_WHEEL_SPEED_BIT | _VELOCITY_BIT):
             R = R.copy()
-            R[self._diag_omega, self._diag_omega] = 1e6  # a held wheel speed carries no information
+            if stale & _WHEEL_SPEED_BIT:
+                R[self._diag_omega, self._diag_omega] = 1e6  # a held wheel speed carries no information
+            if stale & _VELOCITY_BIT:  # nor a held GNSS/INS velocity: u from the wheels, v from the models
+                R[1, 1] = 1e6
+                if stale & _WHEEL_SPEED_BIT:
+                    R[0, 0] = 1e6
+                else:
+                    H = H.copy()
+                    self._wheel_speed_row(H, R, z, hx, omega, cosd, sind, t_l, x)
         updated = correct(x, P, H, R, z, hx)
         if updated is None:  # S not positive definite: the covariance is broken, let the observer reset
             self.P = np.full((N_STATE, N_STATE), np.nan)

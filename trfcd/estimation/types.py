@@ -41,13 +41,18 @@ class Input(enum.IntFlag):
 ALL_INPUTS = Input(127)
 
 # Which inputs each wheel's estimate needs; a stale one puts the wheel in STALE_INPUT and the estimator holds.
-# Every wheel needs the body motion (IMU, velocity) and its steering angle. Without the suspension the loads come
-# from the quasi-static load transfer (trfcd.estimation.vertical; 0.0795 against 0.0751 on the 12 evaluation
-# scenarios), and wheel speeds and torques only refine Fx, so none of these stale the mu.
-REQUIRED_INPUTS = Input.IMU_ACCEL | Input.IMU_GYRO | Input.GNSS_VELOCITY | Input.STEERING
-# Inputs whose outage the daemon shows as DEGRADED (TRFC_Status.daemon_state): the required ones, and the
-# suspension, without which the estimate goes on from a coarser load model.
-DEGRADING_INPUTS = REQUIRED_INPUTS | Input.SUSPENSION
+# Every wheel needs the body motion (IMU) and its steering angle, and the car's speed from one of VELOCITY_INPUTS.
+# Without the suspension the loads come from the quasi-static load transfer (trfcd.estimation.vertical), without
+# the GNSS/INS velocity u comes from the wheel speeds and v from the accelerometer and the Fy prior
+# (trfcd.estimation.planar), and torques only refine Fx, so none of these alone stale the mu
+# (docs/evaluation.md, "Shipped at stop 28").
+REQUIRED_INPUTS = Input.IMU_ACCEL | Input.IMU_GYRO | Input.STEERING
+VELOCITY_INPUTS = Input.GNSS_VELOCITY | Input.WHEEL_SPEED  # both stale: STALE_INPUT (nothing gives the speed)
+# Inputs whose outage the daemon shows as DEGRADED (TRFC_Status.daemon_state): the required ones, and those without
+# which the estimate goes on from coarser models.
+DEGRADING_INPUTS = REQUIRED_INPUTS | Input.SUSPENSION | Input.GNSS_VELOCITY
+# Inputs a car may lack altogether (`trfcd evaluate --without`): all but the required, and not both velocity ones
+OPTIONAL_INPUTS = ALL_INPUTS & ~REQUIRED_INPUTS
 
 
 def _zeros4() -> np.ndarray:
@@ -79,6 +84,16 @@ class Sample:
     torque: np.ndarray = field(default_factory=_zeros4)
     stale: int = 0
 
+    def without(self, inputs: int) -> Sample:
+        """This cycle as a car without the `inputs` (Input bits) would put it on its bus: their values zero, as the
+        cycle assembly holds for a message never received, and stale. For `trfcd evaluate --without`."""
+        out = Sample(self.t, self.accel, self.gyro, self.velocity, self.omega, self.delta, self.hz, self.torque)
+        out.stale = int(self.stale) | int(inputs)
+        for bit, name in _SAMPLE_FIELDS.items():
+            if inputs & bit:
+                setattr(out, name, np.zeros_like(getattr(self, name)))
+        return out
+
 
 @dataclass(slots=True)
 class Estimate:
@@ -107,3 +122,14 @@ class Estimate:
     stale: int = 0
     mu_window: np.ndarray = field(default_factory=_nan4)
     mu_tdnn_std: np.ndarray = field(default_factory=_nan4)
+
+
+_SAMPLE_FIELDS = {
+    Input.IMU_ACCEL: "accel",
+    Input.IMU_GYRO: "gyro",
+    Input.GNSS_VELOCITY: "velocity",
+    Input.WHEEL_SPEED: "omega",
+    Input.STEERING: "delta",
+    Input.SUSPENSION: "hz",
+    Input.TORQUE: "torque",
+}
