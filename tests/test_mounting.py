@@ -315,3 +315,39 @@ def test_the_yaw_s_standard_error_carries_the_heading_error_s_correlation_betwee
     assert correlated_se_factor(n_blocks, tau_s=1e-4) == pytest.approx(1.0, abs=1e-3)  # white: no correction
     with pytest.raises(ValueError):
         correlated_se_factor(1)
+
+
+def test_straight_running_reads_the_rolling_radii_and_the_observer_takes_them_for_its_outages(caplog):
+    from sim_bridge.frames import samples
+    from trfcd.estimation.alignment import BLOCK_CYCLES, MIN_BLOCKS, StraightRunning
+
+    # by hand: wheels on 0.255 m (the data sheet's 0.25), the rear driven ones slipping 0.3 % more
+    al = StraightRunning(VEHICLE.body.wheelbase_m, 0.25)
+    u = 20.0
+    omega = [u / 0.255, u / 0.255, u / 0.255 * 1.003, u / 0.255 * 1.003]
+    for _ in range(MIN_BLOCKS * BLOCK_CYCLES - 1):
+        al.step(u, 0.0, 0.0, 0.0, 0.0, 0.0, omega)
+    assert al.rolling_radius_scales() is None  # not a minute yet
+    al.step(u, 0.0, 0.0, 0.0, 0.0, 0.0, omega)
+    scales, ses = al.rolling_radius_scales()
+    assert scales == pytest.approx([1.02, 1.02, 1.02 / 1.003, 1.02 / 1.003], rel=1e-9) and max(ses) < 1e-12
+    assert al.radius_suspect and al.report()["rolling_radius_m"] == pytest.approx([0.255, 0.255, 0.25424, 0.25424])
+    # blocks without fresh wheel speeds (None) or with a wheel that does not turn add no radius
+    al = StraightRunning(VEHICLE.body.wheelbase_m, 0.25)
+    for k in range(MIN_BLOCKS * BLOCK_CYCLES):
+        al.step(u, 0.0, 0.0, 0.0, 0.0, 0.0, None if k % 2 else [80.0, 80.0, 0.0, 80.0])
+    assert al.rolling_radius_scales() is None and "rolling_radius_m" not in al.report()
+    # through the simulator and the estimator: 65 s straight on 0.255 m wheels
+    caplog.set_level("INFO", logger="trfcd.estimation.pipeline")
+    car = dataclasses.replace(VEHICLE, wheel=dataclasses.replace(VEHICLE.wheel, radius_m=0.255))
+    sc = dataclasses.replace(load_scenario("straight_line"), seed=4, duration_s=65.0, speed_m_s=20.0)
+    est = Estimator(VEHICLE, model=False)
+    for s in samples(simulate(sc, car)):
+        est.step(s)
+    radii = est.observer.planar.rolling_radius_m
+    assert radii[:2] == pytest.approx([0.255, 0.255], rel=0.002)  # the free-rolling fronts (rolling resistance slip)
+    assert radii[2:] == pytest.approx([0.255, 0.255], rel=0.006)  # the driven rears, less their cruise slip
+    said = [r for r in caplog.records if "roll on radii" in r.getMessage()]
+    assert len(said) == 1 and said[0].levelname == "WARNING" and "over 1 % off" in said[0].getMessage()
+    est.reset()
+    assert est.observer.planar.rolling_radius_m == [0.25] * 4  # a new car: the data sheet's again

@@ -1,5 +1,6 @@
-"""What straight running tells about the sensors' zeros: the IMU/INS unit's yaw on the body, and the front
-road-wheel angle sensors' offsets. A check of `[mounting] imu_rotation_deg` and of the steering inputs.
+"""What straight running tells about the sensors' zeros: the IMU/INS unit's yaw on the body, the front road-wheel
+angle sensors' offsets, and the wheels' rolling radii. A check of `[mounting] imu_rotation_deg`, of the steering
+inputs and of `[wheel] radius_m`.
 
 In straight running the tires carry no lateral force, so the body does not slip sideways and the front wheels
 point the way the car goes:
@@ -7,6 +8,10 @@ point the way the car goes:
   -u sin psi): the mean of -atan2(v, u) is the yaw the data sheet has not accounted for (after `[mounting]` is
   applied, trfcd.estimation.mounting). 2 degrees of it cost 0.017 in mu RMS on the evaluation scenarios
   (docs/evaluation.md, "Shipped at stop 27"), and a unit's yaw is hard to measure to better than a degree by hand;
+- each wheel's hub moves at the car's speed u, so u / omega_i is its rolling radius. Without the GNSS/INS velocity
+  the wheel speeds carry u (trfcd.estimation.planar), and a radius 2 % off the data sheet's reads 0.0808 instead
+  of 0.0736 on the 12 evaluation scenarios (docs/evaluation.md, "Shipped at stop 28"), so the Estimator hands the
+  radii read here to the observer for its outages (`rolling_radius_scales`);
 - each front wheel's angle is its kinematic one, L r / u (L the wheelbase: the steer of a turn of radius u / r with
   no slip at either axle): the mean of delta - L r / u is the sensor's zero offset. On a gentle curve that passes
   the gates below (0.25 m/s^2 at 20 m/s), it reads 0.01 degree, the car's understeer. 0.5 degrees of road-wheel angle on both
@@ -41,6 +46,8 @@ BLOCK_CYCLES = 1000  # 10 s of straight running per block mean
 MIN_BLOCKS = 6  # a minute of straight running before anything is said
 YAW_SUSPECT_DEG = 0.5  # a unit's yaw this large (and 3 standard errors) is worth a line in the log
 STEER_SUSPECT_DEG = 0.2  # a road-wheel angle offset this large (and 3 standard errors): 0.25 deg cost 0.005
+RADIUS_SUSPECT_REL = 0.01  # a rolling radius this far off the data sheet's (and 3 standard errors)
+OMEGA_MIN_RAD_S = 1.0  # a wheel spinning slower than this (locked, or a zero that was never received) adds nothing
 # the INS heading error's correlation time (s): the MTi class's, as the simulator draws it (sim_bridge.scenario)
 HEADING_ERROR_TAU_S = 20.0
 
@@ -78,18 +85,32 @@ class StraightRunning:
     """Block means over straight-running cycles (rad) of the unit's yaw, -atan2(v, u), and of each front wheel's
     angle less its kinematic one, delta - L r / u. wheelbase_m: L (m). Explicit state; `reset` forgets it."""
 
-    def __init__(self, wheelbase_m: float) -> None:
+    def __init__(self, wheelbase_m: float, wheel_radius_m: float = 0.0) -> None:
+        """wheelbase_m: L (m); wheel_radius_m: the data sheet's rolling radius (m; 0: no radius check)."""
         self.wheelbase_m = float(wheelbase_m)
+        self.wheel_radius_m = float(wheel_radius_m)
         self.reset()
 
     def reset(self) -> None:
-        self._sums = [0.0, 0.0, 0.0]  # yaw, fl, fr
+        self._sums = [0.0] * 7  # yaw, fl, fr offsets, then u / (R omega_i) of the four wheels
         self._n = 0
-        self.blocks: list[tuple[float, float, float]] = []  # each block's mean (yaw, fl offset, fr offset), rad
+        self._n_radius = 0
+        # each block's mean (yaw, fl offset, fr offset rad; the four radius scales, nan for a block without them)
+        self.blocks: list[tuple[float, ...]] = []
 
-    def step(self, u: float, v: float, r: float, delta_fl: float, delta_fr: float, ay: float) -> bool:
+    def step(
+        self,
+        u: float,
+        v: float,
+        r: float,
+        delta_fl: float,
+        delta_fr: float,
+        ay: float,
+        omega: list[float] | None = None,
+    ) -> bool:
         """One cycle: u, v the CG's velocity in body axes (m/s), r the yaw rate (rad/s), the front road-wheel
-        angles (rad), ay the lateral specific force (m/s^2). True when it closed a block."""
+        angles (rad), ay the lateral specific force (m/s^2), omega the wheel spins (rad/s, None: not fresh). True
+        when it closed a block."""
         if not (
             u > STRAIGHT_MIN_SPEED_M_S
             and abs(r) < STRAIGHT_MAX_YAW_RATE_RAD_S
@@ -102,11 +123,19 @@ class StraightRunning:
         sums[0] -= math.atan2(v, u)
         sums[1] += delta_fl - kin
         sums[2] += delta_fr - kin
+        rw = self.wheel_radius_m
+        if rw > 0.0 and omega is not None and min(omega) > OMEGA_MIN_RAD_S and math.isfinite(sum(omega)):
+            for i in range(4):
+                sums[3 + i] += u / (rw * omega[i])
+            self._n_radius += 1
         self._n += 1
         if self._n < BLOCK_CYCLES:
             return False
-        self.blocks.append((sums[0] / BLOCK_CYCLES, sums[1] / BLOCK_CYCLES, sums[2] / BLOCK_CYCLES))
-        self._sums, self._n = [0.0, 0.0, 0.0], 0
+        k = self._n_radius
+        # a block's radii count only if its wheels turned, fresh, through most of it
+        radii = [s / k if k >= BLOCK_CYCLES // 2 else math.nan for s in sums[3:]]
+        self.blocks.append((sums[0] / BLOCK_CYCLES, sums[1] / BLOCK_CYCLES, sums[2] / BLOCK_CYCLES, *radii))
+        self._sums, self._n, self._n_radius = [0.0] * 7, 0, 0
         return True
 
     @property
@@ -137,6 +166,26 @@ class StraightRunning:
         fl, fr = self._column_deg(1), self._column_deg(2)
         return None if fl is None or fr is None else ((fl[0], fr[0]), (fl[1], fr[1]))
 
+    def rolling_radius_scales(self) -> tuple[list[float], list[float]] | None:
+        """((the four wheels' rolling radius over the data sheet's), (their standard errors)); None before
+        MIN_BLOCKS blocks with the wheel speeds. The GNSS/INS speed error is correlated over a second, far shorter
+        than a block."""
+        got = [b[3:] for b in self.blocks if len(b) > 3 and math.isfinite(b[3])]
+        if len(got) < MIN_BLOCKS:
+            return None
+        n = len(got)
+        means = [sum(g[i] for g in got) / n for i in range(4)]
+        ses = [math.sqrt(sum((g[i] - means[i]) ** 2 for g in got) / (n - 1) / n) for i in range(4)]
+        return means, ses
+
+    @property
+    def radius_suspect(self) -> bool:
+        """A rolling radius over RADIUS_SUSPECT_REL and 3 standard errors off the data sheet's."""
+        got = self.rolling_radius_scales()
+        return got is not None and any(
+            abs(m - 1.0) > max(RADIUS_SUSPECT_REL, 3.0 * se) for m, se in zip(*got, strict=True)
+        )
+
     @property
     def yaw_suspect(self) -> bool:
         """A minute of straight running or more, and a yaw over YAW_SUSPECT_DEG and 3 standard errors."""
@@ -149,9 +198,9 @@ class StraightRunning:
         return self._suspect(1, STEER_SUSPECT_DEG) or self._suspect(2, STEER_SUSPECT_DEG)
 
     def report(self) -> dict[str, object]:
-        """The checks as a JSON-ready dict (the daemon's MQTT health): the straight running seen (s), and once two
-        blocks exist the unit's yaw and the front steer offsets (deg, with standard errors) and whether each is
-        suspect."""
+        """The checks as a JSON-ready dict (the daemon's MQTT health): the straight running seen (s), once two
+        blocks exist the unit's yaw and the front steer offsets (deg, with standard errors), and after a minute with
+        the wheel speeds the four rolling radii (m, with standard errors); and whether each is suspect."""
         out: dict[str, object] = {"straight_s": self.straight_s}
         yaw, steer = self.estimate_deg(), self.steer_zero_deg()
         if yaw is not None and steer is not None:
@@ -162,5 +211,12 @@ class StraightRunning:
                 steer_zero_deg=[round(x, 4) for x in steer[0]],
                 steer_zero_se_deg=[round(x, 4) for x in steer[1]],
                 steer_zero_suspect=self.steer_suspect,
+            )
+        radii = self.rolling_radius_scales()
+        if radii is not None:
+            out.update(
+                rolling_radius_m=[round(self.wheel_radius_m * m, 5) for m in radii[0]],
+                rolling_radius_se_m=[round(self.wheel_radius_m * se, 5) for se in radii[1]],
+                rolling_radius_suspect=self.radius_suspect,
             )
         return out

@@ -71,6 +71,7 @@ MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral 
 _REQUIRED = int(REQUIRED_INPUTS)
 _VELOCITY = int(VELOCITY_INPUTS)
 _GNSS = int(Input.GNSS_VELOCITY)
+_WHEEL_SPEED = int(Input.WHEEL_SPEED)
 
 # ring channels
 _FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
@@ -165,7 +166,9 @@ class Estimator:
         self.lowpass = LowPass(12)
         mnt = vehicle.mounting
         self.mounting = None if mnt.neutral else LeverArm(mnt.imu_position_m, mnt.velocity_position_m, mnt.rotation())
-        self.alignment = StraightRunning(body.wheelbase_m)  # straight running's check of the unit's yaw and steer zeros
+        self.alignment = StraightRunning(
+            body.wheelbase_m, vehicle.wheel.radius_m
+        )  # straight running's check of the unit's yaw and steer zeros
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
@@ -243,7 +246,10 @@ class Estimator:
         self.arbiter.reset()
         self.fusion.reset()
         self.alignment.reset()
-        self._alignment_logged: set[str] = set()  # the checks already logged ("yaw", "steer")
+        self._alignment_logged: set[str] = set()  # the checks already logged ("yaw", "steer", "radius")
+        planar = getattr(self.observer, "planar", None)
+        if planar is not None:
+            planar.set_rolling_radius_scales(None)
         self.mu_tdnn = np.full(4, self.mu0)
         self.mu_window = np.full(4, self.mu0)
         self._last_forces = (np.zeros(4), np.zeros(4), np.full(4, np.nan))
@@ -317,7 +323,13 @@ class Estimator:
             sample = self.mounting.to_cg(sample)
         vel, dl = sample.velocity, sample.delta
         if not stale & _GNSS and self.alignment.step(  # (a held velocity is no straight running's)
-            float(vel[0]), float(vel[1]), float(sample.gyro[2]), float(dl[0]), float(dl[1]), float(sample.accel[1])
+            float(vel[0]),
+            float(vel[1]),
+            float(sample.gyro[2]),
+            float(dl[0]),
+            float(dl[1]),
+            float(sample.accel[1]),
+            None if stale & _WHEEL_SPEED else sample.omega.tolist(),
         ):
             self._alignment_check()
         forces = self.observer.step(sample, dt)
@@ -430,8 +442,26 @@ class Estimator:
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 
     def _alignment_check(self) -> None:
-        """After each block of straight running: log once each check that looks off."""
+        """After each block of straight running: log once each check that looks off, and hand the rolling radii
+        read so far to the observer (its speed while the GNSS/INS is out)."""
         al, done = self.alignment, self._alignment_logged
+        radii = al.rolling_radius_scales()
+        planar = getattr(self.observer, "planar", None)
+        if radii is not None and planar is not None:
+            planar.set_rolling_radius_scales(radii[0])
+            if "radius" not in done:
+                done.add("radius")
+                rw = self.vehicle.wheel.radius_m
+                log.log(
+                    logging.WARNING if al.radius_suspect else logging.INFO,
+                    "over %.0f s of straight running the wheels roll on radii of %s m (the vehicle file's "
+                    "[wheel] radius_m: %.4f m)%s; they give the speed while the GNSS/INS velocity is out "
+                    "(trfcd/estimation/alignment.py)",
+                    al.straight_s,
+                    " / ".join(f"{rw * k:.4f}" for k in radii[0]),
+                    rw,
+                    ": over 1 % off, worth correcting there" if al.radius_suspect else "",
+                )
         if "yaw" not in done and al.yaw_suspect:
             done.add("yaw")
             yaw, se = al.estimate_deg()  # type: ignore[misc]

@@ -226,6 +226,7 @@ class PlanarEKF:
         self._qdiag[BX] = self._qdiag[BY] = SIGMA_BIAS_M_S2**2
         self._dt = -1.0
         self._torque_stale = False
+        self.rolling_radius_m = [self.rw] * 4  # the wheel-speed row's radii (set_rolling_radius_scales)
         drive = vehicle.drivetrain.driven
         self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
         self._driven_idx = [i for i in range(4) if self._driven_l[i]]
@@ -322,17 +323,23 @@ class PlanarEKF:
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = True
 
+    def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
+        """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
+        (trfcd.estimation.alignment); None: the data sheet's. Used only while the velocity is out."""
+        self.rolling_radius_m = [self.rw * (1.0 if scales is None else float(k)) for k in (scales or [1.0] * 4)]
+
     def _wheel_speed_row(self, H, R, z, hx, omega, cosd, sind, torque, x) -> None:
         """Row 0 without the GNSS/INS velocity: the wheels' R omega_i, each a measurement of its hub's speed along
         the wheel, (u - y_i r) cos(delta_i) + (v + x_i r) sin(delta_i), up to its slip; pooled by inverse variance
         (sigma_i = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL |u| + 2 |T_i| |u| / (R C_sigma): a braked or driven wheel
         slips, a free-rolling one barely)."""
         u, v, r = float(x[0]), float(x[1]), float(x[2])
-        rw, cs = self.rw, self.c_sigma
+        cs = self.c_sigma
         au = abs(u)
         om = omega.tolist()
         sw = zw = hw = du = dv = dr = 0.0
         for i in range(4):
+            rw = self.rolling_radius_m[i]
             sig = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rw * cs)
             w = 1.0 / (sig * sig)
             xi, yi, c, s = self._xw_l[i], self._yw_l[i], cosd[i], sind[i]
