@@ -68,6 +68,13 @@ error over 18 scenarios 3.48 -> 3.56 % of peak (benchmarks/forces_accuracy.py). 
 tests/test_forces.py) v settles 0.04 m/s off either way, since the prior's relaxation keeps pulling the slip
 angle towards a force the tire does not give.
 
+Without the GNSS/INS velocity (its input stale), the u and v rows are dropped. Row 0 becomes the wheel speeds, each
+R omega_i a measurement of its hub's speed along the wheel (`_wheel_speed_row`), with R the rolling radius that
+straight running read against the GNSS/INS (`set_rolling_radius_scales`; the data sheet's until then). v then rests
+on the accelerometer and the Fy prior. On the simulator (benchmarks/velocity_accuracy.py --without-gnss) v RMS
+0.0067 m/s against 0.0107 with the GNSS, because its wheels roll on exactly their radius (docs/evaluation.md,
+"Shipped at stop 28").
+
 Measurement noise R          | sigma        | reason
 -----------------------------|--------------|-------------------------------------------------------------------
 u, v (GNSS/INS, body frame)  | 0.7 m/s      | 0.05 m/s Gauss-Markov error with tau = 1 s, taken as white noise
