@@ -15,7 +15,7 @@ from tests.daemon_helpers import components, run_live, short_drive
 from trfcd.config import DEFAULT_DBC_FILE
 from trfcd.estimation.types import Input, Status
 from trfcd.io.bus import BusSender
-from trfcd.io.health import Health
+from trfcd.io.health import DaemonState, Health
 from trfcd.io.pipeline import Pipeline
 
 DB = cantools.database.load_file(str(DEFAULT_DBC_FILE))
@@ -81,6 +81,25 @@ async def test_a_silent_suspension_or_gnss_degrades_the_daemon_but_not_the_estim
     assert during and all(x["input_faults"] == int(bit) for x in during)
     assert all(x["daemon_state"] == 2 for x in during)  # DEGRADED: the loads or the velocity are coarser meanwhile
     assert run.daemon.health.stale_inputs == 1
+
+
+async def test_a_car_without_gnss_or_suspension_declared_absent_runs_clean(drive):
+    from trfcd.config import Config, InputsConfig
+
+    cfg = Config(inputs=InputsConfig(absent=("gnss_velocity", "suspension")))
+    gone = {DB.get_message_by_name(n).frame_id for n in ("GNSS_Velocity", "Suspension_Deflection")}
+    frames = [m for m in iter_frames(drive) if m.arbitration_id not in gone]  # the car has no such sensors
+    run = await run_live(frames, cfg=cfg, speed=10.0, silent_timeout_s=2.0)
+    lacks = int(Input.GNSS_VELOCITY | Input.SUSPENSION)
+    # the estimator does without them on every cycle, and estimates ...
+    assert all(e.stale & lacks == lacks for e in run.estimates)
+    assert not any(Status.STALE_INPUT in e.status for e in run.estimates)
+    assert any(Status.TDNN in e.status for e in run.estimates)
+    # ... but nothing is a fault: no stale input counted, the status frames RUNNING with no input_faults
+    assert run.daemon.health.stale_inputs == 0
+    status = [DB.decode_message(0x310, m.data, decode_choices=False) for m in run.by_id(0x310)]
+    running = [x for x in status if x["daemon_state"] != DaemonState.STOPPING]  # (the last one)
+    assert len(running) > 10 and all(x["input_faults"] == 0 and x["daemon_state"] == 1 for x in running)
 
 
 async def test_bus_closed_mid_run_reconnects(drive):

@@ -19,15 +19,9 @@ def positive_int(text: str) -> int:
 def optional_inputs(text: str) -> int:
     """An argparse type: comma-separated inputs a car may lack (suspension, gnss_velocity, wheel_speed, torque), as
     Input bits; never a required one, nor both sources of the car's speed."""
-    from trfcd.estimation.types import OPTIONAL_INPUTS, VELOCITY_INPUTS, Input
+    from trfcd.estimation.types import optional_input_bits
 
-    names = [n.strip().lower() for n in text.split(",") if n.strip()]
-    known = [b.name.lower() for b in Input if b & OPTIONAL_INPUTS and b.name]
-    bits = 0
-    for n in names:
-        if n not in known:
-            raise argparse.ArgumentTypeError(f"{n!r} is not an input the estimator can do without ({', '.join(known)})")
-        bits |= int(Input[n.upper()])
-    if bits & VELOCITY_INPUTS == VELOCITY_INPUTS:
-        raise argparse.ArgumentTypeError("not both gnss_velocity and wheel_speed: one of them must give the speed")
-    return bits
+    try:
+        return optional_input_bits([n for n in text.split(",") if n.strip()])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

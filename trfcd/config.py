@@ -75,11 +75,20 @@ class InputsConfig:
     check_counters: bool = True
     # trfcd signal name (ax, ay, ..., omega_fl, ..., torque_rr) -> where it comes from in the car's DBC
     mapping: dict[str, SignalMap] = field(default_factory=dict)
+    # inputs this car does not have (suspension, gnss_velocity, wheel_speed, torque): never looked for in the DBC,
+    # not counted or shown as stale, and the estimator does without them
+    absent: tuple[str, ...] = ()
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
         if not 1.0 <= self.stale_periods <= 1000.0:
             out.append(("stale_periods", f"must be within 1..1000, got {self.stale_periods}"))
+        from trfcd.estimation.types import optional_input_bits
+
+        try:
+            optional_input_bits(self.absent)
+        except ValueError as exc:
+            out.append(("absent", str(exc)))
         from trfcd.io.codec import SIGNAL_NAMES  # lazy: codec imports this module
 
         for name in self.mapping:

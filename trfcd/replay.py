@@ -282,6 +282,7 @@ def _start_reader(path: Path, assembler: CycleAssembler) -> tuple[Any, Connectio
 def _run_two_stages(path: Path, reader: Any, recv: Connection, pipeline: Pipeline, bar: Any) -> LogStats:
     """The estimator and sinks here, on the cycles the reader process sends (see `replay`)."""
     health = pipeline.health
+    absent = int(getattr(pipeline.assembler.decoder, "absent", 0))  # the car's missing inputs: no fault
     shown = 0
     try:
         while True:
@@ -293,7 +294,8 @@ def _run_two_stages(path: Path, reader: Any, recv: Connection, pipeline: Pipelin
                 rows, frames = payload
                 for row in rows:
                     stale = int(row[1])
-                    health.input_faults = stale  # as the assembler sets it for its cycle (TRFC_Status reads it)
+                    # as the assembler sets it for its cycle (TRFC_Status reads it): the absent inputs are no fault
+                    health.input_faults = stale & ~absent
                     pipeline.step(sample_from_values(float(row[0]), row[2:], stale))
                 if bar is not None:
                     bar.update(frames - shown)

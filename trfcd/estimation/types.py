@@ -7,6 +7,7 @@ z down; steering angle negative for left turns.
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,8 +52,24 @@ VELOCITY_INPUTS = Input.GNSS_VELOCITY | Input.WHEEL_SPEED  # both stale: STALE_I
 # Inputs whose outage the daemon shows as DEGRADED (TRFC_Status.daemon_state): the required ones, and those without
 # which the estimate goes on from coarser models.
 DEGRADING_INPUTS = REQUIRED_INPUTS | Input.SUSPENSION | Input.GNSS_VELOCITY
-# Inputs a car may lack altogether (`trfcd evaluate --without`): all but the required, and not both velocity ones
+# Inputs a car may lack altogether (`trfcd evaluate --without`, [inputs] absent): all but the required, and not
+# both velocity ones
 OPTIONAL_INPUTS = ALL_INPUTS & ~REQUIRED_INPUTS
+
+
+def optional_input_bits(names: Sequence[str]) -> int:
+    """Input bits of inputs a car may lack, by name (suspension, gnss_velocity, wheel_speed, torque; any case);
+    ValueError naming the problem for a required one, an unknown one, or both sources of the speed."""
+    known = [b.name.lower() for b in Input if b & OPTIONAL_INPUTS and b.name]
+    bits = 0
+    for n in names:
+        key = str(n).strip().lower()
+        if key not in known:
+            raise ValueError(f"{n!r} is not an input the estimator can do without ({', '.join(known)})")
+        bits |= int(Input[key.upper()])
+    if bits & VELOCITY_INPUTS == VELOCITY_INPUTS:
+        raise ValueError("not both gnss_velocity and wheel_speed: one of them must give the speed")
+    return bits
 
 
 def _zeros4() -> np.ndarray:

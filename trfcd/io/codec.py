@@ -136,7 +136,8 @@ class InputDecoder:
     """Decodes input frames into (SourceFrame, {flat index: physical value}, counter or None).
 
     Built from the input DBC and the config's signal mapping; raises ConfigError when a trfcd signal cannot be
-    found (naming the ``inputs.mapping.<signal>`` key to set).
+    found (naming the ``inputs.mapping.<signal>`` key to set). The signals of `absent` inputs ([inputs] absent) are
+    not looked for, and their frames, if any, are foreign.
     """
 
     def __init__(
@@ -145,8 +146,10 @@ class InputDecoder:
         mapping: dict[str, SignalMap] | None = None,
         *,
         dbc_name: str = "dbc",
+        absent: int = 0,
     ) -> None:
         mapping = dict(mapping or {})
+        self.absent = int(absent)  # Input bits the car has no sensor for: not looked for, always stale
         for key in mapping:
             if key not in SIGNAL_INDEX:
                 raise ConfigError(f"inputs.mapping.{key}: unknown trfcd signal (known: {', '.join(SIGNAL_NAMES)})")
@@ -154,6 +157,8 @@ class InputDecoder:
         bits: dict[str, Input] = {}
         default_msg = {s: m for m, (_, sigs) in INPUT_MESSAGES.items() for s in sigs}
         for name in SIGNAL_NAMES:
+            if SIGNAL_INPUT[name] & self.absent:
+                continue
             src = mapping.get(name) or SignalMap(message=default_msg[name], signal=name)
             try:
                 message = db.get_message_by_name(src.message)

@@ -73,6 +73,8 @@ class CycleAssembler:
     ) -> None:
         self.decoder = decoder
         self.health = health if health is not None else Health()
+        # inputs the car has no sensor for: stale in every Sample, but no fault (not counted, not in input_faults)
+        self._absent = int(getattr(decoder, "absent", 0))
         self.cycle_s = cycle_s
         self.check_counters = check_counters
         self.max_gap_s = max_gap_s
@@ -372,4 +374,4 @@ class CycleAssembler:
         self.health.cycles += 1
         if mask:
             self.health.stale_cycles += 1
-        return sample_from_values(self._t(k), self._values, mask)
+        return sample_from_values(self._t(k), self._values, mask | self._absent)

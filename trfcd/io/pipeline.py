@@ -27,7 +27,7 @@ import numpy as np
 
 from trfcd.config import DEFAULT_DBC_FILE, Config, resolve_path
 from trfcd.errors import ConfigError, TrfcdError
-from trfcd.estimation.types import Estimate, Sample, Status
+from trfcd.estimation.types import Estimate, Sample, Status, optional_input_bits
 from trfcd.io.codec import InputDecoder, OutputEncoder, load_dbc
 from trfcd.io.cycles import CycleAssembler
 from trfcd.io.health import Health, RateLimitedLog
@@ -205,7 +205,9 @@ def build_components(
     out_path = resolve_path(cfg.outputs.dbc, DEFAULT_DBC_FILE, base)
     in_db = load_dbc(in_path)
     try:
-        decoder = InputDecoder(in_db, cfg.inputs.mapping, dbc_name=str(in_path))
+        decoder = InputDecoder(
+            in_db, cfg.inputs.mapping, dbc_name=str(in_path), absent=optional_input_bits(cfg.inputs.absent)
+        )
     except ConfigError as exc:  # a mapping problem: the key is in the config file, so name it first
         if config_file is None or str(exc).startswith(str(config_file)):
             raise
