@@ -34,6 +34,7 @@ import can
 
 from trfcd.argtypes import positive_int
 from trfcd.config import DEFAULT_CONFIG_FILE, Config, load_config
+from trfcd.estimation.types import Input
 from trfcd.io.bus import BusLink, BusSender, default_interface, open_bus
 from trfcd.io.health import DaemonState, Health
 from trfcd.io.outputs import CanOutput, MqttSink
@@ -261,6 +262,12 @@ class Daemon:
                 list(mnt.imu_position_m),
                 list(mnt.velocity_position_m),
                 list(mnt.imu_rotation_deg),
+            )
+        absent = int(getattr(self.components.decoder, "absent", 0))
+        if absent:
+            log.info(
+                "[inputs] absent: %s; the estimator does without them (not counted as stale)",
+                ", ".join(b.name.lower() for b in Input if b & absent and b.name),
             )
         if not getattr(getattr(est, "observer", None), "use_suspension", True):
             log.info(
