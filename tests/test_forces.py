@@ -372,3 +372,22 @@ def test_a_sample_without_an_input_is_what_the_bus_gives_for_a_message_never_rec
     for bad in ("steering", "imu_accel", "gnss_velocity,wheel_speed", "gps"):
         with pytest.raises(argparse.ArgumentTypeError):
             optional_inputs(bad)
+
+
+def test_without_the_gnss_a_wheel_speed_sensor_that_fails_to_zero_does_not_take_u_with_it():
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    res = simulate(load_scenario("sine_steer"))
+    obs = ForceObserver(VEH)
+    vel = []
+    for k, s in enumerate(samples(res)):
+        s = s.without(Input.GNSS_VELOCITY)
+        if k >= 500:  # fl's sensor reads 0 from 5 s on, at 20 m/s: its innovation is 80 of its sigmas
+            s.omega = s.omega.copy()
+            s.omega[0] = 0.0
+        vel.append(obs.step(s, CYCLE_S).velocity)
+    eu = np.array(vel)[600:, 0] - np.asarray(res.truth["u"])[600 : len(vel)]
+    # 0.19 m/s measured, as with the GNSS on the bus (0.29); before the innovation gate, 6.4 m/s
+    assert np.sqrt(np.mean(eu**2)) < 0.5

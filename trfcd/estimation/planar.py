@@ -338,8 +338,9 @@ class PlanarEKF:
     def _wheel_speed_row(self, H, R, z, hx, omega, cosd, sind, torque, x) -> None:
         """Row 0 without the GNSS/INS velocity: the wheels' R omega_i, each a measurement of its hub's speed along
         the wheel, (u - y_i r) cos(delta_i) + (v + x_i r) sin(delta_i), up to its slip; pooled by inverse variance
-        (sigma_i = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL |u| + 2 |T_i| |u| / (R C_sigma): a braked or driven wheel
-        slips, a free-rolling one barely)."""
+        (sigma_i = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL |u| + 2 |T_i| |u| / (R C_sigma), plus its innovation's
+        excess over 3 sigma_i: a braked or driven wheel slips, a free-rolling one barely, and one far from where the
+        state puts it is suspect)."""
         u, v, r = float(x[0]), float(x[1]), float(x[2])
         cs = self.c_sigma
         au = abs(u)
@@ -347,12 +348,17 @@ class PlanarEKF:
         sw = zw = hw = du = dv = dr = 0.0
         for i in range(4):
             rw = self.rolling_radius_m[i]
-            sig = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rw * cs)
-            w = 1.0 / (sig * sig)
             xi, yi, c, s = self._xw_l[i], self._yw_l[i], cosd[i], sind[i]
+            zi = rw * om[i]
+            hi = (u - yi * r) * c + (v + xi * r) * s
+            # an innovation beyond 3 sigma widens a wheel's sigma by its excess: a locked wheel, or a failed sensor
+            # reading 0, then counts for little against the others (out/s28/bad_wheel.py, an experiment script)
+            sig = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rw * cs)
+            sig += max(0.0, abs(zi - hi) - 3.0 * sig)
+            w = 1.0 / (sig * sig)
             sw += w
-            zw += w * rw * om[i]
-            hw += w * ((u - yi * r) * c + (v + xi * r) * s)
+            zw += w * zi
+            hw += w * hi
             du += w * c
             dv += w * s
             dr += w * (xi * s - yi * c)
