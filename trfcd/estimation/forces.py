@@ -17,7 +17,8 @@ Without the suspension deflections (the input stale: held, or never received) th
 deflections of the quasi-static load transfer of the measured specific force instead, and the car's last weighed
 mass is held. The 12 evaluation scenarios with the suspension out read 0.0795 instead of 0.0751 (published mu, mean
 front RMS; docs/evaluation.md, "Shipped at stop 28"), so the suspension is not a required input: its outage is
-logged and shown in TRFC_Status.input_faults, and the estimate goes on.
+logged and shown in TRFC_Status.input_faults, and the estimate goes on. Without the GNSS/INS velocity the planar
+stage takes u from the wheel speeds (trfcd.estimation.planar).
 
 The state vectors and the reason for every noise value are tabulated in the two modules' docstrings (README-ready).
 Only `Sample` (bus signals) enters; simulator truth never does.

@@ -13,8 +13,8 @@
 Pure: no I/O (beyond loading the weights once), no clock, no asyncio; the state (observer, filter, ring,
 counters, arbiter) is explicit and `reset()` clears it. `step` never raises on bad input values: a non-finite
 sample or an invalid observer cycle is a FAULT cycle (nothing enters the filter or the windows), a stale required
-input (types.REQUIRED_INPUTS: not the suspension, wheel speeds or torques, which the observer does without) is a
-STALE_INPUT cycle (the chain does not step and resumes by itself), and a gap in bus time longer than
+input (types.REQUIRED_INPUTS: not the suspension, the GNSS/INS velocity, the wheel speeds or the torques, which the
+observer does without, though it needs one of VELOCITY_INPUTS) is a STALE_INPUT cycle (the chain does not step and resumes by itself), and a gap in bus time longer than
 `max_gap_s` restarts the signal chain (observer, filter, windows; the arbiter keeps its held values). Below
 `min_speed_m_s` no slip angle counts as lateral excitation (eq. 1 divides by ~u: velocity noise would look like
 slip), so a slow or standing car holds.
@@ -166,9 +166,8 @@ class Estimator:
         self.lowpass = LowPass(12)
         mnt = vehicle.mounting
         self.mounting = None if mnt.neutral else LeverArm(mnt.imu_position_m, mnt.velocity_position_m, mnt.rotation())
-        self.alignment = StraightRunning(
-            body.wheelbase_m, vehicle.wheel.radius_m
-        )  # straight running's check of the unit's yaw and steer zeros
+        # straight running's check of the unit's yaw, the steer zeros and the rolling radii
+        self.alignment = StraightRunning(body.wheelbase_m, vehicle.wheel.radius_m)
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
@@ -307,7 +306,7 @@ class Estimator:
         arb = self.arbiter
         t = float(sample.t)
         stale = int(sample.stale)
-        if stale & _REQUIRED or stale & _VELOCITY == _VELOCITY:
+        if stale & _REQUIRED or (stale & _VELOCITY) == _VELOCITY:
             arb.stale()
             return self._estimate(t, sample.stale, *self._last_forces)
         dt = CYCLE_S if self._t_last is None else t - self._t_last

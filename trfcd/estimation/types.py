@@ -67,7 +67,7 @@ def optional_input_bits(names: Sequence[str]) -> int:
         if key not in known:
             raise ValueError(f"{n!r} is not an input the estimator can do without ({', '.join(known)})")
         bits |= int(Input[key.upper()])
-    if bits & VELOCITY_INPUTS == VELOCITY_INPUTS:
+    if (bits & VELOCITY_INPUTS) == VELOCITY_INPUTS:
         raise ValueError("not both gnss_velocity and wheel_speed: one of them must give the speed")
     return bits
 

@@ -71,8 +71,8 @@ class CanOutput:
         self._n = 0
 
     def status_frame(self, timestamp: float = 0.0, state: int | None = None) -> can.Message:
-        """TRFC_Status from the health counters; RUNNING reads DEGRADED while a required input or the suspension is
-        stale (DEGRADING_INPUTS)."""
+        """TRFC_Status from the health counters; RUNNING reads DEGRADED while a required input, the suspension or
+        the GNSS/INS velocity is stale (DEGRADING_INPUTS)."""
         h = self.health
         st = int(h.state if state is None else state)
         if st == DaemonState.RUNNING and h.input_faults & DEGRADING_INPUTS:
