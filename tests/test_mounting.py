@@ -13,7 +13,7 @@ from trfcd.errors import ConfigError
 from trfcd.estimation.mounting import GYRO_NOISE_RAD_S, LeverArm, RateDerivative
 from trfcd.estimation.pipeline import Estimator
 from trfcd.estimation.tdnn import TdnnModel
-from trfcd.estimation.types import CYCLE_S, Sample
+from trfcd.estimation.types import CYCLE_S, Input, Sample
 from trfcd.evaluate import rms_from_first_active, run_chain
 from trfcd.params import Mounting, load_vehicle, vehicle_digest
 from trfcd.training import dataset as ds
@@ -264,6 +264,14 @@ def test_straight_running_tells_the_front_steer_sensors_zero_offsets(caplog):
     assert abs(fl - 0.5) < 0.1 and abs(fr - 0.3) < 0.1 and est.alignment.steer_suspect
     said = [r.getMessage() for r in caplog.records if "road-wheel angles" in r.getMessage()]
     assert len(said) == 1 and "+0.50 / +0.30 deg" in said[0], said
+    # a car without the GNSS/INS: the wheels give the speed, the steer offsets are read, the yaw and radii are not
+    est = Estimator(VEHICLE, model=False)
+    for s in smp:
+        est.step(dataclasses.replace(s, delta=s.delta + np.radians([0.5, 0.3, 0.0, 0.0])).without(Input.GNSS_VELOCITY))
+    (fl, fr), _ = est.alignment.steer_zero_deg()
+    assert abs(fl - 0.5) < 0.1 and abs(fr - 0.3) < 0.1 and est.alignment.steer_suspect
+    rep = est.alignment.report()
+    assert rep["straight_s"] == 60.0 and "unit_yaw_deg" not in rep and "rolling_radius_m" not in rep
 
 
 def test_the_simulator_s_steering_sensors_read_their_zero_offsets():

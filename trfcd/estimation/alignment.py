@@ -94,48 +94,55 @@ class StraightRunning:
     def reset(self) -> None:
         self._sums = [0.0] * 7  # yaw, fl, fr offsets, then u / (R omega_i) of the four wheels
         self._n = 0
+        self._n_yaw = 0
         self._n_radius = 0
-        # each block's mean (yaw, fl offset, fr offset rad; the four radius scales, nan for a block without them)
+        # each block's mean (yaw, fl offset, fr offset rad; the four radius scales); nan for a block without the
+        # GNSS/INS velocity (the yaw, the radii) or the wheel speeds (the radii)
         self.blocks: list[tuple[float, ...]] = []
 
     def step(
         self,
         u: float,
-        v: float,
+        v: float | None,
         r: float,
         delta_fl: float,
         delta_fr: float,
         ay: float,
         omega: list[float] | None = None,
     ) -> bool:
-        """One cycle: u, v the CG's velocity in body axes (m/s), r the yaw rate (rad/s), the front road-wheel
-        angles (rad), ay the lateral specific force (m/s^2), omega the wheel spins (rad/s, None: not fresh). True
-        when it closed a block."""
+        """One cycle: u, v the CG's velocity in body axes (m/s; v None without the GNSS/INS, u then the wheels'),
+        r the yaw rate (rad/s), the front road-wheel angles (rad), ay the lateral specific force (m/s^2), omega the
+        wheel spins (rad/s, None: not fresh). True when it closed a block. Without v only the steer offsets are
+        read: the yaw needs the GNSS/INS's direction, the radii its speed."""
         if not (
             u > STRAIGHT_MIN_SPEED_M_S
             and abs(r) < STRAIGHT_MAX_YAW_RATE_RAD_S
             and abs(ay) < STRAIGHT_MAX_AY_M_S2
-            and math.isfinite(v + delta_fl + delta_fr)
+            and math.isfinite(delta_fl + delta_fr)
         ):
             return False
         kin = self.wheelbase_m * r / u
         sums = self._sums
-        sums[0] -= math.atan2(v, u)
         sums[1] += delta_fl - kin
         sums[2] += delta_fr - kin
+        gnss = v is not None and math.isfinite(v)
+        if gnss:
+            sums[0] -= math.atan2(v, u)  # type: ignore[arg-type]
+            self._n_yaw += 1
         rw = self.wheel_radius_m
-        if rw > 0.0 and omega is not None and min(omega) > OMEGA_MIN_RAD_S and math.isfinite(sum(omega)):
+        if gnss and rw > 0.0 and omega is not None and min(omega) > OMEGA_MIN_RAD_S and math.isfinite(sum(omega)):
             for i in range(4):
                 sums[3 + i] += u / (rw * omega[i])
             self._n_radius += 1
         self._n += 1
         if self._n < BLOCK_CYCLES:
             return False
-        k = self._n_radius
-        # a block's radii count only if its wheels turned, fresh, through most of it
-        radii = [s / k if k >= BLOCK_CYCLES // 2 else math.nan for s in sums[3:]]
-        self.blocks.append((sums[0] / BLOCK_CYCLES, sums[1] / BLOCK_CYCLES, sums[2] / BLOCK_CYCLES, *radii))
-        self._sums, self._n, self._n_radius = [0.0] * 7, 0, 0
+        # a block's yaw and radii count only if the GNSS/INS (and the wheels, turning) were there through most of it
+        ky, kr, half = self._n_yaw, self._n_radius, BLOCK_CYCLES // 2
+        yaw = sums[0] / ky if ky >= half else math.nan
+        radii = [s / kr if kr >= half else math.nan for s in sums[3:]]
+        self.blocks.append((yaw, sums[1] / BLOCK_CYCLES, sums[2] / BLOCK_CYCLES, *radii))
+        self._sums, self._n, self._n_yaw, self._n_radius = [0.0] * 7, 0, 0, 0
         return True
 
     @property
@@ -143,19 +150,24 @@ class StraightRunning:
         """Straight running seen so far, in whole blocks (s)."""
         return len(self.blocks) * BLOCK_CYCLES * CYCLE_S
 
+    def _values(self, k: int) -> list[float]:
+        """Column k of the blocks that have it."""
+        return [b[k] for b in self.blocks if math.isfinite(b[k])]
+
     def _column_deg(self, k: int) -> tuple[float, float] | None:
-        """(mean, standard error) of the blocks' column k, deg; None before two blocks. The yaw's (k = 0) carries
-        the INS heading error's correlation between blocks (correlated_se_factor)."""
-        n = len(self.blocks)
+        """(mean, standard error) of the blocks' column k, deg; None before two blocks with it. The yaw's (k = 0)
+        carries the INS heading error's correlation between blocks (correlated_se_factor)."""
+        values = self._values(k)
+        n = len(values)
         if n < 2:
             return None
-        mean, se = _mean_se_deg([b[k] for b in self.blocks])
+        mean, se = _mean_se_deg(values)
         return (mean, se * correlated_se_factor(n)) if k == 0 else (mean, se)
 
     def _suspect(self, k: int, floor_deg: float) -> bool:
-        """A minute of straight running or more, and column k over floor_deg and 3 standard errors."""
+        """A minute of straight running or more with column k, and it over floor_deg and 3 standard errors."""
         est = self._column_deg(k)
-        return est is not None and len(self.blocks) >= MIN_BLOCKS and abs(est[0]) > max(floor_deg, 3.0 * est[1])
+        return est is not None and len(self._values(k)) >= MIN_BLOCKS and abs(est[0]) > max(floor_deg, 3.0 * est[1])
 
     def estimate_deg(self) -> tuple[float, float] | None:
         """(the unit's yaw that [mounting] lacks, its standard error), deg; None before two blocks."""
@@ -203,11 +215,14 @@ class StraightRunning:
         the wheel speeds the four rolling radii (m, with standard errors); and whether each is suspect."""
         out: dict[str, object] = {"straight_s": self.straight_s}
         yaw, steer = self.estimate_deg(), self.steer_zero_deg()
-        if yaw is not None and steer is not None:
+        if yaw is not None:
             out.update(
                 unit_yaw_deg=round(yaw[0], 3),
                 unit_yaw_se_deg=round(yaw[1], 3),
                 unit_yaw_suspect=self.yaw_suspect,
+            )
+        if steer is not None:
+            out.update(
                 steer_zero_deg=[round(x, 4) for x in steer[0]],
                 steer_zero_se_deg=[round(x, 4) for x in steer[1]],
                 steer_zero_suspect=self.steer_suspect,
