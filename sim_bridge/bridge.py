@@ -53,14 +53,24 @@ async def publish(
     return sent
 
 
-def publish_blocking(result: SimResult, bus: can.BusABC, speed: float | None = 1.0, progress: bool = False) -> int:
-    """Send a SimResult's frames on `bus` from this thread, paced by simulated time (speed as in publish)."""
+def publish_blocking(
+    result: SimResult, bus: can.BusABC, speed: float | None = 1.0, progress: bool = False, without: int = 0
+) -> int:
+    """Send a SimResult's frames on `bus` from this thread, paced by simulated time (speed as in publish; without:
+    as frames.iter_cycles)."""
     from tqdm import tqdm
 
     sent = 0
     t_first = float(result.t[0]) if result.n else 0.0
     wall0 = time.perf_counter()
-    cycles = tqdm(iter_cycles(result), total=result.n, unit="cycle", desc="publish", disable=not progress, leave=False)
+    cycles = tqdm(
+        iter_cycles(result, without=without),
+        total=result.n,
+        unit="cycle",
+        desc="publish",
+        disable=not progress,
+        leave=False,
+    )
     for frames in cycles:
         if speed is not None:
             delay = wall0 + (frames[0].timestamp - t_first) / speed - time.perf_counter()

@@ -1,8 +1,8 @@
 """sim-bridge: simulate scenarios, record them as candump logs + truth CSV, or publish them onto a CAN bus.
 
 sim-bridge list
-sim-bridge record SCENARIO --log X.log[.gz] --truth X_truth.csv
-sim-bridge run SCENARIO --interface virtual --channel NAME [--realtime | --speed K | --fast]
+sim-bridge record SCENARIO --log X.log[.gz] --truth X_truth.csv [--without gnss_velocity,suspension]
+sim-bridge run SCENARIO --interface virtual --channel NAME [--realtime | --speed K | --fast] [--without ...]
 sim-bridge info SCENARIO          per-wheel ranges of alpha, Fy, Fz and where each wheel saturates
 sim-bridge bench                  speed of record and of the batch API
 """
@@ -26,6 +26,18 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's noise seed")
     p.add_argument("--noise-scale", type=float, default=None, help="override the scenario's noise scale")
     p.add_argument("--vehicle", type=Path, default=None, help="base vehicle TOML (default configs/vehicle.toml)")
+
+
+def _add_without(p: argparse.ArgumentParser) -> None:
+    from trfcd.argtypes import optional_inputs
+
+    p.add_argument(
+        "--without",
+        type=optional_inputs,
+        default=0,
+        metavar="INPUT[,INPUT]",
+        help="a car without these sensors, their messages not sent: suspension, gnss_velocity, wheel_speed, torque",
+    )
 
 
 def _load(args: argparse.Namespace):
@@ -59,8 +71,11 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
-def record(scenario, vehicle, log_path: Path | None, truth_path: Path | None, progress: bool = True) -> dict:
-    """Simulate and write the candump -L log and the truth CSV; returns timing figures (s)."""
+def record(
+    scenario, vehicle, log_path: Path | None, truth_path: Path | None, progress: bool = True, without: int = 0
+) -> dict:
+    """Simulate and write the candump -L log and the truth CSV; returns timing figures (s). without: Input bits of
+    sensors the car lacks (their messages not logged)."""
     import can
     from tqdm import tqdm
 
@@ -74,7 +89,12 @@ def record(scenario, vehicle, log_path: Path | None, truth_path: Path | None, pr
         log_path.parent.mkdir(parents=True, exist_ok=True)
         with can.Logger(str(log_path), channel="vcan0") as writer:
             for frames in tqdm(
-                iter_cycles(result), total=result.n, unit="cycle", desc="record", disable=not progress, leave=False
+                iter_cycles(result, without=without),
+                total=result.n,
+                unit="cycle",
+                desc="record",
+                disable=not progress,
+                leave=False,
             ):
                 for msg in frames:
                     writer.on_message_received(msg)
@@ -82,7 +102,8 @@ def record(scenario, vehicle, log_path: Path | None, truth_path: Path | None, pr
         truth_path.parent.mkdir(parents=True, exist_ok=True)
         write_truth_csv(result, truth_path)
     total = time.perf_counter() - t0
-    return {"simulate_s": t_sim, "total_s": total, "duration_s": scenario.duration_s, "frames": 7 * result.n}
+    sent = 7 - bin(int(without) & 0x7F).count("1")  # one message per input
+    return {"simulate_s": t_sim, "total_s": total, "duration_s": scenario.duration_s, "frames": sent * result.n}
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -96,7 +117,9 @@ def cmd_record(args: argparse.Namespace) -> int:
         logs=("--log",),
     )
     sc, vehicle = _load(args)
-    figs = record(sc, vehicle, args.log, args.truth, progress=not args.quiet and sys.stderr.isatty())
+    figs = record(
+        sc, vehicle, args.log, args.truth, progress=not args.quiet and sys.stderr.isatty(), without=args.without
+    )
     print(
         f"{sc.name}: {sc.duration_s:.1f} s simulated, {figs['frames']} frames, {figs['total_s']:.2f} s wall "
         f"({sc.duration_s / figs['total_s']:.0f}x real time)"
@@ -130,7 +153,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise InterfaceError(f"cannot open {args.interface} channel {args.channel!r}: {exc}") from None
     try:
         t0 = time.perf_counter()
-        sent = publish_blocking(result, bus, speed, progress=sys.stderr.isatty())
+        sent = publish_blocking(result, bus, speed, progress=sys.stderr.isatty(), without=args.without)
         wall = time.perf_counter() - t0
     finally:
         bus.shutdown()
@@ -167,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, default=None, help="candump -L output (.log or .log.gz)")
     p.add_argument("--truth", type=Path, default=None, help="truth CSV output")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_without(p)
     p.set_defaults(func=cmd_record)
     p = sub.add_parser("run", help="publish onto a python-can bus, paced by simulated time")
     _add_common(p)
@@ -177,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--realtime", action="store_true", help="pace at real time (default)")
     g.add_argument("--speed", type=float, default=None, help="pace at K times real time")
     g.add_argument("--fast", action="store_true", help="as fast as possible")
+    _add_without(p)
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("info", help="per-wheel ranges of alpha, Fy, Fz and saturation")
     _add_common(p)

@@ -28,15 +28,23 @@ def _message_plan(db: cantools.database.can.Database) -> list[tuple[cantools.dat
     return plan
 
 
-def iter_cycles(result: SimResult, db: cantools.database.can.Database | None = None) -> Iterator[list[can.Message]]:
-    """The bus traffic cycle by cycle: for cycle k, the 7 input frames stamped t_k + i * 50 us (fixed order)."""
+def iter_cycles(
+    result: SimResult, db: cantools.database.can.Database | None = None, without: int = 0
+) -> Iterator[list[can.Message]]:
+    """The bus traffic cycle by cycle: for cycle k, the 7 input frames stamped t_k + i * 50 us (fixed order).
+    without: Input bits of sensors the car lacks, whose messages are not sent (the others keep their stamps)."""
+    from trfcd.io.codec import INPUT_MESSAGES as INPUT_BITS
+
     db = db or load_db()
     plan = _message_plan(db)
+    skip = {i for i, (msg, _, _) in enumerate(plan) if int(INPUT_BITS[msg.name][0]) & without}
     cols = {name: np.asarray(result.signals[name], dtype=float).tolist() for _, names, _ in plan for name in names}
     times = result.t.tolist()
     for k, t in enumerate(times):
         frames = []
         for i, (msg, names, has_counter) in enumerate(plan):
+            if i in skip:
+                continue
             values = {name: cols[name][k] for name in names}
             if has_counter:
                 values[COUNTER_SIGNAL] = k % 16
@@ -53,9 +61,12 @@ def iter_cycles(result: SimResult, db: cantools.database.can.Database | None = N
         yield frames
 
 
-def iter_frames(result: SimResult, db: cantools.database.can.Database | None = None) -> Iterator[can.Message]:
-    """The bus traffic of a SimResult: DBC-encoded can.Messages with bus-clock timestamps, in send order."""
-    for frames in iter_cycles(result, db):
+def iter_frames(
+    result: SimResult, db: cantools.database.can.Database | None = None, without: int = 0
+) -> Iterator[can.Message]:
+    """The bus traffic of a SimResult: DBC-encoded can.Messages with bus-clock timestamps, in send order (without:
+    as iter_cycles)."""
+    for frames in iter_cycles(result, db, without):
         yield from frames
 
 

@@ -77,3 +77,45 @@ def test_cli_run_on_virtual_bus(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert "sent 140 frames" in proc.stdout
+
+
+def test_a_car_without_some_sensors_sends_the_rest_at_their_own_stamps(tmp_path):
+    from trfcd.estimation.types import Input
+
+    sc = dataclasses.replace(load_scenario("sine_steer"), duration_s=0.2)
+    res = simulate(sc)
+    full = list(iter_frames(res))
+    lacks = int(Input.GNSS_VELOCITY | Input.SUSPENSION)
+    part = list(iter_frames(res, without=lacks))
+    gone = {0x102, 0x130}  # GNSS_Velocity, Suspension_Deflection
+    kept = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in full if m.arbitration_id not in gone]
+    assert [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in part] == kept and len(part) == 5 * 20
+    # the CLI: a candump log of such a car
+    log = tmp_path / "s.log"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge.cli",
+            "record",
+            "sine_steer",
+            "--log",
+            str(log),
+            "--without",
+            "gnss_velocity,suspension",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "15000 frames" in proc.stdout
+    ids = {m.arbitration_id for m in can.LogReader(str(log))}
+    assert ids == {0x100, 0x101, 0x110, 0x120, 0x140}
+    bad = subprocess.run(
+        [sys.executable, "-m", "sim_bridge.cli", "record", "sine_steer", "--log", str(log), "--without", "steering"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "not an input the estimator can do without" in bad.stderr

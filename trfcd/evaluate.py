@@ -252,16 +252,12 @@ def _samples_from_bus(result: Any, without: int = 0) -> list[Any]:
     """The run's DBC-encoded CAN frames, decoded and assembled into Samples by the daemon's own code; the frames of
     the `without` inputs' messages (Input bits) are left out, as on a car without those sensors."""
     from sim_bridge.frames import iter_frames
-    from trfcd.io.codec import INPUT_MESSAGES, InputDecoder, load_dbc
+    from trfcd.io.codec import InputDecoder, load_dbc
     from trfcd.io.cycles import CycleAssembler
 
-    db = load_dbc()
-    assembler = CycleAssembler(InputDecoder(db))
-    dropped = {db.get_message_by_name(name).frame_id for name, (bit, _) in INPUT_MESSAGES.items() if bit & without}
+    assembler = CycleAssembler(InputDecoder(load_dbc()))
     out: list[Any] = []
-    for msg in iter_frames(result):
-        if msg.arbitration_id in dropped:
-            continue
+    for msg in iter_frames(result, without=without):
         out.extend(assembler.feed(msg))
     out.extend(assembler.flush())
     return out
