@@ -462,17 +462,26 @@ def run(args: argparse.Namespace) -> int:
         _out(f"warning: {args.log}: no frames could be read")
     al = getattr(components.estimator, "alignment", None)
     rep = al.report() if al is not None else {}
-    if "unit_yaw_deg" in rep:  # straight running's checks of the sensors' zeros (trfcd/estimation/alignment.py)
-        (fl, fr), (se_fl, se_fr) = rep["steer_zero_deg"], rep["steer_zero_se_deg"]
+    # straight running's checks of the sensors' zeros and the rolling radii (trfcd/estimation/alignment.py)
+    if "unit_yaw_deg" in rep:
         flag = ": check [mounting] imu_rotation_deg" if rep["unit_yaw_suspect"] else ""
         _out(
             f"straight running {rep['straight_s']:.0f} s: the unit's yaw not in [mounting] reads "
             f"{rep['unit_yaw_deg']:+.2f} deg (+- {rep['unit_yaw_se_deg']:.2f}){flag}"
         )
+    if "steer_zero_deg" in rep:
+        (fl, fr), (se_fl, se_fr) = rep["steer_zero_deg"], rep["steer_zero_se_deg"]
         flag = ": check the steering sensors' zeros" if rep["steer_zero_suspect"] else ""
         _out(
-            f"straight running: the front road-wheel angles' offsets read {fl:+.3f} / {fr:+.3f} deg "
-            f"(+- {se_fl:.3f} / {se_fr:.3f}){flag}"
+            f"straight running {rep['straight_s']:.0f} s: the front road-wheel angles' offsets read {fl:+.3f} / "
+            f"{fr:+.3f} deg (+- {se_fl:.3f} / {se_fr:.3f}){flag}"
+        )
+    if "rolling_radius_m" in rep:
+        flag = ": check [wheel] radius_m" if rep["rolling_radius_suspect"] else ""
+        _out(
+            f"straight running {rep['straight_s']:.0f} s: the wheels roll on radii of "
+            + " / ".join(f"{x:.4f}" for x in rep["rolling_radius_m"])
+            + f" m{flag}"
         )
     if args.out:
         _out(f"estimates: {args.out}")
