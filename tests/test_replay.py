@@ -300,3 +300,20 @@ def test_a_log_that_cannot_be_read_to_its_end_exits_1(recorded, tmp_path, capsys
     empty.write_text("# nothing here\n")
     assert trfcd_main(["replay", str(empty)]) == 1
     assert "no frames could be read" in capsys.readouterr().out
+
+
+def test_replay_prints_the_straight_running_checks_it_has(tmp_path, capsys):
+    import dataclasses
+
+    from sim_bridge.cli import record
+    from sim_bridge.scenario import load_scenario
+    from trfcd.estimation.types import Input
+
+    sc = dataclasses.replace(load_scenario("straight_line"), duration_s=62.0, speed_m_s=20.0, seed=3)
+    for without, lines in ((0, ("yaw", "offsets", "radii of 0.25")), (int(Input.GNSS_VELOCITY), ("offsets",))):
+        log = tmp_path / f"s{without}.log"
+        record(sc, None, log, None, progress=False, without=without)
+        assert trfcd_main(["replay", str(log)]) == 0
+        said = [x for x in capsys.readouterr().out.splitlines() if x.startswith("straight running 60 s")]
+        # with the GNSS/INS: the unit's yaw, the steer offsets and the rolling radii; without it the offsets alone
+        assert len(said) == len(lines) and all(w in x for w, x in zip(lines, said)), said
