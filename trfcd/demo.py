@@ -1,4 +1,4 @@
-"""``trfcd demo [--scenario NAME] [--realtime] [--mqtt URL]``: the simulator bridge and the daemon on an in-process
+"""``trfcd demo [--scenario NAME] [--realtime] [--mqtt URL] [--without INPUT,...]``: the simulator bridge and the daemon on an in-process
 virtual bus, a live table per wheel, then the RMS summary and a PNG of mu against truth.
 
 Nothing here is demo-only logic: the daemon is the same Daemon class `trfcd --channel ...` runs, on python-can's
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import os
 import sys
@@ -22,9 +23,10 @@ from typing import Any
 import can
 import numpy as np
 
+from trfcd.argtypes import optional_inputs
 from trfcd.config import DEFAULT_CONFIG_FILE, load_config
 from trfcd.errors import TrfcdError
-from trfcd.estimation.types import WHEELS, Estimate, Sample, Status
+from trfcd.estimation.types import WHEELS, Estimate, Input, Sample, Status
 from trfcd.io.outputs import EstimateRecorder
 
 log = logging.getLogger("trfcd.demo")
@@ -48,6 +50,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help="daemon config TOML (default configs/trfcd.toml)")
     parser.add_argument("--png", default=None, help="where to write the figure (default demo-out/<scenario>.png)")
     parser.add_argument("--no-table", action="store_true", help="no live table (for logs)")
+    parser.add_argument(
+        "--without",
+        type=optional_inputs,
+        default=0,
+        metavar="INPUT[,INPUT]",
+        help="a car without these sensors (suspension, gnss_velocity, wheel_speed, torque): their frames not sent, "
+        "and the daemon told so ([inputs] absent)",
+    )
 
 
 class LiveTable:
@@ -127,6 +137,10 @@ async def _demo(args: argparse.Namespace) -> int:
     if not speed > 0:
         raise TrfcdError(f"--speed: must be > 0, got {speed}")
     cfg = load_config(args.config)
+    if args.without:  # the car has no such sensors, and its daemon's config says so
+        names = {b.name.lower() for b in Input if b & args.without and b.name}
+        absent = tuple(sorted(set(cfg.inputs.absent) | names))
+        cfg = dataclasses.replace(cfg, inputs=dataclasses.replace(cfg.inputs, absent=absent))
     config_file = args.config or (DEFAULT_CONFIG_FILE if DEFAULT_CONFIG_FILE.exists() else None)
     _out(f"simulating {scenario.name} ({scenario.duration_s:.0f} s) ...")
     t0 = time.perf_counter()
@@ -163,7 +177,7 @@ async def _demo(args: argparse.Namespace) -> int:
 
     refresher = asyncio.create_task(refresh())
     try:
-        sent = await _publish(iter_cycles(result), bridge_bus, speed, daemon.health)
+        sent = await _publish(iter_cycles(result, without=args.without), bridge_bus, speed, daemon.health)
         # let the daemon drain what is queued (bounded wait)
         deadline = time.monotonic() + 2.0
         while daemon.health.cycles < result.n and time.monotonic() < deadline:
