@@ -215,7 +215,12 @@ async def _demo(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    trfcd_log = logging.getLogger("trfcd")
+    level = trfcd_log.level
     if not args.verbose:
         # the table is the output; the daemon's INFO lines (and the end-of-drive stale input) would scroll it away
-        logging.getLogger("trfcd").setLevel(logging.ERROR)
-    return asyncio.run(_demo(args))
+        trfcd_log.setLevel(logging.ERROR)
+    try:
+        return asyncio.run(_demo(args))
+    finally:
+        trfcd_log.setLevel(level)  # (a caller in the same process, a test, keeps its logging)
