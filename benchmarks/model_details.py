@@ -2,6 +2,7 @@
 """The chain on a simulated car that differs from the data sheet in a modelling detail the estimator is not told.
 
     .venv/bin/python benchmarks/model_details.py [--details relax_0.05,...] [--model M.npz,...] [--per-scenario]
+        [--where car|both|estimator] [--without gnss_velocity,suspension,...]
 
 An independent vehicle model differs from trfcd's simulator in more than its parameters: how far the tire's force
 lags its slip angle (the lateral relaxation length; many simulators model none), the unsprung masses, the tire's
@@ -44,6 +45,11 @@ DETAILS: dict[str, tuple[str, str, Any] | None] = {
     "steer_offset_0.25deg": ("sensors", "steering_offset_rad", (0.0043633, 0.0043633, 0.0, 0.0)),
     "steer_offset_0.5deg": ("sensors", "steering_offset_rad", (0.0087266, 0.0087266, 0.0, 0.0)),
     "steer_offset_1deg": ("sensors", "steering_offset_rad", (0.0174533, 0.0174533, 0.0, 0.0)),
+    # the springs and anti-roll bars scaled (the dampers by the square root): the data sheet's wheel rates wrong
+    "springs_x0.75": ("suspension", "rates", 0.75),
+    "springs_x1.3": ("suspension", "rates", 1.3),
+    # the wheels' rolling radius 2 % over the data sheet's (what the speed from the wheel speeds rests on)
+    "radius_0.255": ("wheel", "radius_m", 0.255),
 }
 
 
@@ -59,6 +65,19 @@ def _car(detail: str) -> Any:
         return dataclasses.replace(v, mounting=Mounting(imu_position_m=value, velocity_position_m=value))
     if field == "imu_rotation_deg":
         return dataclasses.replace(v, mounting=Mounting(imu_rotation_deg=value))
+    if field == "rates":
+        s = v.suspension
+        k, c = value, value**0.5
+        sus = dataclasses.replace(
+            s,
+            spring_front_n_m=s.spring_front_n_m * k,
+            spring_rear_n_m=s.spring_rear_n_m * k,
+            antiroll_front_n_m=s.antiroll_front_n_m * k,
+            antiroll_rear_n_m=s.antiroll_rear_n_m * k,
+            damper_front_n_s_m=s.damper_front_n_s_m * c,
+            damper_rear_n_s_m=s.damper_rear_n_s_m * c,
+        )
+        return dataclasses.replace(v, suspension=sus)
     if field == "unsprung_mass":
         w = dataclasses.replace(
             v.wheel,
@@ -70,20 +89,20 @@ def _car(detail: str) -> Any:
     return dataclasses.replace(v, **{section: part})
 
 
-def _one(job: tuple[str, int, str, str]) -> tuple[str, list[float | None], list[float | None]]:
+def _one(job: tuple[str, int, str, str, int]) -> tuple[str, list[float | None], list[float | None]]:
     from sim_bridge.simulate import simulate
     from trfcd.estimation.tdnn import TdnnModel
     from trfcd.evaluate import PAPER_SCENARIOS, _load_scenarios, rms_from_first_active, run_chain
     from trfcd.params import load_vehicle
 
-    detail, index, model_path, where = job
+    detail, index, model_path, where, without = job
     sc = _load_scenarios(list(PAPER_SCENARIOS), generalisation=True)[index]
     change = DETAILS[detail]
     if change is not None and change[0] == "sensors":  # the scenario's sensors, not the car
         sc = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, **{change[1]: change[2]}))
     sim_car = _car(detail) if where in ("car", "both") else load_vehicle()
     estimator_car = _car(detail) if where in ("estimator", "both") else load_vehicle()
-    run = run_chain(sc, simulate(sc, sim_car), TdnnModel.load(model_path), vehicle=estimator_car)
+    run = run_chain(sc, simulate(sc, sim_car), TdnnModel.load(model_path), vehicle=estimator_car, without=without)
     published = rms_from_first_active(run.mu_published, run.mu_true, run.status)
     nls = rms_from_first_active(run.mu["nls_dugoff"], run.mu_true, run.status)
     return sc.name, published, nls
@@ -94,6 +113,7 @@ def _front(r: list[float | None]) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from trfcd.argtypes import optional_inputs
     from trfcd.evaluate import PAPER_SCENARIOS, _load_scenarios
     from trfcd.training.export import default_model_path
 
@@ -108,6 +128,14 @@ def main(argv: list[str] | None = None) -> int:
         help="the detail in the simulated car alone (default); in the estimator's data sheet too, to tell what the "
         "observer's knowledge of it fixes from what the net learned; or in the estimator's alone",
     )
+    ap.add_argument(
+        "--without",
+        type=optional_inputs,
+        default=0,
+        metavar="INPUT[,INPUT]",
+        help="the estimator without these sensors (suspension, gnss_velocity, wheel_speed, torque), as `trfcd "
+        "evaluate --without`",
+    )
     args = ap.parse_args(argv)
     details = args.details.split(",")
     for d in details:
@@ -115,13 +143,13 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"unknown detail {d!r} (known: {', '.join(DETAILS)})")
     models = args.model.split(",")
     n = len(_load_scenarios(list(PAPER_SCENARIOS), generalisation=True))
-    jobs = [(d, i, m, args.where) for m in models for d in details for i in range(n)]
+    jobs = [(d, i, m, args.where, args.without) for m in models for d in details for i in range(n)]
     with ProcessPoolExecutor(2) as ex:  # this machine's two cores
         results = list(ex.map(_one, jobs))
     print("| model | detail | published mu, mean front RMS | NLS-Dugoff |")
     print("|---|---|---|---|")
     rows: dict[tuple[str, str], list[tuple[str, float, float]]] = {}
-    for (d, _, m, _), (name, pub, nls) in zip(jobs, results):
+    for (d, _, m, _, _), (name, pub, nls) in zip(jobs, results):
         f, g = _front(pub), _front(nls)
         if f is not None and g is not None:
             rows.setdefault((m, d), []).append((name, f, g))

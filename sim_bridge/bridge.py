@@ -9,7 +9,7 @@ from pathlib import Path
 
 import can
 
-from sim_bridge.frames import iter_cycles
+from sim_bridge.frames import iter_cycles, tracked_cycles
 from sim_bridge.scenario import Scenario, load_scenario
 from sim_bridge.simulate import SimResult, simulate
 from trfcd.params import VehicleParams
@@ -58,20 +58,10 @@ def publish_blocking(
 ) -> int:
     """Send a SimResult's frames on `bus` from this thread, paced by simulated time (speed as in publish; without:
     as frames.iter_cycles)."""
-    from tqdm import tqdm
-
     sent = 0
     t_first = float(result.t[0]) if result.n else 0.0
     wall0 = time.perf_counter()
-    cycles = tqdm(
-        iter_cycles(result, without=without),
-        total=result.n,
-        unit="cycle",
-        desc="publish",
-        disable=not progress,
-        leave=False,
-    )
-    for frames in cycles:
+    for frames in tracked_cycles(result, "publish", progress, without):
         if speed is not None:
             delay = wall0 + (frames[0].timestamp - t_first) / speed - time.perf_counter()
             if delay > 0:

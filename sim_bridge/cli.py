@@ -77,10 +77,10 @@ def record(
     """Simulate and write the candump -L log and the truth CSV; returns timing figures (s). without: Input bits of
     sensors the car lacks (their messages not logged)."""
     import can
-    from tqdm import tqdm
 
-    from sim_bridge.frames import iter_cycles, write_truth_csv
+    from sim_bridge.frames import tracked_cycles, write_truth_csv
     from sim_bridge.simulate import simulate
+    from trfcd.io.codec import INPUT_MESSAGES
 
     t0 = time.perf_counter()
     result = simulate(scenario, vehicle)
@@ -88,22 +88,15 @@ def record(
     if log_path is not None:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         with can.Logger(str(log_path), channel="vcan0") as writer:
-            for frames in tqdm(
-                iter_cycles(result, without=without),
-                total=result.n,
-                unit="cycle",
-                desc="record",
-                disable=not progress,
-                leave=False,
-            ):
+            for frames in tracked_cycles(result, "record", progress, without):
                 for msg in frames:
                     writer.on_message_received(msg)
     if truth_path is not None:
         truth_path.parent.mkdir(parents=True, exist_ok=True)
         write_truth_csv(result, truth_path)
     total = time.perf_counter() - t0
-    sent = 7 - bin(int(without) & 0x7F).count("1")  # one message per input
-    return {"simulate_s": t_sim, "total_s": total, "duration_s": scenario.duration_s, "frames": sent * result.n}
+    per_cycle = sum(1 for bit, _ in INPUT_MESSAGES.values() if not bit & without)  # one message per input
+    return {"simulate_s": t_sim, "total_s": total, "duration_s": scenario.duration_s, "frames": per_cycle * result.n}
 
 
 def cmd_record(args: argparse.Namespace) -> int:

@@ -61,6 +61,22 @@ def iter_cycles(
         yield frames
 
 
+def tracked_cycles(result: SimResult, desc: str, progress: bool, without: int = 0) -> Iterator[list[can.Message]]:
+    """iter_cycles behind a tqdm progress bar of the run's cycles (none when not `progress`)."""
+    from tqdm import tqdm
+
+    return iter(
+        tqdm(
+            iter_cycles(result, without=without),
+            total=result.n,
+            unit="cycle",
+            desc=desc,
+            disable=not progress,
+            leave=False,
+        )
+    )
+
+
 def iter_frames(
     result: SimResult, db: cantools.database.can.Database | None = None, without: int = 0
 ) -> Iterator[can.Message]:

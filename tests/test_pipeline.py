@@ -668,5 +668,5 @@ def test_the_whole_chain_goes_on_without_the_suspension_sensors_or_the_gnss(lack
         mu = np.array([e.mu for e in cycles])
         rms[out] = np.mean(rms_from_first_active(mu, mu_true, status)[:2])
     # the quasi-static loads and the wheel speeds' u cost little: 0.055 here, 0.063 without the suspension (0.0751
-    # -> 0.0795 on the 12 evaluation scenarios), 0.053 without the GNSS (0.0736)
+    # -> 0.0795 on the 12 evaluation scenarios), 0.053 without the GNSS (0.0737)
     assert rms[True] < rms[False] + 0.02 and rms[True] < 0.1

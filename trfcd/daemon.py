@@ -34,7 +34,7 @@ import can
 
 from trfcd.argtypes import positive_int
 from trfcd.config import DEFAULT_CONFIG_FILE, Config, load_config
-from trfcd.estimation.types import Input
+from trfcd.estimation.types import input_names
 from trfcd.io.bus import BusLink, BusSender, default_interface, open_bus
 from trfcd.io.health import DaemonState, Health
 from trfcd.io.outputs import CanOutput, MqttSink
@@ -267,7 +267,7 @@ class Daemon:
         if absent:
             log.info(
                 "[inputs] absent: %s; the estimator does without them (not counted as stale)",
-                ", ".join(b.name.lower() for b in Input if b & absent and b.name),
+                ", ".join(input_names(absent)),
             )
         if not getattr(getattr(est, "observer", None), "use_suspension", True):
             log.info(

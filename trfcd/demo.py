@@ -26,7 +26,7 @@ import numpy as np
 from trfcd.argtypes import optional_inputs
 from trfcd.config import DEFAULT_CONFIG_FILE, load_config
 from trfcd.errors import TrfcdError
-from trfcd.estimation.types import WHEELS, Estimate, Input, Sample, Status
+from trfcd.estimation.types import WHEELS, Estimate, Sample, Status, input_names
 from trfcd.io.outputs import EstimateRecorder
 
 log = logging.getLogger("trfcd.demo")
@@ -138,8 +138,7 @@ async def _demo(args: argparse.Namespace) -> int:
         raise TrfcdError(f"--speed: must be > 0, got {speed}")
     cfg = load_config(args.config)
     if args.without:  # the car has no such sensors, and its daemon's config says so
-        names = {b.name.lower() for b in Input if b & args.without and b.name}
-        absent = tuple(sorted(set(cfg.inputs.absent) | names))
+        absent = tuple(sorted(set(cfg.inputs.absent) | set(input_names(args.without))))
         cfg = dataclasses.replace(cfg, inputs=dataclasses.replace(cfg.inputs, absent=absent))
     config_file = args.config or (DEFAULT_CONFIG_FILE if DEFAULT_CONFIG_FILE.exists() else None)
     _out(f"simulating {scenario.name} ({scenario.duration_s:.0f} s) ...")

@@ -30,7 +30,7 @@ import numpy as np
 
 from trfcd.argtypes import optional_inputs
 from trfcd.errors import TrfcdError
-from trfcd.estimation.types import WHEELS, Status
+from trfcd.estimation.types import WHEELS, Status, input_names
 
 log = logging.getLogger(__name__)
 
@@ -369,9 +369,7 @@ def evaluate(
         )
     report: dict[str, Any] = {"scenarios": {r.name: scenario_report(r) for r in runs}}
     if without:  # beside the contract: the sensors the evaluated car lacks
-        from trfcd.estimation.types import Input
-
-        report["without"] = [b.name.lower() for b in Input if b & without and b.name]
+        report["without"] = input_names(without)
     # beside the contract: the TDNN on its latest window alone, without the fusion over time
     report["tdnn_window_rms"] = {
         r.name: dict(zip(WHEELS, rms_from_first_active(r.mu["tdnn_window"], r.mu_true, r.status))) for r in runs

@@ -10,8 +10,9 @@ point the way the car goes:
   (docs/evaluation.md, "Shipped at stop 27"), and a unit's yaw is hard to measure to better than a degree by hand;
 - each wheel's hub moves at the car's speed u, so u / omega_i is its rolling radius. Without the GNSS/INS velocity
   the wheel speeds carry u (trfcd.estimation.planar), and a radius 2 % off the data sheet's reads 0.0808 instead
-  of 0.0736 on the 12 evaluation scenarios (docs/evaluation.md, "Shipped at stop 28"), so the Estimator hands the
-  radii read here to the observer for its outages (`rolling_radius_scales`);
+  of 0.0737 on the 12 evaluation scenarios (benchmarks/model_details.py --details nominal,radius_0.255 --without
+  gnss_velocity), so the Estimator hands the radii read here to the observer for its outages
+  (`rolling_radius_scales`);
 - each front wheel's angle is its kinematic one, L r / u (L the wheelbase: the steer of a turn of radius u / r with
   no slip at either axle): the mean of delta - L r / u is the sensor's zero offset. On a gentle curve that passes
   the gates below (0.25 m/s^2 at 20 m/s), it reads 0.01 degree, the car's understeer. 0.5 degrees of road-wheel angle on both
@@ -82,8 +83,9 @@ def _mean_se_deg(values: list[float]) -> tuple[float, float]:
 
 
 class StraightRunning:
-    """Block means over straight-running cycles (rad) of the unit's yaw, -atan2(v, u), and of each front wheel's
-    angle less its kinematic one, delta - L r / u. wheelbase_m: L (m). Explicit state; `reset` forgets it."""
+    """Block means over straight-running cycles of the unit's yaw, -atan2(v, u) (rad), of each front wheel's angle
+    less its kinematic one, delta - L r / u (rad), and of each wheel's rolling radius over the data sheet's,
+    u / (R omega_i). Explicit state; `reset` forgets it."""
 
     def __init__(self, wheelbase_m: float, wheel_radius_m: float = 0.0) -> None:
         """wheelbase_m: L (m); wheel_radius_m: the data sheet's rolling radius (m; 0: no radius check)."""

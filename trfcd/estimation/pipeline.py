@@ -168,7 +168,6 @@ class Estimator:
         self.mounting = None if mnt.neutral else LeverArm(mnt.imu_position_m, mnt.velocity_position_m, mnt.rotation())
         # straight running's check of the unit's yaw, the steer zeros and the rolling radii
         self.alignment = StraightRunning(body.wheelbase_m, vehicle.wheel.radius_m)
-        self._wheel_radius_m = vehicle.wheel.radius_m
         self.nls_model = nls_model
         self.nls = NlsEstimator(NlsFitter(nls_model, self.c_alpha), self.alpha_threshold_rad, self.mu0)
         self.extra_nls = {
@@ -326,7 +325,7 @@ class Estimator:
         omega = None if stale & _WHEEL_SPEED else sample.omega.tolist()
         gnss = not stale & _GNSS
         if (gnss or omega is not None) and self.alignment.step(
-            float(vel[0]) if gnss else self._wheel_radius_m * sum(omega) / 4.0,  # type: ignore[arg-type]
+            float(vel[0]) if gnss else self.alignment.wheel_radius_m * sum(omega) / 4.0,  # type: ignore[arg-type]
             float(vel[1]) if gnss else None,
             float(sample.gyro[2]),
             float(dl[0]),

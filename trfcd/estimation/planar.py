@@ -352,7 +352,7 @@ class PlanarEKF:
             zi = rw * om[i]
             hi = (u - yi * r) * c + (v + xi * r) * s
             # an innovation beyond 3 sigma widens a wheel's sigma by its excess: a locked wheel, or a failed sensor
-            # reading 0, then counts for little against the others (out/s28/bad_wheel.py, an experiment script)
+            # reading 0, then counts for little against the others (tests/test_forces.py: u 0.19 m/s RMS off, not 6.4)
             sig = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rw * cs)
             sig += max(0.0, abs(zi - hi) - 3.0 * sig)
             w = 1.0 / (sig * sig)

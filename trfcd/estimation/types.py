@@ -57,10 +57,15 @@ DEGRADING_INPUTS = REQUIRED_INPUTS | Input.SUSPENSION | Input.GNSS_VELOCITY
 OPTIONAL_INPUTS = ALL_INPUTS & ~REQUIRED_INPUTS
 
 
+def input_names(bits: int) -> list[str]:
+    """The lower-case names of the Input bits set in `bits` (gnss_velocity, suspension, ...), in bit order."""
+    return [b.name.lower() for b in Input if b & bits and b.name]
+
+
 def optional_input_bits(names: Sequence[str]) -> int:
     """Input bits of inputs a car may lack, by name (suspension, gnss_velocity, wheel_speed, torque; any case);
     ValueError naming the problem for a required one, an unknown one, or both sources of the speed."""
-    known = [b.name.lower() for b in Input if b & OPTIONAL_INPUTS and b.name]
+    known = input_names(OPTIONAL_INPUTS)
     bits = 0
     for n in names:
         key = str(n).strip().lower()
