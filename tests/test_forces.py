@@ -296,6 +296,20 @@ def test_missing_torque_degrades_gracefully():
     np.testing.assert_allclose(back[-1].fx, truth["fx"], atol=25.0)
 
 
+def test_without_the_wheel_speeds_the_spins_follow_the_hubs_and_fy_holds():
+    """A car whose wheel-speed message never arrives (zeros, stale): the spin states must not read a locked wheel
+    (kappa -1 empties the Dugoff prior's Fy); each follows its hub's speed and the slip its Fx asks for."""
+    sample, truth = steady_turn()
+    obs = ForceObserver(VEH)
+    out = run(obs, [sample.without(Input.WHEEL_SPEED)] * 500)
+    assert obs.resets == 0 and all(f.valid for f in out[1:])
+    np.testing.assert_allclose(out[-1].fy, truth["fy"], rtol=0.06)  # as with a held torque (above)
+    pf = obs.planar
+    u, v, r = pf.x[0:3]
+    hub = (u - pf.yw * r) * np.cos(sample.delta) + (v + pf.xw * r) * np.sin(sample.delta)
+    np.testing.assert_allclose(pf.x[3:7] * pf.rw, hub, rtol=0.005)  # free rolling within 0.5 % (no drive here)
+
+
 def test_without_the_suspension_the_loads_come_from_the_quasi_static_load_transfer(caplog):
     from sim_bridge.frames import samples
     from sim_bridge.scenario import load_scenario

@@ -648,8 +648,11 @@ def test_on_ice_the_nls_is_published_where_the_net_reads_its_training_floor():
     assert rec["mu_tdnn"][last, :2].min() > 0.18  # the net alone: about twice the truth
 
 
-@pytest.mark.parametrize("lacks", [Input.SUSPENSION, Input.GNSS_VELOCITY, Input.SUSPENSION | Input.GNSS_VELOCITY])
-def test_the_whole_chain_goes_on_without_the_suspension_sensors_or_the_gnss(lacks):
+@pytest.mark.parametrize(
+    "lacks",
+    [Input.SUSPENSION, Input.GNSS_VELOCITY, Input.SUSPENSION | Input.GNSS_VELOCITY, Input.WHEEL_SPEED, Input.TORQUE],
+)
+def test_the_whole_chain_goes_on_without_an_optional_sensor(lacks):
     from sim_bridge.frames import samples
     from sim_bridge.scenario import load_scenario
     from sim_bridge.simulate import simulate
@@ -668,5 +671,6 @@ def test_the_whole_chain_goes_on_without_the_suspension_sensors_or_the_gnss(lack
         mu = np.array([e.mu for e in cycles])
         rms[out] = np.mean(rms_from_first_active(mu, mu_true, status)[:2])
     # the quasi-static loads and the wheel speeds' u cost little: 0.055 here, 0.063 without the suspension (0.0751
-    # -> 0.0795 on the 12 evaluation scenarios), 0.053 without the GNSS (0.0737)
+    # -> 0.0795 on the 12 evaluation scenarios), 0.053 without the GNSS (0.0737), 0.053 without the wheel speeds
+    # (0.0754; before their spins followed the hubs, 0.36 here and 0.305)
     assert rms[True] < rms[False] + 0.02 and rms[True] < 0.1

@@ -208,7 +208,9 @@ class ForceObserver:
             return self._invalid("non-finite input")
         vf, pf = self.vertical, self.planar
         first = not (vf.initialised and pf.initialised)
-        vf.step(hz, acc, gyro, dt_s, float(vel[0]), hz_valid)
+        # the forward speed for the drag's pitch moment: the GNSS/INS's, or while it is out the planar filter's
+        u = float(pf.x[0]) if int(sample.stale) & _VELOCITY_BIT and pf.initialised else float(vel[0])
+        vf.step(hz, acc, gyro, dt_s, u, hz_valid)
         fz = vf.fz()
         if hz_valid:  # without the suspension the loads hold no payload: the last weighed car is kept
             self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)

@@ -75,6 +75,11 @@ on the accelerometer and the Fy prior. On the simulator (benchmarks/velocity_acc
 0.0067 m/s against 0.0107 with the GNSS, because its wheels roll on exactly their radius (docs/evaluation.md,
 "Shipped at stop 28").
 
+Without the wheel speeds (their input stale), each spin state is held to its hub's speed along the wheel and the
+slip its Fx asks for, Fx / C_sigma (`_rolling_omega`, a pseudo-measurement), and starts there. Left to its own
+dynamics the spin drifts, and at first it read 0 (the zeros of a message never received): a locked wheel, whose
+combined slip empties the Dugoff prior's Fy. That read 0.305 of mu RMS on the 12 evaluation scenarios (published); now 0.0754.
+
 Measurement noise R          | sigma        | reason
 -----------------------------|--------------|-------------------------------------------------------------------
 u, v (GNSS/INS, body frame)  | 0.7 m/s      | 0.05 m/s Gauss-Markov error with tau = 1 s, taken as white noise
@@ -83,6 +88,7 @@ u, v (GNSS/INS, body frame)  | 0.7 m/s      | 0.05 m/s Gauss-Markov error with t
                              |              | independent ones and follows the GNSS error)
 r (gyro)                     | 2e-3 rad/s   | 1.2e-3 rad/s white at 100 Hz + bias wander
 omega_i (encoder)            | 0.12 rad/s   | 2048 counts/rev over 10 ms: quantum 0.31 rad/s, sigma q/sqrt(12)
+omega_i, wheel speeds out    | 0.1 rad/s    | the hub's speed and the slip of Fx: 0.025 m/s at the hub
 f_x, f_y (accelerometer)     | 0.04 m/s^2   | 4e-3 white + 3e-3 bias + gravity through a 2-3 mrad attitude error
                              |              | + CG/mass model error
 
@@ -146,6 +152,9 @@ SIGMA_WHEEL_RAD_S = 0.12
 SIGMA_WHEEL_SPEED_M_S = 0.05
 SPEED_SLIP_REL = 0.01
 SIGMA_ACCEL_M_S2 = 0.04
+# Without the wheel speeds: each spin held to its hub's speed and the slip its Fx asks for (_rolling_omega), as a
+# pseudo-measurement of this sigma (0.1 rad/s: 0.025 m/s at the hub, a slip ratio of 0.1-0.4 % at 6-30 m/s)
+SIGMA_ROLLING_OMEGA_RAD_S = 0.1
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
 
@@ -322,13 +331,24 @@ class PlanarEKF:
         else:
             x[U], x[V] = float(vel[0]), float(vel[1])
         x[R_] = float(gyro[2])
-        x[OMEGA] = omega
         cd, sd = np.cos(delta), np.sin(delta)
+        if stale & _WHEEL_SPEED_BIT:  # no wheel speeds: each wheel rolling freely at its hub's speed
+            omega = self._rolling_omega(x[U], x[V], x[R_], cd, sd, np.zeros(4))
+        x[OMEGA] = omega
         tan_a, kappa, _ = self.slips(x[U], x[V], x[R_], omega, cd, sd, np.tan(delta))
         x[FX] = (torque - self.f_roll * fz * self.rw * np.tanh(omega / 0.5)) / self.rw
         x[FY] = dugoff_combined(tan_a, kappa, fz, self.mu, self.c_alpha, self.c_sigma)[0]
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = True
+
+    def _rolling_omega(self, u, v, r, cd, sd, fx) -> np.ndarray:
+        """The spin rates (rad/s) of wheels whose hubs move at the body's u, v, r (m/s, rad/s) along wheels steered
+        by cos/sin delta, each slipping by the ratio its Fx asks for in the linear region, Fx / C_sigma: what stands
+        in for the wheel speeds while they are out (a spin state left to itself drifts, and a wrong spin makes the
+        Dugoff prior's combined slip, and so Fy, wrong)."""
+        vxw = (u - self.yw * r) * cd + (v + self.xw * r) * sd
+        kappa = np.clip(np.asarray(fx, dtype=float) / self.c_sigma, -KAPPA_MAX, KAPPA_MAX)
+        return vxw * (1.0 + kappa) / self.rw
 
     def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
         """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
@@ -595,8 +615,9 @@ class PlanarEKF:
         R = self.R
         if stale & (_WHEEL_SPEED_BIT | _VELOCITY_BIT):
             R = R.copy()
-            if stale & _WHEEL_SPEED_BIT:
-                R[self._diag_omega, self._diag_omega] = 1e6  # a held wheel speed carries no information
+            if stale & _WHEEL_SPEED_BIT:  # a held wheel speed carries no information: the spins follow the hubs
+                z[3:7] = self._rolling_omega(x[U], x[V], x[R_], np.array(cosd), np.array(sind), x[FX])
+                R[self._diag_omega, self._diag_omega] = SIGMA_ROLLING_OMEGA_RAD_S**2
             if stale & _VELOCITY_BIT:  # nor a held GNSS/INS velocity: u from the wheels, v from the models
                 R[1, 1] = 1e6
                 if stale & _WHEEL_SPEED_BIT:
