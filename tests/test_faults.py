@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 
 import can
@@ -81,6 +82,38 @@ async def test_a_silent_suspension_or_gnss_degrades_the_daemon_but_not_the_estim
     assert during and all(x["input_faults"] == int(bit) for x in during)
     assert all(x["daemon_state"] == 2 for x in during)  # DEGRADED: the loads or the velocity are coarser meanwhile
     assert run.daemon.health.stale_inputs == 1
+
+
+async def test_a_wheel_speed_sensor_failing_to_zero_is_rejected_counted_and_shown(drive, caplog):
+    import dataclasses
+
+    caplog.set_level(logging.INFO, logger="trfcd.estimation.forces")
+    t0 = drive.t[0]
+    failed = range(150, 250)  # fl's sensor reads 0 for 1 s mid-turn, its frames still on time: in range, not stale
+    omega_fl = np.asarray(drive.signals["omega_fl"], dtype=float).copy()
+    omega_fl[failed.start : failed.stop] = 0.0
+    broken = dataclasses.replace(drive, signals={**drive.signals, "omega_fl": omega_fl})
+    run = await run_live(list(iter_frames(broken)), speed=10.0, silent_timeout_s=2.0)
+    clean = await run_live(list(iter_frames(drive)), speed=10.0, silent_timeout_s=2.0)
+    bit = int(Input.WHEEL_SPEED)
+    flagged = [k for k, e in enumerate(run.estimates) if e.stale & bit]
+    assert flagged and flagged[0] <= failed[0] + 2 and flagged[-1] <= failed[-1] + 2 and len(flagged) >= 95
+    assert not any(e.stale & bit for e in clean.estimates)  # a healthy sensor is never rejected
+    # its spin followed the hub meanwhile: fl's Fy as without the fault (a spin read as 0 is a locked wheel, whose
+    # Dugoff prior has no Fy: 1.2 kN off in the sine before the check)
+    fy = np.array([e.fy[0] for e in run.estimates[: drive.n]])
+    fy_clean = np.array([e.fy[0] for e in clean.estimates[: drive.n]])
+    assert np.abs(fy - fy_clean)[failed.start : failed.stop + 50].max() < 100.0
+    during = [
+        DB.decode_message(0x310, m.data, decode_choices=False)
+        for m in run.by_id(0x310)
+        if _k(m.timestamp, t0) in failed[3:]
+    ]
+    # shown in the status frame's input faults, RUNNING: the estimates go on as before
+    assert during and all(x["input_faults"] == bit and x["daemon_state"] == 1 for x in during)
+    assert run.daemon.health.sensor_checks()["wheel_speed_faults"] == [1, 0, 0, 0]
+    said = [r.getMessage() for r in caplog.records if "wheel speed fl" in r.getMessage()]
+    assert len(said) >= 2 and "rejected: it reads 0.0 rad/s" in said[0] and "plausible again" in said[1]
 
 
 async def test_a_car_without_gnss_or_suspension_declared_absent_runs_clean(drive):

@@ -310,6 +310,35 @@ def test_without_the_wheel_speeds_the_spins_follow_the_hubs_and_fy_holds():
     np.testing.assert_allclose(pf.x[3:7] * pf.rw, hub, rtol=0.005)  # free rolling within 0.5 % (no drive here)
 
 
+@pytest.mark.parametrize("fault", ["zero", "spikes"])
+def test_a_wheel_speed_no_wheel_can_give_is_rejected_and_its_spin_follows_the_hub(fault):
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    res = simulate(load_scenario("sine_steer"))
+    fy_true = np.asarray(res.truth["fy"])
+    obs, clean = ForceObserver(VEH), ForceObserver(VEH)
+    fy, fy_clean, failed = [], [], []
+    for k, s in enumerate(samples(res)):
+        fy_clean.append(clean.step(s, CYCLE_S).fy[0])
+        if k >= 500 and (fault == "zero" or k % 97 == 0):  # fl fails to 0 at 20 m/s, or reads 400 rad/s at times
+            s.omega = s.omega.copy()
+            s.omega[0] = 0.0 if fault == "zero" else 400.0
+        fy.append(obs.step(s, CYCLE_S).fy[0])
+        failed.append(obs.failed_inputs)
+    n = len(fy)
+    err = np.sqrt(np.mean((np.array(fy) - fy_true[:n, 0])[600:] ** 2))
+    err_clean = np.sqrt(np.mean((np.array(fy_clean) - fy_true[:n, 0])[600:] ** 2))
+    # 49 N with a sound sensor; read as a locked wheel (before the check) 1219 N, the spikes 289 N
+    assert err < err_clean + 5.0 and clean.wheel_speed_faults == [0, 0, 0, 0]
+    assert obs.wheel_speed_faults[1:] == [0, 0, 0] and obs.planar.wheel_rejections[1:] == [0, 0, 0]
+    if fault == "zero":
+        assert obs.wheel_speed_faults[0] == 1 and all(failed[501:]) and not any(failed[:500])
+    else:
+        assert obs.wheel_speed_faults[0] == obs.planar.wheel_rejections[0] == len(range(582, n, 97))
+
+
 def test_without_the_suspension_the_loads_come_from_the_quasi_static_load_transfer(caplog):
     from sim_bridge.frames import samples
     from sim_bridge.scenario import load_scenario

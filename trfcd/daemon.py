@@ -185,9 +185,7 @@ class Daemon:
             sinks.append(MqttSink(self.mqtt, health))
         sinks.extend(self.extra_sinks)
         self.pipeline = Pipeline(self.components.assembler(health), self.components.estimator, sinks, health)
-        checks = getattr(self.components.estimator, "alignment", None)
-        if checks is not None:
-            health.sensor_checks = checks.report
+        health.sensor_checks = getattr(self.components.estimator, "sensor_report", None)
 
     def _transmit(self, frames: list[can.Message]) -> None:
         assert self.sender is not None

@@ -460,8 +460,8 @@ def run(args: argparse.Namespace) -> int:
         _out(f"warning: {st.aborted}")
     elif st.frames == 0:
         _out(f"warning: {args.log}: no frames could be read")
-    al = getattr(components.estimator, "alignment", None)
-    rep = al.report() if al is not None else {}
+    report = getattr(components.estimator, "sensor_report", None)
+    rep = report() if report is not None else {}
     # straight running's checks of the sensors' zeros and the rolling radii (trfcd/estimation/alignment.py)
     if "unit_yaw_deg" in rep:
         flag = ": check [mounting] imu_rotation_deg" if rep["unit_yaw_suspect"] else ""
@@ -482,6 +482,12 @@ def run(args: argparse.Namespace) -> int:
             f"straight running {rep['straight_s']:.0f} s: the wheels roll on radii of "
             + " / ".join(f"{x:.4f}" for x in rep["rolling_radius_m"])
             + f" m{flag}"
+        )
+    if "wheel_speed_faults" in rep:
+        _out(
+            "wheel speeds rejected as no wheel's (episodes): "
+            + " / ".join(f"{w} {n}" for w, n in zip(WHEELS, rep["wheel_speed_faults"]))
+            + ": check the wheel-speed sensors"
         )
     if args.out:
         _out(f"estimates: {args.out}")

@@ -36,7 +36,7 @@ import math
 import numpy as np
 
 from trfcd.estimation.planar import FX, FY, PlanarEKF
-from trfcd.estimation.types import Input, Sample
+from trfcd.estimation.types import WHEELS, Input, Sample
 from trfcd.estimation.vertical import VerticalEKF
 from trfcd.params import VehicleParams
 
@@ -48,6 +48,7 @@ MASS_TAU_S = 2.0  # low-pass of the mass estimate: slower than body heave/pitch 
 MASS_RANGE = (0.7, 1.6)  # plausible mass / data-sheet mass (empty car with a light driver .. full payload)
 _SUSPENSION_BIT = int(Input.SUSPENSION)
 _VELOCITY_BIT = int(Input.GNSS_VELOCITY)
+_WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
 CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 
@@ -131,6 +132,35 @@ class ForceObserver:
         self.cg_a_m = vehicle.body.a_m  # CG to front axle, from the static front/rear split (_weigh)
         self._without_suspension = False  # the suspension input is stale: the loads are quasi-static
         self.suspension_outages = 0
+        # wheels whose speed reading the planar filter rejects as no wheel's (PlanarEKF._implausible_wheels)
+        self.wheel_speed_failed = [False] * 4
+        self.wheel_speed_faults = [0] * 4  # episodes of rejected readings per wheel, since start
+        self.failed_inputs = 0  # Input bits the observer found failed this cycle (WHEEL_SPEED)
+
+    def _track_wheel_speeds(self, rejected: list[int], omega: np.ndarray) -> None:
+        """Count and log (each wheel's first episode and its end) the wheel-speed readings the planar filter
+        rejects; failed_inputs carries WHEEL_SPEED while any is."""
+        pf = self.planar
+        for i in range(4):
+            now = i in rejected
+            if now == self.wheel_speed_failed[i]:
+                continue
+            self.wheel_speed_failed[i] = now
+            if now:
+                self.wheel_speed_faults[i] += 1
+            if self.wheel_speed_faults[i] != 1:
+                continue
+            if now:
+                log.warning(
+                    "wheel speed %s rejected: it reads %.1f rad/s, where the car's motion gives %.1f (no wheel "
+                    "jumps or slips so); its spin follows its hub's speed while it does",
+                    WHEELS[i],
+                    float(omega[i]),
+                    float(pf.x[3 + i]),  # the spin the filter keeps: the hub's speed and the slip of Fx
+                )
+            else:
+                log.info("wheel speed %s plausible again", WHEELS[i])
+        self.failed_inputs = _WHEEL_SPEED_BIT if any(self.wheel_speed_failed) else 0
 
     def reset(self) -> None:
         """Forget the state; the next step initialises from its measurements."""
@@ -215,6 +245,8 @@ class ForceObserver:
         if hz_valid:  # without the suspension the loads hold no payload: the last weighed car is kept
             self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
+        if pf.wheel_rejected or self.failed_inputs:
+            self._track_wheel_speeds(pf.wheel_rejected, omega)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")
         self._clean += 1

@@ -443,6 +443,16 @@ class Estimator:
         self._checker_due = (p, af.copy(), excited, shifted, self._pushes)
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 
+    def sensor_report(self) -> dict[str, object]:
+        """The sensors' checks as a JSON-ready dict (the daemon's MQTT health `sensor_checks`): straight running's
+        (StraightRunning.report) and, once a wheel-speed reading was rejected as no wheel's, the episodes per wheel
+        (`wheel_speed_faults`, WHEELS order)."""
+        out = self.alignment.report()
+        faults = getattr(self.observer, "wheel_speed_faults", None)
+        if faults is not None and any(faults):
+            out["wheel_speed_faults"] = list(faults)
+        return out
+
     def _alignment_check(self) -> None:
         """After each block of straight running: log once each check that looks off, and hand the rolling radii
         read so far to the observer (its speed while the GNSS/INS is out)."""
@@ -626,7 +636,7 @@ class Estimator:
             fz=block[7],
             alpha=block[8],
             fy_fz=fy_fz,
-            stale=int(stale),
+            stale=int(stale) | getattr(self.observer, "failed_inputs", 0),  # and inputs the observer rejects
             mu_window=block[9],
             mu_tdnn_std=block[10],
         )

@@ -155,6 +155,14 @@ SIGMA_ACCEL_M_S2 = 0.04
 # Without the wheel speeds: each spin held to its hub's speed and the slip its Fx asks for (_rolling_omega), as a
 # pseudo-measurement of this sigma (0.1 rad/s: 0.025 m/s at the hub, a slip ratio of 0.1-0.4 % at 6-30 m/s)
 SIGMA_ROLLING_OMEGA_RAD_S = 0.1
+# A wheel-speed reading no wheel can give (_implausible_wheels) is a failed sensor: that spin follows its hub instead.
+# A jump of 10 rad/s in a cycle is 1000 rad/s^2, 1000 N m on the wheel's 1 kg m^2 that neither the bus torque nor the
+# tire force explains; a slip of 0.5 is over twice what ABS and TCS allow (the simulator's slip control: 0.2).
+WHEEL_JUMP_RAD_S = 10.0
+WHEEL_JUMP_SIGMA = 6.0
+WHEEL_SLIP_MAX = 0.5
+WHEEL_CHECK_MIN_M_S = 3.0
+_NO_WHEELS: list[int] = []
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
 
@@ -243,6 +251,8 @@ class PlanarEKF:
         self._dt = -1.0
         self._torque_stale = False
         self.rolling_radius_m = [self.rw] * 4  # the wheel-speed row's radii (set_rolling_radius_scales)
+        self.wheel_rejected: list[int] = _NO_WHEELS  # wheels whose speed reading was rejected this cycle
+        self.wheel_rejections = [0] * 4  # cycles each wheel's reading was rejected, since start
         drive = vehicle.drivetrain.driven
         self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
         self._driven_idx = [i for i in range(4) if self._driven_l[i]]
@@ -332,8 +342,13 @@ class PlanarEKF:
             x[U], x[V] = float(vel[0]), float(vel[1])
         x[R_] = float(gyro[2])
         cd, sd = np.cos(delta), np.sin(delta)
+        rolling = self._rolling_omega(x[U], x[V], x[R_], cd, sd, np.zeros(4))
         if stale & _WHEEL_SPEED_BIT:  # no wheel speeds: each wheel rolling freely at its hub's speed
-            omega = self._rolling_omega(x[U], x[V], x[R_], cd, sd, np.zeros(4))
+            omega = rolling
+        else:  # a reading slipping beyond WHEEL_SLIP_MAX is a failed sensor (_implausible_wheels)
+            hub = rolling * self.rw
+            bad = (np.abs(hub) > WHEEL_CHECK_MIN_M_S) & (np.abs(self.rw * omega - hub) > WHEEL_SLIP_MAX * np.abs(hub))
+            omega = np.where(bad, rolling, omega)
         x[OMEGA] = omega
         tan_a, kappa, _ = self.slips(x[U], x[V], x[R_], omega, cd, sd, np.tan(delta))
         x[FX] = (torque - self.f_roll * fz * self.rw * np.tanh(omega / 0.5)) / self.rw
@@ -349,6 +364,26 @@ class PlanarEKF:
         vxw = (u - self.yw * r) * cd + (v + self.xw * r) * sd
         kappa = np.clip(np.asarray(fx, dtype=float) / self.c_sigma, -KAPPA_MAX, KAPPA_MAX)
         return vxw * (1.0 + kappa) / self.rw
+
+    def _implausible_wheels(self, omega, P, cosd, sind) -> list[int]:
+        """The wheels whose speed reading no wheel can give (their indices): a jump from the predicted spin beyond
+        WHEEL_JUMP_SIGMA innovation sigmas and WHEEL_JUMP_RAD_S in one cycle, or a slip beyond WHEEL_SLIP_MAX of a hub
+        moving faster than WHEEL_CHECK_MIN_M_S (ABS and TCS hold slip near 0.2). A sensor failing to 0 or to a wrong
+        value is both; a wheel that really locks or spins up does so over cycles the dynamics explain."""
+        x = self.x
+        u, v, r = float(x[0]), float(x[1]), float(x[2])
+        om = omega.tolist()
+        out = []
+        for i in range(4):
+            e = abs(om[i] - float(x[3 + i]))
+            jump = e > WHEEL_JUMP_RAD_S and e > WHEEL_JUMP_SIGMA * math.sqrt(
+                float(P[3 + i, 3 + i]) + SIGMA_WHEEL_RAD_S**2
+            )
+            hub = (u - self._yw_l[i] * r) * cosd[i] + (v + self._xw_l[i] * r) * sind[i]
+            slip = abs(hub) > WHEEL_CHECK_MIN_M_S and abs(self.rw * om[i] - hub) > WHEEL_SLIP_MAX * abs(hub)
+            if jump or slip:
+                out.append(i)
+        return out
 
     def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
         """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
@@ -613,6 +648,15 @@ class PlanarEKF:
 
         # correction (kalman.correct: Cholesky solve of S = H P H^T + R)
         R = self.R
+        rejected = None if stale & _WHEEL_SPEED_BIT else self._implausible_wheels(omega, P, cosd, sind)
+        self.wheel_rejected = rejected or _NO_WHEELS
+        if rejected:  # a failed sensor: that spin follows its hub, as while the wheel speeds are out
+            R = R.copy()
+            roll = self._rolling_omega(x[U], x[V], x[R_], np.array(cosd), np.array(sind), x[FX])
+            for i in rejected:
+                z[3 + i] = roll[i]
+                R[3 + i, 3 + i] = SIGMA_ROLLING_OMEGA_RAD_S**2
+                self.wheel_rejections[i] += 1
         if stale & (_WHEEL_SPEED_BIT | _VELOCITY_BIT):
             R = R.copy()
             if stale & _WHEEL_SPEED_BIT:  # a held wheel speed carries no information: the spins follow the hubs
