@@ -250,7 +250,7 @@ class PlanarEKF:
         self._qdiag[BX] = self._qdiag[BY] = SIGMA_BIAS_M_S2**2
         self._dt = -1.0
         self._torque_stale = False
-        self.rolling_radius_m = [self.rw] * 4  # the wheel-speed row's radii (set_rolling_radius_scales)
+        self.set_rolling_radius_scales(None)  # the wheels' radii over the ground (straight running reads them)
         self.wheel_rejected: list[int] = _NO_WHEELS  # wheels whose speed reading was rejected this cycle
         self.wheel_rejections = [0] * 4  # cycles each wheel's reading was rejected, since start
         drive = vehicle.drivetrain.driven
@@ -323,7 +323,7 @@ class PlanarEKF:
         tan_a = (ratio - tan_d) / (1.0 + ratio * tan_d)  # tan(atan(vy / vx) - delta)
         vxw = vx * cd + vy * sd
         kappa = np.minimum(
-            np.maximum((self.rw * omega - vxw) / np.maximum(np.abs(vxw), V_MIN_M_S), -KAPPA_MAX), KAPPA_MAX
+            np.maximum((self._rr * omega - vxw) / np.maximum(np.abs(vxw), V_MIN_M_S), -KAPPA_MAX), KAPPA_MAX
         )
         return tan_a, kappa, vxg
 
@@ -346,8 +346,8 @@ class PlanarEKF:
         if stale & _WHEEL_SPEED_BIT:  # no wheel speeds: each wheel rolling freely at its hub's speed
             omega = rolling
         else:  # a reading slipping beyond WHEEL_SLIP_MAX is a failed sensor (_implausible_wheels)
-            hub = rolling * self.rw
-            bad = (np.abs(hub) > WHEEL_CHECK_MIN_M_S) & (np.abs(self.rw * omega - hub) > WHEEL_SLIP_MAX * np.abs(hub))
+            hub = rolling * self._rr
+            bad = (np.abs(hub) > WHEEL_CHECK_MIN_M_S) & (np.abs(self._rr * omega - hub) > WHEEL_SLIP_MAX * np.abs(hub))
             omega = np.where(bad, rolling, omega)
         x[OMEGA] = omega
         tan_a, kappa, _ = self.slips(x[U], x[V], x[R_], omega, cd, sd, np.tan(delta))
@@ -363,7 +363,7 @@ class PlanarEKF:
         Dugoff prior's combined slip, and so Fy, wrong)."""
         vxw = (u - self.yw * r) * cd + (v + self.xw * r) * sd
         kappa = np.clip(np.asarray(fx, dtype=float) / self.c_sigma, -KAPPA_MAX, KAPPA_MAX)
-        return vxw * (1.0 + kappa) / self.rw
+        return vxw * (1.0 + kappa) / self._rr
 
     def _implausible_wheels(self, omega, P, cosd, sind) -> list[int]:
         """The wheels whose speed reading no wheel can give (their indices): a jump from the predicted spin beyond
@@ -380,15 +380,20 @@ class PlanarEKF:
                 float(P[3 + i, 3 + i]) + SIGMA_WHEEL_RAD_S**2
             )
             hub = (u - self._yw_l[i] * r) * cosd[i] + (v + self._xw_l[i] * r) * sind[i]
-            slip = abs(hub) > WHEEL_CHECK_MIN_M_S and abs(self.rw * om[i] - hub) > WHEEL_SLIP_MAX * abs(hub)
+            slip = abs(hub) > WHEEL_CHECK_MIN_M_S and abs(
+                self.rolling_radius_m[i] * om[i] - hub
+            ) > WHEEL_SLIP_MAX * abs(hub)
             if jump or slip:
                 out.append(i)
         return out
 
     def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
         """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
-        (trfcd.estimation.alignment); None: the data sheet's. Used only while the velocity is out."""
+        (trfcd.estimation.alignment); None: the data sheet's. They turn each spin into its wheel's speed over the
+        ground: the slip ratio of the Dugoff prior, the spin of a wheel whose speed is out, and the wheel-speed row
+        while the velocity is out. The torque's force keeps the data sheet's radius."""
         self.rolling_radius_m = [self.rw * (1.0 if scales is None else float(k)) for k in (scales or [1.0] * 4)]
+        self._rr = np.array(self.rolling_radius_m)
 
     def _wheel_speed_row(self, H, R, z, hx, omega, cosd, sind, torque, x) -> None:
         """Row 0 without the GNSS/INS velocity: the wheels' R omega_i, each a measurement of its hub's speed along
@@ -469,6 +474,7 @@ class PlanarEKF:
             self.Q[FX, FX] = 0.0
         x = self.x
         m, izz, rw, iw, g = self.m, self.izz, self.rw, self.iw, self.g
+        rr_l = self.rolling_radius_m
         mu, c_sig, sig_y, sig_x = self.mu, self.c_sigma, self.sigma_y, self.sigma_x
         mu_low_ratio = MU_LOW / mu
         xs = x.tolist()
@@ -520,7 +526,7 @@ class PlanarEKF:
             drho_dr = (xi + rho * yi * sg) / vxg
             # slip ratio from the wheel spin (treated as an input of the Fy prior)
             vxw = vx * cdi + vy * sdi
-            kap = (rw * oms[i] - vxw) / max(abs(vxw), V_MIN_M_S)
+            kap = (rr_l[i] * oms[i] - vxw) / max(abs(vxw), V_MIN_M_S)
             kap = min(max(kap, -KAPPA_MAX), KAPPA_MAX)
             om1 = 1.0 - abs(kap)
             # combined-slip Dugoff at the fixed mu (see dugoff_combined)
