@@ -354,6 +354,39 @@ def test_a_wheel_speed_no_wheel_can_give_is_rejected_and_its_spin_follows_the_hu
         assert obs.wheel_speed_faults[0] == obs.planar.wheel_rejections[0] == len(range(582, n, 97))
 
 
+@pytest.mark.parametrize(("wheel", "torque_n_m"), [(0, 500.0), (2, 1000.0)])
+def test_torques_the_accelerometer_contradicts_are_ignored_and_said(wheel, torque_n_m, caplog):
+    """A phantom 500 N m on an undriven front wheel, or a rear motor's torque read as 1000 N m: the x force they
+    claim is 1.7-3.1 kN off what the accelerometer measures. The observer ignores the torques then, as while their
+    message is out; it does not blame the wheel-speed sensor, whose spin the wrong torque would drive."""
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    caplog.set_level(logging.INFO, logger="trfcd.estimation.forces")
+    res = simulate(load_scenario("sine_steer"))
+    fy_true = np.asarray(res.truth["fy"])
+    obs, clean = ForceObserver(VEH), ForceObserver(VEH)
+    fy, fy_clean, failed = [], [], []
+    for k, s in enumerate(samples(res)):
+        fy_clean.append(clean.step(s, CYCLE_S).fy)
+        if k >= 500:
+            s.torque = s.torque.copy()
+            s.torque[wheel] = torque_n_m
+        fy.append(obs.step(s, CYCLE_S).fy)
+        failed.append(obs.failed_inputs)
+    n = len(fy)
+    err = np.sqrt(np.mean((np.array(fy) - fy_true[:n])[600:] ** 2, axis=0))
+    err_clean = np.sqrt(np.mean((np.array(fy_clean) - fy_true[:n])[600:] ** 2, axis=0))
+    # with the torques believed: 260-790 N on each wheel; ignored: within 10 N of the sound torques' 49-57 N
+    assert np.all(err < err_clean + 10.0)
+    assert clean.planar.torque_faults == 0 and not any(f & int(Input.TORQUE) for f in failed[:500])
+    assert obs.planar.torque_faults == 1 and all(f == int(Input.TORQUE) for f in failed[510:])  # within 0.1 s
+    assert obs.planar.wheel_rejections == [0, 0, 0, 0]
+    said = [r.getMessage() for r in caplog.records]
+    assert sum("wheel torques rejected" in m for m in said) == 1 and not any("wheel speed" in m for m in said)
+
+
 def test_without_the_suspension_the_loads_come_from_the_quasi_static_load_transfer(caplog):
     from sim_bridge.frames import samples
     from sim_bridge.scenario import load_scenario

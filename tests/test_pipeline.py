@@ -674,3 +674,25 @@ def test_the_whole_chain_goes_on_without_an_optional_sensor(lacks):
     # -> 0.0795 on the 12 evaluation scenarios), 0.053 without the GNSS (0.0737), 0.053 without the wheel speeds
     # (0.0754; before their spins followed the hubs, 0.36 here and 0.305)
     assert rms[True] < rms[False] + 0.02 and rms[True] < 0.1
+
+
+def test_a_failed_torque_signal_is_flagged_on_the_estimates_and_in_the_sensor_report():
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+    from trfcd.evaluate import rms_from_first_active
+
+    res = simulate(load_scenario("sine_steer"))
+    smp = samples(res)
+    mu_true = np.asarray(res.truth["mu"])[: len(smp)]
+    for k in range(500, len(smp)):  # fl reports 500 N m from 5 s on: an undriven wheel, no brake applied
+        smp[k] = dataclasses.replace(smp[k], torque=smp[k].torque + np.array([500.0, 0.0, 0.0, 0.0]))
+    est = Estimator(VEHICLE)
+    cycles = [est.step(s) for s in smp]
+    flagged = [k for k, e in enumerate(cycles) if e.stale & int(Input.TORQUE)]
+    assert flagged[0] >= 500 and flagged[0] <= 510 and flagged[-1] == len(smp) - 1
+    assert est.sensor_report()["torque_faults"] == 1
+    status = np.array([e.status for e in cycles])
+    rms = np.mean(rms_from_first_active(np.array([e.mu for e in cycles]), mu_true, status)[:2])
+    # 0.048 measured, against 0.055 with the sound signal; believed, the phantom read 0.36
+    assert rms < 0.07

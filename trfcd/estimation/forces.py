@@ -49,6 +49,7 @@ MASS_RANGE = (0.7, 1.6)  # plausible mass / data-sheet mass (empty car with a li
 _SUSPENSION_BIT = int(Input.SUSPENSION)
 _VELOCITY_BIT = int(Input.GNSS_VELOCITY)
 _WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
+_TORQUE_BIT = int(Input.TORQUE)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
 CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 
@@ -135,7 +136,8 @@ class ForceObserver:
         # wheels whose speed reading the planar filter rejects as no wheel's (PlanarEKF._implausible_wheels)
         self.wheel_speed_failed = [False] * 4
         self.wheel_speed_faults = [0] * 4  # episodes of rejected readings per wheel, since start
-        self.failed_inputs = 0  # Input bits the observer found failed this cycle (WHEEL_SPEED)
+        self.failed_inputs = 0  # Input bits the observer found failed this cycle (WHEEL_SPEED, TORQUE)
+        self.torque_failed = False  # the planar filter ignores the bus torques (PlanarEKF._check_torques)
 
     def _track_wheel_speeds(self, rejected: list[int], omega: np.ndarray) -> None:
         """Count and log (each wheel's first episode and its end) the wheel-speed readings the planar filter
@@ -160,7 +162,27 @@ class ForceObserver:
                 )
             else:
                 log.info("wheel speed %s plausible again", WHEELS[i])
-        self.failed_inputs = _WHEEL_SPEED_BIT if any(self.wheel_speed_failed) else 0
+        self.failed_inputs = (self.failed_inputs & ~_WHEEL_SPEED_BIT) | (
+            _WHEEL_SPEED_BIT if any(self.wheel_speed_failed) else 0
+        )
+
+    def _track_torques(self, torque: np.ndarray) -> None:
+        """Log the torque check's first episode and its end (PlanarEKF._check_torques); failed_inputs carries
+        TORQUE while the torques are ignored."""
+        pf = self.planar
+        self.torque_failed = pf.torque_failed
+        self.failed_inputs = (self.failed_inputs & ~_TORQUE_BIT) | (_TORQUE_BIT if pf.torque_failed else 0)
+        if pf.torque_faults != 1:
+            return
+        if pf.torque_failed:
+            log.warning(
+                "wheel torques rejected: their x force is %.0f N off the accelerometer's (torques %s N m); they are "
+                "ignored while they disagree, as while their message is out",
+                pf.torque_residual_n,
+                " / ".join(f"{t:.0f}" for t in torque.tolist()),
+            )
+        else:
+            log.info("wheel torques agree with the accelerometer again")
 
     def reset(self) -> None:
         """Forget the state; the next step initialises from its measurements."""
@@ -245,8 +267,10 @@ class ForceObserver:
         if hz_valid:  # without the suspension the loads hold no payload: the last weighed car is kept
             self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
-        if pf.wheel_rejected or self.failed_inputs:
+        if pf.wheel_rejected or self.failed_inputs & _WHEEL_SPEED_BIT:
             self._track_wheel_speeds(pf.wheel_rejected, omega)
+        if pf.torque_failed != self.torque_failed:
+            self._track_torques(torque)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")
         self._clean += 1

@@ -446,11 +446,14 @@ class Estimator:
     def sensor_report(self) -> dict[str, object]:
         """The sensors' checks as a JSON-ready dict (the daemon's MQTT health `sensor_checks`): straight running's
         (StraightRunning.report) and, once a wheel-speed reading was rejected as no wheel's, the episodes per wheel
-        (`wheel_speed_faults`, WHEELS order)."""
+        (`wheel_speed_faults`, WHEELS order), and once the torques were, their episodes (`torque_faults`)."""
         out = self.alignment.report()
         faults = getattr(self.observer, "wheel_speed_faults", None)
         if faults is not None and any(faults):
             out["wheel_speed_faults"] = list(faults)
+        planar = getattr(self.observer, "planar", None)
+        if planar is not None and planar.torque_faults:
+            out["torque_faults"] = planar.torque_faults
         return out
 
     def _alignment_check(self) -> None:

@@ -163,6 +163,17 @@ WHEEL_JUMP_SIGMA = 6.0
 WHEEL_SLIP_MAX = 0.5
 WHEEL_CHECK_MIN_M_S = 3.0
 _NO_WHEELS: list[int] = []
+# The torque check (_check_torques): the bus torques' x force against m f_x, low-passed over TORQUE_CHECK_TAU_S. On
+# the simulator the two agree within 45 N over every manoeuvre, braking and accelerating too. A real car's rolling
+# resistance, drag and accelerometer bias (~200 N between them) set the floor; its torque signals (brakes: from
+# the pressure, 10-20 %) and a mass unweighed without the suspension (a payload of 30 % shows as 30 % of the force
+# that accelerates or brakes the car) set the share. A wheel reading 1000 N m too much is 3100 N off, a phantom
+# 500 N m on an undriven wheel 1700 N; a driven wheel's torque read as 0 at cruise, 150-220 N, is within the margin
+# and not caught.
+TORQUE_CHECK_TAU_S = 0.1
+TORQUE_CHECK_N = 300.0
+TORQUE_CHECK_REL = 0.35
+TORQUE_CLEAR_S = 1.0
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
 
@@ -253,6 +264,10 @@ class PlanarEKF:
         self.set_rolling_radius_scales(None)  # the wheels' radii over the ground (straight running reads them)
         self.wheel_rejected: list[int] = _NO_WHEELS  # wheels whose speed reading was rejected this cycle
         self.wheel_rejections = [0] * 4  # cycles each wheel's reading was rejected, since start
+        self.torque_residual_n = 0.0  # the bus torques' x force less the accelerometer's, low-passed (N)
+        self.torque_failed = False  # the torques disagree with the accelerometer: ignored (_check_torques)
+        self.torque_faults = 0  # episodes, since start
+        self._torque_clear_s = 0.0
         drive = vehicle.drivetrain.driven
         self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
         self._driven_idx = [i for i in range(4) if self._driven_l[i]]
@@ -365,17 +380,19 @@ class PlanarEKF:
         kappa = np.clip(np.asarray(fx, dtype=float) / self.c_sigma, -KAPPA_MAX, KAPPA_MAX)
         return vxw * (1.0 + kappa) / self._rr
 
-    def _implausible_wheels(self, omega, P, cosd, sind) -> list[int]:
-        """The wheels whose speed reading no wheel can give (their indices): a jump from the predicted spin beyond
-        WHEEL_JUMP_SIGMA innovation sigmas and WHEEL_JUMP_RAD_S in one cycle, or a slip beyond WHEEL_SLIP_MAX of a hub
-        moving faster than WHEEL_CHECK_MIN_M_S (ABS and TCS hold slip near 0.2). A sensor failing to 0 or to a wrong
-        value is both; a wheel that really locks or spins up does so over cycles the dynamics explain."""
+    def _implausible_wheels(self, omega, P, cosd, sind, om_before: list[float]) -> list[int]:
+        """The wheels whose speed reading no wheel can give (their indices): a jump from the last cycle's spin
+        (om_before, the filter's) beyond WHEEL_JUMP_SIGMA sigmas and WHEEL_JUMP_RAD_S, or a slip beyond WHEEL_SLIP_MAX
+        of a hub moving faster than WHEEL_CHECK_MIN_M_S (ABS and TCS hold slip near 0.2). A sensor failing to 0 or to
+        a wrong value is both; a wheel that really locks or spins up does so over cycles. The jump is taken from the
+        last spin, not from the predicted one, so that a wrong torque (which drives the prediction) is not read as a
+        failed wheel-speed sensor: the torque check is its own (torque_failed)."""
         x = self.x
         u, v, r = float(x[0]), float(x[1]), float(x[2])
         om = omega.tolist()
         out = []
         for i in range(4):
-            e = abs(om[i] - float(x[3 + i]))
+            e = abs(om[i] - om_before[i])
             jump = e > WHEEL_JUMP_RAD_S and e > WHEEL_JUMP_SIGMA * math.sqrt(
                 float(P[3 + i, 3 + i]) + SIGMA_WHEEL_RAD_S**2
             )
@@ -386,6 +403,24 @@ class PlanarEKF:
             if jump or slip:
                 out.append(i)
         return out
+
+    def _check_torques(self, torque: list[float], rw: float, dt: float) -> None:
+        """Whether the bus torques are failed (torque_failed): their x force, low-passed, off the accelerometer's by
+        more than TORQUE_CHECK_N + TORQUE_CHECK_REL of the force they claim (sum |T| / R); sound again once under half
+        that for TORQUE_CLEAR_S. While failed the torques are ignored, as while their message is stale."""
+        limit = TORQUE_CHECK_N + TORQUE_CHECK_REL * sum(abs(t) for t in torque) / rw
+        off = abs(self.torque_residual_n)
+        if not self.torque_failed:
+            if off > limit:
+                self.torque_failed = True
+                self.torque_faults += 1
+                self._torque_clear_s = 0.0
+        elif off < 0.5 * limit:
+            self._torque_clear_s += dt
+            if self._torque_clear_s >= TORQUE_CLEAR_S:
+                self.torque_failed = False
+        else:
+            self._torque_clear_s = 0.0
 
     def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
         """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
@@ -467,7 +502,7 @@ class PlanarEKF:
         if not self.initialised:
             self.initialise(vel, gyro, omega, delta, torque, fz, stale)
             return
-        torque_stale = bool(stale & _TORQUE_BIT)
+        torque_stale = bool(stale & _TORQUE_BIT) or self.torque_failed
         if abs(dt - self._dt) > DT_TOL_S or torque_stale != self._torque_stale:  # dt jitters in the last bits
             self._torque_stale = torque_stale
             self._set_dt(dt)
@@ -500,6 +535,7 @@ class PlanarEKF:
         sfx = -cda * u * abs(u)
         sfy = 0.0
         mz = 0.0
+        fx_bus = sfx
         for i in range(4):
             xi, yi, ca = xw_l[i], yw_l[i], ca_l[i]
             cdi = math.cos(d_l[i])
@@ -564,6 +600,8 @@ class PlanarEKF:
             sfx += fxb
             sfy += fyb
             mz += xi * fyb - yi * fxb
+            # the x force the bus torques give (the torque check): this wheel's quasi-static Fx at its torque
+            fx_bus += ((t_l[i] - m_roll - (iw / rw) * ax_corr) / rw) * cdi - fyi * sdi
             # new states
             if unknown:  # unknown torque: the spin says nothing about Fx (omega is a random walk)
                 om_new[i] = oms[i]
@@ -594,6 +632,11 @@ class PlanarEKF:
             else:
                 qfx[i] = (SIGMA_FX_N + (SIGMA_FX_REL / rw) * abs(ti)) ** 2 * (1.0 - (1.0 - beta_x) ** 2)
         fvals[44:50] = (1.0 - dtm * 2.0 * cda * abs(u), dt * r, dt * v, -dt * r, 1.0, -dt * u)
+        # the torques' x force against the accelerometer's (m f_x: the tire forces and the drag, a grade or not), N, low-passed
+        resid = fx_bus - m * ax_corr / math.cos(theta)
+        self.torque_residual_n += (1.0 - math.exp(-dt / TORQUE_CHECK_TAU_S)) * (resid - self.torque_residual_n)
+        if not stale & _TORQUE_BIT:
+            self._check_torques(t_l, rw, dt)
         F = self.F
         F.flat[self._f_idx] = fvals
         if torque_stale:
@@ -654,7 +697,7 @@ class PlanarEKF:
 
         # correction (kalman.correct: Cholesky solve of S = H P H^T + R)
         R = self.R
-        rejected = None if stale & _WHEEL_SPEED_BIT else self._implausible_wheels(omega, P, cosd, sind)
+        rejected = None if stale & _WHEEL_SPEED_BIT else self._implausible_wheels(omega, P, cosd, sind, oms)
         self.wheel_rejected = rejected or _NO_WHEELS
         if rejected:  # a failed sensor: that spin follows its hub, as while the wheel speeds are out
             R = R.copy()
