@@ -164,7 +164,7 @@ WHEEL_SLIP_MAX = 0.5
 WHEEL_CHECK_MIN_M_S = 3.0
 _NO_WHEELS: list[int] = []
 # The torque check (_check_torques): the bus torques' x force against m f_x, low-passed over TORQUE_CHECK_TAU_S. On
-# the simulator the two agree within 45 N over every manoeuvre, braking and accelerating too. A real car's rolling
+# the simulator the two agree within 63 N over every kept scenario, braking and accelerating too (115 N on other cars). A real car's rolling
 # resistance, drag and accelerometer bias (~200 N between them) set the floor; its torque signals (brakes: from
 # the pressure, 10-20 %) and a mass unweighed without the suspension (a payload of 30 % shows as 30 % of the force
 # that accelerates or brakes the car) set the share. A wheel reading 1000 N m too much is 3100 N off, a phantom
