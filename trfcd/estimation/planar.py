@@ -80,6 +80,11 @@ slip its Fx asks for, Fx / C_sigma (`_rolling_omega`, a pseudo-measurement), and
 dynamics the spin drifts, and at first it read 0 (the zeros of a message never received): a locked wheel, whose
 combined slip empties the Dugoff prior's Fy. That read 0.305 of mu RMS on the 12 evaluation scenarios (published); now 0.0754.
 
+Failed signals whose frames stay on time: a wheel-speed reading no wheel can give (a jump of over 10 rad/s from the
+last spin, or a slip over 0.5; `_implausible_wheels`) makes that spin follow its hub instead, and torques whose x
+force the accelerometer contradicts (`_check_torques`) are ignored as while their message is out. Both are counted
+and read by the observer (trfcd.estimation.forces), which flags them on the estimates.
+
 Measurement noise R          | sigma        | reason
 -----------------------------|--------------|-------------------------------------------------------------------
 u, v (GNSS/INS, body frame)  | 0.7 m/s      | 0.05 m/s Gauss-Markov error with tau = 1 s, taken as white noise
