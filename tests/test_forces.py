@@ -387,6 +387,39 @@ def test_torques_the_accelerometer_contradicts_are_ignored_and_said(wheel, torqu
     assert sum("wheel torques rejected" in m for m in said) == 1 and not any("wheel speed" in m for m in said)
 
 
+@pytest.mark.parametrize("fault", ["zero", "frozen"])
+def test_a_gnss_velocity_the_wheels_contradict_is_ignored_and_said(fault, caplog):
+    """The GNSS/INS velocity reading 0, or frozen, while its frames stay on time: believed, u follows it (the wheel
+    speeds inform only the spins while it is on the bus). The wheels' speed contradicts it; it is then ignored as
+    while its message is out, and the wheels give u."""
+    from pathlib import Path
+
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    caplog.set_level(logging.INFO, logger="trfcd.estimation.forces")
+    brake = Path(__file__).resolve().parents[1] / "benchmarks" / "scenarios" / "brake_turn.toml"
+    res = simulate(load_scenario(brake))  # a turn, braking from 20 m/s: a frozen reading drifts off
+    smp = samples(res)[:1500]
+    u_true = np.asarray(res.truth["u"])[: len(smp)]
+    obs = ForceObserver(VEH)
+    u, failed = [], []
+    for k, s in enumerate(smp):
+        if k >= 500:
+            s.velocity = np.zeros(3) if fault == "zero" else smp[500].velocity.copy()
+        u.append(obs.step(s, CYCLE_S).velocity[0])
+        failed.append(obs.failed_inputs)
+    err = np.abs(np.array(u) - u_true)
+    assert not any(failed[:500]) and obs.planar.gnss_faults == 1 and failed[-1] == int(Input.GNSS_VELOCITY)
+    # the wheels' u: within 0.2 m/s from a second after the rejection (believed, u followed the reading: up to
+    # 20 m/s off); a frozen reading is rejected once it has drifted 1.4 m/s off, as the car brakes
+    first = failed.index(int(Input.GNSS_VELOCITY))
+    assert err[first + 100 :].max() < 0.2
+    said = [r.getMessage() for r in caplog.records]
+    assert sum("GNSS/INS velocity rejected" in m for m in said) == 1
+
+
 def test_without_the_suspension_the_loads_come_from_the_quasi_static_load_transfer(caplog):
     from sim_bridge.frames import samples
     from sim_bridge.scenario import load_scenario

@@ -696,3 +696,26 @@ def test_a_failed_torque_signal_is_flagged_on_the_estimates_and_in_the_sensor_re
     rms = np.mean(rms_from_first_active(np.array([e.mu for e in cycles]), mu_true, status)[:2])
     # 0.048 measured, against 0.055 with the sound signal; believed, the phantom read 0.36
     assert rms < 0.07
+
+
+def test_a_failed_gnss_velocity_is_flagged_and_the_wheels_carry_the_estimates():
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+    from trfcd.evaluate import rms_from_first_active
+
+    accel = Path(__file__).resolve().parents[1] / "benchmarks" / "scenarios" / "const_steer_accel.toml"
+    res = simulate(load_scenario(accel))  # constant steer while speeding up: a frozen reading drifts off
+    smp = samples(res)
+    mu_true = np.asarray(res.truth["mu"])[: len(smp)]
+    for k in range(500, len(smp)):
+        smp[k] = dataclasses.replace(smp[k], velocity=smp[500].velocity.copy())
+    est = Estimator(VEHICLE)
+    cycles = [est.step(s) for s in smp]
+    flagged = [k for k, e in enumerate(cycles) if e.stale & int(Input.GNSS_VELOCITY)]
+    assert flagged and flagged[0] > 500 and flagged[-1] == len(smp) - 1
+    assert est.sensor_report()["gnss_velocity_faults"] == 1
+    status = np.array([e.status for e in cycles])
+    rms = np.mean(rms_from_first_active(np.array([e.mu for e in cycles]), mu_true, status)[:2])
+    # 0.057 measured, as with the sound reading (0.058); believed, the frozen reading read 0.26
+    assert rms < 0.08

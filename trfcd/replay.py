@@ -489,6 +489,8 @@ def run(args: argparse.Namespace) -> int:
             + " / ".join(f"{w} {n}" for w, n in zip(WHEELS, rep["wheel_speed_faults"]))
             + ": check the wheel-speed sensors"
         )
+    if "gnss_velocity_faults" in rep:
+        _out(f"GNSS/INS velocity ignored as contradicting the wheel speeds: {rep['gnss_velocity_faults']} episodes")
     if "torque_faults" in rep:
         _out(f"wheel torques ignored as contradicting the accelerometer: {rep['torque_faults']} episodes")
     if args.out:

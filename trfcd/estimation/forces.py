@@ -138,6 +138,7 @@ class ForceObserver:
         self.wheel_speed_faults = [0] * 4  # episodes of rejected readings per wheel, since start
         self.failed_inputs = 0  # Input bits the observer found failed this cycle (WHEEL_SPEED, TORQUE)
         self.torque_failed = False  # the planar filter ignores the bus torques (PlanarEKF._check_torques)
+        self.gnss_failed = False  # ... and the GNSS/INS velocity (PlanarEKF._check_gnss)
 
     def _track_wheel_speeds(self, rejected: list[int], omega: np.ndarray) -> None:
         """Count and log (each wheel's first episode and its end) the wheel-speed readings the planar filter
@@ -165,6 +166,24 @@ class ForceObserver:
         self.failed_inputs = (self.failed_inputs & ~_WHEEL_SPEED_BIT) | (
             _WHEEL_SPEED_BIT if any(self.wheel_speed_failed) else 0
         )
+
+    def _track_gnss(self, vel: np.ndarray) -> None:
+        """Log the GNSS/INS check's first episode and its end (PlanarEKF._check_gnss); failed_inputs carries
+        GNSS_VELOCITY while the velocity is ignored."""
+        pf = self.planar
+        self.gnss_failed = pf.gnss_failed
+        self.failed_inputs = (self.failed_inputs & ~_VELOCITY_BIT) | (_VELOCITY_BIT if pf.gnss_failed else 0)
+        if pf.gnss_faults != 1:
+            return
+        if pf.gnss_failed:
+            log.warning(
+                "GNSS/INS velocity rejected: its u of %.2f m/s is %.2f m/s off the wheels' speed; it is ignored "
+                "while they disagree, as while its message is out",
+                float(vel[0]),
+                pf.gnss_residual_m_s,
+            )
+        else:
+            log.info("GNSS/INS velocity agrees with the wheels again")
 
     def _track_torques(self, torque: np.ndarray) -> None:
         """Log the torque check's first episode and its end (PlanarEKF._check_torques); failed_inputs carries
@@ -261,7 +280,11 @@ class ForceObserver:
         vf, pf = self.vertical, self.planar
         first = not (vf.initialised and pf.initialised)
         # the forward speed for the drag's pitch moment: the GNSS/INS's, or while it is out the planar filter's
-        u = float(pf.x[0]) if int(sample.stale) & _VELOCITY_BIT and pf.initialised else float(vel[0])
+        u = (
+            float(pf.x[0])
+            if (int(sample.stale) | self.failed_inputs) & _VELOCITY_BIT and pf.initialised
+            else float(vel[0])
+        )
         vf.step(hz, acc, gyro, dt_s, u, hz_valid)
         fz = vf.fz()
         if hz_valid:  # without the suspension the loads hold no payload: the last weighed car is kept
@@ -271,6 +294,8 @@ class ForceObserver:
             self._track_wheel_speeds(pf.wheel_rejected, omega)
         if pf.torque_failed != self.torque_failed:
             self._track_torques(torque)
+        if pf.gnss_failed != self.gnss_failed:
+            self._track_gnss(vel)
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")
         self._clean += 1

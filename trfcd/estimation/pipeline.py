@@ -323,7 +323,7 @@ class Estimator:
         vel, dl = sample.velocity, sample.delta
         # straight running: the GNSS/INS velocity, or without it (held) the wheels' speed and no v
         omega = None if stale & _WHEEL_SPEED else sample.omega.tolist()
-        gnss = not stale & _GNSS
+        gnss = not (stale | getattr(self.observer, "failed_inputs", 0)) & _GNSS  # a rejected GNSS/INS is out
         if (gnss or omega is not None) and self.alignment.step(
             float(vel[0]) if gnss else self.alignment.wheel_radius_m * sum(omega) / 4.0,  # type: ignore[arg-type]
             float(vel[1]) if gnss else None,
@@ -454,6 +454,8 @@ class Estimator:
         planar = getattr(self.observer, "planar", None)
         if planar is not None and planar.torque_faults:
             out["torque_faults"] = planar.torque_faults
+        if planar is not None and planar.gnss_faults:
+            out["gnss_velocity_faults"] = planar.gnss_faults
         return out
 
     def _alignment_check(self) -> None:

@@ -82,8 +82,9 @@ combined slip empties the Dugoff prior's Fy. That read 0.305 of mu RMS on the 12
 
 Failed signals whose frames stay on time: a wheel-speed reading no wheel can give (a jump of over 10 rad/s from the
 last spin, or a slip over 0.5; `_implausible_wheels`) makes that spin follow its hub instead, and torques whose x
-force the accelerometer contradicts (`_check_torques`) are ignored as while their message is out. Both are counted
-and read by the observer (trfcd.estimation.forces), which flags them on the estimates.
+force the accelerometer contradicts (`_check_torques`) and a GNSS/INS velocity the wheels contradict
+(`_check_gnss`) are ignored as while their message is out. All are counted and read by the observer
+(trfcd.estimation.forces), which flags them on the estimates.
 
 Measurement noise R          | sigma        | reason
 -----------------------------|--------------|-------------------------------------------------------------------
@@ -179,6 +180,16 @@ TORQUE_CHECK_TAU_S = 0.1
 TORQUE_CHECK_N = 300.0
 TORQUE_CHECK_REL = 0.35
 TORQUE_CLEAR_S = 1.0
+# The GNSS/INS check (_check_gnss): its u against the wheels' (R omega through each hub's kinematics, pooled with the
+# wheel-speed row's sigmas), low-passed over GNSS_CHECK_TAU_S. The floor is for the GNSS/INS's own error, the share
+# of u for a rolling radius off the data sheet's (speed, load, pressure and wear move it by 1-3 %; on 2 % larger
+# wheels the two differ by up to 0.73 m/s at 30 m/s); the sigmas widen with the torques, since a braked or driven
+# wheel slips. A GNSS/INS frozen or reading 0 on time is a failed signal, ignored as while it is out.
+GNSS_CHECK_TAU_S = 0.2
+GNSS_CHECK_M_S = 0.7
+GNSS_CHECK_REL = 0.03
+GNSS_CHECK_SIGMA = 5.0
+GNSS_CLEAR_S = 1.0
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
 
@@ -273,6 +284,10 @@ class PlanarEKF:
         self.torque_failed = False  # the torques disagree with the accelerometer: ignored (_check_torques)
         self.torque_faults = 0  # episodes, since start
         self._torque_clear_s = 0.0
+        self.gnss_residual_m_s = 0.0  # the GNSS/INS u less the wheels', low-passed (m/s)
+        self.gnss_failed = False  # the GNSS/INS velocity contradicts the wheels: ignored (_check_gnss)
+        self.gnss_faults = 0  # episodes, since start
+        self._gnss_clear_s = 0.0
         drive = vehicle.drivetrain.driven
         self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
         self._driven_idx = [i for i in range(4) if self._driven_l[i]]
@@ -427,6 +442,51 @@ class PlanarEKF:
         else:
             self._torque_clear_s = 0.0
 
+    def _check_gnss(self, u_gnss, omega, cosd, sind, torque, skip: list[int], dt: float) -> None:
+        """Whether the GNSS/INS velocity is failed (gnss_failed): its u, low-passed, off the wheels' by more than
+        GNSS_CHECK_M_S + GNSS_CHECK_REL |u| + GNSS_CHECK_SIGMA of the wheels' sigma; sound again once under half that
+        for GNSS_CLEAR_S.
+        Each wheel's R omega gives u through its hub's kinematics, with the sigma of `_wheel_speed_row` (wide for a
+        driven or braked wheel) widened by its excess over 3 sigma from the wheels' median, so that the wheels judge
+        the GNSS/INS among themselves; `skip` are the wheels whose readings were rejected."""
+        x = self.x
+        u, v, r = float(x[0]), float(x[1]), float(x[2])
+        au = abs(u)
+        cs = self.c_sigma
+        om = omega.tolist()
+        us, sigs = [], []
+        for i in range(4):
+            c = cosd[i]
+            if i in skip or c < 0.5:
+                continue
+            rr = self.rolling_radius_m[i]
+            us.append((rr * om[i] - (v + self._xw_l[i] * r) * sind[i]) / c + self._yw_l[i] * r)
+            sigs.append((SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rr * cs)) / c)
+        if len(us) < 2:
+            return
+        mid = sorted(us)[len(us) // 2]
+        sw = zw = 0.0
+        for ui, sig in zip(us, sigs):
+            sig += max(0.0, abs(ui - mid) - 3.0 * sig)
+            w = 1.0 / (sig * sig)
+            sw += w
+            zw += w * ui
+        d = u_gnss - zw / sw
+        self.gnss_residual_m_s += (1.0 - math.exp(-dt / GNSS_CHECK_TAU_S)) * (d - self.gnss_residual_m_s)
+        limit = GNSS_CHECK_M_S + GNSS_CHECK_REL * abs(u_gnss) + GNSS_CHECK_SIGMA / math.sqrt(sw)
+        off = abs(self.gnss_residual_m_s)
+        if not self.gnss_failed:
+            if off > limit:
+                self.gnss_failed = True
+                self.gnss_faults += 1
+                self._gnss_clear_s = 0.0
+        elif off < 0.5 * limit:
+            self._gnss_clear_s += dt
+            if self._gnss_clear_s >= GNSS_CLEAR_S:
+                self.gnss_failed = False
+        else:
+            self._gnss_clear_s = 0.0
+
     def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
         """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
         (trfcd.estimation.alignment); None: the data sheet's. They turn each spin into its wheel's speed over the
@@ -507,6 +567,9 @@ class PlanarEKF:
         if not self.initialised:
             self.initialise(vel, gyro, omega, delta, torque, fz, stale)
             return
+        gnss_on_bus = not stale & _VELOCITY_BIT
+        if self.gnss_failed:  # the GNSS/INS velocity contradicts the wheels: as while it is out (_check_gnss)
+            stale |= _VELOCITY_BIT
         torque_stale = bool(stale & _TORQUE_BIT) or self.torque_failed
         if abs(dt - self._dt) > DT_TOL_S or torque_stale != self._torque_stale:  # dt jitters in the last bits
             self._torque_stale = torque_stale
@@ -711,6 +774,8 @@ class PlanarEKF:
                 z[3 + i] = roll[i]
                 R[3 + i, 3 + i] = SIGMA_ROLLING_OMEGA_RAD_S**2
                 self.wheel_rejections[i] += 1
+        if gnss_on_bus and not stale & _WHEEL_SPEED_BIT:
+            self._check_gnss(float(vel[0]), omega, cosd, sind, t_l, rejected or _NO_WHEELS, dt)
         if stale & (_WHEEL_SPEED_BIT | _VELOCITY_BIT):
             R = R.copy()
             if stale & _WHEEL_SPEED_BIT:  # a held wheel speed carries no information: the spins follow the hubs
