@@ -1,0 +1,135 @@
+# ruff: noqa: T201  (a CLI benchmark: printing its table is its job)
+"""Signals that fail while their frames stay on time: what the estimator makes of them.
+
+    .venv/bin/python benchmarks/failed_signals.py [--only NAME[,NAME...]] [--from-s 5]
+
+Each case drives one scenario with every sensor sound, and again with one signal failed from --from-s on: a wheel
+speed reading 0, spiking, or 10 % high; a torque reading a wrong value; the GNSS/INS velocity frozen or reading 0.
+The values are in the DBC's range and on time, so nothing is stale: the observer's checks (trfcd/estimation/planar.py,
+`_implausible_wheels`, `_check_torques`, `_check_gnss`) must find them. It prints the front RMS of the published mu
+(from each wheel's first active cycle, up to a spin-out) for both runs, the worst wheel's Fy RMS error from a second
+after the failure, and the episodes each check counted. docs/evaluation.md, "Shipped at stop 29", has the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+SCENARIOS = Path(__file__).resolve().parent / "scenarios"
+
+
+def _wheel(i: int, value: Callable[[float], float], every: int = 1) -> Callable:
+    def fail(s, k: int, first) -> None:
+        if k % every == 0:
+            s.omega = s.omega.copy()
+            s.omega[i] = value(float(s.omega[i]))
+
+    return fail
+
+
+def _torque(i: int, n_m: float) -> Callable:
+    def fail(s, k: int, first) -> None:
+        s.torque = s.torque.copy()
+        s.torque[i] = n_m
+
+    return fail
+
+
+def _gnss(frozen: bool) -> Callable:
+    def fail(s, k: int, first) -> None:
+        s.velocity = first.velocity.copy() if frozen else np.zeros(3)
+
+    return fail
+
+
+# name -> (scenario, what fails, how)
+CASES: dict[str, tuple[str, str, Callable]] = {
+    "wheel_zero_sine": ("sine_steer", "fl's wheel speed reads 0", _wheel(0, lambda w: 0.0)),
+    "wheel_zero_case1": ("constant_steer_case1", "fl's wheel speed reads 0", _wheel(0, lambda w: 0.0)),
+    "wheel_spikes_sine": (
+        "sine_steer",
+        "fl's wheel speed reads 400 rad/s every 97th cycle",
+        _wheel(0, lambda w: 400.0, 97),
+    ),
+    "wheel_high_sine": ("sine_steer", "fl's wheel speed reads 10 % high", _wheel(0, lambda w: 1.1 * w)),
+    "torque_phantom_sine": ("sine_steer", "fl (undriven) reads 500 N m", _torque(0, 500.0)),
+    "torque_high_sine": ("sine_steer", "rl reads 1000 N m", _torque(2, 1000.0)),
+    "torque_zero_sine": ("sine_steer", "rl reads 0", _torque(2, 0.0)),
+    "torque_neg_slalom": ("slalom", "fr reads -600 N m", _torque(1, -600.0)),
+    "torque_high_case1": ("constant_steer_case1", "rr reads 800 N m", _torque(3, 800.0)),
+    "torque_zero_case1": ("constant_steer_case1", "rl reads 0", _torque(2, 0.0)),
+    "gnss_zero_brake": (str(SCENARIOS / "brake_turn.toml"), "the GNSS/INS reads 0", _gnss(False)),
+    "gnss_frozen_brake": (str(SCENARIOS / "brake_turn.toml"), "the GNSS/INS frozen", _gnss(True)),
+    "gnss_zero_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS reads 0", _gnss(False)),
+    "gnss_frozen_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS frozen", _gnss(True)),
+    "gnss_zero_sine": ("sine_steer", "the GNSS/INS reads 0", _gnss(False)),
+}
+
+
+def _run(job: tuple[str, float]) -> dict:
+    from sim_bridge.frames import samples
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+    from trfcd.estimation.pipeline import Estimator
+    from trfcd.evaluate import rms_from_first_active
+    from trfcd.params import load_vehicle
+    from trfcd.training.dataset import usable_cycles
+
+    name, from_s = job
+    scenario, _, fail = CASES[name]
+    res = simulate(load_scenario(Path(scenario) if scenario.endswith(".toml") else scenario))
+    smp = samples(res)[: usable_cycles(res.truth)]
+    k0 = round(from_s / 0.01)
+    mu_true = np.asarray(res.truth["mu"], dtype=float)[: len(smp)]
+    fy_true = np.asarray(res.truth["fy"], dtype=float)[: len(smp)]
+    out: dict = {"name": name}
+    for label in ("sound", "failed"):
+        run = []
+        for k, s in enumerate(smp):
+            if label == "failed" and k >= k0:
+                s = s.without(0)  # a copy
+                fail(s, k, smp[k0])
+            run.append(s)
+        est = Estimator(load_vehicle())
+        rec = est.run(run)
+        r = rms_from_first_active(rec["mu"], mu_true, rec["status"])
+        fy_err = np.sqrt(np.mean((rec["fy"][k0 + 100 :] - fy_true[k0 + 100 :]) ** 2, axis=0))
+        out[label] = (float(np.mean(r[:2])), float(fy_err.max()))
+        out[label + "_report"] = est.sensor_report()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", default="", help="comma-separated case names (default: all): " + ", ".join(CASES))
+    ap.add_argument("--from-s", type=float, default=5.0, help="the signal fails from this time on, s")
+    args = ap.parse_args(argv)
+    names = [n for n in args.only.split(",") if n] or list(CASES)
+    unknown = [n for n in names if n not in CASES]
+    if unknown:
+        ap.error(f"unknown case(s): {', '.join(unknown)}")
+    with ProcessPoolExecutor(2) as ex:  # this machine's two cores; each job builds its own estimators
+        results = list(ex.map(_run, [(n, args.from_s) for n in names]))
+    print(f"signals failed from {args.from_s:g} s on, frames on time; front RMS of the published mu, worst Fy RMS (N)")
+    print("| case | scenario | what fails | sound | failed | episodes counted |")
+    print("|---|---|---|---|---|---|")
+    for r in results:
+        scenario, what, _ = CASES[r["name"]]
+        rep = r["failed_report"]
+        counted = ", ".join(
+            f"{k} {rep[k]}" for k in ("wheel_speed_faults", "torque_faults", "gnss_velocity_faults") if k in rep
+        )
+        print(
+            f"| {r['name']} | {Path(scenario).stem} | {what} | {r['sound'][0]:.3f}, {r['sound'][1]:.0f} N "
+            f"| {r['failed'][0]:.3f}, {r['failed'][1]:.0f} N | {counted or 'none'} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
