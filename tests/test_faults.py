@@ -116,6 +116,33 @@ async def test_a_wheel_speed_sensor_failing_to_zero_is_rejected_counted_and_show
     assert len(said) >= 2 and "rejected: it reads 0.0 rad/s" in said[0] and "plausible again" in said[1]
 
 
+async def test_a_gnss_velocity_reading_zero_on_time_is_rejected_and_degrades_the_daemon(drive):
+    import dataclasses
+
+    t0 = drive.t[0]
+    failed = range(100, 180)  # the GNSS/INS reads 0 for 0.8 s mid-turn, its frames on time
+    sig = {**drive.signals}
+    for name in ("u", "v", "w"):
+        sig[name] = np.asarray(sig[name], dtype=float).copy()
+        sig[name][failed.start : failed.stop] = 0.0
+    run = await run_live(list(iter_frames(dataclasses.replace(drive, signals=sig))), speed=10.0, silent_timeout_s=2.0)
+    bit = int(Input.GNSS_VELOCITY)
+    flagged = [k for k, e in enumerate(run.estimates) if e.stale & bit]
+    # caught within 0.1 s; in use again 1.5 s after it reads right (its 10 m/s error fades from the low-pass in
+    # 0.5 s, then it must agree for 1 s)
+    assert flagged and flagged[0] <= failed[0] + 10 and failed[-1] <= flagged[-1] <= failed[-1] + 160
+    assert not any(Status.STALE_INPUT in e.status for e in run.estimates)
+    during = [
+        DB.decode_message(0x310, m.data, decode_choices=False)
+        for m in run.by_id(0x310)
+        if _k(m.timestamp, t0) in failed[15:]
+    ]
+    assert during and all(x["input_faults"] == bit and x["daemon_state"] == 2 for x in during)  # DEGRADED
+    assert run.daemon.health.sensor_checks()["gnss_velocity_faults"] == 1
+    after = run.estimates[failed[-1] + 170 : drive.n]
+    assert len(after) > 30 and not any(e.stale & bit for e in after)  # sound again: back in use
+
+
 async def test_a_car_without_gnss_or_suspension_declared_absent_runs_clean(drive):
     from trfcd.config import Config, InputsConfig
 
