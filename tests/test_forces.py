@@ -380,8 +380,8 @@ def test_torques_the_accelerometer_contradicts_are_ignored_and_said(wheel, torqu
     err_clean = np.sqrt(np.mean((np.array(fy_clean) - fy_true[:n])[600:] ** 2, axis=0))
     # with the torques believed: 260-790 N on each wheel; ignored: within 10 N of the sound torques' 49-57 N
     assert np.all(err < err_clean + 10.0)
-    assert clean.planar.torque_faults == 0 and not any(f & int(Input.TORQUE) for f in failed[:500])
-    assert obs.planar.torque_faults == 1 and all(f == int(Input.TORQUE) for f in failed[510:])  # within 0.1 s
+    assert clean.planar.torque_check.episodes == 0 and not any(f & int(Input.TORQUE) for f in failed[:500])
+    assert obs.planar.torque_check.episodes == 1 and all(f == int(Input.TORQUE) for f in failed[510:])  # within 0.1 s
     assert obs.planar.wheel_rejections == [0, 0, 0, 0]
     said = [r.getMessage() for r in caplog.records]
     assert sum("wheel torques rejected" in m for m in said) == 1 and not any("wheel speed" in m for m in said)
@@ -411,7 +411,7 @@ def test_a_gnss_velocity_the_wheels_contradict_is_ignored_and_said(fault, caplog
         u.append(obs.step(s, CYCLE_S).velocity[0])
         failed.append(obs.failed_inputs)
     err = np.abs(np.array(u) - u_true)
-    assert not any(failed[:500]) and obs.planar.gnss_faults == 1 and failed[-1] == int(Input.GNSS_VELOCITY)
+    assert not any(failed[:500]) and obs.planar.gnss_check.episodes == 1 and failed[-1] == int(Input.GNSS_VELOCITY)
     # the wheels' u: within 0.2 m/s from a second after the rejection (believed, u followed the reading: up to
     # 20 m/s off); a frozen reading is rejected once it has drifted 1.4 m/s off, as the car brakes
     first = failed.index(int(Input.GNSS_VELOCITY))

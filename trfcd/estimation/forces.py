@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-from trfcd.estimation.planar import FX, FY, PlanarEKF
+from trfcd.estimation.planar import FX, FY, PlanarEKF, SignalCheck
 from trfcd.estimation.types import WHEELS, Input, Sample
 from trfcd.estimation.vertical import VerticalEKF
 from trfcd.params import VehicleParams
@@ -136,9 +136,8 @@ class ForceObserver:
         # wheels whose speed reading the planar filter rejects as no wheel's (PlanarEKF._implausible_wheels)
         self.wheel_speed_failed = [False] * 4
         self.wheel_speed_faults = [0] * 4  # episodes of rejected readings per wheel, since start
-        self.failed_inputs = 0  # Input bits the observer found failed this cycle (WHEEL_SPEED, TORQUE)
-        self.torque_failed = False  # the planar filter ignores the bus torques (PlanarEKF._check_torques)
-        self.gnss_failed = False  # ... and the GNSS/INS velocity (PlanarEKF._check_gnss)
+        # Input bits the observer holds failed this cycle: WHEEL_SPEED, TORQUE and GNSS_VELOCITY (PlanarEKF's checks)
+        self.failed_inputs = 0
 
     def _track_wheel_speeds(self, rejected: list[int], omega: np.ndarray) -> None:
         """Count and log (each wheel's first episode and its end) the wheel-speed readings the planar filter
@@ -167,41 +166,15 @@ class ForceObserver:
             _WHEEL_SPEED_BIT if any(self.wheel_speed_failed) else 0
         )
 
-    def _track_gnss(self, vel: np.ndarray) -> None:
-        """Log the GNSS/INS check's first episode and its end (PlanarEKF._check_gnss); failed_inputs carries
-        GNSS_VELOCITY while the velocity is ignored."""
-        pf = self.planar
-        self.gnss_failed = pf.gnss_failed
-        self.failed_inputs = (self.failed_inputs & ~_VELOCITY_BIT) | (_VELOCITY_BIT if pf.gnss_failed else 0)
-        if pf.gnss_faults != 1:
-            return
-        if pf.gnss_failed:
-            log.warning(
-                "GNSS/INS velocity rejected: its u of %.2f m/s is %.2f m/s off the wheels' speed; it is ignored "
-                "while they disagree, as while its message is out",
-                float(vel[0]),
-                pf.gnss_residual_m_s,
-            )
-        else:
-            log.info("GNSS/INS velocity agrees with the wheels again")
-
-    def _track_torques(self, torque: np.ndarray) -> None:
-        """Log the torque check's first episode and its end (PlanarEKF._check_torques); failed_inputs carries
-        TORQUE while the torques are ignored."""
-        pf = self.planar
-        self.torque_failed = pf.torque_failed
-        self.failed_inputs = (self.failed_inputs & ~_TORQUE_BIT) | (_TORQUE_BIT if pf.torque_failed else 0)
-        if pf.torque_faults != 1:
-            return
-        if pf.torque_failed:
-            log.warning(
-                "wheel torques rejected: their x force is %.0f N off the accelerometer's (torques %s N m); they are "
-                "ignored while they disagree, as while their message is out",
-                pf.torque_residual_n,
-                " / ".join(f"{t:.0f}" for t in torque.tolist()),
-            )
-        else:
-            log.info("wheel torques agree with the accelerometer again")
+    def _track(self, bit: int, check: SignalCheck, failed: str, sound: str) -> None:
+        """Log a failed-signal check's first episode (`failed`, formatted) and its end (`sound`); failed_inputs
+        carries `bit` while the check holds the signal failed (PlanarEKF._check_torques, _check_gnss)."""
+        self.failed_inputs = (self.failed_inputs & ~bit) | (bit if check.failed else 0)
+        if check.episodes == 1:
+            if check.failed:
+                log.warning("%s", failed)
+            else:
+                log.info("%s", sound)
 
     def reset(self) -> None:
         """Forget the state; the next step initialises from its measurements."""
@@ -292,10 +265,24 @@ class ForceObserver:
         pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
         if pf.wheel_rejected or self.failed_inputs & _WHEEL_SPEED_BIT:
             self._track_wheel_speeds(pf.wheel_rejected, omega)
-        if pf.torque_failed != self.torque_failed:
-            self._track_torques(torque)
-        if pf.gnss_failed != self.gnss_failed:
-            self._track_gnss(vel)
+        tc, gc = pf.torque_check, pf.gnss_check
+        if tc.failed != bool(self.failed_inputs & _TORQUE_BIT):
+            self._track(
+                _TORQUE_BIT,
+                tc,
+                f"wheel torques rejected: their x force is {pf.torque_residual_n:.0f} N off the accelerometer's "
+                f"(torques {' / '.join(f'{t:.0f}' for t in torque.tolist())} N m); they are ignored while they "
+                "disagree, as while their message is out",
+                "wheel torques agree with the accelerometer again",
+            )
+        if gc.failed != bool(self.failed_inputs & _VELOCITY_BIT):
+            self._track(
+                _VELOCITY_BIT,
+                gc,
+                f"GNSS/INS velocity rejected: its u of {float(vel[0]):.2f} m/s is {pf.gnss_residual_m_s:.2f} m/s off "
+                "the wheels' speed; it is ignored while they disagree, as while its message is out",
+                "GNSS/INS velocity agrees with the wheels again",
+            )
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):
             return self._invalid("non-finite state or covariance")
         self._clean += 1

@@ -446,16 +446,17 @@ class Estimator:
     def sensor_report(self) -> dict[str, object]:
         """The sensors' checks as a JSON-ready dict (the daemon's MQTT health `sensor_checks`): straight running's
         (StraightRunning.report) and, once a wheel-speed reading was rejected as no wheel's, the episodes per wheel
-        (`wheel_speed_faults`, WHEELS order), and once the torques were, their episodes (`torque_faults`)."""
+        (`wheel_speed_faults`, WHEELS order), and once the torques or the GNSS/INS velocity were rejected, their
+        episodes (`torque_faults`, `gnss_velocity_faults`)."""
         out = self.alignment.report()
         faults = getattr(self.observer, "wheel_speed_faults", None)
         if faults is not None and any(faults):
             out["wheel_speed_faults"] = list(faults)
         planar = getattr(self.observer, "planar", None)
-        if planar is not None and planar.torque_faults:
-            out["torque_faults"] = planar.torque_faults
-        if planar is not None and planar.gnss_faults:
-            out["gnss_velocity_faults"] = planar.gnss_faults
+        if planar is not None and planar.torque_check.episodes:
+            out["torque_faults"] = planar.torque_check.episodes
+        if planar is not None and planar.gnss_check.episodes:
+            out["gnss_velocity_faults"] = planar.gnss_check.episodes
         return out
 
     def _alignment_check(self) -> None:

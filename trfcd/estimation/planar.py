@@ -194,6 +194,31 @@ GNSS_CLEAR_S = 1.0
 P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
 
 
+class SignalCheck:
+    """A failed-signal latch: failed once a residual is over its limit, sound again once it has stayed under half
+    the limit for clear_s. `episodes` counts the failures since start."""
+
+    def __init__(self, clear_s: float) -> None:
+        self.clear_s = float(clear_s)
+        self.failed = False
+        self.episodes = 0
+        self._clear_s = 0.0
+
+    def update(self, off: float, limit: float, dt: float) -> None:
+        """One cycle of dt seconds with the residual's size `off` and the limit, in the residual's unit."""
+        if not self.failed:
+            if off > limit:
+                self.failed = True
+                self.episodes += 1
+                self._clear_s = 0.0
+        elif off < 0.5 * limit:
+            self._clear_s += dt
+            if self._clear_s >= self.clear_s:
+                self.failed = False
+        else:
+            self._clear_s = 0.0
+
+
 def dugoff_combined(
     tan_alpha: np.ndarray, kappa: np.ndarray, fz: np.ndarray, mu: float, c_alpha: np.ndarray, c_sigma: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -281,13 +306,9 @@ class PlanarEKF:
         self.wheel_rejected: list[int] = _NO_WHEELS  # wheels whose speed reading was rejected this cycle
         self.wheel_rejections = [0] * 4  # cycles each wheel's reading was rejected, since start
         self.torque_residual_n = 0.0  # the bus torques' x force less the accelerometer's, low-passed (N)
-        self.torque_failed = False  # the torques disagree with the accelerometer: ignored (_check_torques)
-        self.torque_faults = 0  # episodes, since start
-        self._torque_clear_s = 0.0
+        self.torque_check = SignalCheck(TORQUE_CLEAR_S)  # failed: the torques are ignored (_check_torques)
         self.gnss_residual_m_s = 0.0  # the GNSS/INS u less the wheels', low-passed (m/s)
-        self.gnss_failed = False  # the GNSS/INS velocity contradicts the wheels: ignored (_check_gnss)
-        self.gnss_faults = 0  # episodes, since start
-        self._gnss_clear_s = 0.0
+        self.gnss_check = SignalCheck(GNSS_CLEAR_S)  # failed: the GNSS/INS velocity is ignored (_check_gnss)
         drive = vehicle.drivetrain.driven
         self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
         self._driven_idx = [i for i in range(4) if self._driven_l[i]]
@@ -406,7 +427,7 @@ class PlanarEKF:
         of a hub moving faster than WHEEL_CHECK_MIN_M_S (ABS and TCS hold slip near 0.2). A sensor failing to 0 or to
         a wrong value is both; a wheel that really locks or spins up does so over cycles. The jump is taken from the
         last spin, not from the predicted one, so that a wrong torque (which drives the prediction) is not read as a
-        failed wheel-speed sensor: the torque check is its own (torque_failed)."""
+        failed wheel-speed sensor: the torque check is its own (torque_check)."""
         x = self.x
         u, v, r = float(x[0]), float(x[1]), float(x[2])
         om = omega.tolist()
@@ -425,25 +446,14 @@ class PlanarEKF:
         return out
 
     def _check_torques(self, torque: list[float], rw: float, dt: float) -> None:
-        """Whether the bus torques are failed (torque_failed): their x force, low-passed, off the accelerometer's by
+        """Whether the bus torques are failed (torque_check): their x force, low-passed, off the accelerometer's by
         more than TORQUE_CHECK_N + TORQUE_CHECK_REL of the force they claim (sum |T| / R); sound again once under half
         that for TORQUE_CLEAR_S. While failed the torques are ignored, as while their message is stale."""
         limit = TORQUE_CHECK_N + TORQUE_CHECK_REL * sum(abs(t) for t in torque) / rw
-        off = abs(self.torque_residual_n)
-        if not self.torque_failed:
-            if off > limit:
-                self.torque_failed = True
-                self.torque_faults += 1
-                self._torque_clear_s = 0.0
-        elif off < 0.5 * limit:
-            self._torque_clear_s += dt
-            if self._torque_clear_s >= TORQUE_CLEAR_S:
-                self.torque_failed = False
-        else:
-            self._torque_clear_s = 0.0
+        self.torque_check.update(abs(self.torque_residual_n), limit, dt)
 
     def _check_gnss(self, u_gnss, omega, cosd, sind, torque, skip: list[int], dt: float) -> None:
-        """Whether the GNSS/INS velocity is failed (gnss_failed): its u, low-passed, off the wheels' by more than
+        """Whether the GNSS/INS velocity is failed (gnss_check): its u, low-passed, off the wheels' by more than
         GNSS_CHECK_M_S + GNSS_CHECK_REL |u| + GNSS_CHECK_SIGMA of the wheels' sigma; sound again once under half that
         for GNSS_CLEAR_S.
         Each wheel's R omega gives u through its hub's kinematics, with the sigma of `_wheel_speed_row` (wide for a
@@ -474,18 +484,7 @@ class PlanarEKF:
         d = u_gnss - zw / sw
         self.gnss_residual_m_s += (1.0 - math.exp(-dt / GNSS_CHECK_TAU_S)) * (d - self.gnss_residual_m_s)
         limit = GNSS_CHECK_M_S + GNSS_CHECK_REL * abs(u_gnss) + GNSS_CHECK_SIGMA / math.sqrt(sw)
-        off = abs(self.gnss_residual_m_s)
-        if not self.gnss_failed:
-            if off > limit:
-                self.gnss_failed = True
-                self.gnss_faults += 1
-                self._gnss_clear_s = 0.0
-        elif off < 0.5 * limit:
-            self._gnss_clear_s += dt
-            if self._gnss_clear_s >= GNSS_CLEAR_S:
-                self.gnss_failed = False
-        else:
-            self._gnss_clear_s = 0.0
+        self.gnss_check.update(abs(self.gnss_residual_m_s), limit, dt)
 
     def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
         """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
@@ -568,9 +567,9 @@ class PlanarEKF:
             self.initialise(vel, gyro, omega, delta, torque, fz, stale)
             return
         gnss_on_bus = not stale & _VELOCITY_BIT
-        if self.gnss_failed:  # the GNSS/INS velocity contradicts the wheels: as while it is out (_check_gnss)
+        if self.gnss_check.failed:  # the GNSS/INS velocity contradicts the wheels: as while it is out (_check_gnss)
             stale |= _VELOCITY_BIT
-        torque_stale = bool(stale & _TORQUE_BIT) or self.torque_failed
+        torque_stale = bool(stale & _TORQUE_BIT) or self.torque_check.failed
         if abs(dt - self._dt) > DT_TOL_S or torque_stale != self._torque_stale:  # dt jitters in the last bits
             self._torque_stale = torque_stale
             self._set_dt(dt)
