@@ -57,6 +57,17 @@ CASES: dict[str, tuple[str, str, Callable]] = {
         _wheel(0, lambda w: 400.0, 97),
     ),
     "wheel_high_sine": ("sine_steer", "fl's wheel speed reads 10 % high", _wheel(0, lambda w: 1.1 * w)),
+    # from the start, then 70 s of straight running: the radius is read, the reading 10 % high is a wheel 10 % small
+    "wheel_high_tunnel_sine": (
+        str(SCENARIOS / "tunnel_sine.toml"),
+        "fl's wheel speed reads 10 % high from the start",
+        _wheel(0, lambda w: 1.1 * w),
+    ),
+    "wheel_high_tunnel_turn": (
+        str(SCENARIOS / "tunnel_turn.toml"),
+        "fl's wheel speed reads 10 % high from the start",
+        _wheel(0, lambda w: 1.1 * w),
+    ),
     "torque_phantom_sine": ("sine_steer", "fl (undriven) reads 500 N m", _torque(0, 500.0)),
     "torque_high_sine": ("sine_steer", "rl reads 1000 N m", _torque(2, 1000.0)),
     "torque_zero_sine": ("sine_steer", "rl reads 0", _torque(2, 0.0)),
@@ -69,6 +80,8 @@ CASES: dict[str, tuple[str, str, Callable]] = {
     "gnss_frozen_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS frozen", _gnss(True)),
     "gnss_zero_sine": ("sine_steer", "the GNSS/INS reads 0", _gnss(False)),
 }
+
+FROM_START = {"wheel_high_tunnel_sine", "wheel_high_tunnel_turn"}  # these fail from 0 s whatever --from-s
 
 
 def _run(job: tuple[str, float]) -> dict:
@@ -84,7 +97,7 @@ def _run(job: tuple[str, float]) -> dict:
     scenario, _, fail = CASES[name]
     res = simulate(load_scenario(Path(scenario) if scenario.endswith(".toml") else scenario))
     smp = samples(res)[: usable_cycles(res.truth)]
-    k0 = round(from_s / 0.01)
+    k0 = 0 if name in FROM_START else round(from_s / 0.01)
     mu_true = np.asarray(res.truth["mu"], dtype=float)[: len(smp)]
     fy_true = np.asarray(res.truth["fy"], dtype=float)[: len(smp)]
     out: dict = {"name": name}
@@ -107,7 +120,9 @@ def _run(job: tuple[str, float]) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default="", help="comma-separated case names (default: all): " + ", ".join(CASES))
-    ap.add_argument("--from-s", type=float, default=5.0, help="the signal fails from this time on, s")
+    ap.add_argument(
+        "--from-s", type=float, default=5.0, help="the signal fails from this time on, s (0: from the start)"
+    )
     args = ap.parse_args(argv)
     names = [n for n in args.only.split(",") if n] or list(CASES)
     unknown = [n for n in names if n not in CASES]
