@@ -317,3 +317,28 @@ def test_replay_prints_the_straight_running_checks_it_has(tmp_path, capsys):
         said = [x for x in capsys.readouterr().out.splitlines() if x.startswith("straight running 60 s")]
         # with the GNSS/INS: the unit's yaw, the steer offsets and the rolling radii; without it the offsets alone
         assert len(said) == len(lines) and all(w in x for w, x in zip(lines, said)), said
+
+
+def test_replay_prints_the_failed_signals_it_caught(tmp_path, capsys):
+    import dataclasses
+
+    import can
+    import numpy as np
+
+    from sim_bridge.frames import iter_frames
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    res = simulate(dataclasses.replace(load_scenario("sine_steer"), duration_s=10.0))
+    sig = dict(res.signals)
+    sig["omega_fl"] = np.where(np.arange(len(sig["omega_fl"])) >= 500, 0.0, sig["omega_fl"])  # fl's sensor: 0
+    sig["u"] = np.where(np.arange(len(sig["u"])) >= 700, 0.0, sig["u"])  # and the GNSS/INS u from 7 s on
+    log = tmp_path / "failed.log"
+    with can.Logger(str(log)) as out:
+        for m in iter_frames(dataclasses.replace(res, signals=sig)):
+            out.on_message_received(m)
+    assert trfcd_main(["replay", str(log)]) == 0
+    said = capsys.readouterr().out
+    assert "wheel speeds rejected as no wheel's (episodes): fl 1 / fr 0 / rl 0 / rr 0" in said
+    assert "GNSS/INS velocity ignored as contradicting the wheel speeds (episodes): 1" in said
+    assert "bad frames: none; stale cycles 0" in said  # in range and on time: nothing the bus layer can see

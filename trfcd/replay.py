@@ -490,9 +490,9 @@ def run(args: argparse.Namespace) -> int:
             + ": check the wheel-speed sensors"
         )
     if "gnss_velocity_faults" in rep:
-        _out(f"GNSS/INS velocity ignored as contradicting the wheel speeds: {rep['gnss_velocity_faults']} episodes")
+        _out(f"GNSS/INS velocity ignored as contradicting the wheel speeds (episodes): {rep['gnss_velocity_faults']}")
     if "torque_faults" in rep:
-        _out(f"wheel torques ignored as contradicting the accelerometer: {rep['torque_faults']} episodes")
+        _out(f"wheel torques ignored as contradicting the accelerometer (episodes): {rep['torque_faults']}")
     if args.out:
         _out(f"estimates: {args.out}")
     if args.log_out:
