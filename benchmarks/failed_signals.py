@@ -6,9 +6,10 @@
 Each case drives one scenario with every sensor sound, and again with one signal failed from --from-s on: a wheel
 speed reading 0, spiking, or 10 % high; a torque reading a wrong value; the GNSS/INS velocity frozen or reading 0.
 The values are in the DBC's range and on time, so nothing is stale: the observer's checks (trfcd/estimation/planar.py,
-`_implausible_wheels`, `_check_torques`, `_check_gnss`) must find them. It prints the front RMS of the published mu
-(from each wheel's first active cycle, up to a spin-out) for both runs, the worst wheel's Fy RMS error from a second
-after the failure, and the episodes each check counted. docs/evaluation.md, "Shipped at stop 29", has the tables.
+`_implausible_wheels`, `_check_torques`, `_check_gnss`) must find them. A suspension sensor failing so is not
+checked; its cases show what that costs. It prints the front RMS of the published mu
+(from each wheel's first active cycle, up to a spin-out) for both runs, the worst wheel's Fy and Fz RMS errors from a
+second after the failure, and the episodes each check counted. docs/evaluation.md, "Shipped at stop 29", has the tables.
 """
 
 from __future__ import annotations
@@ -36,6 +37,14 @@ def _torque(i: int, n_m: float) -> Callable:
     def fail(s, k: int, first) -> None:
         s.torque = s.torque.copy()
         s.torque[i] = n_m
+
+    return fail
+
+
+def _hz(i: int, value: Callable[[float, float], float]) -> Callable:
+    def fail(s, k: int, first) -> None:
+        s.hz = s.hz.copy()
+        s.hz[i] = value(float(s.hz[i]), float(first.hz[i]))
 
     return fail
 
@@ -79,6 +88,15 @@ CASES: dict[str, tuple[str, str, Callable]] = {
     "gnss_zero_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS reads 0", _gnss(False)),
     "gnss_frozen_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS frozen", _gnss(True)),
     "gnss_zero_sine": ("sine_steer", "the GNSS/INS reads 0", _gnss(False)),
+    # not checked (docs/evaluation.md, "a suspension sensor failing on time"): what such a fault costs
+    "suspension_zero_sine": ("sine_steer", "fl's deflection reads 0 (not checked)", _hz(0, lambda h, h0: 0.0)),
+    "suspension_frozen_sine": ("sine_steer", "fl's deflection frozen (not checked)", _hz(0, lambda h, h0: h0)),
+    "suspension_off_sine": ("sine_steer", "fl's deflection 20 mm off (not checked)", _hz(0, lambda h, h0: h + 0.02)),
+    "suspension_zero_case1": (
+        "constant_steer_case1",
+        "fl's deflection reads 0 (not checked)",
+        _hz(0, lambda h, h0: 0.0),
+    ),
 }
 
 FROM_START = {"wheel_high_tunnel_sine", "wheel_high_tunnel_turn"}  # these fail from 0 s whatever --from-s
@@ -100,6 +118,7 @@ def _run(job: tuple[str, float]) -> dict:
     k0 = 0 if name in FROM_START else round(from_s / 0.01)
     mu_true = np.asarray(res.truth["mu"], dtype=float)[: len(smp)]
     fy_true = np.asarray(res.truth["fy"], dtype=float)[: len(smp)]
+    fz_true = np.asarray(res.truth["fz"], dtype=float)[: len(smp)]
     out: dict = {"name": name}
     for label in ("sound", "failed"):
         run = []
@@ -112,7 +131,8 @@ def _run(job: tuple[str, float]) -> dict:
         rec = est.run(run)
         r = rms_from_first_active(rec["mu"], mu_true, rec["status"])
         fy_err = np.sqrt(np.mean((rec["fy"][k0 + 100 :] - fy_true[k0 + 100 :]) ** 2, axis=0))
-        out[label] = (float(np.mean(r[:2])), float(fy_err.max()))
+        fz_err = np.sqrt(np.mean((rec["fz"][k0 + 100 :] - fz_true[k0 + 100 :]) ** 2, axis=0))
+        out[label] = (float(np.mean(r[:2])), float(fy_err.max()), float(fz_err.max()))
         out[label + "_report"] = est.sensor_report()
     return out
 
@@ -130,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown case(s): {', '.join(unknown)}")
     with ProcessPoolExecutor(2) as ex:  # this machine's two cores; each job builds its own estimators
         results = list(ex.map(_run, [(n, args.from_s) for n in names]))
-    print(f"signals failed from {args.from_s:g} s on, frames on time; front RMS of the published mu, worst Fy RMS (N)")
+    print(
+        f"signals failed from {args.from_s:g} s on, frames on time; front RMS of the published mu, the worst wheel's "
+        "Fy and Fz RMS error (N)"
+    )
     print("| case | scenario | what fails | sound | failed | episodes counted |")
     print("|---|---|---|---|---|---|")
     for r in results:
@@ -140,8 +163,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{k} {rep[k]}" for k in ("wheel_speed_faults", "torque_faults", "gnss_velocity_faults") if k in rep
         )
         print(
-            f"| {r['name']} | {Path(scenario).stem} | {what} | {r['sound'][0]:.3f}, {r['sound'][1]:.0f} N "
-            f"| {r['failed'][0]:.3f}, {r['failed'][1]:.0f} N | {counted or 'none'} |"
+            f"| {r['name']} | {Path(scenario).stem} | {what} | {r['sound'][0]:.3f}, {r['sound'][1]:.0f} / "
+            f"{r['sound'][2]:.0f} N | {r['failed'][0]:.3f}, {r['failed'][1]:.0f} / {r['failed'][2]:.0f} N "
+            f"| {counted or 'none'} |"
         )
     return 0
 
