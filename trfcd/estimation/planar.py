@@ -78,7 +78,8 @@ on the accelerometer and the Fy prior. On the simulator (benchmarks/velocity_acc
 Without the wheel speeds (their input stale), each spin state is held to its hub's speed along the wheel and the
 slip its Fx asks for, Fx / C_sigma (`_rolling_omega`, a pseudo-measurement), and starts there. Left to its own
 dynamics the spin drifts, and at first it read 0 (the zeros of a message never received): a locked wheel, whose
-combined slip empties the Dugoff prior's Fy. That read 0.305 of mu RMS on the 12 evaluation scenarios (published); now 0.0754.
+combined slip empties the Dugoff prior's Fy. That read 0.305 of mu RMS on the 12 evaluation scenarios (published);
+now 0.0754.
 
 Failed signals whose frames stay on time: a wheel-speed reading no wheel can give (a jump of over 10 rad/s from the
 last spin, or a slip over 0.5; `_implausible_wheels`) makes that spin follow its hub instead, and torques whose x
@@ -170,8 +171,8 @@ WHEEL_SLIP_MAX = 0.5
 WHEEL_CHECK_MIN_M_S = 3.0
 _NO_WHEELS: list[int] = []
 # The torque check (_check_torques): the bus torques' x force against m f_x, low-passed over TORQUE_CHECK_TAU_S. On
-# the simulator the two agree within 63 N over every kept scenario, braking and accelerating too (115 N on other cars). A real car's rolling
-# resistance, drag and accelerometer bias (~200 N between them) set the floor; its torque signals (brakes: from
+# the simulator the two agree within 63 N over every kept scenario, braking and accelerating too (115 N on other
+# cars). A real car's rolling resistance, drag and accelerometer bias (~200 N between them) set the floor; its torque signals (brakes: from
 # the pressure, 10-20 %) and a mass unweighed without the suspension (a payload of 30 % shows as 30 % of the force
 # that accelerates or brakes the car) set the share. A wheel reading 1000 N m too much is 3100 N off, a phantom
 # 500 N m on an undriven wheel 1700 N; a driven wheel's torque read as 0 at cruise, 150-220 N, is within the margin
@@ -456,13 +457,12 @@ class PlanarEKF:
         """Whether the GNSS/INS velocity is failed (gnss_check): its u, low-passed, off the wheels' by more than
         GNSS_CHECK_M_S + GNSS_CHECK_REL |u| + GNSS_CHECK_SIGMA of the wheels' sigma; sound again once under half that
         for GNSS_CLEAR_S.
-        Each wheel's R omega gives u through its hub's kinematics, with the sigma of `_wheel_speed_row` (wide for a
-        driven or braked wheel) widened by its excess over 3 sigma from the wheels' median, so that the wheels judge
+        Each wheel's R omega gives u through its hub's kinematics, with `_wheel_speed_sigma` (wide for a driven or braked
+        wheel) widened by its excess over 3 sigma from the wheels' median, so that the wheels judge
         the GNSS/INS among themselves; `skip` are the wheels whose readings were rejected."""
         x = self.x
         u, v, r = float(x[0]), float(x[1]), float(x[2])
         au = abs(u)
-        cs = self.c_sigma
         om = omega.tolist()
         us, sigs = [], []
         for i in range(4):
@@ -471,7 +471,7 @@ class PlanarEKF:
                 continue
             rr = self.rolling_radius_m[i]
             us.append((rr * om[i] - (v + self._xw_l[i] * r) * sind[i]) / c + self._yw_l[i] * r)
-            sigs.append((SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rr * cs)) / c)
+            sigs.append(self._wheel_speed_sigma(i, au, torque[i]) / c)
         if len(us) < 2:
             return
         mid = sorted(us)[len(us) // 2]
@@ -494,14 +494,21 @@ class PlanarEKF:
         self.rolling_radius_m = [self.rw * (1.0 if scales is None else float(k)) for k in (scales or [1.0] * 4)]
         self._rr = np.array(self.rolling_radius_m)
 
+    def _wheel_speed_sigma(self, i: int, abs_u: float, torque_n_m: float) -> float:
+        """Sigma (m/s) of wheel i's R omega as its hub's speed: SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL |u| + twice
+        the slip its torque asks for, 2 |T| |u| / (R C_sigma) (the outage's wheel-speed row and the GNSS/INS check)."""
+        return (
+            SIGMA_WHEEL_SPEED_M_S
+            + SPEED_SLIP_REL * abs_u
+            + 2.0 * abs(torque_n_m) * abs_u / (self.rolling_radius_m[i] * self.c_sigma)
+        )
+
     def _wheel_speed_row(self, H, R, z, hx, omega, cosd, sind, torque, x) -> None:
         """Row 0 without the GNSS/INS velocity: the wheels' R omega_i, each a measurement of its hub's speed along
         the wheel, (u - y_i r) cos(delta_i) + (v + x_i r) sin(delta_i), up to its slip; pooled by inverse variance
-        (sigma_i = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL |u| + 2 |T_i| |u| / (R C_sigma), plus its innovation's
-        excess over 3 sigma_i: a braked or driven wheel slips, a free-rolling one barely, and one far from where the
+        (sigma_i from `_wheel_speed_sigma`, plus its innovation's excess over 3 sigma_i: a braked or driven wheel slips, a free-rolling one barely, and one far from where the
         state puts it is suspect)."""
         u, v, r = float(x[0]), float(x[1]), float(x[2])
-        cs = self.c_sigma
         au = abs(u)
         om = omega.tolist()
         sw = zw = hw = du = dv = dr = 0.0
@@ -512,7 +519,7 @@ class PlanarEKF:
             hi = (u - yi * r) * c + (v + xi * r) * s
             # an innovation beyond 3 sigma widens a wheel's sigma by its excess: a locked wheel, or a failed sensor
             # reading 0, then counts for little against the others (tests/test_forces.py: u 0.19 m/s RMS off, not 6.4)
-            sig = SIGMA_WHEEL_SPEED_M_S + SPEED_SLIP_REL * au + 2.0 * abs(torque[i]) * au / (rw * cs)
+            sig = self._wheel_speed_sigma(i, au, torque[i])
             sig += max(0.0, abs(zi - hi) - 3.0 * sig)
             w = 1.0 / (sig * sig)
             sw += w
@@ -776,7 +783,8 @@ class PlanarEKF:
         if gnss_on_bus and not stale & _WHEEL_SPEED_BIT:
             self._check_gnss(float(vel[0]), omega, cosd, sind, t_l, rejected or _NO_WHEELS, dt)
         if stale & (_WHEEL_SPEED_BIT | _VELOCITY_BIT):
-            R = R.copy()
+            if R is self.R:
+                R = R.copy()
             if stale & _WHEEL_SPEED_BIT:  # a held wheel speed carries no information: the spins follow the hubs
                 z[3:7] = self._rolling_omega(x[U], x[V], x[R_], np.array(cosd), np.array(sind), x[FX])
                 R[self._diag_omega, self._diag_omega] = SIGMA_ROLLING_OMEGA_RAD_S**2
