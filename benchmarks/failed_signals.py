@@ -49,6 +49,16 @@ def _hz(i: int, value: Callable[[float, float], float]) -> Callable:
     return fail
 
 
+def _steer(wheels: tuple[int, ...], value: Callable[[float, float], float], every: int = 1) -> Callable:
+    def fail(s, k: int, first) -> None:
+        if k % every == 0:
+            s.delta = s.delta.copy()
+            for i in wheels:
+                s.delta[i] = value(float(s.delta[i]), float(first.delta[i]))
+
+    return fail
+
+
 def _gnss(frozen: bool) -> Callable:
     def fail(s, k: int, first) -> None:
         s.velocity = first.velocity.copy() if frozen else np.zeros(3)
@@ -88,6 +98,23 @@ CASES: dict[str, tuple[str, str, Callable]] = {
     "gnss_zero_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS reads 0", _gnss(False)),
     "gnss_frozen_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS frozen", _gnss(True)),
     "gnss_zero_sine": ("sine_steer", "the GNSS/INS reads 0", _gnss(False)),
+    "steer_zero_sine": ("sine_steer", "both front angles read 0", _steer((0, 1), lambda d, d0: 0.0)),
+    "steer_zero_case1": ("constant_steer_case1", "both front angles read 0", _steer((0, 1), lambda d, d0: 0.0)),
+    "steer_frozen_sine": ("sine_steer", "both front angles frozen", _steer((0, 1), lambda d, d0: d0)),
+    "steer_frozen_ramp": ("ramp_steer", "both front angles frozen", _steer((0, 1), lambda d, d0: d0)),
+    "steer_fl_zero_sine": ("sine_steer", "fl's angle reads 0", _steer((0,), lambda d, d0: 0.0)),
+    "steer_fl_zero_case1": ("constant_steer_case1", "fl's angle reads 0", _steer((0,), lambda d, d0: 0.0)),
+    "steer_fl_half_case1": ("constant_steer_case1", "fl's angle reads half", _steer((0,), lambda d, d0: 0.5 * d)),
+    "steer_spikes_sine": (
+        "sine_steer",
+        "fl's angle reads 0.5 rad every 97th cycle",
+        _steer((0,), lambda d, d0: 0.5, 97),
+    ),
+    "steer_zero_brake": (
+        str(SCENARIOS / "brake_turn.toml"),
+        "both front angles read 0",
+        _steer((0, 1), lambda d, d0: 0.0),
+    ),
     # not checked (docs/evaluation.md, "a suspension sensor failing on time"): what such a fault costs
     "suspension_zero_sine": ("sine_steer", "fl's deflection reads 0 (not checked)", _hz(0, lambda h, h0: 0.0)),
     "suspension_frozen_sine": ("sine_steer", "fl's deflection frozen (not checked)", _hz(0, lambda h, h0: h0)),
@@ -100,6 +127,9 @@ CASES: dict[str, tuple[str, str, Callable]] = {
 }
 
 FROM_START = {"wheel_high_tunnel_sine", "wheel_high_tunnel_turn"}  # these fail from 0 s whatever --from-s
+# these fail from their own time whatever --from-s: a frozen angle frozen where it is not 0 (the sine's peak, 5.5 s;
+# the ramp's -6 deg, past its excitation at 12 s)
+FROM_S = {"steer_frozen_sine": 5.5, "steer_frozen_ramp": 16.7}
 
 
 def _run(job: tuple[str, float]) -> dict:
@@ -107,6 +137,7 @@ def _run(job: tuple[str, float]) -> dict:
     from sim_bridge.scenario import load_scenario
     from sim_bridge.simulate import simulate
     from trfcd.estimation.pipeline import Estimator
+    from trfcd.estimation.types import Status
     from trfcd.evaluate import rms_from_first_active
     from trfcd.params import load_vehicle
     from trfcd.training.dataset import usable_cycles
@@ -115,7 +146,7 @@ def _run(job: tuple[str, float]) -> dict:
     scenario, _, fail = CASES[name]
     res = simulate(load_scenario(Path(scenario) if scenario.endswith(".toml") else scenario))
     smp = samples(res)[: usable_cycles(res.truth)]
-    k0 = 0 if name in FROM_START else round(from_s / 0.01)
+    k0 = 0 if name in FROM_START else round(FROM_S.get(name, from_s) / 0.01)
     mu_true = np.asarray(res.truth["mu"], dtype=float)[: len(smp)]
     fy_true = np.asarray(res.truth["fy"], dtype=float)[: len(smp)]
     fz_true = np.asarray(res.truth["fz"], dtype=float)[: len(smp)]
@@ -132,8 +163,10 @@ def _run(job: tuple[str, float]) -> dict:
         r = rms_from_first_active(rec["mu"], mu_true, rec["status"])
         fy_err = np.sqrt(np.mean((rec["fy"][k0 + 100 :] - fy_true[k0 + 100 :]) ** 2, axis=0))
         fz_err = np.sqrt(np.mean((rec["fz"][k0 + 100 :] - fz_true[k0 + 100 :]) ** 2, axis=0))
-        out[label] = (float(np.mean(r[:2])), float(fy_err.max()), float(fz_err.max()))
+        front = [x for x in r[:2] if x is not None]  # None: never active
+        out[label] = (float(np.mean(front)) if front else float("nan"), float(fy_err.max()), float(fz_err.max()))
         out[label + "_report"] = est.sensor_report()
+        out[label + "_held"] = float(np.mean(rec["status"][k0:, :2] == int(Status.STALE_INPUT)))
     return out
 
 
@@ -154,18 +187,26 @@ def main(argv: list[str] | None = None) -> int:
         f"signals failed from {args.from_s:g} s on, frames on time; front RMS of the published mu, the worst wheel's "
         "Fy and Fz RMS error (N)"
     )
-    print("| case | scenario | what fails | sound | failed | episodes counted |")
-    print("|---|---|---|---|---|---|")
+    print("| case | scenario | what fails | sound | failed | fronts held after the failure | episodes counted |")
+    print("|---|---|---|---|---|---|---|")
     for r in results:
         scenario, what, _ = CASES[r["name"]]
         rep = r["failed_report"]
         counted = ", ".join(
-            f"{k} {rep[k]}" for k in ("wheel_speed_faults", "torque_faults", "gnss_velocity_faults") if k in rep
+            f"{k} {rep[k]}"
+            for k in (
+                "wheel_speed_faults",
+                "torque_faults",
+                "gnss_velocity_faults",
+                "steering_faults",
+                "steering_jumps",
+            )
+            if k in rep
         )
         print(
             f"| {r['name']} | {Path(scenario).stem} | {what} | {r['sound'][0]:.3f}, {r['sound'][1]:.0f} / "
             f"{r['sound'][2]:.0f} N | {r['failed'][0]:.3f}, {r['failed'][1]:.0f} / {r['failed'][2]:.0f} N "
-            f"| {counted or 'none'} |"
+            f"| {100 * r['failed_held']:.0f} % | {counted or 'none'} |"
         )
     return 0
 

@@ -35,7 +35,8 @@ import math
 
 import numpy as np
 
-from trfcd.estimation.planar import FX, FY, PlanarEKF, SignalCheck
+from trfcd.estimation.planar import BY, FX, FY, PlanarEKF, SignalCheck
+from trfcd.estimation.steering import JUMP_RAD, SteeringCheck
 from trfcd.estimation.types import WHEELS, Input, Sample
 from trfcd.estimation.vertical import VerticalEKF
 from trfcd.params import VehicleParams
@@ -50,6 +51,7 @@ _SUSPENSION_BIT = int(Input.SUSPENSION)
 _VELOCITY_BIT = int(Input.GNSS_VELOCITY)
 _WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
 _TORQUE_BIT = int(Input.TORQUE)
+_STEERING_BIT = int(Input.STEERING)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
 CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 
@@ -136,8 +138,18 @@ class ForceObserver:
         # wheels whose speed reading the planar filter rejects as no wheel's (PlanarEKF._implausible_wheels)
         self.wheel_speed_failed = [False] * 4
         self.wheel_speed_faults = [0] * 4  # episodes of rejected readings per wheel, since start
-        # Input bits the observer holds failed this cycle: WHEEL_SPEED, TORQUE and GNSS_VELOCITY (PlanarEKF's checks)
+        # the front road-wheel angles' checks (trfcd.estimation.steering); delta_used: the angles this cycle used
+        self.steering = SteeringCheck(vehicle)
+        self.delta_used = np.zeros(4)
+        self.steering_faults = 0  # episodes of rejected front angles, since start
+        # Input bits the observer holds failed this cycle: WHEEL_SPEED, TORQUE and GNSS_VELOCITY (PlanarEKF's checks),
+        # STEERING (the steering check)
         self.failed_inputs = 0
+
+    @property
+    def steering_held(self) -> bool:
+        """Both front angles rejected: the estimate must hold (a required input failed)."""
+        return self.steering.held
 
     def _track_wheel_speeds(self, rejected: list[int], omega: np.ndarray) -> None:
         """Count and log (each wheel's first episode and its end) the wheel-speed readings the planar filter
@@ -176,10 +188,68 @@ class ForceObserver:
             else:
                 log.info("%s", sound)
 
+    def _check_steering(
+        self,
+        sample: Sample,
+        raw: list[float],
+        delta: np.ndarray,
+        u: float,
+        v: float | None,
+        phi: float,
+        dt_s: float,
+    ) -> None:
+        """One cycle of the front angles' checks (SteeringCheck.update) on the bus's angles (`raw`, screened for
+        spikes; `delta` the angles the filters used), with the body's lateral
+        acceleration (gravity and the planar filter's specific-force offset removed) and the planar filter's Fx; count
+        and log (the first episode and its end) a rejection; failed_inputs carries STEERING while one lasts."""
+        pf, sc = self.planar, self.steering
+        x = pf.x
+        ay = (float(sample.accel[1]) - float(x[BY]) + pf.g * math.sin(phi)) / math.cos(phi)
+        fx = x[FX].tolist()
+        fy = x[FY].tolist()
+        d = delta.tolist()
+        yl = pf._yw_l
+        mx = 0.0
+        for i in range(4):
+            mx += yl[i] * (fx[i] * math.cos(d[i]) - fy[i] * math.sin(d[i]))
+        fx_sin = fx[0] * math.sin(d[0]) + fx[1] * math.sin(d[1])
+        before = sc.rejected
+        sc.update(
+            float(raw[0]), float(raw[1]), u, v, float(sample.gyro[2]), ay, mx, fx_sin, pf.m, pf.izz, self.cg_a_m, dt_s
+        )
+        now = sc.rejected
+        if now == before:
+            return
+        self.failed_inputs = (self.failed_inputs & ~_STEERING_BIT) | (_STEERING_BIT if now[0] or now[1] else 0)
+        if (before[0] or before[1]) == (now[0] or now[1]):
+            return  # from one wheel to both, or back: the same episode
+        if now[0] or now[1]:
+            self.steering_faults += 1
+        if self.steering_faults != 1:
+            return
+        if now[0] or now[1]:
+            which = "fl and fr" if sc.held else WHEELS[0 if now[0] else 1]
+            log.warning(
+                "front road-wheel angle %s rejected: they read %.2f / %.2f deg, the pair %.2f deg off its geometry, "
+                "and each wheel's slip %.2f / %.2f deg short of what the front axle's force needs; %s",
+                which,
+                math.degrees(float(raw[0])),
+                math.degrees(float(raw[1])),
+                math.degrees(sc.pair_off_rad),
+                math.degrees(sc.violation_rad[0]),
+                math.degrees(sc.violation_rad[1]),
+                "the estimate holds while they do (a required input)"
+                if sc.held
+                else "its partner's angle stands in for it",
+            )
+        else:
+            log.info("front road-wheel angles plausible again")
+
     def reset(self) -> None:
         """Forget the state; the next step initialises from its measurements."""
         self.vertical.reset()
         self.planar.reset()
+        self.steering.reset()
         self.mass_kg = self.vertical.m_nominal
         self.cg_a_m = self.vertical.a
         self.planar.set_mass_scale(1.0)
@@ -262,7 +332,28 @@ class ForceObserver:
         fz = vf.fz()
         if hz_valid:  # without the suspension the loads hold no payload: the last weighed car is kept
             self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)
-        pf.step(vel, gyro, acc, omega, delta, torque, fz, float(vf.x[8]), float(vf.x[9]), dt_s, sample.stale)
+        gnss_v = (
+            None if (int(sample.stale) | self.failed_inputs) & _VELOCITY_BIT or not pf.initialised else float(vel[1])
+        )
+        u_check = float(vel[0]) if gnss_v is not None else float(pf.x[0])
+        sc = self.steering
+        screened, spike = sc.screen(delta.tolist())
+        if spike:
+            delta = np.array(screened)
+            if sc.jumps == 1:
+                log.warning(
+                    "road-wheel angle jumped by over %.0f deg in a cycle (%s deg): no rack moves so fast; such a "
+                    "reading is held for a cycle and taken only if the next confirms it (further ones are counted)",
+                    math.degrees(JUMP_RAD),
+                    " / ".join(f"{math.degrees(d):.1f}" for d in sample.delta.tolist()),
+                )
+        if sc.rejected[0] or sc.rejected[1]:  # last cycle's verdict: the angles the partner or the motion give
+            delta = np.array(sc.angles(delta.tolist(), u_check, gnss_v, float(gyro[2]), self.cg_a_m))
+        self.delta_used = delta
+        phi, theta = float(vf.x[8]), float(vf.x[9])
+        pf.step(vel, gyro, acc, omega, delta, torque, fz, phi, theta, dt_s, sample.stale)
+        if pf.initialised:
+            self._check_steering(sample, screened, delta, u_check, gnss_v, phi, dt_s)
         if pf.wheel_rejected or self.failed_inputs & _WHEEL_SPEED_BIT:
             self._track_wheel_speeds(pf.wheel_rejected, omega)
         tc, gc = pf.torque_check, pf.gnss_check

@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections import deque
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
@@ -67,6 +68,11 @@ DEFAULT_TAPS = 50
 FZ_MIN_N = 100.0  # Fy/Fz uses at least this load (a lifted wheel must not blow the ratio up)
 MAX_GAP_S = 0.5  # a longer gap in bus time restarts the observer, the filter and the windows
 MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral excitation
+# When the steering check rejects both front angles the estimate holds what it published ROLLBACK_S before: the
+# angles failed before the check could tell (its low-pass, and a failure that starts on the side it cannot see),
+# and the windows of that second may have moved the fused mu. Snapshots every SNAPSHOT_CYCLES estimating cycles.
+ROLLBACK_S = 1.0
+SNAPSHOT_CYCLES = 10
 
 _REQUIRED = int(REQUIRED_INPUTS)
 _VELOCITY = int(VELOCITY_INPUTS)
@@ -244,6 +250,8 @@ class Estimator:
             e.reset()
         self.arbiter.reset()
         self.fusion.reset()
+        # (bus time, published mu, confidence, fusion x, fusion P) every SNAPSHOT_CYCLES pushes (_roll_back)
+        self._history: deque = deque(maxlen=int(2 * ROLLBACK_S / (SNAPSHOT_CYCLES * CYCLE_S)) + 1)
         self.alignment.reset()
         self._alignment_logged: set[str] = set()  # the checks already logged ("yaw", "steer", "radius")
         planar = getattr(self.observer, "planar", None)
@@ -262,9 +270,32 @@ class Estimator:
     def _reset_chain(self) -> None:
         """Restart the signal chain (observer, filter, windows) but keep what was estimated."""
         self.observer.reset()
-        self.lowpass.reset()
         if self.mounting is not None:
             self.mounting.reset()
+        self._restart_windows()
+
+    def _snapshot(self, t: float) -> None:
+        """Keep what the arbiter publishes and the fusion's state, for `_roll_back`."""
+        arb, fu = self.arbiter, self.fusion
+        self._history.append((t, arb.mu.copy(), arb.confidence.copy(), list(fu.x), list(fu.P)))
+
+    def _roll_back(self, t: float) -> None:
+        """Publish again, and fuse on from, the newest snapshot taken at bus time t or before (none: nothing)."""
+        older = [h for h in self._history if h[0] <= t]
+        if not older:
+            return
+        _, mu, conf, x, P = older[-1]
+        arb, fu = self.arbiter, self.fusion
+        arb.mu[:] = mu
+        arb.confidence[:] = conf
+        fu.x, fu.P = list(x), list(P)
+        self.mu_tdnn = np.array(x)
+        self._history.clear()
+
+    def _restart_windows(self) -> None:
+        """Restart the 5 Hz filter and the windows (not the observer) but keep what was estimated."""
+        self._steering_held = False
+        self.lowpass.reset()
         self._checker_due = None  # its windows are gone
         self.nls.cold_start()
         for e in self.extra_nls.values():
@@ -336,12 +367,24 @@ class Estimator:
             self._alignment_check()
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
+        held = getattr(self.observer, "steering_held", False)
+        if held or self._steering_held:
+            if held:  # both front angles rejected (trfcd.estimation.steering): a required input failed
+                if not self._steering_held:
+                    self._roll_back(t - ROLLBACK_S)
+                self._steering_held = True
+                self._last_forces = (fx, fy, fz)
+                arb.stale()
+                return self._estimate(t, sample.stale, fx, fy, fz)
+            # the angles are right again: the windows hold samples from before the failure and from its onset
+            self._steering_held = False
+            self._restart_windows()
         # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw
         # GNSS velocity: measured on the simulator, 10-30 % lower slip-angle RMS error (ramp, slalom, sine, case 1).
         u, v, r = forces.velocity.tolist()
         if not (forces.valid and math.isfinite(u + v + r)):
             u, v, r = float(sample.velocity[0]), float(sample.velocity[1]), float(sample.gyro[2])
-        alpha = self.slip.step(u, v, r, sample.delta)
+        alpha = self.slip.step(u, v, r, getattr(self.observer, "delta_used", sample.delta))
         x = self._x12
         x[0:4] = fy
         x[4:8] = fz
@@ -441,13 +484,16 @@ class Estimator:
         shifted = self._pushes == self._nls_pushes + 1
         self._nls_pushes = self._pushes
         self._checker_due = (p, af.copy(), excited, shifted, self._pushes)
+        if self._pushes % SNAPSHOT_CYCLES == 0:
+            self._snapshot(t)
         return self._estimate(t, sample.stale, fx, fy, fz, fyfz)
 
     def sensor_report(self) -> dict[str, object]:
         """The sensors' checks as a JSON-ready dict (the daemon's MQTT health `sensor_checks`): straight running's
         (StraightRunning.report) and, once a wheel-speed reading was rejected as no wheel's, the episodes per wheel
         (`wheel_speed_faults`, WHEELS order), and once the torques or the GNSS/INS velocity were rejected, their
-        episodes (`torque_faults`, `gnss_velocity_faults`)."""
+        episodes (`torque_faults`, `gnss_velocity_faults`), and once front road-wheel angles were rejected, their
+        episodes (`steering_faults`) and the cycles a jumping angle was held (`steering_jumps`)."""
         out = self.alignment.report()
         faults = getattr(self.observer, "wheel_speed_faults", None)
         if faults is not None and any(faults):
@@ -457,6 +503,12 @@ class Estimator:
             out["torque_faults"] = planar.torque_check.episodes
         if planar is not None and planar.gnss_check.episodes:
             out["gnss_velocity_faults"] = planar.gnss_check.episodes
+        steering = getattr(self.observer, "steering_faults", 0)
+        if steering:
+            out["steering_faults"] = steering
+        check = getattr(self.observer, "steering", None)
+        if check is not None and check.jumps:
+            out["steering_jumps"] = check.jumps
         return out
 
     def _alignment_check(self) -> None:
