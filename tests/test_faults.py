@@ -335,5 +335,9 @@ async def test_a_bus_silent_since_start_up_gets_the_status_frame_at_its_dbc_peri
     run = await run_live([], tail_s=1.25)
     status = [m for m in run.frames if m.arbitration_id == 0x310]
     decoded = [DB.decode_message(0x310, m.data, decode_choices=False) for m in status]
-    assert 7 <= len(status) <= 13  # 1.25 s: at 0.25 s, then about every 0.1 s (the stop sends one more)
+    # 1.25 s: about every 0.1 s (the stop sends one more). The first one seen depends on how long the daemon took to
+    # be ready, so the spacing is what is checked: every 0.25 s would give 5 or 6 frames 0.25 s apart
+    assert 7 <= len(status) <= 15
+    gaps = np.diff([m.timestamp for m in status[:-1]])
+    assert np.median(gaps) == pytest.approx(0.1, abs=0.02)
     assert all(d["input_faults"] == 0x7F for d in decoded[:-1])
