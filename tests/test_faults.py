@@ -143,6 +143,36 @@ async def test_a_gnss_velocity_reading_zero_on_time_is_rejected_and_degrades_the
     assert len(after) > 30 and not any(e.stale & bit for e in after)  # sound again: back in use
 
 
+async def test_steering_angles_reading_zero_on_time_hold_the_estimate_and_degrade_the_daemon(drive):
+    import dataclasses
+
+    t0 = drive.t[0]
+    failed = range(150, 250)  # both front angles read 0 for 1 s mid-turn, their frames on time
+    sig = {**drive.signals}
+    for name in ("delta_fl", "delta_fr"):
+        sig[name] = np.asarray(sig[name], dtype=float).copy()
+        sig[name][failed.start : failed.stop] = 0.0
+    run = await run_live(list(iter_frames(dataclasses.replace(drive, signals=sig))), speed=10.0, silent_timeout_s=2.0)
+    bit = int(Input.STEERING)
+    flagged = [k for k, e in enumerate(run.estimates) if e.stale & bit]
+    # caught within 0.1 s (the steady turn's front slip has the wrong sign at once); believed again once right for
+    # a second of turning
+    assert flagged and flagged[0] <= failed[0] + 10 and failed[-1] + 100 <= flagged[-1] <= failed[-1] + 150
+    held = [e for e in run.estimates[flagged[0] : flagged[-1] + 1]]
+    assert all((e.status == int(Status.STALE_INPUT)).all() for e in held)  # a required input: every wheel holds
+    assert len({float(e.mu[0]) for e in held}) == 1  # one value, the one published a second before
+    during = [
+        DB.decode_message(0x310, m.data, decode_choices=False)
+        for m in run.by_id(0x310)
+        if _k(m.timestamp, t0) in failed[15:]
+    ]
+    assert during and all(x["input_faults"] == bit and x["daemon_state"] == 2 for x in during)  # DEGRADED
+    assert run.daemon.health.sensor_checks()["steering_faults"] == 1
+    after = run.estimates[flagged[-1] + 1 : drive.n]
+    assert len(after) > 30 and not any(e.stale & bit for e in after)
+    assert all((e.status == int(Status.INIT)).all() for e in after[:45])  # estimating again, from fresh windows
+
+
 async def test_a_car_without_gnss_or_suspension_declared_absent_runs_clean(drive):
     from trfcd.config import Config, InputsConfig
 

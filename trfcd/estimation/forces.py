@@ -53,7 +53,9 @@ _WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
 _TORQUE_BIT = int(Input.TORQUE)
 _STEERING_BIT = int(Input.STEERING)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
-CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
+CG_RANGE = (0.3, 0.7)
+BY_TAU_S = 2.0  # the low-pass of b_y the steering check reads (a road's bank changes over seconds)
+RETRACT_S = 0.5  # a torque rejection this recent when the front angles are rejected is taken back (_check_steering)  # plausible rear-axle share of the weight (= a / L)
 
 
 def _nan4() -> np.ndarray:
@@ -142,6 +144,9 @@ class ForceObserver:
         self.steering = SteeringCheck(vehicle)
         self.delta_used = np.zeros(4)
         self.steering_faults = 0  # episodes of rejected front angles, since start
+        # the road's friction as last estimated (the estimator sets it): the stand-in angles' axle slip at the limit
+        self.mu_road = vehicle.estimator.ekf_mu
+        self._by_sound = 0.0  # the planar filter's b_y while the front angles were last sound (m/s^2)
         # Input bits the observer holds failed this cycle: WHEEL_SPEED, TORQUE and GNSS_VELOCITY (PlanarEKF's checks),
         # STEERING (the steering check)
         self.failed_inputs = 0
@@ -204,7 +209,12 @@ class ForceObserver:
         and log (the first episode and its end) a rejection; failed_inputs carries STEERING while one lasts."""
         pf, sc = self.planar, self.steering
         x = pf.x
-        ay = (float(sample.accel[1]) - float(x[BY]) + pf.g * math.sin(phi)) / math.cos(phi)
+        if not (sc.rejected[0] or sc.rejected[1]):
+            # the planar filter's offset b_y (a road's bank, the accelerometer's bias), low-passed over BY_TAU_S while
+            # the angles are sound: with a wrong angle its forces cannot explain the lateral specific force and b_y
+            # takes up the rest within cycles (2.3 m/s^2 in 0.1 s with both angles read as 0 in a turn)
+            self._by_sound += (1.0 - math.exp(-dt_s / BY_TAU_S)) * (float(x[BY]) - self._by_sound)
+        ay = (float(sample.accel[1]) - self._by_sound + pf.g * math.sin(phi)) / math.cos(phi)
         fx = x[FX].tolist()
         fy = x[FY].tolist()
         d = delta.tolist()
@@ -225,6 +235,15 @@ class ForceObserver:
             return  # from one wheel to both, or back: the same episode
         if now[0] or now[1]:
             self.steering_faults += 1
+            x[BY] = self._by_sound  # what the wrong angle put into it is not the road's
+            tc = pf.torque_check
+            if tc.failed and tc.failed_s < RETRACT_S:
+                # a wrong front angle breaks the x balance too (the front Fy's share, Fy sin delta), and the torque
+                # check's faster low-pass fires first: that rejection was the steering's
+                tc.retract()
+                pf.torque_residual_n = 0.0
+                self.failed_inputs &= ~_TORQUE_BIT
+                log.info("wheel torques believed again: their disagreement was the front angles'")
         if self.steering_faults != 1:
             return
         if now[0] or now[1]:
@@ -348,9 +367,12 @@ class ForceObserver:
                     " / ".join(f"{math.degrees(d):.1f}" for d in sample.delta.tolist()),
                 )
         if sc.rejected[0] or sc.rejected[1]:  # last cycle's verdict: the angles the partner or the motion give
-            delta = np.array(sc.angles(delta.tolist(), u_check, gnss_v, float(gyro[2]), self.cg_a_m))
+            delta = np.array(
+                sc.angles(delta.tolist(), u_check, gnss_v, float(gyro[2]), self.cg_a_m, fz.tolist(), self.mu_road)
+            )
         self.delta_used = delta
         phi, theta = float(vf.x[8]), float(vf.x[9])
+        pf.torque_check_paused = sc.held  # the torques' x force needs the front angles (the front Fy sin delta)
         pf.step(vel, gyro, acc, omega, delta, torque, fz, phi, theta, dt_s, sample.stale)
         if pf.initialised:
             self._check_steering(sample, screened, delta, u_check, gnss_v, phi, dt_s)

@@ -290,6 +290,8 @@ class Estimator:
         arb.confidence[:] = conf
         fu.x, fu.P = list(x), list(P)
         self.mu_tdnn = np.array(x)
+        if hasattr(self.observer, "mu_road"):
+            self.observer.mu_road = 0.5 * float(mu[0] + mu[1])
         self._history.clear()
 
     def _restart_windows(self) -> None:
@@ -480,6 +482,8 @@ class Estimator:
         fmax = np.abs(wfz).max(axis=1) if self._low_mu_check else None
         res = nls.residual_rms if self._low_mu_check else None
         arb.step(af, fzf, excited, self.mu_tdnn, in_domain, nls.mu, fresh, nls.mu_std, self._car_check(), fmax, res)
+        if hasattr(self.observer, "mu_road"):  # for the stand-in steering angles (trfcd.estimation.steering)
+            self.observer.mu_road = 0.5 * float(arb.mu[0] + arb.mu[1])
         # the NLS warm start needs to know whether the windows moved on by one sample since its last call
         shifted = self._pushes == self._nls_pushes + 1
         self._nls_pushes = self._pushes

@@ -203,7 +203,15 @@ class SignalCheck:
         self.clear_s = float(clear_s)
         self.failed = False
         self.episodes = 0
+        self.failed_s = 0.0  # how long the signal has been failed (s)
         self._clear_s = 0.0
+
+    def retract(self) -> None:
+        """Take the current failure back (another signal's explained it): sound, and not counted."""
+        if self.failed:
+            self.failed = False
+            self.episodes -= 1
+            self._clear_s = 0.0
 
     def update(self, off: float, limit: float, dt: float) -> None:
         """One cycle of dt seconds with the residual's size `off` and the limit, in the residual's unit."""
@@ -211,8 +219,11 @@ class SignalCheck:
             if off > limit:
                 self.failed = True
                 self.episodes += 1
+                self.failed_s = 0.0
                 self._clear_s = 0.0
-        elif off < 0.5 * limit:
+            return
+        self.failed_s += dt
+        if off < 0.5 * limit:
             self._clear_s += dt
             if self._clear_s >= self.clear_s:
                 self.failed = False
@@ -308,6 +319,7 @@ class PlanarEKF:
         self.wheel_rejections = [0] * 4  # cycles each wheel's reading was rejected, since start
         self.torque_residual_n = 0.0  # the bus torques' x force less the accelerometer's, low-passed (N)
         self.torque_check = SignalCheck(TORQUE_CLEAR_S)  # failed: the torques are ignored (_check_torques)
+        self.torque_check_paused = False  # set while the front angles are rejected: the check needs them
         self.gnss_residual_m_s = 0.0  # the GNSS/INS u less the wheels', low-passed (m/s)
         self.gnss_check = SignalCheck(GNSS_CLEAR_S)  # failed: the GNSS/INS velocity is ignored (_check_gnss)
         drive = vehicle.drivetrain.driven
@@ -709,7 +721,7 @@ class PlanarEKF:
         # the torques' x force against the accelerometer's (m f_x: the tire forces and the drag, a grade or not), N, low-passed
         resid = fx_bus - m * ax_corr / math.cos(theta)
         self.torque_residual_n += (1.0 - math.exp(-dt / TORQUE_CHECK_TAU_S)) * (resid - self.torque_residual_n)
-        if not stale & _TORQUE_BIT:
+        if not (stale & _TORQUE_BIT or self.torque_check_paused):
             self._check_torques(t_l, rw, dt)
         F = self.F
         F.flat[self._f_idx] = fvals

@@ -41,7 +41,7 @@ import math
 from trfcd.estimation.planar import SignalCheck
 from trfcd.params import VehicleParams
 
-TAU_S = 0.2  # the low-pass of the slip and the force (and of the pair's difference)
+TAU_S = 0.1  # the low-pass of the slip and the force (and of the pair's difference)
 MIN_SPEED_M_S = 8.0  # below this the GNSS/INS v's noise is a large slip angle (0.05 m/s is 0.4 deg at 8 m/s)
 STIFFNESS_MARGIN = 1.5
 EVIDENCE_RAD = math.radians(0.5)  # the least slip g the force must ask for before the slip check judges
@@ -51,11 +51,15 @@ EVIDENCE_RAD = math.radians(0.5)  # the least slip g the force must ask for befo
 SLIP_LIMIT_RAD = math.radians(1.0)
 PAIR_LIMIT_RAD = math.radians(1.0)
 PAIR_REL = 0.3
+# a pair that disagrees while the slip checks judge is given this long for them to find the wheel (a wheel reading 0
+# in a turn fails its slip check within a few cycles) before both are rejected
+PAIR_GRACE_S = 0.3
 CLEAR_S = 1.0
 # A road-wheel angle cannot move 3 degrees in a 10 ms cycle (300 deg/s; a fast electric rack turns the road wheels at
 # 40-70 deg/s, and the J-turns kept move them 1.6 deg per cycle at most): such a jump is held for a cycle, and taken
 # only if the next reading confirms it (a spike returns, a step stays).
 JUMP_RAD = math.radians(3.0)
+MAX_SLIP_RAD = math.radians(12.0)  # the largest axle slip the stand-in angles assume (past any tire's peak)
 WARM_TAUS = 3.0  # the slip check judges once its filters have run this many TAU_S
 
 
@@ -70,6 +74,21 @@ def ackermann_pair(mean_rad: float, wheelbase_m: float, half_track_m: float, ack
     inner = mag + ackermann * (math.atan(wheelbase_m / max(radius - half_track_m, 1e-6)) - mag)
     outer = mag + ackermann * (math.atan(wheelbase_m / (radius + half_track_m)) - mag)
     return (-inner, -outer) if mean_rad < 0.0 else (outer, inner)
+
+
+def axle_slip(fy_n: float, fz_n: float, mu: float, c_n_rad: float) -> float:
+    """The slip angle (rad) at which an axle of cornering stiffness c_n_rad (N/rad) and load fz_n (N) makes the
+    lateral force fy_n (N, paper sign: < 0 for a slip > 0) on a road of friction mu: pure-lateral Dugoff (paper eq.
+    3) inverted. Linear, tan a = |F| / C, up to mu Fz / 2; beyond, F = mu Fz (1 - mu Fz / (4 C tan a)), so
+    tan a = (mu Fz)^2 / (4 C (mu Fz - |F|)); a force at or over mu Fz (mu estimated low) takes MAX_SLIP_RAD."""
+    f, cap = abs(fy_n), max(mu, 0.05) * max(fz_n, 0.0)
+    if f <= 0.5 * cap:
+        t = f / c_n_rad
+    elif f < cap:
+        t = min(cap * cap / (4.0 * c_n_rad * (cap - f)), math.tan(MAX_SLIP_RAD))
+    else:
+        t = math.tan(MAX_SLIP_RAD)
+    return -math.copysign(math.atan(t), fy_n)
 
 
 class SteeringCheck:
@@ -100,6 +119,7 @@ class SteeringCheck:
         self._ay_lp = 0.0  # m/s^2
         self._pair_lp = 0.0
         self._slip_cycles = 0  # cycles the slip filters have run without a break
+        self._unresolved_s = 0.0  # how long the pair has disagreed with neither slip check failed (s)
         self.fy_front_n = 0.0  # the front pair's lateral force, tire frame, paper sign, N (low-passed)
         self.fy_rear_n = 0.0
         self.violation_rad = [0.0, 0.0]  # each front wheel's sgn(g) (g - alpha), the last judged one
@@ -175,6 +195,7 @@ class SteeringCheck:
         fy_front = (izz_kg_m2 * r_step / dt + self._s_lp) / L  # tire frame (cos delta ~ 1)
         self.fy_front_n = fy_front
         self.fy_rear_n = mass_kg * self._ay_lp - fy_front
+        judging = False
         if v is None or u < 1.0:  # no slip angle: its filters start over when there is one
             self._slip_cycles = 0
         else:
@@ -184,6 +205,7 @@ class SteeringCheck:
             self._slip_cycles += 1
             # judged once its filters have run for WARM_TAUS time constants (they start at the first slip, not 0)
             judged = u >= MIN_SPEED_M_S and abs(g) > EVIDENCE_RAD and self._slip_cycles * dt >= WARM_TAUS * TAU_S
+            judging = judged
             for i, (y, d) in enumerate(((-self.c, delta_fl), (self.c, delta_fr))):
                 alpha = math.atan2(v + a_m * r, u - y * r) - d  # eq. 1
                 if start:
@@ -198,26 +220,35 @@ class SteeringCheck:
         if s_fl and s_fr:
             self.rejected = (True, True)
         elif self.pair_check.failed:  # they disagree: a wheel whose slip the force contradicts is the one
-            self.rejected = (s_fl, s_fr) if s_fl or s_fr else (True, True)
+            if s_fl or s_fr:
+                self.rejected = (s_fl, s_fr)
+            else:  # both, unless the slip checks judge now and have had less than PAIR_GRACE_S to tell which
+                self._unresolved_s = self._unresolved_s + dt if judging else PAIR_GRACE_S
+                self.rejected = (True, True) if self._unresolved_s >= PAIR_GRACE_S else (False, False)
         else:  # they agree: one failing the slip check is both (they read alike)
             self.rejected = (True, True) if s_fl or s_fr else (False, False)
+        if not self.pair_check.failed:
+            self._unresolved_s = 0.0
         self.held = self.rejected[0] and self.rejected[1]
 
-    def angles(self, delta: list[float], u: float, v: float | None, r: float, a_m: float) -> list[float]:
+    def angles(
+        self, delta: list[float], u: float, v: float | None, r: float, a_m: float, fz_n: list[float], mu: float
+    ) -> list[float]:
         """The four road-wheel angles to use (rad) given the bus's `delta` and the verdict of the last update: a
         rejected front wheel takes its partner's angle through the geometry; both rejected take the motion's, the
-        kinematic angle plus the slip the front force asks for (with the GNSS/INS v), or without it the kinematic
-        mean angle L r / u plus the axles' linear slip difference, split by the geometry."""
+        kinematic angle plus the slip the front force asks for of an axle with the loads fz_n (N, the four) on a
+        road of friction mu (`axle_slip`) (with the GNSS/INS v), or without it the kinematic mean angle L r / u
+        plus the axles' slip difference, split by the geometry."""
         out = list(delta)
         rj_fl, rj_fr = self.rejected
         L, c = self.L, self.c
         if rj_fl and rj_fr:
-            alpha_f = -self.fy_front_n / self.c_axle
+            alpha_f = axle_slip(self.fy_front_n, fz_n[0] + fz_n[1], mu, self.c_axle)
             if v is not None and u >= MIN_SPEED_M_S:
                 out[0] = math.atan2(v + a_m * r, u + c * r) - alpha_f
                 out[1] = math.atan2(v + a_m * r, u - c * r) - alpha_f
             else:
-                alpha_r = -self.fy_rear_n / self.c_rear_axle
+                alpha_r = axle_slip(self.fy_rear_n, fz_n[2] + fz_n[3], mu, self.c_rear_axle)
                 mean = math.atan(L * r / max(u, 1.0)) - alpha_f + alpha_r
                 out[0], out[1] = ackermann_pair(mean, L, c, self.ackermann)
         elif rj_fl or rj_fr:
