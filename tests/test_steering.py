@@ -113,7 +113,7 @@ def test_one_angle_read_as_0_is_found_and_its_partner_stands_in():
 
 def test_without_the_gnss_a_pair_that_disagrees_rejects_both_and_the_yaw_rate_gives_the_angles():
     u, ay = 20.0, -5.0
-    v, r, fl, fr = steady_left_turn(u, ay)
+    _, r, fl, fr = steady_left_turn(u, ay)
     sc = SteeringCheck(VEH)
     feed(sc, 1.0, fl, fr, u, None, r, ay)
     assert sc.rejected == (False, False)
