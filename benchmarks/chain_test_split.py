@@ -28,8 +28,12 @@ import argparse
 import dataclasses
 import json
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
+
+# Estimator.sensor_report's episode counts of the failed-signal checks (a sound drive should have none)
+CHECK_KEYS = ("wheel_speed_faults", "torque_faults", "gnss_velocity_faults", "steering_faults", "steering_jumps")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
     fallback: dict[str, list[float]] = {m: [] for m in models}  # share of front-wheel cycles in NLS_FALLBACK
+    checks: dict[str, dict[str, int]] = {m: dict.fromkeys(CHECK_KEYS, 0) for m in models}
     kinds: list[str] = []
     changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
     # the tire: "K fixed" (the data sheet's kind), "K(mu)" (--stiffness-mu-share), "brush" (--brush-share)
@@ -122,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
                 off = dataclasses.replace(est.arbiter_params, mu_trained_min=0.0)
                 est = Estimator(vehicle, model=est.model, arbiter_params=off)
             rec = est.run(smp)
+            for key, n_ep in est.sensor_report().items():  # the failed-signal checks' episodes
+                if key in CHECK_KEYS:
+                    checks[m][key] += int(np.sum(n_ep))
             for key in ("mu_tdnn", "mu_window", "mu"):
                 v = rms_from_first_active(rec[key], mu, rec["status"])
                 rms[m][key].append([np.nan if x is None else x for x in v])
@@ -146,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             "front_rms_by_manoeuvre": per_kind,
             "front_rms_by_speed": {k: float(np.nanmean(fused[change_arr == k][:, :2])) for k in sorted(set(changes))},
             "front_rms_by_tire": {k: float(np.nanmean(fused[tire_arr == k][:, :2])) for k in sorted(set(tires))},
+            "failed_signal_episodes": checks[m],  # summed over the scenarios (Estimator.sensor_report)
             "confidence_spearman": float(spearmanr(c, e).statistic),
             "rms_by_confidence": {
                 f"{lo:g}-{hi:g}": float(np.sqrt(np.mean(e[(c >= lo) & (c < hi)] ** 2)))
@@ -175,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['front_rms_published']:.4f} ({r['front_nls_fallback_share']:.3f}) | {by} | {sp} "
             f"| {r['confidence_spearman']:.3f}; {cb} |"
         )
+    for m, r in report["models"].items():  # type: ignore[union-attr]
+        ep = ", ".join(f"{k} {v}" for k, v in r["failed_signal_episodes"].items())
+        print(f"{Path(m).name}: failed-signal episodes over the {len(kinds)} scenarios (the sensors are sound): {ep}")
     return 0
 
 
