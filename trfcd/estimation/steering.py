@@ -14,7 +14,8 @@ Two checks, on the physics a sensor cannot fake:
   A tire's force never exceeds its linear one, |F_y| <= C_alpha |tan alpha| (every model of tires.py is concave in
   the slip), and has its slip's sign (F_y = -C tan alpha near 0, paper eq. 3). So each front wheel's slip angle,
   from its angle and the GNSS/INS velocity through eq. 1, must reach g = -F_y,f / (STIFFNESS_MARGIN C_alpha,f) on the
-  side of g. A violation sgn(g) (g - alpha) over SLIP_LIMIT_RAD fails that wheel. STIFFNESS_MARGIN covers a data
+  side of g. A violation sgn(g) (g - alpha) over SLIP_LIMIT_RAD plus GNSS_V_SIGMAS of the GNSS/INS v's slip error
+  (GNSS_V_SIGMA_M_S / u: 2.4 degrees in all at 10 m/s, 1.7 at 20) fails that wheel. STIFFNESS_MARGIN covers a data
   sheet's C_alpha that is too low (load, wear, another tire: the probes' tires are 0.7-1.4x). The slip is lagged by
   the tire's relaxation length, as the force lags it, and the slip and the force are low-passed alike (TAU_S).
   A force that asks for no slip (|g| < EVIDENCE_RAD) says nothing either way.
@@ -49,6 +50,12 @@ EVIDENCE_RAD = math.radians(0.5)  # the least slip g the force must ask for befo
 # alignment.py) and the tire's lag beyond its relaxation, with room: on every kept scenario the violation stays
 # under 0.4 deg (benchmarks/failed_signals.py --healthy)
 SLIP_LIMIT_RAD = math.radians(1.0)
+# plus GNSS_V_SIGMAS of the slip error a GNSS/INS v error makes, sigma_v / u: its error is correlated over seconds (the
+# simulator's: 0.05 m/s, Gauss-Markov), so the low-pass does not average it away. 0.1 m/s is an automotive unit's; at
+# 2.7 times the simulator's noise a lane change at 10 m/s read 1.39 deg (benchmarks/chain_test_split.py
+# --noise-scale-max 3: one episode of 40 with the 1 degree alone, none with this)
+GNSS_V_SIGMA_M_S = 0.1
+GNSS_V_SIGMAS = 2.5
 PAIR_LIMIT_RAD = math.radians(1.0)
 PAIR_REL = 0.3
 # a pair that disagrees while the slip checks judge is given this long for them to find the wheel (a wheel reading 0
@@ -206,6 +213,7 @@ class SteeringCheck:
             # judged once its filters have run for WARM_TAUS time constants (they start at the first slip, not 0)
             judged = u >= MIN_SPEED_M_S and abs(g) > EVIDENCE_RAD and self._slip_cycles * dt >= WARM_TAUS * TAU_S
             judging = judged
+            limit = SLIP_LIMIT_RAD + GNSS_V_SIGMAS * GNSS_V_SIGMA_M_S / u
             for i, (y, d) in enumerate(((-self.c, delta_fl), (self.c, delta_fr))):
                 alpha = math.atan2(v + a_m * r, u - y * r) - d  # eq. 1
                 if start:
@@ -215,7 +223,7 @@ class SteeringCheck:
                 if judged:
                     off = (g - self._alpha_lp[i]) if g > 0.0 else (self._alpha_lp[i] - g)
                     self.violation_rad[i] = off
-                    self.slip_checks[i].update(off, SLIP_LIMIT_RAD, dt)
+                    self.slip_checks[i].update(off, limit, dt)
         s_fl, s_fr = (c.failed for c in self.slip_checks)
         if s_fl and s_fr:
             self.rejected = (True, True)
