@@ -342,3 +342,30 @@ def test_replay_prints_the_failed_signals_it_caught(tmp_path, capsys):
     assert "wheel speeds rejected as no wheel's (episodes): fl 1 / fr 0 / rl 0 / rr 0" in said
     assert "GNSS/INS velocity ignored as contradicting the wheel speeds (episodes): 1" in said
     assert "bad frames: none; stale cycles 0" in said  # in range and on time: nothing the bus layer can see
+
+
+def test_replay_prints_the_steering_angles_it_rejected(tmp_path, capsys):
+    import dataclasses
+
+    import can
+    import numpy as np
+
+    from sim_bridge.frames import iter_frames
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    res = simulate(dataclasses.replace(load_scenario("sine_steer"), duration_s=10.0))
+    sig = dict(res.signals)
+    k = np.arange(len(sig["delta_fl"]))
+    for name in ("delta_fl", "delta_fr"):  # both front angles read 0 from 5 s on
+        sig[name] = np.where(k >= 500, 0.0, sig[name])
+    sig["delta_fl"] = np.where(k == 300, 0.5, sig["delta_fl"])  # and fl's spikes to 0.5 rad once, at 3 s
+    log = tmp_path / "steer.log"
+    with can.Logger(str(log)) as out:
+        for m in iter_frames(dataclasses.replace(res, signals=sig)):
+            out.on_message_received(m)
+    assert trfcd_main(["replay", str(log)]) == 0
+    said = capsys.readouterr().out
+    assert "front road-wheel angles rejected as contradicting the front axle's force or each other (episodes): 1" in said
+    assert "road-wheel angle readings held as jumps no rack makes (cycles): 1" in said
+    assert "bad frames: none; stale cycles 0" in said

@@ -493,6 +493,13 @@ def run(args: argparse.Namespace) -> int:
         _out(f"GNSS/INS velocity ignored as contradicting the wheel speeds (episodes): {rep['gnss_velocity_faults']}")
     if "torque_faults" in rep:
         _out(f"wheel torques ignored as contradicting the accelerometer (episodes): {rep['torque_faults']}")
+    if "steering_faults" in rep:
+        _out(
+            "front road-wheel angles rejected as contradicting the front axle's force or each other (episodes): "
+            f"{rep['steering_faults']}: check the steering sensors"
+        )
+    if "steering_jumps" in rep:
+        _out(f"road-wheel angle readings held as jumps no rack makes (cycles): {rep['steering_jumps']}")
     if args.out:
         _out(f"estimates: {args.out}")
     if args.log_out:
