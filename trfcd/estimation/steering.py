@@ -16,7 +16,8 @@ Two checks, on the physics a sensor cannot fake:
   from its angle and the GNSS/INS velocity through eq. 1, must reach g = -F_y,f / (STIFFNESS_MARGIN C_alpha,f) on the
   side of g. A violation sgn(g) (g - alpha) over SLIP_LIMIT_RAD plus GNSS_V_SIGMAS of the GNSS/INS v's slip error
   (GNSS_V_SIGMA_M_S / u: 2.4 degrees in all at 10 m/s, 1.7 at 20) fails that wheel. STIFFNESS_MARGIN covers a data
-  sheet's C_alpha that is too low (load, wear, another tire: the probes' tires are 0.7-1.4x). The slip is lagged by
+  sheet's C_alpha that is too low (load, wear, another tire: the stiff probe tire's is 17 % over the data sheet's,
+  and the estimator runs it with the data sheet's). The slip is lagged by
   the tire's relaxation length, as the force lags it, and the slip and the force are low-passed alike (TAU_S).
   A force that asks for no slip (|g| < EVIDENCE_RAD) says nothing either way.
 - **The pair** (always): the left and right angles differ by their Ackermann geometry ([steering] ackermann), and by
@@ -28,8 +29,10 @@ time only while the force asks for a slip: a sensor seen failing is not believed
 
 The verdict: one wheel failing the slip check while the pair disagrees is that wheel; its partner's angle, through
 the geometry, stands in for it and the estimate goes on. Both failing, or the pair disagreeing with nothing to tell
-which (no GNSS/INS, or no force), rejects both: the estimator then holds (STALE_INPUT) and the force observer takes
-the angles the motion gives, the kinematic ones plus the slip the forces ask for in the linear region.
+which (no GNSS/INS, or no force, PAIR_GRACE_S), or one failing while the pair agrees, rejects both: the estimator
+then holds (STALE_INPUT) and the force observer takes the angles the motion gives, the kinematic ones plus the axle
+slip the front force asks for on a road of the last published mu (`axle_slip`). A jump no rack makes is held for a
+cycle (`screen`). docs/evaluation.md, "Shipped at stop 30", has the measurements.
 Not caught: an angle that is too large (a front axle can slide at any slip on a slippery road), and without the
 GNSS/INS velocity an angle frozen or 0 in both sensors alike (the rear axle's slip, unmeasured, can take up any
 difference).
@@ -47,8 +50,8 @@ MIN_SPEED_M_S = 8.0  # below this the GNSS/INS v's noise is a large slip angle (
 STIFFNESS_MARGIN = 1.5
 EVIDENCE_RAD = math.radians(0.5)  # the least slip g the force must ask for before the slip check judges
 # the GNSS/INS heading error (0.2 deg), v's noise, the angle sensors' zero offsets (0.25 deg costs 0.005 in mu,
-# alignment.py) and the tire's lag beyond its relaxation, with room: on every kept scenario the violation stays
-# under 0.4 deg (benchmarks/failed_signals.py --healthy)
+# alignment.py) and the tire's lag beyond its relaxation, with room: on the 50 kept scenarios the violation stays
+# under 0.44 deg (docs/evaluation.md, "Shipped at stop 30")
 SLIP_LIMIT_RAD = math.radians(1.0)
 # plus GNSS_V_SIGMAS of the slip error a GNSS/INS v error makes, sigma_v / u: its error is correlated over seconds (the
 # simulator's: 0.05 m/s, Gauss-Markov), so the low-pass does not average it away. 0.1 m/s is an automotive unit's; at
