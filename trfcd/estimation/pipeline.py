@@ -14,7 +14,9 @@ Pure: no I/O (beyond loading the weights once), no clock, no asyncio; the state 
 counters, arbiter) is explicit and `reset()` clears it. `step` never raises on bad input values: a non-finite
 sample or an invalid observer cycle is a FAULT cycle (nothing enters the filter or the windows), a stale required
 input (types.REQUIRED_INPUTS: not the suspension, the GNSS/INS velocity, the wheel speeds or the torques, which the
-observer does without, though it needs one of VELOCITY_INPUTS) is a STALE_INPUT cycle (the chain does not step and resumes by itself), and a gap in bus time longer than
+observer does without, though it needs one of VELOCITY_INPUTS) is a STALE_INPUT cycle (the chain does not step and
+resumes by itself), as are front steering angles the observer rejects (trfcd.estimation.steering: the observer steps,
+the windows do not, and the arbiter holds what it published ROLLBACK_S before), and a gap in bus time longer than
 `max_gap_s` restarts the signal chain (observer, filter, windows; the arbiter keeps its held values). Below
 `min_speed_m_s` no slip angle counts as lateral excitation (eq. 1 divides by ~u: velocity noise would look like
 slip), so a slow or standing car holds.

@@ -127,7 +127,8 @@ class Estimate:
     (nan without fusion), mu_window the net's output on the latest excited window.
     fx, fy, fz: tire forces from the EKF cascade, N (tire frame for fx/fy; fy signed as the paper's eq. 3).
     alpha: slip angles from eq. 1, rad, after the 5 Hz filter. stale: the sample's stale Input bits, and those of
-    inputs the observer rejects as failed (WHEEL_SPEED, TORQUE, GNSS_VELOCITY: trfcd.estimation.planar's checks).
+    inputs the observer rejects as failed (WHEEL_SPEED, TORQUE, GNSS_VELOCITY: trfcd.estimation.planar's checks;
+    STEERING: trfcd.estimation.steering's).
     """
 
     t: float

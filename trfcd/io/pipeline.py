@@ -130,8 +130,8 @@ class Pipeline:
             self._reset_estimator()
             est = fault_estimate(sample)
         self.last_estimate = est
-        # an input the estimator found failed (a wheel speed no wheel can give, torques or a GNSS/INS velocity the
-        # other sensors contradict) is an input fault of the cycle too
+        # an input the estimator found failed (a wheel speed no wheel can give, torques, a GNSS/INS velocity or
+        # steering angles the other sensors contradict) is an input fault of the cycle too
         self.health.input_faults |= int(est.stale) & ~int(sample.stale)
         for sink in self.sinks:
             try:
