@@ -61,6 +61,14 @@ def _steer(wheels: tuple[int, ...], value: Callable[[float, float], float], ever
     return fail
 
 
+def _gnss_v(value: float) -> Callable:
+    def fail(s, k: int, first) -> None:
+        s.velocity = s.velocity.copy()
+        s.velocity[1] = value
+
+    return fail
+
+
 def _gnss(frozen: bool) -> Callable:
     def fail(s, k: int, first) -> None:
         s.velocity = first.velocity.copy() if frozen else np.zeros(3)
@@ -100,6 +108,8 @@ CASES: dict[str, tuple[str, str, Callable]] = {
     "gnss_zero_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS reads 0", _gnss(False)),
     "gnss_frozen_accel": (str(SCENARIOS / "const_steer_accel.toml"), "the GNSS/INS frozen", _gnss(True)),
     "gnss_zero_sine": ("sine_steer", "the GNSS/INS reads 0", _gnss(False)),
+    "gnss_v_zero_sine": ("sine_steer", "the GNSS/INS v reads 0 (not checked)", _gnss_v(0.0)),
+    "gnss_v_zero_case1": ("constant_steer_case1", "the GNSS/INS v reads 0 (not checked)", _gnss_v(0.0)),
     "steer_zero_sine": ("sine_steer", "both front angles read 0", _steer((0, 1), lambda d, d0: 0.0)),
     "steer_zero_case1": ("constant_steer_case1", "both front angles read 0", _steer((0, 1), lambda d, d0: 0.0)),
     "steer_frozen_sine": ("sine_steer", "both front angles frozen", _steer((0, 1), lambda d, d0: d0)),
