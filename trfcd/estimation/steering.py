@@ -21,8 +21,8 @@ Two checks, on the physics a sensor cannot fake:
   the tire's relaxation length, as the force lags it, and the slip and the force are low-passed alike (TAU_S).
   A force that asks for no slip (|g| < EVIDENCE_RAD) says nothing either way.
 - **The pair** (always): the left and right angles differ by their Ackermann geometry ([steering] ackermann), and by
-  little else (compliance, zero offsets: alignment.py reads those). A difference beyond PAIR_LIMIT_RAD +
-  PAIR_REL of the geometry's fails the pair.
+  little else (compliance, zero offsets: alignment.py reads those). A difference from it beyond PAIR_LIMIT_RAD +
+  PAIR_REL of full Ackermann's difference fails the pair (a data sheet's Ackermann share is seldom measured).
 
 A failed check is sound again once its residual stays under half its limit for CLEAR_S, and a slip check counts that
 time only while the force asks for a slip: a sensor seen failing is not believed again until it has been seen right.
@@ -60,7 +60,10 @@ SLIP_LIMIT_RAD = math.radians(1.0)
 GNSS_V_SIGMA_M_S = 0.1
 GNSS_V_SIGMAS = 2.5
 PAIR_LIMIT_RAD = math.radians(1.0)
-PAIR_REL = 0.3
+# plus PAIR_REL of full Ackermann's difference: a data sheet's [steering] ackermann is seldom measured (real linkages
+# run 30-100 %), and a parallel-steer car read as a full-Ackermann one differs by all of it (7.7 deg at 30 deg of
+# steer on benchmarks/scenarios/speed_slow_tight_turn.toml; docs/evaluation.md, "Shipped at stop 30")
+PAIR_REL = 1.0
 # a pair that disagrees while the slip checks judge is given this long for them to find the wheel (a wheel reading 0
 # in a turn fails its slip check within a few cycles) before both are rejected
 PAIR_GRACE_S = 0.3
@@ -189,10 +192,12 @@ class SteeringCheck:
         k = 1.0 - math.exp(-dt / TAU_S)
         L = self.L
         # the pair, against its geometry
-        gl, gr = ackermann_pair(0.5 * (delta_fl + delta_fr), L, self.c, self.ackermann)
+        mean = 0.5 * (delta_fl + delta_fr)
+        gl, gr = ackermann_pair(mean, L, self.c, self.ackermann)
+        full_l, full_r = ackermann_pair(mean, L, self.c, 1.0)
         self._pair_lp += k * ((delta_fl - delta_fr) - (gl - gr) - self._pair_lp)
         self.pair_off_rad = abs(self._pair_lp)
-        self.pair_check.update(self.pair_off_rad, PAIR_LIMIT_RAD + PAIR_REL * abs(gl - gr), dt)
+        self.pair_check.update(self.pair_off_rad, PAIR_LIMIT_RAD + PAIR_REL * abs(full_l - full_r), dt)
         # the front axle's lateral force from the body's motion; the yaw acceleration is the derivative of the
         # low-passed r, which is the low-passed derivative, so that every term is low-passed alike
         s = (L - a_m) * mass_kg * ay_m_s2 + yaw_moment_fx_n_m - L * front_fx_sin_n
