@@ -32,6 +32,27 @@ def _k(t: float, t0: float) -> int:
     return round((t - t0) / 0.01)
 
 
+async def _run_with_zeros(drive, signals: tuple[str, ...], cycles: range):
+    """A live daemon fed `drive` with these signals reading 0 over these cycles, their frames on time."""
+    import dataclasses
+
+    sig = {**drive.signals}
+    for name in signals:
+        sig[name] = np.asarray(sig[name], dtype=float).copy()
+        sig[name][cycles.start : cycles.stop] = 0.0
+    frames = list(iter_frames(dataclasses.replace(drive, signals=sig)))
+    return await run_live(frames, speed=10.0, silent_timeout_s=2.0)
+
+
+def _status_frames(run, t0: float, cycles) -> list[dict]:
+    """The TRFC_Status frames (decoded, raw values) sent in the given cycles."""
+    return [
+        DB.decode_message(0x310, m.data, decode_choices=False)
+        for m in run.by_id(0x310)
+        if _k(m.timestamp, t0) in cycles
+    ]
+
+
 async def test_silent_sensor_goes_stale_within_3_cycles_then_recovers(drive):
     t0 = drive.t[0]
     silent = range(150, 200)  # IMU_Gyro silent for 0.5 s
@@ -117,26 +138,16 @@ async def test_a_wheel_speed_sensor_failing_to_zero_is_rejected_counted_and_show
 
 
 async def test_a_gnss_velocity_reading_zero_on_time_is_rejected_and_degrades_the_daemon(drive):
-    import dataclasses
-
     t0 = drive.t[0]
     failed = range(100, 180)  # the GNSS/INS reads 0 for 0.8 s mid-turn, its frames on time
-    sig = {**drive.signals}
-    for name in ("u", "v", "w"):
-        sig[name] = np.asarray(sig[name], dtype=float).copy()
-        sig[name][failed.start : failed.stop] = 0.0
-    run = await run_live(list(iter_frames(dataclasses.replace(drive, signals=sig))), speed=10.0, silent_timeout_s=2.0)
+    run = await _run_with_zeros(drive, ("u", "v", "w"), failed)
     bit = int(Input.GNSS_VELOCITY)
     flagged = [k for k, e in enumerate(run.estimates) if e.stale & bit]
     # caught within 0.1 s; in use again 1.5 s after it reads right (its 10 m/s error fades from the low-pass in
     # 0.5 s, then it must agree for 1 s)
     assert flagged and flagged[0] <= failed[0] + 10 and failed[-1] <= flagged[-1] <= failed[-1] + 160
     assert not any(Status.STALE_INPUT in e.status for e in run.estimates)
-    during = [
-        DB.decode_message(0x310, m.data, decode_choices=False)
-        for m in run.by_id(0x310)
-        if _k(m.timestamp, t0) in failed[15:]
-    ]
+    during = _status_frames(run, t0, failed[15:])
     assert during and all(x["input_faults"] == bit and x["daemon_state"] == 2 for x in during)  # DEGRADED
     assert run.daemon.health.sensor_checks()["gnss_velocity_faults"] == 1
     after = run.estimates[failed[-1] + 170 : drive.n]
@@ -144,15 +155,9 @@ async def test_a_gnss_velocity_reading_zero_on_time_is_rejected_and_degrades_the
 
 
 async def test_steering_angles_reading_zero_on_time_hold_the_estimate_and_degrade_the_daemon(drive):
-    import dataclasses
-
     t0 = drive.t[0]
     failed = range(150, 250)  # both front angles read 0 for 1 s mid-turn, their frames on time
-    sig = {**drive.signals}
-    for name in ("delta_fl", "delta_fr"):
-        sig[name] = np.asarray(sig[name], dtype=float).copy()
-        sig[name][failed.start : failed.stop] = 0.0
-    run = await run_live(list(iter_frames(dataclasses.replace(drive, signals=sig))), speed=10.0, silent_timeout_s=2.0)
+    run = await _run_with_zeros(drive, ("delta_fl", "delta_fr"), failed)
     bit = int(Input.STEERING)
     flagged = [k for k, e in enumerate(run.estimates) if e.stale & bit]
     # caught within 0.2 s (the steady turn's front slip has the wrong sign at once, and the check's low-pass is
@@ -161,11 +166,7 @@ async def test_steering_angles_reading_zero_on_time_hold_the_estimate_and_degrad
     held = [e for e in run.estimates[flagged[0] : flagged[-1] + 1]]
     assert all((e.status == int(Status.STALE_INPUT)).all() for e in held)  # a required input: every wheel holds
     assert len({float(e.mu[0]) for e in held}) == 1  # one value, the one published a second before
-    during = [
-        DB.decode_message(0x310, m.data, decode_choices=False)
-        for m in run.by_id(0x310)
-        if _k(m.timestamp, t0) in failed[15:]
-    ]
+    during = _status_frames(run, t0, failed[15:])
     assert during and all(x["input_faults"] == bit and x["daemon_state"] == 2 for x in during)  # DEGRADED
     assert run.daemon.health.sensor_checks()["steering_faults"] == 1
     after = run.estimates[flagged[-1] + 1 : drive.n]

@@ -322,10 +322,8 @@ def test_replay_prints_the_straight_running_checks_it_has(tmp_path, capsys):
 def test_replay_prints_the_failed_signals_it_caught(tmp_path, capsys):
     import dataclasses
 
-    import can
     import numpy as np
 
-    from sim_bridge.frames import iter_frames
     from sim_bridge.scenario import load_scenario
     from sim_bridge.simulate import simulate
 
@@ -333,11 +331,7 @@ def test_replay_prints_the_failed_signals_it_caught(tmp_path, capsys):
     sig = dict(res.signals)
     sig["omega_fl"] = np.where(np.arange(len(sig["omega_fl"])) >= 500, 0.0, sig["omega_fl"])  # fl's sensor: 0
     sig["u"] = np.where(np.arange(len(sig["u"])) >= 700, 0.0, sig["u"])  # and the GNSS/INS u from 7 s on
-    log = tmp_path / "failed.log"
-    with can.Logger(str(log)) as out:
-        for m in iter_frames(dataclasses.replace(res, signals=sig)):
-            out.on_message_received(m)
-    assert trfcd_main(["replay", str(log)]) == 0
+    assert trfcd_main(["replay", str(_log_of(res, sig, tmp_path / "failed.log"))]) == 0
     said = capsys.readouterr().out
     assert "wheel speeds rejected as no wheel's (episodes): fl 1 / fr 0 / rl 0 / rr 0" in said
     assert "GNSS/INS velocity ignored as contradicting the wheel speeds (episodes): 1" in said
@@ -347,10 +341,8 @@ def test_replay_prints_the_failed_signals_it_caught(tmp_path, capsys):
 def test_replay_prints_the_steering_angles_it_rejected(tmp_path, capsys):
     import dataclasses
 
-    import can
     import numpy as np
 
-    from sim_bridge.frames import iter_frames
     from sim_bridge.scenario import load_scenario
     from sim_bridge.simulate import simulate
 
@@ -360,12 +352,24 @@ def test_replay_prints_the_steering_angles_it_rejected(tmp_path, capsys):
     for name in ("delta_fl", "delta_fr"):  # both front angles read 0 from 5 s on
         sig[name] = np.where(k >= 500, 0.0, sig[name])
     sig["delta_fl"] = np.where(k == 300, 0.5, sig["delta_fl"])  # and fl's spikes to 0.5 rad once, at 3 s
-    log = tmp_path / "steer.log"
-    with can.Logger(str(log)) as out:
-        for m in iter_frames(dataclasses.replace(res, signals=sig)):
-            out.on_message_received(m)
-    assert trfcd_main(["replay", str(log)]) == 0
+    assert trfcd_main(["replay", str(_log_of(res, sig, tmp_path / "steer.log"))]) == 0
     said = capsys.readouterr().out
-    assert "front road-wheel angles rejected as contradicting the front axle's force or each other (episodes): 1" in said
+    assert (
+        "front road-wheel angles rejected as contradicting the front axle's force or each other (episodes): 1" in said
+    )
     assert "road-wheel angle readings held as jumps no rack makes (cycles): 1" in said
     assert "bad frames: none; stale cycles 0" in said
+
+
+def _log_of(res, signals: dict, path):
+    """A candump-style log of a simulated drive `res` with its signals replaced by `signals`; returns its path."""
+    import dataclasses
+
+    import can
+
+    from sim_bridge.frames import iter_frames
+
+    with can.Logger(str(path)) as out:
+        for m in iter_frames(dataclasses.replace(res, signals=signals)):
+            out.on_message_received(m)
+    return path

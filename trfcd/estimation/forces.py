@@ -53,9 +53,9 @@ _WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
 _TORQUE_BIT = int(Input.TORQUE)
 _STEERING_BIT = int(Input.STEERING)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
-CG_RANGE = (0.3, 0.7)
+CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 BY_TAU_S = 2.0  # the low-pass of b_y the steering check reads (a road's bank changes over seconds)
-RETRACT_S = 0.5  # a torque rejection this recent when the front angles are rejected is taken back (_check_steering)  # plausible rear-axle share of the weight (= a / L)
+RETRACT_S = 0.5  # a torque rejection this recent when the front angles are rejected is taken back (_check_steering)
 
 
 def _nan4() -> np.ndarray:
@@ -204,9 +204,9 @@ class ForceObserver:
         dt_s: float,
     ) -> None:
         """One cycle of the front angles' checks (SteeringCheck.update) on the bus's angles (`raw`, screened for
-        spikes; `delta` the angles the filters used), with the body's lateral
-        acceleration (gravity and the planar filter's specific-force offset removed) and the planar filter's Fx; count
-        and log (the first episode and its end) a rejection; failed_inputs carries STEERING while one lasts."""
+        jumps; `delta` the angles the filters used), with the body's lateral acceleration (gravity and the planar
+        filter's specific-force offset removed) and the planar filter's Fx; count and log (the first episode and its
+        end) a rejection; failed_inputs carries STEERING while one lasts."""
         pf, sc = self.planar, self.steering
         x = pf.x
         if not (sc.rejected[0] or sc.rejected[1]):
@@ -249,14 +249,17 @@ class ForceObserver:
         if now[0] or now[1]:
             which = "fl and fr" if sc.held else WHEELS[0 if now[0] else 1]
             log.warning(
-                "front road-wheel angle %s rejected: they read %.2f / %.2f deg, the pair %.2f deg off its geometry, "
-                "and each wheel's slip %.2f / %.2f deg short of what the front axle's force needs; %s",
+                "front road-wheel angle %s rejected: they read %.2f / %.2f deg, the pair %.2f deg off its geometry "
+                "(limit %.2f), and each wheel's slip %.2f / %.2f deg short of what the front axle's force needs "
+                "(limit %.2f; negative: more than it needs); %s",
                 which,
                 math.degrees(float(raw[0])),
                 math.degrees(float(raw[1])),
                 math.degrees(sc.pair_off_rad),
+                math.degrees(sc.pair_limit_rad),
                 math.degrees(sc.violation_rad[0]),
                 math.degrees(sc.violation_rad[1]),
+                math.degrees(sc.slip_limit_rad),
                 "the estimate holds while they do (a required input)"
                 if sc.held
                 else "its partner's angle stands in for it",

@@ -137,6 +137,8 @@ class SteeringCheck:
         self.fy_rear_n = 0.0
         self.violation_rad = [0.0, 0.0]  # each front wheel's sgn(g) (g - alpha), the last judged one
         self.pair_off_rad = 0.0  # the pair's difference less the geometry's, low-passed
+        self.pair_limit_rad = PAIR_LIMIT_RAD  # the limits of the last update (rad)
+        self.slip_limit_rad = SLIP_LIMIT_RAD
         self.rejected = (False, False)
         self.held = False
 
@@ -197,7 +199,8 @@ class SteeringCheck:
         full_l, full_r = ackermann_pair(mean, L, self.c, 1.0)
         self._pair_lp += k * ((delta_fl - delta_fr) - (gl - gr) - self._pair_lp)
         self.pair_off_rad = abs(self._pair_lp)
-        self.pair_check.update(self.pair_off_rad, PAIR_LIMIT_RAD + PAIR_REL * abs(full_l - full_r), dt)
+        self.pair_limit_rad = PAIR_LIMIT_RAD + PAIR_REL * abs(full_l - full_r)
+        self.pair_check.update(self.pair_off_rad, self.pair_limit_rad, dt)
         # the front axle's lateral force from the body's motion; the yaw acceleration is the derivative of the
         # low-passed r, which is the low-passed derivative, so that every term is low-passed alike
         s = (L - a_m) * mass_kg * ay_m_s2 + yaw_moment_fx_n_m - L * front_fx_sin_n
@@ -221,7 +224,7 @@ class SteeringCheck:
             # judged once its filters have run for WARM_TAUS time constants (they start at the first slip, not 0)
             judged = u >= MIN_SPEED_M_S and abs(g) > EVIDENCE_RAD and self._slip_cycles * dt >= WARM_TAUS * TAU_S
             judging = judged
-            limit = SLIP_LIMIT_RAD + GNSS_V_SIGMAS * GNSS_V_SIGMA_M_S / u
+            self.slip_limit_rad = limit = SLIP_LIMIT_RAD + GNSS_V_SIGMAS * GNSS_V_SIGMA_M_S / u
             for i, (y, d) in enumerate(((-self.c, delta_fl), (self.c, delta_fr))):
                 alpha = math.atan2(v + a_m * r, u - y * r) - d  # eq. 1
                 if start:
