@@ -33,7 +33,14 @@ from pathlib import Path
 import numpy as np
 
 # Estimator.sensor_report's episode counts of the failed-signal checks (a sound drive should have none)
-CHECK_KEYS = ("wheel_speed_faults", "torque_faults", "gnss_velocity_faults", "steering_faults", "steering_jumps")
+CHECK_KEYS = (
+    "wheel_speed_faults",
+    "torque_faults",
+    "gnss_velocity_faults",
+    "steering_faults",
+    "steering_jumps",
+    "free_rolling_radii_taken",
+)
 
 
 def main(argv: list[str] | None = None) -> int:

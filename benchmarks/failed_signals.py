@@ -97,6 +97,10 @@ CASES: dict[str, tuple[str, str, Callable]] = {
         "fl's wheel speed reads 10 % high from the start",
         _wheel(0, lambda w: 1.1 * w),
     ),
+    # a space-saver spare (7 % smaller: its wheel speed reads 7.5 % high) on a driven wheel, from the start: at cruise
+    # its torque is never under free rolling's 30 N m
+    "wheel_spare_rl_sine": ("sine_steer", "a spare on rl (7 % small) from the start", _wheel(2, lambda w: 1.075 * w)),
+    "wheel_spare_fr_sine": ("sine_steer", "a spare on fr (7 % small) from the start", _wheel(1, lambda w: 1.075 * w)),
     "torque_phantom_sine": ("sine_steer", "fl (undriven) reads 500 N m", _torque(0, 500.0)),
     "torque_high_sine": ("sine_steer", "rl reads 1000 N m", _torque(2, 1000.0)),
     "torque_zero_sine": ("sine_steer", "rl reads 0", _torque(2, 0.0)),
@@ -138,7 +142,12 @@ CASES: dict[str, tuple[str, str, Callable]] = {
     ),
 }
 
-FROM_START = {"wheel_high_tunnel_sine", "wheel_high_tunnel_turn"}  # these fail from 0 s whatever --from-s
+FROM_START = {
+    "wheel_high_tunnel_sine",
+    "wheel_high_tunnel_turn",
+    "wheel_spare_rl_sine",
+    "wheel_spare_fr_sine",
+}  # these fail from 0 s whatever --from-s
 # these fail from their own time whatever --from-s: a frozen angle frozen where it is not 0 (the sine's peak, 5.5 s;
 # the ramp's -6 deg, past its excitation at 12 s)
 FROM_S = {"steer_frozen_sine": 5.5, "steer_frozen_ramp": 16.7}
@@ -212,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                 "gnss_velocity_faults",
                 "steering_faults",
                 "steering_jumps",
+                "free_rolling_radii_taken",
             )
             if k in rep
         )

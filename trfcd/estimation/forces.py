@@ -36,6 +36,7 @@ import math
 import numpy as np
 
 from trfcd.estimation.planar import BY, FX, FY, PlanarEKF, SignalCheck
+from trfcd.estimation.rolling import FreeRolling
 from trfcd.estimation.steering import JUMP_RAD, SteeringCheck
 from trfcd.estimation.types import WHEELS, Input, Sample
 from trfcd.estimation.vertical import VerticalEKF
@@ -142,6 +143,7 @@ class ForceObserver:
         self.wheel_speed_faults = [0] * 4  # episodes of rejected readings per wheel, since start
         # the front road-wheel angles' checks (trfcd.estimation.steering); delta_used: the angles this cycle used
         self.steering = SteeringCheck(vehicle)
+        self.rolling = FreeRolling(vehicle)  # a wheel's radius from its free rolling (trfcd.estimation.rolling)
         self.delta_used = np.zeros(4)
         self.steering_faults = 0  # episodes of rejected front angles, since start
         # the road's friction as last estimated (the estimator sets it): the stand-in angles' axle slip at the limit
@@ -192,6 +194,39 @@ class ForceObserver:
                 log.warning("%s", failed)
             else:
                 log.info("%s", sound)
+
+    def _read_radii(self, sample: Sample, delta: np.ndarray, v: float, fz: np.ndarray, dt_s: float) -> None:
+        """A wheel whose speed reads a steady ratio off its hub's while it rolls freely takes the ratio into its
+        rolling radius (FreeRolling); logged once per wheel."""
+        pf = self.planar
+        torque_known = not (int(sample.stale) & _TORQUE_BIT or pf.torque_check.failed)
+        scales = self.rolling.update(
+            float(sample.velocity[0]),
+            v,
+            float(sample.gyro[2]),
+            delta.tolist(),
+            sample.omega.tolist(),
+            sample.torque.tolist() if torque_known else None,
+            [rr / pf.rw for rr in pf.rolling_radius_m],
+            self.cg_a_m,
+            dt_s,
+            pf.wheel_rejected,
+            fz.tolist(),
+        )
+        if scales is None:
+            return
+        for i, k in enumerate(scales):
+            if self.rolling.taken[i] == 1 and abs(k * pf.rw - pf.rolling_radius_m[i]) > 1e-9:
+                log.warning(
+                    "wheel %s rolls on %.4f m while rolling freely, %+.1f %% off the radius in use (%.4f m): a spare "
+                    "or a tire of another size, or a wheel-speed sensor of another tooth count; its speed is read "
+                    "with that radius (trfcd/estimation/rolling.py)",
+                    WHEELS[i],
+                    k * pf.rw,
+                    100.0 * (k * pf.rw / pf.rolling_radius_m[i] - 1.0),
+                    pf.rolling_radius_m[i],
+                )
+        pf.set_rolling_radius_scales(scales)
 
     def _check_steering(
         self,
@@ -272,6 +307,7 @@ class ForceObserver:
         self.vertical.reset()
         self.planar.reset()
         self.steering.reset()
+        self.rolling.reset()
         self.mass_kg = self.vertical.m_nominal
         self.cg_a_m = self.vertical.a
         self.planar.set_mass_scale(1.0)
@@ -379,6 +415,8 @@ class ForceObserver:
         pf.step(vel, gyro, acc, omega, delta, torque, fz, phi, theta, dt_s, sample.stale)
         if pf.initialised:
             self._check_steering(sample, screened, delta, u_check, gnss_v, phi, dt_s)
+            if gnss_v is not None and not int(sample.stale) & _WHEEL_SPEED_BIT:
+                self._read_radii(sample, delta, gnss_v, fz, dt_s)
         if pf.wheel_rejected or self.failed_inputs & _WHEEL_SPEED_BIT:
             self._track_wheel_speeds(pf.wheel_rejected, omega)
         tc, gc = pf.torque_check, pf.gnss_check

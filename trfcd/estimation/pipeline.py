@@ -499,7 +499,8 @@ class Estimator:
         (StraightRunning.report) and, once a wheel-speed reading was rejected as no wheel's, the episodes per wheel
         (`wheel_speed_faults`, WHEELS order), and once the torques or the GNSS/INS velocity were rejected, their
         episodes (`torque_faults`, `gnss_velocity_faults`), and once front road-wheel angles were rejected, their
-        episodes (`steering_faults`) and the cycles a jumping angle was held (`steering_jumps`)."""
+        episodes (`steering_faults`) and the cycles a jumping angle was held (`steering_jumps`), and once a wheel's
+        radius was read from its free rolling, how often per wheel (`free_rolling_radii_taken`)."""
         out = self.alignment.report()
         faults = getattr(self.observer, "wheel_speed_faults", None)
         if faults is not None and any(faults):
@@ -515,6 +516,9 @@ class Estimator:
         check = getattr(self.observer, "steering", None)
         if check is not None and check.jumps:
             out["steering_jumps"] = check.jumps
+        rolling = getattr(self.observer, "rolling", None)
+        if rolling is not None and any(rolling.taken):
+            out["free_rolling_radii_taken"] = list(rolling.taken)
         return out
 
     def _alignment_check(self) -> None:
