@@ -11,7 +11,7 @@ A wheel rolls freely when its torque is under FREE_TORQUE_N_M (an undriven wheel
 Its hub then moves along the wheel at (u - y r) cos delta + (v + x r) sin delta (the GNSS/INS velocity, the yaw
 rate, the road-wheel angle), and R omega equals that up to the slip the torque asks for, T / (R C_sigma), a tenth of
 a percent. The ratio R omega / hub - 1, less that slip, is low-passed over TAU_S while the wheel rolls freely above
-MIN_HUB_M_S. Once the low-passed ratio has stayed beyond OFF_REL for MIN_OFF_S of free rolling without a break, the
+MIN_HUB_M_S and is steered less than MAX_STEER_RAD. Once the low-passed ratio has stayed beyond OFF_REL for MIN_OFF_S of free rolling without a break, the
 mean of the ratio over that time is taken into the wheel's radius (a rolling radius moves by 1-3 % with load, speed,
 pressure and wear: those are straight running's to read; the mean of 200 cycles of a 100-count encoder's 8 % noise
 at 20 m/s is good to 0.6 %). A torque that asks for little slip is
@@ -31,6 +31,9 @@ FREE_TORQUE_N_M = 30.0
 MIN_OFF_S = 2.0
 OFF_REL = 0.03
 MIN_LOAD_SHARE = 0.3
+# a wheel steered more than this is not read: its hub's speed along it takes v sin(delta), and a GNSS/INS v that is
+# wrong (it has no check; reading 0 in case 1's 17 degree turn made both fronts' radii 3 % off) would be read as radius
+MAX_STEER_RAD = math.radians(5.0)
 
 
 class FreeRolling:
@@ -82,7 +85,12 @@ class FreeRolling:
             if i in skip:
                 continue
             hub = (u - self._y[i] * r) * math.cos(delta[i]) + (v + x[i] * r) * math.sin(delta[i])
-            if hub < MIN_HUB_M_S or abs(torque[i]) > FREE_TORQUE_N_M or fz_n[i] < self._min_fz[i]:
+            if (
+                hub < MIN_HUB_M_S
+                or abs(torque[i]) > FREE_TORQUE_N_M
+                or fz_n[i] < self._min_fz[i]
+                or abs(delta[i]) > MAX_STEER_RAD
+            ):
                 self._free[i] = False
                 self._off_s[i] = self._off_sum[i] = 0.0
                 continue
