@@ -313,16 +313,21 @@ def test_without_the_wheel_speeds_the_spins_follow_the_hubs_and_fy_holds():
 def test_a_wheel_read_on_another_radius_slips_as_one_on_the_data_sheets_once_its_radius_is_read():
     """A sensor 10 % high (or a wheel 10 % small, a space-saver spare) reads a slip of 0.1 on the data sheet's radius,
     which the Dugoff prior's combined slip takes from Fy. With the radius straight running read, it slips as the
-    others do."""
+    others do; untold, the observer reads the radius from the wheel's free rolling within seconds
+    (trfcd.estimation.rolling)."""
     sample, _ = steady_turn()
     off = dataclasses.replace(sample, omega=sample.omega * np.array([1.1, 1.0, 1.0, 1.0]))
     sound = run(ForceObserver(VEH), [sample] * 500)[-1]
     told = ForceObserver(VEH)
     told.planar.set_rolling_radius_scales([1 / 1.1, 1.0, 1.0, 1.0])
-    untold = run(ForceObserver(VEH), [off] * 500)[-1]
+    untold = ForceObserver(VEH)
+    before = run(untold, [off] * 150)[-1].fy  # 1.5 s: not yet read
+    assert untold.rolling.taken == [0, 0, 0, 0]
+    after = run(untold, [off] * 350)[-1].fy
     told_fy = run(told, [off] * 500)[-1].fy
     assert np.abs(told_fy - sound.fy).max() < 5.0  # N
-    assert np.abs(untold.fy - sound.fy).max() > 300.0  # the slip it reads without: fl 700 N off
+    assert np.abs(before - sound.fy).max() > 300.0  # the slip it reads without: fl 700 N off
+    assert untold.rolling.taken == [1, 0, 0, 0] and np.abs(after - sound.fy).max() < 30.0  # read: 25 N off
 
 
 @pytest.mark.parametrize("fault", ["zero", "spikes"])
