@@ -32,22 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-# Estimator.sensor_report's episode counts of the failed-signal checks (a sound drive should have none)
-CHECK_KEYS = (
-    "wheel_speed_faults",
-    "torque_faults",
-    "gnss_velocity_faults",
-    "steering_faults",
-    "steering_jumps",
-    "free_rolling_radii_taken",
-)
-
 
 def main(argv: list[str] | None = None) -> int:
     from scipy.stats import spearmanr
 
     from trfcd.argtypes import optional_inputs
-    from trfcd.estimation.pipeline import Estimator
+    from trfcd.estimation.pipeline import FAILED_SIGNAL_KEYS, Estimator
     from trfcd.estimation.types import Status
     from trfcd.evaluate import ACTIVE, rms_from_first_active
     from trfcd.params import load_vehicle
@@ -110,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     rms: dict[str, dict[str, list[list[float]]]] = {m: defaultdict(list) for m in models}
     conf: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {m: [] for m in models}  # (confidence, |error|)
     fallback: dict[str, list[float]] = {m: [] for m in models}  # share of front-wheel cycles in NLS_FALLBACK
-    checks: dict[str, dict[str, int]] = {m: dict.fromkeys(CHECK_KEYS, 0) for m in models}
+    checks: dict[str, dict[str, int]] = {m: dict.fromkeys(FAILED_SIGNAL_KEYS, 0) for m in models}
     kinds: list[str] = []
     changes: list[str] = []  # the cruise set speed: steady, brake, accelerate
     # the tire: "K fixed" (the data sheet's kind), "K(mu)" (--stiffness-mu-share), "brush" (--brush-share)
@@ -135,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                 est = Estimator(vehicle, model=est.model, arbiter_params=off)
             rec = est.run(smp)
             for key, n_ep in est.sensor_report().items():  # the failed-signal checks' episodes
-                if key in CHECK_KEYS:
+                if key in FAILED_SIGNAL_KEYS:
                     checks[m][key] += int(np.sum(n_ep))
             for key in ("mu_tdnn", "mu_window", "mu"):
                 v = rms_from_first_active(rec[key], mu, rec["status"])

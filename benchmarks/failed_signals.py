@@ -192,6 +192,8 @@ def _run(job: tuple[str, float]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from trfcd.estimation.pipeline import FAILED_SIGNAL_KEYS
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default="", help="comma-separated case names (default: all): " + ", ".join(CASES))
     ap.add_argument(
@@ -213,18 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in results:
         scenario, what, _ = CASES[r["name"]]
         rep = r["failed_report"]
-        counted = ", ".join(
-            f"{k} {rep[k]}"
-            for k in (
-                "wheel_speed_faults",
-                "torque_faults",
-                "gnss_velocity_faults",
-                "steering_faults",
-                "steering_jumps",
-                "free_rolling_radii_taken",
-            )
-            if k in rep
-        )
+        counted = ", ".join(f"{k} {rep[k]}" for k in FAILED_SIGNAL_KEYS if k in rep)
         print(
             f"| {r['name']} | {Path(scenario).stem} | {what} | {r['sound'][0]:.3f}, {r['sound'][1]:.0f} / "
             f"{r['sound'][2]:.0f} N | {r['failed'][0]:.3f}, {r['failed'][1]:.0f} / {r['failed'][2]:.0f} N "

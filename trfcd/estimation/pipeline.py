@@ -75,6 +75,15 @@ MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral 
 # and the windows of that second may have moved the fused mu. Snapshots every SNAPSHOT_CYCLES estimating cycles.
 ROLLBACK_S = 1.0
 SNAPSHOT_CYCLES = 10
+# the keys of `Estimator.sensor_report` that count the failed-signal checks' episodes (none on a sound drive)
+FAILED_SIGNAL_KEYS = (
+    "wheel_speed_faults",
+    "torque_faults",
+    "gnss_velocity_faults",
+    "steering_faults",
+    "steering_jumps",
+    "free_rolling_radii_taken",
+)
 
 _REQUIRED = int(REQUIRED_INPUTS)
 _VELOCITY = int(VELOCITY_INPUTS)
