@@ -165,7 +165,7 @@ def frozen(d, d0):
 @pytest.mark.parametrize(("fail", "k0"), [(zero, 500), (frozen, 550)])
 def test_angles_that_fail_alike_hold_the_estimate_at_what_it_was(sound_sine, fail, k0, caplog):
     """Both front angles read 0 from 5 s (the sine crosses 0 there), or freeze at the sine's peak (5.5 s): believed,
-    the fronts read 0.343 and 0.443 (the frozen one on the side of too much slip, that no force contradicts, until
+    the fronts read 0.343 and 0.312 (the frozen one on the side of too much slip, that no force contradicts, until
     the steer reverses). Caught, the estimate holds (STALE_INPUT) what it published a second before."""
     caplog.set_level(logging.INFO, logger="trfcd.estimation.forces")
     est, out, mu_true = _run("sine_steer", fail, k0)
