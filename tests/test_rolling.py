@@ -17,15 +17,15 @@ FZ = [static_wheel_loads_n(VEH)[0]] * 2 + [static_wheel_loads_n(VEH)[1]] * 2
 
 def roll(fr: FreeRolling, seconds: float, ratios, torque=(0.0, 0.0, 0.0, 0.0), fz=FZ, u=20.0, seed=0):
     """Straight running at u (m/s), each wheel's speed reading (1 + ratio) times its hub's, with the encoder noise
-    of the simulator's (8 % per cycle at 20 m/s); returns the scales taken last (or None) and the cycle."""
+    of the simulator's (8 % per cycle at 20 m/s); returns the radius scales at the end, and the radii taken last with their cycle (or None)."""
     rng = np.random.default_rng(seed)
-    scales, got = [1.0] * 4, None
+    radii, got = [RW] * 4, None
     for k in range(round(seconds / CYCLE_S)):
         omega = [u / RW * (1.0 + q) * (1.0 + 0.08 * rng.standard_normal()) for q in ratios]
-        new = fr.update(u, 0.0, 0.0, [0.0] * 4, omega, list(torque), scales, A, CYCLE_S, [], list(fz))
+        new = fr.update(u, 0.0, 0.0, [0.0] * 4, omega, list(torque), radii, A, CYCLE_S, [], list(fz))
         if new is not None:
-            scales, got = new, (new, k)
-    return scales, got
+            radii, got = new, (new, k)
+    return [rr / RW for rr in radii], got
 
 
 def test_a_wheel_reading_10_percent_high_takes_the_radius_its_speed_reads():

@@ -200,33 +200,33 @@ class ForceObserver:
         rolling radius (FreeRolling); logged once per wheel."""
         pf = self.planar
         torque_known = not (int(sample.stale) & _TORQUE_BIT or pf.torque_check.failed)
-        scales = self.rolling.update(
+        radii = self.rolling.update(
             float(sample.velocity[0]),
             v,
             float(sample.gyro[2]),
             delta.tolist(),
             sample.omega.tolist(),
             sample.torque.tolist() if torque_known else None,
-            [rr / pf.rw for rr in pf.rolling_radius_m],
+            pf.rolling_radius_m,
             self.cg_a_m,
             dt_s,
             pf.wheel_rejected,
             fz.tolist(),
         )
-        if scales is None:
+        if radii is None:
             return
-        for i, k in enumerate(scales):
-            if self.rolling.taken[i] == 1 and abs(k * pf.rw - pf.rolling_radius_m[i]) > 1e-9:
+        for i, (new, old) in enumerate(zip(radii, pf.rolling_radius_m)):
+            if new != old and self.rolling.taken[i] == 1:
                 log.warning(
                     "wheel %s rolls on %.4f m while rolling freely, %+.1f %% off the radius in use (%.4f m): a spare "
                     "or a tire of another size, or a wheel-speed sensor of another tooth count; its speed is read "
                     "with that radius (trfcd/estimation/rolling.py)",
                     WHEELS[i],
-                    k * pf.rw,
-                    100.0 * (k * pf.rw / pf.rolling_radius_m[i] - 1.0),
-                    pf.rolling_radius_m[i],
+                    new,
+                    100.0 * (new / old - 1.0),
+                    old,
                 )
-        pf.set_rolling_radius_scales(scales)
+        pf.set_rolling_radius_scales([rr / pf.rw for rr in radii])
 
     def _check_steering(
         self,
@@ -252,12 +252,12 @@ class ForceObserver:
         ay = (float(sample.accel[1]) - self._by_sound + pf.g * math.sin(phi)) / math.cos(phi)
         fx = x[FX].tolist()
         fy = x[FY].tolist()
-        d = delta.tolist()
+        cd, sd = pf.cos_delta, pf.sin_delta  # of `delta`, from the planar filter's step
         yl = pf._yw_l
         mx = 0.0
         for i in range(4):
-            mx += yl[i] * (fx[i] * math.cos(d[i]) - fy[i] * math.sin(d[i]))
-        fx_sin = fx[0] * math.sin(d[0]) + fx[1] * math.sin(d[1])
+            mx += yl[i] * (fx[i] * cd[i] - fy[i] * sd[i])
+        fx_sin = fx[0] * sd[0] + fx[1] * sd[1]
         before = sc.rejected
         sc.update(
             float(raw[0]), float(raw[1]), u, v, float(sample.gyro[2]), ay, mx, fx_sin, pf.m, pf.izz, self.cg_a_m, dt_s

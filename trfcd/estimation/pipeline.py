@@ -390,8 +390,7 @@ class Estimator:
                 arb.stale()
                 return self._estimate(t, sample.stale, fx, fy, fz)
             # the angles are right again: the windows hold samples from before the failure and from its onset
-            self._steering_held = False
-            self._restart_windows()
+            self._restart_windows()  # (and clears _steering_held)
         # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw
         # GNSS velocity: measured on the simulator, 10-30 % lower slip-angle RMS error (ramp, slalom, sine, case 1).
         u, v, r = forces.velocity.tolist()

@@ -320,6 +320,7 @@ class PlanarEKF:
         self.torque_residual_n = 0.0  # the bus torques' x force less the accelerometer's, low-passed (N)
         self.torque_check = SignalCheck(TORQUE_CLEAR_S)  # failed: the torques are ignored (_check_torques)
         self.torque_check_paused = False  # set while the front angles are rejected: the check needs them
+        self.cos_delta, self.sin_delta = [1.0] * 4, [0.0] * 4  # of the last step's road-wheel angles
         self.gnss_residual_m_s = 0.0  # the GNSS/INS u less the wheels', low-passed (m/s)
         self.gnss_check = SignalCheck(GNSS_CLEAR_S)  # failed: the GNSS/INS velocity is ignored (_check_gnss)
         drive = vehicle.drivetrain.driven
@@ -411,6 +412,7 @@ class PlanarEKF:
             x[U], x[V] = float(vel[0]), float(vel[1])
         x[R_] = float(gyro[2])
         cd, sd = np.cos(delta), np.sin(delta)
+        self.cos_delta, self.sin_delta = cd.tolist(), sd.tolist()
         rolling = self._rolling_omega(x[U], x[V], x[R_], cd, sd, np.zeros(4))
         if stale & _WHEEL_SPEED_BIT:  # no wheel speeds: each wheel rolling freely at its hub's speed
             omega = rolling
@@ -609,8 +611,8 @@ class PlanarEKF:
         dti = dt / izz
         cda = self.cda
         f_roll_rw = self.f_roll * rw
-        cosd = [0.0] * 4
-        sind = [0.0] * 4
+        self.cos_delta = cosd = [0.0] * 4  # of this step's road-wheel angles (the steering check reads them)
+        self.sin_delta = sind = [0.0] * 4
         fy_new = [0.0] * 4
         fx_new = [0.0] * 4
         om_new = [0.0] * 4

@@ -11,12 +11,12 @@ A wheel rolls freely when its torque is under FREE_TORQUE_N_M (an undriven wheel
 Its hub then moves along the wheel at (u - y r) cos delta + (v + x r) sin delta (the GNSS/INS velocity, the yaw
 rate, the road-wheel angle), and R omega equals that up to the slip the torque asks for, T / (R C_sigma), a tenth of
 a percent. The ratio R omega / hub - 1, less that slip, is low-passed over TAU_S while the wheel rolls freely above
-MIN_HUB_M_S and is steered less than MAX_STEER_RAD. Once the low-passed ratio has stayed beyond OFF_REL for MIN_OFF_S of free rolling without a break, the
-mean of the ratio over that time is taken into the wheel's radius (a rolling radius moves by 1-3 % with load, speed,
-pressure and wear: those are straight running's to read; the mean of 200 cycles of a 100-count encoder's 8 % noise
-at 20 m/s is good to 0.6 %). A torque that asks for little slip is
-not enough: a driven wheel that the slip control holds at the road's limit slips 17 % at 92 N m (a held-out step of
-mu at 10 m/s), where the linear slip is 0.6 %.
+MIN_HUB_M_S, loaded by MIN_LOAD_SHARE of its static load and steered less than MAX_STEER_RAD. Once the low-passed
+ratio has stayed beyond OFF_REL for MIN_OFF_S of free rolling without a break, the mean of the ratio over that time is
+taken into the wheel's radius (a rolling radius moves by 1-3 % with load, speed, pressure and wear: those are
+straight running's to read; the mean of 200 cycles of a 100-count encoder's 8 % noise at 20 m/s is good to 0.6 %).
+A torque that asks for little slip is not enough: a driven wheel that the slip control holds at the road's limit
+slips 17 % at 92 N m (a held-out step of mu at 10 m/s), where the linear slip is 0.6 %.
 """
 
 from __future__ import annotations
@@ -38,14 +38,13 @@ MAX_STEER_RAD = math.radians(5.0)
 
 class FreeRolling:
     """Per wheel, the ratio of its speed to its hub's while it rolls freely (module docstring); `update` returns
-    the wheels' new radius scales (over the data sheet's) when one is taken, else None."""
+    the wheels' new rolling radii (m) when one is taken, else None."""
 
     def __init__(self, vehicle: VehicleParams) -> None:
         body = vehicle.body
         self.wheelbase_m = body.wheelbase_m
         c = body.half_track_m
         self._y = (-c, c, -c, c)
-        self.radius_m = vehicle.wheel.radius_m
         self.c_sigma = vehicle.estimator.longitudinal_stiffness_n
         front, rear = static_wheel_loads_n(vehicle)
         self._min_fz = [MIN_LOAD_SHARE * f for f in (front, front, rear, rear)]
@@ -66,7 +65,7 @@ class FreeRolling:
         delta: list[float],
         omega: list[float],
         torque: list[float] | None,
-        scales: list[float],
+        radii_m: list[float],
         a_m: float,
         dt: float,
         skip: list[int],
@@ -74,8 +73,9 @@ class FreeRolling:
     ) -> list[float] | None:
         """One cycle of dt s: u, v the GNSS/INS's CG velocity (m/s), r the yaw rate (rad/s), the road-wheel angles
         (rad), the wheel spins (rad/s), the torques (N m; None: not known, so no wheel is known to roll freely), the
-        radius scales in use, the CG's distance to the front axle (m); `skip` the wheels whose reading is rejected; fz_n the wheel loads (N: a
-        wheel under MIN_LOAD_SHARE of its static load, lifted or nearly, spins as it likes)."""
+        rolling radii in use (m), the CG's distance to the front axle (m); `skip` the wheels whose reading is
+        rejected; fz_n the wheel loads (N: a wheel under MIN_LOAD_SHARE of its static load, lifted or nearly, spins as
+        it likes)."""
         if torque is None:
             return None
         k = 1.0 - math.exp(-dt / TAU_S)
@@ -94,7 +94,7 @@ class FreeRolling:
                 self._free[i] = False
                 self._off_s[i] = self._off_sum[i] = 0.0
                 continue
-            rr = self.radius_m * scales[i]
+            rr = radii_m[i]
             now = rr * omega[i] / hub - 1.0 - torque[i] / (rr * self.c_sigma)
             if not self._free[i]:  # the low-pass starts at the first free cycle, not at 0
                 self._free[i], self._ratio[i] = True, now
@@ -106,8 +106,8 @@ class FreeRolling:
             self._off_sum[i] += now
             if self._off_s[i] >= MIN_OFF_S:
                 mean = self._off_sum[i] * dt / self._off_s[i]
-                out = list(scales) if out is None else out
-                out[i] = scales[i] / (1.0 + mean)  # R omega = hub: the radius the speed reads
+                out = list(radii_m) if out is None else out
+                out[i] = rr / (1.0 + mean)  # R omega = hub: the radius the speed reads
                 self.taken[i] += 1
                 self._free[i] = False
                 self._off_s[i] = self._off_sum[i] = 0.0

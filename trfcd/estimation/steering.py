@@ -17,9 +17,9 @@ Two checks, on the physics a sensor cannot fake:
   side of g. A violation sgn(g) (g - alpha) over SLIP_LIMIT_RAD plus GNSS_V_SIGMAS of the GNSS/INS v's slip error
   (GNSS_V_SIGMA_M_S / u: 2.4 degrees in all at 10 m/s, 1.7 at 20) fails that wheel. STIFFNESS_MARGIN covers a data
   sheet's C_alpha that is too low (load, wear, another tire: the stiff probe tire's is 17 % over the data sheet's,
-  and the estimator runs it with the data sheet's). The slip is lagged by
-  the tire's relaxation length, as the force lags it, and the slip and the force are low-passed alike (TAU_S).
-  A force that asks for no slip (|g| < EVIDENCE_RAD) says nothing either way.
+  and the estimator runs it with the data sheet's). The slip is lagged by the tire's relaxation length, as the force
+  lags it, and the slip and the force are low-passed alike (TAU_S). A force that asks for no slip (|g| <
+  EVIDENCE_RAD) says nothing either way.
 - **The pair** (always): the left and right angles differ by their Ackermann geometry ([steering] ackermann), and by
   little else (compliance, zero offsets: alignment.py reads those). A difference from it beyond PAIR_LIMIT_RAD +
   PAIR_REL of full Ackermann's difference fails the pair (a data sheet's Ackermann share is seldom measured).
@@ -110,7 +110,7 @@ class SteeringCheck:
 
     def __init__(self, vehicle: VehicleParams) -> None:
         body = vehicle.body
-        self.a, self.b, self.c = body.a_m, body.b_m, body.half_track_m
+        self.c = body.half_track_m
         self.L = body.wheelbase_m
         self.ackermann = vehicle.steering.ackermann
         self.c_axle = 2.0 * vehicle.estimator.cornering_stiffness_front_n_rad  # N/rad, the front pair
@@ -213,7 +213,7 @@ class SteeringCheck:
         fy_front = (izz_kg_m2 * r_step / dt + self._s_lp) / L  # tire frame (cos delta ~ 1)
         self.fy_front_n = fy_front
         self.fy_rear_n = mass_kg * self._ay_lp - fy_front
-        judging = False
+        judged = False  # the slip checks judged this cycle
         if v is None or u < 1.0:  # no slip angle: its filters start over when there is one
             self._slip_cycles = 0
         else:
@@ -223,10 +223,10 @@ class SteeringCheck:
             self._slip_cycles += 1
             # judged once its filters have run for WARM_TAUS time constants (they start at the first slip, not 0)
             judged = u >= MIN_SPEED_M_S and abs(g) > EVIDENCE_RAD and self._slip_cycles * dt >= WARM_TAUS * TAU_S
-            judging = judged
             self.slip_limit_rad = limit = SLIP_LIMIT_RAD + GNSS_V_SIGMAS * GNSS_V_SIGMA_M_S / u
             for i, (y, d) in enumerate(((-self.c, delta_fl), (self.c, delta_fr))):
-                alpha = math.atan2(v + a_m * r, u - y * r) - d  # eq. 1
+                # eq. 1 (slip.SlipAngles), in scalars for the two front wheels and the weighed CG
+                alpha = math.atan2(v + a_m * r, u - y * r) - d
                 if start:
                     self._alpha_relaxed[i] = self._alpha_lp[i] = alpha
                 self._alpha_relaxed[i] += beta * (alpha - self._alpha_relaxed[i])
@@ -242,7 +242,7 @@ class SteeringCheck:
             if s_fl or s_fr:
                 self.rejected = (s_fl, s_fr)
             else:  # both, unless the slip checks judge now and have had less than PAIR_GRACE_S to tell which
-                self._unresolved_s = self._unresolved_s + dt if judging else PAIR_GRACE_S
+                self._unresolved_s = self._unresolved_s + dt if judged else PAIR_GRACE_S
                 self.rejected = (True, True) if self._unresolved_s >= PAIR_GRACE_S else (False, False)
         else:  # they agree: one failing the slip check is both (they read alike)
             self.rejected = (True, True) if s_fl or s_fr else (False, False)
