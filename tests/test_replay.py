@@ -338,7 +338,7 @@ def test_replay_prints_the_failed_signals_it_caught(tmp_path, capsys):
     assert "bad frames: none; stale cycles 0" in said  # in range and on time: nothing the bus layer can see
 
 
-def test_replay_prints_the_steering_angles_it_rejected(tmp_path, capsys):
+def test_replay_prints_the_steering_angles_it_rejected_and_the_radii_it_read(tmp_path, capsys):
     import dataclasses
 
     import numpy as np
@@ -352,12 +352,14 @@ def test_replay_prints_the_steering_angles_it_rejected(tmp_path, capsys):
     for name in ("delta_fl", "delta_fr"):  # both front angles read 0 from 5 s on
         sig[name] = np.where(k >= 500, 0.0, sig[name])
     sig["delta_fl"] = np.where(k == 300, 0.5, sig["delta_fl"])  # and fl's spikes to 0.5 rad once, at 3 s
+    sig["omega_fr"] = np.asarray(sig["omega_fr"]) * 1.075  # and fr rolls on a spare 7 % small
     assert trfcd_main(["replay", str(_log_of(res, sig, tmp_path / "steer.log"))]) == 0
     said = capsys.readouterr().out
     assert (
         "front road-wheel angles rejected as contradicting the front axle's force or each other (episodes): 1" in said
     )
     assert "road-wheel angle readings held as jumps no rack makes (cycles): 1" in said
+    assert "rolling radii read from free rolling (times): fl 0 / fr 1 / rl 0 / rr 0" in said
     assert "bad frames: none; stale cycles 0" in said
 
 

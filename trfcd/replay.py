@@ -500,6 +500,12 @@ def run(args: argparse.Namespace) -> int:
         )
     if "steering_jumps" in rep:
         _out(f"road-wheel angle readings held as jumps no rack makes (cycles): {rep['steering_jumps']}")
+    if "free_rolling_radii_taken" in rep:
+        _out(
+            "rolling radii read from free rolling (times): "
+            + " / ".join(f"{w} {n}" for w, n in zip(WHEELS, rep["free_rolling_radii_taken"]))
+            + ": a spare, another tire size or a wheel-speed sensor's tooth count"
+        )
     if args.out:
         _out(f"estimates: {args.out}")
     if args.log_out:
