@@ -76,6 +76,27 @@ def _gnss(frozen: bool) -> Callable:
     return fail
 
 
+def _accel(i: int, value: Callable[[float, float], float]) -> Callable:
+    def fail(s, k: int, first) -> None:
+        s.accel = s.accel.copy()
+        s.accel[i] = value(float(s.accel[i]), float(first.accel[i]))
+
+    return fail
+
+
+def _gyro_r(value: Callable[[float, float], float]) -> Callable:
+    def fail(s, k: int, first) -> None:
+        s.gyro = s.gyro.copy()
+        s.gyro[2] = value(float(s.gyro[2]), float(first.gyro[2]))
+
+    return fail
+
+
+def _imu_frozen(s, k: int, first) -> None:
+    s.accel = first.accel.copy()
+    s.gyro = first.gyro.copy()
+
+
 # name -> (scenario, what fails, how)
 CASES: dict[str, tuple[str, str, Callable]] = {
     "wheel_zero_sine": ("sine_steer", "fl's wheel speed reads 0", _wheel(0, lambda w: 0.0)),
@@ -132,6 +153,20 @@ CASES: dict[str, tuple[str, str, Callable]] = {
         _steer((0, 1), lambda d, d0: 0.0),
     ),
     # not checked (docs/evaluation.md, "a suspension sensor failing on time"): what such a fault costs
+    "imu_r_zero_sine": ("sine_steer", "the gyro's r reads 0", _gyro_r(lambda r, r0: 0.0)),
+    "imu_r_zero_case1": ("constant_steer_case1", "the gyro's r reads 0", _gyro_r(lambda r, r0: 0.0)),
+    "imu_r_half_sine": ("sine_steer", "the gyro's r reads half", _gyro_r(lambda r, r0: 0.5 * r)),
+    "imu_ay_zero_sine": ("sine_steer", "a_y reads 0", _accel(1, lambda a, a0: 0.0)),
+    "imu_ay_zero_case1": ("constant_steer_case1", "a_y reads 0", _accel(1, lambda a, a0: 0.0)),
+    "imu_ay_half_sine": ("sine_steer", "a_y reads half", _accel(1, lambda a, a0: 0.5 * a)),
+    "imu_ay_frozen_case1": (
+        "constant_steer_case1",
+        "a_y frozen (not caught: 0.75 m/s^2 off)",
+        _accel(1, lambda a, a0: a0),
+    ),
+    "imu_ax_zero_brake": (str(SCENARIOS / "brake_turn.toml"), "a_x reads 0", _accel(0, lambda a, a0: 0.0)),
+    "imu_frozen_sine": ("sine_steer", "the IMU frozen", _imu_frozen),
+    "imu_frozen_ramp": ("ramp_steer", "the IMU frozen", _imu_frozen),
     "suspension_zero_sine": ("sine_steer", "fl's deflection reads 0 (not checked)", _hz(0, lambda h, h0: 0.0)),
     "suspension_frozen_sine": ("sine_steer", "fl's deflection frozen (not checked)", _hz(0, lambda h, h0: h0)),
     "suspension_off_sine": ("sine_steer", "fl's deflection 20 mm off (not checked)", _hz(0, lambda h, h0: h + 0.02)),

@@ -35,6 +35,7 @@ import math
 
 import numpy as np
 
+from trfcd.estimation.imu import ImuCheck
 from trfcd.estimation.planar import BY, FX, FY, PlanarEKF, SignalCheck
 from trfcd.estimation.rolling import FreeRolling
 from trfcd.estimation.steering import JUMP_RAD, SteeringCheck
@@ -53,10 +54,15 @@ _VELOCITY_BIT = int(Input.GNSS_VELOCITY)
 _WHEEL_SPEED_BIT = int(Input.WHEEL_SPEED)
 _TORQUE_BIT = int(Input.TORQUE)
 _STEERING_BIT = int(Input.STEERING)
+_IMU_BITS = int(Input.IMU_ACCEL | Input.IMU_GYRO)
 QUIET_CYCLES = 100  # a reset is logged again only after this many clean cycles (no log flood on a flapping input)
 CG_RANGE = (0.3, 0.7)  # plausible rear-axle share of the weight (= a / L)
 BY_TAU_S = 2.0  # the low-pass of b_y the steering check reads (a road's bank changes over seconds)
-RETRACT_S = 0.5  # a torque rejection this recent when the front angles are rejected is taken back (_check_steering)
+# a torque rejection this recent when the front angles are rejected is taken back (_check_steering)
+RETRACT_S = 0.5
+# a torque, GNSS/INS or front-angle rejection this recent when the IMU is rejected is taken back (_check_imu): their
+# checks read the IMU, and faster (the IMU check's kinematics are low-passed over trfcd.estimation.imu.ACCEL_TAU_S)
+IMU_RETRACT_S = 1.0
 
 
 def _nan4() -> np.ndarray:
@@ -149,14 +155,107 @@ class ForceObserver:
         # the road's friction as last estimated (the estimator sets it): the stand-in angles' axle slip at the limit
         self.mu_road = vehicle.estimator.ekf_mu
         self._by_sound = 0.0  # the planar filter's b_y while the front angles were last sound (m/s^2)
+        # the IMU's yaw rate and specific forces against the wheels' and the GNSS/INS's motion (trfcd.estimation.imu)
+        self.imu = ImuCheck(vehicle)
+        self.imu_faults = 0  # episodes of a rejected IMU, since start
+        self._imu_paused = False  # the filters stopped on a rejected IMU: they start over when it is sound
+        self._fz_last = self.vertical.Fz0.copy()
+        self._weighed = False  # the car weighed once (a restart of the filters keeps the mass)
         # Input bits the observer holds failed this cycle: WHEEL_SPEED, TORQUE and GNSS_VELOCITY (PlanarEKF's checks),
-        # STEERING (the steering check)
+        # STEERING (the steering check), IMU_GYRO and IMU_ACCEL (the IMU check)
         self.failed_inputs = 0
 
     @property
     def steering_held(self) -> bool:
         """Both front angles rejected: the estimate must hold (a required input failed)."""
         return self.steering.held
+
+    @property
+    def required_held(self) -> bool:
+        """A required input rejected (both front angles, or the IMU): the estimate must hold."""
+        return self.steering.held or bool(self.failed_inputs & _IMU_BITS)
+
+    def _check_imu(self, sample: Sample, dt_s: float) -> None:
+        """One cycle of the IMU's checks (ImuCheck.update) with the wheels the planar filter accepts, the GNSS/INS
+        in use and the filters' last state; count and log (the first episode and its end) a rejection, and take
+        back the rejections of the last (the torques', the GNSS/INS's, the front
+        angles', IMU_RETRACT_S); failed_inputs carries IMU_GYRO / IMU_ACCEL while one lasts."""
+        pf, vf, ic = self.planar, self.vertical, self.imu
+        stale = int(sample.stale) | self.failed_inputs
+        vel = sample.velocity
+        gnss = None if stale & _VELOCITY_BIT else (float(vel[0]), float(vel[1]))
+        omega = None
+        if not int(sample.stale) & _WHEEL_SPEED_BIT:
+            omega = sample.omega.tolist()
+            for i in pf.wheel_rejected:
+                omega[i] = math.nan
+        sc = self.steering
+        before = self.failed_inputs & _IMU_BITS
+        ic.update(
+            sample.accel.tolist(),
+            float(sample.gyro[2]),
+            float(vf.x[8]),
+            float(vf.x[9]),
+            pf.g,
+            gnss,
+            omega,
+            pf.rolling_radius_m,
+            pf._xw_l,
+            pf._yw_l,
+            pf.cos_delta,
+            pf.sin_delta,
+            pf.x[FX].tolist(),
+            self._fz_last.tolist(),
+            not (sc.rejected[0] or sc.rejected[1]),
+            float(pf.x[1]),
+            dt_s,
+        )
+        now = ic.failed
+        self.failed_inputs = (self.failed_inputs & ~_IMU_BITS) | now
+        if bool(now) == bool(before):
+            return
+        if now:
+            self.imu_faults += 1
+            taken_back = []
+            for check, bit, name in (
+                (pf.torque_check, _TORQUE_BIT, "wheel torques"),
+                (pf.gnss_check, _VELOCITY_BIT, "GNSS/INS velocity"),
+            ):
+                if check.failed and check.failed_s < IMU_RETRACT_S:
+                    check.retract()
+                    self.failed_inputs &= ~bit
+                    taken_back.append(name)
+            latches = [c for c in (sc.pair_check, *sc.slip_checks) if c.failed]
+            if (sc.rejected[0] or sc.rejected[1]) and max((c.failed_s for c in latches), default=0.0) < IMU_RETRACT_S:
+                for check in latches:
+                    check.retract()
+                sc.rejected, sc.held = (False, False), False
+                self.steering_faults -= 1
+                self.failed_inputs &= ~_STEERING_BIT
+                taken_back.append("front road-wheel angles")
+            if taken_back:
+                log.info("%s believed again: their disagreement was the IMU's", " and ".join(taken_back))
+        if self.imu_faults != 1:
+            return
+        if now:
+            log.warning(
+                "IMU %s rejected: the gyro's r is %.3f rad/s off the wheels' (limit %.3f), a_y - r u %.2f m/s^2 off "
+                "the velocity's change (limit %.2f), a_x + r v %.2f m/s^2 off (limit %.2f); the estimate holds "
+                "while it is (a required input), and the force observer starts over when it is sound",
+                " and ".join(
+                    n
+                    for b, n in ((int(Input.IMU_GYRO), "yaw rate"), (int(Input.IMU_ACCEL), "specific force"))
+                    if now & b
+                ),
+                ic.yaw_off,
+                ic.yaw_limit,
+                ic.lateral_off,
+                ic.lateral_limit,
+                ic.longitudinal_off,
+                ic.longitudinal_limit,
+            )
+        else:
+            log.info("IMU agrees with the wheels and the GNSS/INS velocity again")
 
     def _track_wheel_speeds(self, rejected: list[int], omega: np.ndarray) -> None:
         """Count and log (each wheel's first episode and its end) the wheel-speed readings the planar filter
@@ -308,6 +407,9 @@ class ForceObserver:
         self.planar.reset()
         self.steering.reset()
         self.rolling.reset()
+        self.imu.reset()
+        self._imu_paused = False
+        self._weighed = False
         self.mass_kg = self.vertical.m_nominal
         self.cg_a_m = self.vertical.a
         self.planar.set_mass_scale(1.0)
@@ -379,6 +481,24 @@ class ForceObserver:
         if not (math.isfinite(float(np.concatenate(used).sum())) and dt_s > 0.0):
             return self._invalid("non-finite input")
         vf, pf = self.vertical, self.planar
+        if pf.initialised:
+            self._check_imu(sample, dt_s)
+            if self.failed_inputs & _IMU_BITS:  # the filters do not step on an IMU the motion contradicts
+                self._imu_paused = True
+                return Forces(
+                    fx=pf.x[FX].copy(),
+                    fy=pf.x[FY].copy(),
+                    fz=self._fz_last.copy(),
+                    valid=True,
+                    velocity=pf.x[0:3].copy(),
+                    cov=(vf.A, vf.P, pf.P),
+                )
+        if self._imu_paused:  # sound again: start over from the measurements (the car's mass stays)
+            self._imu_paused = False
+            vf.reset()
+            pf.reset()
+            self.steering.reset()
+            self.imu.reset()
         first = not (vf.initialised and pf.initialised)
         # the forward speed for the drag's pitch moment: the GNSS/INS's, or while it is out the planar filter's
         u = (
@@ -388,8 +508,10 @@ class ForceObserver:
         )
         vf.step(hz, acc, gyro, dt_s, u, hz_valid)
         fz = vf.fz()
+        self._fz_last = fz
         if hz_valid:  # without the suspension the loads hold no payload: the last weighed car is kept
-            self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first)
+            self._weigh(fz, float(acc[0]) - vf.g * math.sin(float(vf.x[9])), dt_s, first and not self._weighed)
+            self._weighed = True
         gnss_v = (
             None if (int(sample.stale) | self.failed_inputs) & _VELOCITY_BIT or not pf.initialised else float(vel[1])
         )

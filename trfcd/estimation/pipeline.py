@@ -82,6 +82,7 @@ FAILED_SIGNAL_KEYS = (
     "gnss_velocity_faults",
     "steering_faults",
     "steering_jumps",
+    "imu_faults",
     "free_rolling_radii_taken",
 )
 
@@ -89,6 +90,7 @@ _REQUIRED = int(REQUIRED_INPUTS)
 _VELOCITY = int(VELOCITY_INPUTS)
 _GNSS = int(Input.GNSS_VELOCITY)
 _WHEEL_SPEED = int(Input.WHEEL_SPEED)
+_IMU = int(Input.IMU_ACCEL | Input.IMU_GYRO)
 
 # ring channels
 _FYFZ, _ALPHA, _FY, _FZ = 0, 1, 2, 3
@@ -307,7 +309,7 @@ class Estimator:
 
     def _restart_windows(self) -> None:
         """Restart the 5 Hz filter and the windows (not the observer) but keep what was estimated."""
-        self._steering_held = False
+        self._required_held = False
         self.lowpass.reset()
         self._checker_due = None  # its windows are gone
         self.nls.cold_start()
@@ -367,30 +369,38 @@ class Estimator:
         vel, dl = sample.velocity, sample.delta
         # straight running: the GNSS/INS velocity, or without it (held) the wheels' speed and no v
         omega = None if stale & _WHEEL_SPEED else sample.omega.tolist()
-        gnss = not (stale | getattr(self.observer, "failed_inputs", 0)) & _GNSS  # a rejected GNSS/INS is out
-        if (gnss or omega is not None) and self.alignment.step(
-            float(vel[0]) if gnss else self.alignment.wheel_radius_m * sum(omega) / 4.0,  # type: ignore[arg-type]
-            float(vel[1]) if gnss else None,
-            float(sample.gyro[2]),
-            float(dl[0]),
-            float(dl[1]),
-            float(sample.accel[1]),
-            omega,
+        failed = getattr(self.observer, "failed_inputs", 0)
+        gnss = not (stale | failed) & _GNSS  # a rejected GNSS/INS is out
+        # straight running needs the yaw rate and the lateral specific force: not while the IMU is rejected
+        if (
+            (gnss or omega is not None)
+            and not failed & _IMU
+            and self.alignment.step(
+                float(vel[0]) if gnss else self.alignment.wheel_radius_m * sum(omega) / 4.0,  # type: ignore[arg-type]
+                float(vel[1]) if gnss else None,
+                float(sample.gyro[2]),
+                float(dl[0]),
+                float(dl[1]),
+                float(sample.accel[1]),
+                omega,
+            )
         ):
             self._alignment_check()
         forces = self.observer.step(sample, dt)
         fx, fy, fz = forces.fx, forces.fy, forces.fz
-        held = getattr(self.observer, "steering_held", False)
-        if held or self._steering_held:
-            if held:  # both front angles rejected (trfcd.estimation.steering): a required input failed
-                if not self._steering_held:
+        held = getattr(self.observer, "required_held", False)
+        if held or self._required_held:
+            # both front angles rejected (trfcd.estimation.steering), or the IMU (trfcd.estimation.imu): a required
+            # input failed
+            if held:
+                if not self._required_held:
                     self._roll_back(t - ROLLBACK_S)
-                self._steering_held = True
+                self._required_held = True
                 self._last_forces = (fx, fy, fz)
                 arb.stale()
                 return self._estimate(t, sample.stale, fx, fy, fz)
             # the angles are right again: the windows hold samples from before the failure and from its onset
-            self._restart_windows()  # (and clears _steering_held)
+            self._restart_windows()  # (and clears _required_held)
         # Eq. 1 from the planar EKF's u, v, r (GNSS fused with the accelerometer and gyro) rather than the raw
         # GNSS velocity: measured on the simulator, 10-30 % lower slip-angle RMS error (ramp, slalom, sine, case 1).
         u, v, r = forces.velocity.tolist()
@@ -507,7 +517,8 @@ class Estimator:
         (StraightRunning.report) and, once a wheel-speed reading was rejected as no wheel's, the episodes per wheel
         (`wheel_speed_faults`, WHEELS order), and once the torques or the GNSS/INS velocity were rejected, their
         episodes (`torque_faults`, `gnss_velocity_faults`), and once front road-wheel angles were rejected, their
-        episodes (`steering_faults`) and the cycles a jumping angle was held (`steering_jumps`), and once a wheel's
+        episodes (`steering_faults`) and the cycles a jumping angle was held (`steering_jumps`), and once the IMU was
+        rejected its episodes (`imu_faults`), and once a wheel's
         radius was read from its free rolling, how often per wheel (`free_rolling_radii_taken`)."""
         out = self.alignment.report()
         faults = getattr(self.observer, "wheel_speed_faults", None)
@@ -524,6 +535,9 @@ class Estimator:
         check = getattr(self.observer, "steering", None)
         if check is not None and check.jumps:
             out["steering_jumps"] = check.jumps
+        imu = getattr(self.observer, "imu_faults", 0)
+        if imu:
+            out["imu_faults"] = imu
         rolling = getattr(self.observer, "rolling", None)
         if rolling is not None and any(rolling.taken):
             out["free_rolling_radii_taken"] = list(rolling.taken)

@@ -1,0 +1,322 @@
+"""Checks of the IMU's yaw rate and horizontal specific forces that fail while their frames stay on time (frozen,
+reading 0, reading half), against the motion the wheels and the GNSS/INS velocity measure.
+
+The IMU is a required input and the force observer's backbone: the body balances m a_y = sum F_y and I_zz dr/dt =
+sum of the moments are what make the per-wheel forces observable, so a wrong a_y or r is a wrong F_y on every wheel.
+With a_y reading 0 from 5 s the sine steer read 0.607 instead of 0.055, with r reading 0 case 1 read 0.678 instead of
+0.074, with the whole unit frozen the ramp read 0.687 instead of 0.095 (benchmarks/failed_signals.py, its imu cases,
+before this check). Rigid-body kinematics in body axes tie the three to the velocity: a_x = du/dt - r v and
+a_y = dv/dt + r u. Three checks, each on signals from other sensors than the one judged:
+
+- **The yaw rate against the wheels.** Each wheel's R omega / (1 + kappa) is its hub's speed along the wheel,
+  (u - y_i r) cos delta_i + (v + x_i r) sin delta_i (kappa the slip its Fx asks for, at a slip stiffness that grows
+  with the load). An axle's two wheels give u and r (a 2 x 2 solve): r is their speed difference over the track. An
+  axle judges only while its wheels are read, not rejected, and roll gently (|F_x| under GENTLE_FX_SHARE of the
+  load: no ABS or TCS slip), and two axles only while they agree. The gyro's r fails when it is off theirs by
+  YAW_LIMIT_RAD_S plus what a rolling-radius mismatch of RADIUS_MISMATCH_REL between left and right makes of the
+  speed difference, plus YAW_REL of r: a tire's effective rolling radius shrinks with its load, so in a turn the
+  outer wheel spins faster than its hub's speed says and the wheels read |r| high, by up to a third or a half at
+  the limit on a real car (the simulator's wheels roll on a fixed radius). This catches a gyro frozen or reading 0
+  in any turn, not one reading half.
+- **The lateral specific force against the kinematics** (with the GNSS/INS velocity in use): a_y - r u against
+  dv/dt of the GNSS/INS v. Off by ACCEL_LIMIT_M_S2 (a road's bank, 10 %, the roll the vertical stage does not see,
+  and the GNSS/INS velocity's noise through its derivative) plus ACCEL_REL of r u, a_y or r has failed: the one whose r (r, or (a_y - dv/dt) / u) is the farther from the
+  wheels', or both when the wheels do not judge. Without the GNSS/INS, dv/dt is not known and is taken as 0 within
+  NO_GNSS_LIMIT_M_S2 more (a sine's v changes at up to 1.6 m/s^2).
+- **The longitudinal specific force against the kinematics**: a_x + r v against du/dt, of the GNSS/INS u or of
+  the wheels' (gently rolling) u, off by ACCEL_LIMIT_M_S2 (a 10 % grade) plus ACCEL_REL of a_x.
+
+The yaw rates are low-passed over YAW_TAU_S, the specific forces and velocities alike over ACCEL_TAU_S (the derivative of a low-passed signal is the low-passed derivative) and
+judged above MIN_SPEED_M_S once the filters have run for WARM_TAUS time constants. A failed check is sound again
+once its residual has stayed under half its limit for CLEAR_S. The verdict (`failed`, Input bits IMU_GYRO and
+IMU_ACCEL) makes the estimator hold, as for a stale IMU: the force observer does not step on an IMU the motion
+contradicts, and starts again from the measurements when it is sound. docs/evaluation.md, "Shipped at stop 31", has
+the measurements.
+
+Not caught: a gyro reading a share of r (half) without the GNSS/INS velocity; an a_y wrong by less than a bank's
+worth; a vertical specific force or roll and pitch rates failing (the vertical stage's); a failure at a steady speed
+in a straight line, which is harmless until the car turns or brakes.
+"""
+
+from __future__ import annotations
+
+import math
+
+from trfcd.estimation.planar import SignalCheck
+from trfcd.estimation.types import Input
+from trfcd.params import VehicleParams, static_wheel_loads_n
+
+YAW_TAU_S = 0.2  # the low-pass of the yaw rates compared (s)
+# the low-pass of the specific forces and the velocities whose change they are compared with (s): the derivative of
+# a GNSS/INS velocity with 0.01 m/s of white noise per 10 ms sample is 1.4 m/s^2 of white noise, 0.14 after this
+ACCEL_TAU_S = 0.7
+WARM_TAUS = 3.0  # a check judges once its filters have run this many time constants without a break
+MIN_SPEED_M_S = 5.0  # below this the wheels' speed difference is a few encoder quanta
+GENTLE_FX_SHARE = 0.3  # an axle's wheels give r only while |F_x| < this share of F_z (no ABS or TCS slip)
+KAPPA_MAX = 0.1  # the slip correction's clip
+YAW_LIMIT_RAD_S = 0.03  # the gyro's bias and the wheels' encoder quanta, with room
+# left and right rolling radii differ by tire pressure and wear (0.2 bar is 0.1-0.2 %, 2 mm of tread 0.6 %): this
+# share of u over the track is what that makes of r (0.067 rad/s at 20 m/s on a 1.5 m track)
+RADIUS_MISMATCH_REL = 0.005
+# the effective rolling radius falls with the load (about a third of the tire's deflection), so in a turn the outer
+# wheel spins faster than its hub's speed says: at 0.6 g, 1200 N of load transfer per axle on a 200 kN/m tire is
+# 2 mm each side, 1.3 % between them, and the wheels read r high by up to half
+YAW_REL = 0.5
+# a road's bank or grade of 10 %, the roll and pitch the vertical stage misses, the sensors' biases (1 m/s^2), and the
+# GNSS/INS velocity's noise through its derivative (0.5 m/s^2: at three times the simulator's noise, 0.21 m/s^2 RMS
+# after the low-pass, and 0.97 at the worst of 50 kept scenarios)
+ACCEL_LIMIT_M_S2 = 1.0
+ACCEL_REL = 0.15  # of the kinematic acceleration: scale factor, a mass unweighed is not involved (kinematics only)
+NO_GNSS_LIMIT_M_S2 = 2.0  # dv/dt unknown without the GNSS/INS: a sine's v changes at up to 1.6 m/s^2
+CLEAR_S = 1.0
+# a GNSS/INS velocity that reads the same to the bit for this long is frozen (a live one's noise moves it every
+# sample; a 5 Hz receiver's repeats last 0.2 s): the checks take the motion's change from the wheels alone, or
+# without the GNSS/INS's v. The GNSS/INS's own check (trfcd.estimation.planar) rejects it once the speed moves.
+GNSS_STUCK_S = 0.3
+
+_GYRO = int(Input.IMU_GYRO)
+_ACCEL = int(Input.IMU_ACCEL)
+
+
+class _Lp:
+    """A first-order low-pass of time constant tau_s that starts at its first input, with its derivative (unit/s)
+    and a warm-up count."""
+
+    __slots__ = ("_dt", "_k", "cycles", "dy", "tau_s", "y")
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = tau_s
+        self.y = math.nan
+        self.dy = 0.0
+        self.cycles = 0
+        self._dt = self._k = 0.0
+
+    def step(self, x: float, dt: float) -> float:
+        if dt != self._dt:
+            self._dt, self._k = dt, 1.0 - math.exp(-dt / self.tau_s)
+        k = self._k
+        if self.cycles == 0:
+            self.y, self.dy = x, 0.0
+        else:
+            step = k * (x - self.y)
+            self.y += step
+            self.dy = step / dt
+        self.cycles += 1
+        return self.y
+
+    def stop(self) -> None:
+        self.cycles = 0
+
+    def warm(self, dt: float) -> bool:
+        return self.cycles * dt >= WARM_TAUS * self.tau_s
+
+
+class ImuCheck:
+    """The IMU's checks (module docstring): `update` once per cycle; `failed` (Input bits) the verdict."""
+
+    def __init__(self, vehicle: VehicleParams) -> None:
+        body = vehicle.body
+        self.track_m = 2.0 * body.half_track_m
+        self.c_sigma_per_n = vehicle.estimator.longitudinal_stiffness_n / (sum(static_wheel_loads_n(vehicle)) / 2.0)
+        self.yaw_check = SignalCheck(CLEAR_S)
+        self.lateral_check = SignalCheck(CLEAR_S)
+        self.longitudinal_check = SignalCheck(CLEAR_S)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the filters' states (the latches and their counts stay)."""
+        self._gyro = _Lp(YAW_TAU_S)  # r, rad/s
+        self._wheel_r = _Lp(YAW_TAU_S)  # the wheels' r, rad/s
+        self._wheel_u = _Lp(ACCEL_TAU_S)  # the wheels' u, m/s
+        self._lat = _Lp(ACCEL_TAU_S)  # a_y - r u, m/s^2
+        self._ay = _Lp(ACCEL_TAU_S)  # a_y, m/s^2
+        self._ru = _Lp(ACCEL_TAU_S)  # r u, m/s^2
+        self._lon = _Lp(ACCEL_TAU_S)  # a_x + r v, m/s^2
+        self._v = _Lp(ACCEL_TAU_S)  # the GNSS/INS v, m/s
+        self._u = _Lp(ACCEL_TAU_S)  # the GNSS/INS u, m/s
+        self._gnss_last: tuple[float, float] | None = None
+        self._gnss_same_s = 0.0  # how long the GNSS/INS velocity has read the same (s)
+        self.blame_lateral = 0  # the Input bits the lateral check blames while failed
+        # the last judged residuals and limits, for the log: yaw (rad/s), lateral and longitudinal (m/s^2)
+        self.yaw_off = self.yaw_limit = 0.0
+        self.lateral_off = self.lateral_limit = 0.0
+        self.longitudinal_off = self.longitudinal_limit = 0.0
+        self.wheel_r = math.nan  # the wheels' r, low-passed (rad/s; nan: they do not judge)
+
+    @property
+    def failed(self) -> int:
+        """The Input bits (IMU_GYRO, IMU_ACCEL) the checks hold failed."""
+        bits = _GYRO if self.yaw_check.failed else 0
+        if self.lateral_check.failed:
+            bits |= self.blame_lateral
+        if self.longitudinal_check.failed:
+            bits |= _ACCEL
+        return bits
+
+    @property
+    def episodes(self) -> int:
+        """Failures seen since start, of the three checks."""
+        return self.yaw_check.episodes + self.lateral_check.episodes + self.longitudinal_check.episodes
+
+    def retract(self, bits: int) -> None:
+        """Take back the checks' current failures that blame only `bits` (another check explained them)."""
+        if bits & _GYRO:
+            self.yaw_check.retract()
+        if bits & _ACCEL:
+            self.longitudinal_check.retract()
+        if self.lateral_check.failed and not self.blame_lateral & ~bits:
+            self.lateral_check.retract()
+
+    def _axle(
+        self,
+        i: int,
+        omega: list[float],
+        radius_m: list[float],
+        x_m: list[float],
+        y_m: list[float],
+        cosd: list[float],
+        sind: list[float],
+        fx_n: list[float],
+        fz_n: list[float],
+        v: float,
+    ) -> tuple[float, float] | None:
+        """(u, r) of the axle of wheels i, i + 1 (m/s, rad/s) from their speeds, or None when they do not roll
+        gently. Each wheel: R omega / (1 + kappa) = u c + r (x s - y c) + v s."""
+        rows = []
+        for j in (i, i + 1):
+            fz = fz_n[j]
+            if not math.isfinite(omega[j]) or fz <= 0.0 or abs(fx_n[j]) > GENTLE_FX_SHARE * fz:
+                return None
+            kappa = min(max(fx_n[j] / (self.c_sigma_per_n * fz), -KAPPA_MAX), KAPPA_MAX)
+            c, s = cosd[j], sind[j]
+            rows.append((c, x_m[j] * s - y_m[j] * c, radius_m[j] * omega[j] / (1.0 + kappa) - v * s))
+        (a1, b1, z1), (a2, b2, z2) = rows
+        det = a1 * b2 - a2 * b1
+        if abs(det) < 0.1 * self.track_m:
+            return None
+        return (z1 * b2 - z2 * b1) / det, (a1 * z2 - a2 * z1) / det
+
+    def update(
+        self,
+        accel: list[float],
+        r_gyro: float,
+        phi: float,
+        theta: float,
+        g: float,
+        gnss: tuple[float, float] | None,
+        omega: list[float] | None,
+        radius_m: list[float],
+        x_m: list[float],
+        y_m: list[float],
+        cosd: list[float],
+        sind: list[float],
+        fx_n: list[float],
+        fz_n: list[float],
+        front_ok: bool,
+        v_model: float,
+        dt: float,
+    ) -> None:
+        """One cycle of dt s. accel: the specific force (f_x, f_y) at the CG, body axes, m/s^2; r_gyro rad/s;
+        phi, theta: roll and pitch (rad) to take gravity out; gnss: the GNSS/INS (u, v) in use (m/s) or None;
+        omega: the four wheel speeds (rad/s) the wheels' checks accept, or None (stale, or a wheel rejected: an
+        axle with a rejected wheel is passed as nan); radius_m their rolling radii; x_m, y_m the wheels' positions
+        from the CG (m); cosd, sind of the road-wheel angles in use; fx_n, fz_n the observer's forces (N);
+        front_ok: the front angles are the sensors' (not stand-ins); v_model: v to use without the GNSS/INS."""
+        ax = accel[0] - g * math.sin(theta)
+        ay = (accel[1] + g * math.sin(phi) * math.cos(theta)) / math.cos(phi)
+        if gnss is not None:  # a GNSS/INS velocity that does not move is no measure of the motion's change
+            if gnss == self._gnss_last:
+                self._gnss_same_s += dt
+            else:
+                self._gnss_last, self._gnss_same_s = gnss, 0.0
+            if self._gnss_same_s >= GNSS_STUCK_S:
+                gnss = None
+        v = gnss[1] if gnss is not None else v_model
+        # the wheels' u and r, axle by axle
+        axles = []
+        if omega is not None:
+            for i in (0, 2) if front_ok else (2,):
+                got = self._axle(i, omega, radius_m, x_m, y_m, cosd, sind, fx_n, fz_n, v)
+                if got is not None:
+                    axles.append(got)
+        u_ref = gnss[0] if gnss is not None else (sum(a[0] for a in axles) / len(axles) if axles else math.nan)
+        au = abs(u_ref)
+        if not au >= MIN_SPEED_M_S:
+            for f in (
+                self._gyro,
+                self._wheel_r,
+                self._wheel_u,
+                self._lat,
+                self._ay,
+                self._ru,
+                self._lon,
+                self._v,
+                self._u,
+            ):
+                f.stop()
+            self.wheel_r = math.nan
+            return
+        yaw_margin = YAW_LIMIT_RAD_S + RADIUS_MISMATCH_REL * au / self.track_m
+        wheel = None
+        if len(axles) == 2:
+            (_, rf), (_, rr) = axles
+            if abs(rf - rr) < yaw_margin + YAW_REL * 0.5 * abs(rf + rr):
+                wheel = (0.5 * (axles[0][0] + axles[1][0]), 0.5 * (rf + rr))
+        elif axles:
+            wheel = axles[0]
+        r_lp = self._gyro.step(r_gyro, dt)
+        if wheel is None:
+            self._wheel_r.stop()
+            self._wheel_u.stop()
+            self.wheel_r = math.nan
+        else:
+            self._wheel_u.step(wheel[0], dt)
+            rw = self._wheel_r.step(wheel[1], dt)
+            if self._wheel_r.warm(dt) and self._gyro.warm(dt):
+                self.wheel_r = rw
+                self.yaw_off = abs(r_lp - rw)
+                self.yaw_limit = yaw_margin + YAW_REL * abs(rw)
+                self.yaw_check.update(self.yaw_off, self.yaw_limit, dt)
+            else:
+                self.wheel_r = math.nan
+        # lateral: a_y - r u against dv/dt
+        lat = self._lat.step(ay - r_gyro * u_ref, dt)
+        ay_lp = self._ay.step(ay, dt)
+        ru = self._ru.step(r_gyro * u_ref, dt)
+        if gnss is not None:
+            self._v.step(gnss[1], dt)
+            vdot, extra, warm = self._v.dy, 0.0, self._v.warm(dt)
+        else:
+            self._v.stop()
+            vdot, extra, warm = 0.0, NO_GNSS_LIMIT_M_S2, True
+        if warm and self._lat.warm(dt):
+            self.lateral_off = abs(lat - vdot)
+            self.lateral_limit = ACCEL_LIMIT_M_S2 + extra + ACCEL_REL * max(abs(ay_lp), abs(ru + vdot))
+            was = self.lateral_check.failed
+            self.lateral_check.update(self.lateral_off, self.lateral_limit, dt)
+            if self.lateral_check.failed and (not was or self.blame_lateral == 0):
+                self.blame_lateral = self._blame(r_lp, (ay_lp - vdot) / u_ref)
+        # longitudinal: a_x + r v against du/dt (the GNSS/INS's, or the wheels')
+        lon = self._lon.step(ax + r_gyro * v, dt)
+        refs = []  # du/dt of the GNSS/INS and of the wheels, those there are: a_x fails only against all
+        if gnss is not None:
+            self._u.step(gnss[0], dt)
+            if self._u.warm(dt):
+                refs.append(self._u.dy)
+        else:
+            self._u.stop()
+        if wheel is not None and self._wheel_u.warm(dt):
+            refs.append(self._wheel_u.dy)
+        if refs and self._lon.warm(dt):
+            udot = min(refs, key=lambda d: abs(lon - d))
+            self.longitudinal_off = abs(lon - udot)
+            self.longitudinal_limit = ACCEL_LIMIT_M_S2 + ACCEL_REL * max(abs(lon), abs(udot))
+            self.longitudinal_check.update(self.longitudinal_off, self.longitudinal_limit, dt)
+
+    def _blame(self, r_gyro: float, r_accel: float) -> int:
+        """Which of the gyro and the accelerometer the lateral check's failure is: the one whose r is the farther
+        from the wheels', or both without the wheels' r."""
+        rw = self.wheel_r
+        if not math.isfinite(rw):
+            return _GYRO | _ACCEL
+        return _GYRO if abs(r_gyro - rw) > abs(r_accel - rw) else _ACCEL
