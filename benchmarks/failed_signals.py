@@ -5,13 +5,14 @@
 
 Each case drives one scenario with every sensor sound, and again with one signal failed from --from-s on: a wheel
 speed reading 0, spiking, or 10 % high; a torque reading a wrong value; the GNSS/INS velocity frozen or reading 0;
-front road-wheel angles reading 0, frozen, half or spiking. The values are in the DBC's range and on time, so nothing
-is stale: the observer's checks (trfcd/estimation/planar.py, `_implausible_wheels`, `_check_torques`, `_check_gnss`;
-trfcd/estimation/steering.py) must find them. A suspension sensor failing so is not checked; its cases show what that
+front road-wheel angles reading 0, frozen, half or spiking; the IMU's yaw rate or specific forces reading 0, half or
+frozen. The values are in the DBC's range and on time, so nothing is stale: the observer's checks
+(trfcd/estimation/planar.py, `_implausible_wheels`, `_check_torques`, `_check_gnss`; trfcd/estimation/steering.py;
+trfcd/estimation/imu.py) must find them. A suspension sensor failing so is not checked; its cases show what that
 costs. It prints the front RMS of the published mu (from each wheel's first active cycle, up to a spin-out) for both
 runs, the worst wheel's Fy and Fz RMS errors from a second after the failure, the share of the front wheels' cycles
-held (STALE_INPUT) after it, and the episodes each check counted. docs/evaluation.md, "Shipped at stop 29" and
-"Shipped at stop 30", has the tables.
+held (STALE_INPUT) after it, and the episodes each check counted. docs/evaluation.md, "Shipped at stop 29",
+"Shipped at stop 30" and "Shipped at stop 31", has the tables.
 """
 
 from __future__ import annotations

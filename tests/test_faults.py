@@ -174,6 +174,25 @@ async def test_steering_angles_reading_zero_on_time_hold_the_estimate_and_degrad
     assert all((e.status == int(Status.INIT)).all() for e in after[:45])  # estimating again, from fresh windows
 
 
+async def test_a_gyro_reading_zero_on_time_holds_the_estimate_and_degrades_the_daemon(drive):
+    t0 = drive.t[0]
+    failed = range(100, 160)  # the gyro's yaw rate reads 0 for 0.6 s mid-turn, its frames on time
+    run = await _run_with_zeros(drive, ("r",), failed)
+    bit = int(Input.IMU_GYRO)
+    flagged = [k for k, e in enumerate(run.estimates) if e.stale & bit]
+    # caught within 0.2 s (the wheels give 0.7 rad/s; the check's low-pass is 0.2 s); believed again once its
+    # low-pass has forgotten the failure and it has agreed for a second
+    assert flagged and flagged[0] <= failed[0] + 20 and failed[-1] + 100 <= flagged[-1] <= failed[-1] + 200
+    held = [e for e in run.estimates[flagged[0] : flagged[-1] + 1]]
+    assert all((e.status == int(Status.STALE_INPUT)).all() for e in held)  # a required input: every wheel holds
+    during = _status_frames(run, t0, failed[25:])
+    assert during and all(x["input_faults"] == bit and x["daemon_state"] == 2 for x in during)  # DEGRADED
+    assert run.daemon.health.sensor_checks()["imu_faults"] == 1
+    after = run.estimates[flagged[-1] + 1 : drive.n]
+    assert len(after) > 30 and not any(e.stale & bit for e in after)
+    assert all((e.status == int(Status.INIT)).all() for e in after[:45])  # the observer and windows start over
+
+
 async def test_a_car_without_gnss_or_suspension_declared_absent_runs_clean(drive):
     from trfcd.config import Config, InputsConfig
 

@@ -375,3 +375,20 @@ def _log_of(res, signals: dict, path):
         for m in iter_frames(dataclasses.replace(res, signals=signals)):
             out.on_message_received(m)
     return path
+
+
+def test_replay_prints_the_imu_it_rejected(tmp_path, capsys):
+    import dataclasses
+
+    import numpy as np
+
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulate import simulate
+
+    res = simulate(dataclasses.replace(load_scenario("sine_steer"), duration_s=8.0))
+    sig = dict(res.signals)
+    sig["ay"] = np.where(np.arange(len(sig["ay"])) >= 500, 0.0, sig["ay"])  # a_y reads 0 from 5 s on
+    assert trfcd_main(["replay", str(_log_of(res, sig, tmp_path / "imu.log"))]) == 0
+    said = capsys.readouterr().out
+    assert "IMU rejected as contradicting the wheels' yaw rate or the velocity's change (episodes): 1" in said
+    assert "bad frames: none; stale cycles 0" in said

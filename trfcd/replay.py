@@ -500,6 +500,11 @@ def run(args: argparse.Namespace) -> int:
         )
     if "steering_jumps" in rep:
         _out(f"road-wheel angle readings held as jumps no rack makes (cycles): {rep['steering_jumps']}")
+    if "imu_faults" in rep:
+        _out(
+            "IMU rejected as contradicting the wheels' yaw rate or the velocity's change (episodes): "
+            f"{rep['imu_faults']}: check the IMU"
+        )
     if "free_rolling_radii_taken" in rep:
         _out(
             "rolling radii read from free rolling (times): "

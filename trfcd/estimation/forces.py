@@ -177,9 +177,9 @@ class ForceObserver:
 
     def _check_imu(self, sample: Sample, dt_s: float) -> None:
         """One cycle of the IMU's checks (ImuCheck.update) with the wheels the planar filter accepts, the GNSS/INS
-        in use and the filters' last state; count and log (the first episode and its end) a rejection, and take
-        back the rejections of the last (the torques', the GNSS/INS's, the front
-        angles', IMU_RETRACT_S); failed_inputs carries IMU_GYRO / IMU_ACCEL while one lasts."""
+        in use and the bus's torques and angles; count and log (the first episode and its end) a rejection, and
+        take back the torques', the GNSS/INS's and the front angles' rejections of the last IMU_RETRACT_S;
+        failed_inputs carries IMU_GYRO / IMU_ACCEL while one lasts."""
         pf, vf, ic = self.planar, self.vertical, self.imu
         stale = int(sample.stale) | self.failed_inputs
         vel = sample.velocity
@@ -189,7 +189,14 @@ class ForceObserver:
             omega = sample.omega.tolist()
             for i in pf.wheel_rejected:
                 omega[i] = math.nan
+        # each wheel's Fx from its bus torque (quasi-static), which a failing IMU does not move; the filter's while
+        # the torques are out or rejected (a wrong yaw rate moves the filter's Fx within a cycle)
+        fx = pf.x[FX].tolist() if stale & _TORQUE_BIT else [t / pf.rw for t in sample.torque.tolist()]
         sc = self.steering
+        # this cycle's angles (the filters' may be a pause old); the front axle's only while the sensors are believed
+        delta = sample.delta.tolist()
+        cosd = [math.cos(d) for d in delta]
+        sind = [math.sin(d) for d in delta]
         before = self.failed_inputs & _IMU_BITS
         ic.update(
             sample.accel.tolist(),
@@ -202,9 +209,9 @@ class ForceObserver:
             pf.rolling_radius_m,
             pf._xw_l,
             pf._yw_l,
-            pf.cos_delta,
-            pf.sin_delta,
-            pf.x[FX].tolist(),
+            cosd,
+            sind,
+            fx,
             self._fz_last.tolist(),
             not (sc.rejected[0] or sc.rejected[1]),
             float(pf.x[1]),

@@ -4,38 +4,36 @@ reading 0, reading half), against the motion the wheels and the GNSS/INS velocit
 The IMU is a required input and the force observer's backbone: the body balances m a_y = sum F_y and I_zz dr/dt =
 sum of the moments are what make the per-wheel forces observable, so a wrong a_y or r is a wrong F_y on every wheel.
 With a_y reading 0 from 5 s the sine steer read 0.607 instead of 0.055, with r reading 0 case 1 read 0.678 instead of
-0.074, with the whole unit frozen the ramp read 0.687 instead of 0.095 (benchmarks/failed_signals.py, its imu cases,
-before this check). Rigid-body kinematics in body axes tie the three to the velocity: a_x = du/dt - r v and
-a_y = dv/dt + r u. Three checks, each on signals from other sensors than the one judged:
+0.074 (benchmarks/failed_signals.py, its imu cases, before this check). Rigid-body kinematics in body axes tie the
+IMU to the velocity: a_x = du/dt - r v and a_y = dv/dt + r u. Three checks, each on signals from other sensors than
+the one judged:
 
 - **The yaw rate against the wheels.** Each wheel's R omega / (1 + kappa) is its hub's speed along the wheel,
-  (u - y_i r) cos delta_i + (v + x_i r) sin delta_i (kappa the slip its Fx asks for, at a slip stiffness that grows
-  with the load). An axle's two wheels give u and r (a 2 x 2 solve): r is their speed difference over the track. An
-  axle judges only while its wheels are read, not rejected, and roll gently (|F_x| under GENTLE_FX_SHARE of the
-  load: no ABS or TCS slip), and two axles only while they agree. The gyro's r fails when it is off theirs by
-  YAW_LIMIT_RAD_S plus what a rolling-radius mismatch of RADIUS_MISMATCH_REL between left and right makes of the
-  speed difference, plus YAW_REL of r: a tire's effective rolling radius shrinks with its load, so in a turn the
-  outer wheel spins faster than its hub's speed says and the wheels read |r| high, by up to a third or a half at
-  the limit on a real car (the simulator's wheels roll on a fixed radius). This catches a gyro frozen or reading 0
-  in any turn, not one reading half.
-- **The lateral specific force against the kinematics** (with the GNSS/INS velocity in use): a_y - r u against
-  dv/dt of the GNSS/INS v. Off by ACCEL_LIMIT_M_S2 (a road's bank, 10 %, the roll the vertical stage does not see,
-  and the GNSS/INS velocity's noise through its derivative) plus ACCEL_REL of r u, a_y or r has failed: the one whose r (r, or (a_y - dv/dt) / u) is the farther from the
-  wheels', or both when the wheels do not judge. Without the GNSS/INS, dv/dt is not known and is taken as 0 within
-  NO_GNSS_LIMIT_M_S2 more (a sine's v changes at up to 1.6 m/s^2).
-- **The longitudinal specific force against the kinematics**: a_x + r v against du/dt, of the GNSS/INS u or of
-  the wheels' (gently rolling) u, off by ACCEL_LIMIT_M_S2 (a 10 % grade) plus ACCEL_REL of a_x.
+  (u - y_i r) cos delta_i + (v + x_i r) sin delta_i, kappa the slip its bus torque asks for at a slip stiffness that
+  grows with the load. An axle's two wheels give u and r (a 2 x 2 solve; r is their speed difference over the
+  track). An axle judges only while its wheels are read, not rejected, and roll gently (|F_x| under GENTLE_FX_SHARE
+  of the load: no ABS or TCS slip), and two axles only while they agree. The gyro's r fails when it is off theirs
+  by YAW_LIMIT_RAD_S, plus what a left-right rolling-radius mismatch of RADIUS_MISMATCH_REL makes of the speed
+  difference, plus YAW_REL of r: a tire's effective rolling radius falls with its load, so in a turn the outer wheel
+  spins faster than its hub's speed says and the wheels read |r| high (the simulator's wheels roll on a fixed
+  radius). This catches a gyro frozen or reading 0 in a turn, not one reading half.
+- **a_y - r u against dv/dt** of the GNSS/INS v, within ACCEL_LIMIT_M_S2 plus ACCEL_REL of the acceleration. When
+  it fails, a_y or r has: the one whose r (the gyro's, or (a_y - dv/dt) / u) is the farther from the wheels', or
+  both when the wheels do not judge. Without the GNSS/INS, dv/dt is taken as 0 within NO_GNSS_LIMIT_M_S2 more.
+- **a_x + r v against du/dt**, of the GNSS/INS u and of the wheels' (gently rolling) u: a_x fails only against
+  every reference there is, within ACCEL_LIMIT_M_S2 plus ACCEL_REL.
 
-The yaw rates are low-passed over YAW_TAU_S, the specific forces and velocities alike over ACCEL_TAU_S (the derivative of a low-passed signal is the low-passed derivative) and
-judged above MIN_SPEED_M_S once the filters have run for WARM_TAUS time constants. A failed check is sound again
-once its residual has stayed under half its limit for CLEAR_S. The verdict (`failed`, Input bits IMU_GYRO and
-IMU_ACCEL) makes the estimator hold, as for a stale IMU: the force observer does not step on an IMU the motion
-contradicts, and starts again from the measurements when it is sound. docs/evaluation.md, "Shipped at stop 31", has
-the measurements.
+The yaw rates are low-passed over YAW_TAU_S, the specific forces and the velocities alike over ACCEL_TAU_S (the
+derivative of a low-passed signal is the low-passed derivative), and judged above MIN_SPEED_M_S once their filters
+have run for WARM_TAUS time constants. A GNSS/INS velocity that reads the same to the bit for GNSS_STUCK_S is frozen
+and no reference. A failed check is sound again once its residual has stayed under half its limit for CLEAR_S. The
+verdict (`failed`, the Input bits IMU_GYRO and IMU_ACCEL) makes the estimator hold, as for a stale IMU; the force
+observer does not step on an IMU the motion contradicts, and starts over from the measurements when it is sound
+(trfcd.estimation.forces). docs/evaluation.md, "Shipped at stop 31", has the measurements.
 
-Not caught: a gyro reading a share of r (half) without the GNSS/INS velocity; an a_y wrong by less than a bank's
-worth; a vertical specific force or roll and pitch rates failing (the vertical stage's); a failure at a steady speed
-in a straight line, which is harmless until the car turns or brakes.
+Not caught: an a_y wrong by less than a steep bank's worth (case 1 with a_y frozen, 0.75 m/s^2 off, reads 0.181); a
+unit frozen in a straight line until the turn that follows is well under way; a gyro reading a share of r without
+the GNSS/INS; the vertical specific force and the roll and pitch rates (the vertical stage's).
 """
 
 from __future__ import annotations
@@ -47,8 +45,10 @@ from trfcd.estimation.types import Input
 from trfcd.params import VehicleParams, static_wheel_loads_n
 
 YAW_TAU_S = 0.2  # the low-pass of the yaw rates compared (s)
-# the low-pass of the specific forces and the velocities whose change they are compared with (s): the derivative of
-# a GNSS/INS velocity with 0.01 m/s of white noise per 10 ms sample is 1.4 m/s^2 of white noise, 0.14 after this
+# the low-pass of the specific forces and of the velocities whose change they are compared with (s). It is set by the
+# GNSS/INS velocity's noise through the derivative against a sine's residual: over the 50 kept scenarios at three
+# times the simulator's noise the worst residual reached 0.96 of its limit at 0.5 s, 0.74 at 0.7 s; at 1.0 s the
+# low-pass took so much of a 0.5 Hz sine's residual that a_y reading half was caught late and cleared
 ACCEL_TAU_S = 0.7
 WARM_TAUS = 3.0  # a check judges once its filters have run this many time constants without a break
 MIN_SPEED_M_S = 5.0  # below this the wheels' speed difference is a few encoder quanta
@@ -58,20 +58,19 @@ YAW_LIMIT_RAD_S = 0.03  # the gyro's bias and the wheels' encoder quanta, with r
 # left and right rolling radii differ by tire pressure and wear (0.2 bar is 0.1-0.2 %, 2 mm of tread 0.6 %): this
 # share of u over the track is what that makes of r (0.067 rad/s at 20 m/s on a 1.5 m track)
 RADIUS_MISMATCH_REL = 0.005
-# the effective rolling radius falls with the load (about a third of the tire's deflection), so in a turn the outer
-# wheel spins faster than its hub's speed says: at 0.6 g, 1200 N of load transfer per axle on a 200 kN/m tire is
-# 2 mm each side, 1.3 % between them, and the wheels read r high by up to half
+# the effective rolling radius falls with the load (about a third of the tire's deflection): with that on the
+# simulator's wheels (200 kN/m), the worst of the 50 kept scenarios reaches 0.66 of the limit, 0.40 without
 YAW_REL = 0.5
-# a road's bank or grade of 10 %, the roll and pitch the vertical stage misses, the sensors' biases (1 m/s^2), and the
-# GNSS/INS velocity's noise through its derivative (0.5 m/s^2: at three times the simulator's noise, 0.21 m/s^2 RMS
-# after the low-pass, and 0.97 at the worst of 50 kept scenarios)
+# a road's bank or grade of 10 %, the roll and pitch the vertical stage misses, the sensors' biases, and the GNSS/INS
+# velocity's noise through the derivative (the low-pass above)
 ACCEL_LIMIT_M_S2 = 1.0
-ACCEL_REL = 0.15  # of the kinematic acceleration: scale factor, a mass unweighed is not involved (kinematics only)
+ACCEL_REL = 0.15  # of the larger acceleration of the two compared: a scale factor error is not a failure
 NO_GNSS_LIMIT_M_S2 = 2.0  # dv/dt unknown without the GNSS/INS: a sine's v changes at up to 1.6 m/s^2
 CLEAR_S = 1.0
 # a GNSS/INS velocity that reads the same to the bit for this long is frozen (a live one's noise moves it every
-# sample; a 5 Hz receiver's repeats last 0.2 s): the checks take the motion's change from the wheels alone, or
-# without the GNSS/INS's v. The GNSS/INS's own check (trfcd.estimation.planar) rejects it once the speed moves.
+# sample; a 5 Hz receiver's repeats last 0.2 s): the checks take the motion's change from the wheels alone, or go
+# without the GNSS/INS's v. A veto, never a verdict: a noise-free simulation's steady state reads the same too. The
+# GNSS/INS's own check (trfcd.estimation.planar) rejects it once the speed moves.
 GNSS_STUCK_S = 0.3
 
 _GYRO = int(Input.IMU_GYRO)
@@ -80,7 +79,8 @@ _ACCEL = int(Input.IMU_ACCEL)
 
 class _Lp:
     """A first-order low-pass of time constant tau_s that starts at its first input, with its derivative (unit/s)
-    and a warm-up count."""
+    and a warm-up count. In scalars: nine of these run every cycle, and a scipy.signal.lfilter call on one sample
+    costs more than the whole check (as the steering check's, trfcd.estimation.steering)."""
 
     __slots__ = ("_dt", "_k", "cycles", "dy", "tau_s", "y")
 
@@ -220,7 +220,8 @@ class ImuCheck:
         phi, theta: roll and pitch (rad) to take gravity out; gnss: the GNSS/INS (u, v) in use (m/s) or None;
         omega: the four wheel speeds (rad/s) the wheels' checks accept, or None (stale, or a wheel rejected: an
         axle with a rejected wheel is passed as nan); radius_m their rolling radii; x_m, y_m the wheels' positions
-        from the CG (m); cosd, sind of the road-wheel angles in use; fx_n, fz_n the observer's forces (N);
+        from the CG (m); cosd, sind of the road-wheel angles in use; fx_n each wheel's F_x (N: its bus torque over R, which a failing IMU
+        does not move) and fz_n its load;
         front_ok: the front angles are the sensors' (not stand-ins); v_model: v to use without the GNSS/INS."""
         ax = accel[0] - g * math.sin(theta)
         ay = (accel[1] + g * math.sin(phi) * math.cos(theta)) / math.cos(phi)

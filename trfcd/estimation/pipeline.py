@@ -16,7 +16,8 @@ sample or an invalid observer cycle is a FAULT cycle (nothing enters the filter 
 input (types.REQUIRED_INPUTS: not the suspension, the GNSS/INS velocity, the wheel speeds or the torques, which the
 observer does without, though it needs one of VELOCITY_INPUTS) is a STALE_INPUT cycle (the chain does not step and
 resumes by itself), as are front steering angles the observer rejects (trfcd.estimation.steering: the observer steps,
-the windows do not, and the arbiter holds what it published ROLLBACK_S before), and a gap in bus time longer than
+the windows do not, and the arbiter holds what it published ROLLBACK_S before) and an IMU it rejects
+(trfcd.estimation.imu: the same, but the observer pauses and starts over), and a gap in bus time longer than
 `max_gap_s` restarts the signal chain (observer, filter, windows; the arbiter keeps its held values). Below
 `min_speed_m_s` no slip angle counts as lateral excitation (eq. 1 divides by ~u: velocity noise would look like
 slip), so a slow or standing car holds.
@@ -70,9 +71,10 @@ DEFAULT_TAPS = 50
 FZ_MIN_N = 100.0  # Fy/Fz uses at least this load (a lifted wheel must not blow the ratio up)
 MAX_GAP_S = 0.5  # a longer gap in bus time restarts the observer, the filter and the windows
 MIN_SPEED_M_S = 3.0  # below this forward speed no slip angle counts as lateral excitation
-# When the steering check rejects both front angles the estimate holds what it published ROLLBACK_S before: the
-# angles failed before the check could tell (its low-pass, and a failure that starts on the side it cannot see),
-# and the windows of that second may have moved the fused mu. Snapshots every SNAPSHOT_CYCLES estimating cycles.
+# When the steering check rejects both front angles (or the IMU check the IMU) the estimate holds what it published
+# ROLLBACK_S before: the signal failed before the check could tell (its low-pass, and a failure that starts on the
+# side it cannot see), and the windows of that second may have moved the fused mu. Snapshots every SNAPSHOT_CYCLES
+# estimating cycles.
 ROLLBACK_S = 1.0
 SNAPSHOT_CYCLES = 10
 # the keys of `Estimator.sensor_report` that count the failed-signal checks' episodes (none on a sound drive)

@@ -128,7 +128,7 @@ class Estimate:
     fx, fy, fz: tire forces from the EKF cascade, N (tire frame for fx/fy; fy signed as the paper's eq. 3).
     alpha: slip angles from eq. 1, rad, after the 5 Hz filter. stale: the sample's stale Input bits, and those of
     inputs the observer rejects as failed (WHEEL_SPEED, TORQUE, GNSS_VELOCITY: trfcd.estimation.planar's checks;
-    STEERING: trfcd.estimation.steering's).
+    STEERING: trfcd.estimation.steering's; IMU_GYRO, IMU_ACCEL: trfcd.estimation.imu's).
     """
 
     t: float
