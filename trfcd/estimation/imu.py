@@ -58,8 +58,11 @@ YAW_LIMIT_RAD_S = 0.03  # the gyro's bias and the wheels' encoder quanta, with r
 # left and right rolling radii differ by tire pressure and wear (0.2 bar is 0.1-0.2 %, 2 mm of tread 0.6 %): this
 # share of u over the track is what that makes of r (0.067 rad/s at 20 m/s on a 1.5 m track)
 RADIUS_MISMATCH_REL = 0.005
-# the effective rolling radius falls with the load (about a third of the tire's deflection): with that on the
-# simulator's wheels (200 kN/m), the worst of the 50 kept scenarios reaches 0.66 of the limit, 0.40 without
+# the effective rolling radius falls with the load: by a third of the tire's deflection on the simulator's wheels
+# (200 kN/m), the worst of the 50 kept scenarios reaches 0.66 of the limit, 0.40 without (at 36 m/s and 5 m/s^2 the
+# wheels then read r at 2.5 times the gyro's). A third is pessimistic for a radial tire: MF-Tyre's R_e = R_0 -
+# rho_Fz0 (D atan(B rho / rho_Fz0) + F rho / rho_Fz0) with MFeval's MF 6.2 example tire (BREFF 6.217, DREFF 0.238,
+# FREFF 0.081) falls by 0.12 of the deflection at the nominal load
 YAW_REL = 0.5
 # a road's bank or grade of 10 %, the roll and pitch the vertical stage misses, the sensors' biases, and the GNSS/INS
 # velocity's noise through the derivative (the low-pass above)
