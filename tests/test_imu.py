@@ -46,9 +46,12 @@ def feed(
     ax_read=None,
     ay_read=None,
     du: float = 0.0,
+    dv: float = 0.0,
+    gnss_frozen: tuple[float, float] | None = None,
 ) -> float:
     """Drive the check for `seconds` of a turn at u, v, r with specific forces ax, ay (the accelerometer may read
-    other values: *_read); u changes at du (m/s^2). Returns the final u."""
+    other values: *_read); u and v change at du and dv (m/s^2); the GNSS/INS reads (u, v) with a live one's noise, or
+    `gnss_frozen` to the bit. Returns the final u."""
     delta = [0.03, 0.031, 0.0, 0.0]
     cd, sd = [math.cos(d) for d in delta], [math.sin(d) for d in delta]
     for k in range(round(seconds / CYCLE_S)):
@@ -60,7 +63,7 @@ def feed(
             0.0,
             0.0,
             9.81,
-            (u + dither, v - dither) if gnss else None,
+            (gnss_frozen or (u + dither, v - dither)) if gnss else None,
             om,
             [RW] * 4,
             XW,
@@ -74,6 +77,7 @@ def feed(
             CYCLE_S,
         )
         u += du * CYCLE_S
+        v += dv * CYCLE_S
     return u
 
 
@@ -142,51 +146,23 @@ def test_a_frozen_gnss_velocity_is_no_reference_and_the_wheels_judge_alone():
     wheels' du/dt agrees with it; reading 0 as well, it is."""
     ic = ImuCheck(VEH)
     u = feed(ic, 2.0, U, 0.0, 0.0, -3.0, 0.0, du=-3.0)
-    delta = [0.0] * 4
-    for _ in range(200):  # the GNSS/INS frozen at U
-        ic.update(
-            [-3.0, 0.0],
-            0.0,
-            0.0,
-            0.0,
-            9.81,
-            (U, 0.0),
-            wheel_speeds(u, 0.0, 0.0, delta),
-            [RW] * 4,
-            XW,
-            YW,
-            [1.0] * 4,
-            [0.0] * 4,
-            [0.0] * 4,
-            FZ,
-            True,
-            0.0,
-            CYCLE_S,
-        )
-        u -= 3.0 * CYCLE_S
+    u = feed(ic, 2.0, u, 0.0, 0.0, -3.0, 0.0, du=-3.0, gnss_frozen=(U, 0.0))
     assert ic.failed == 0 and ic.longitudinal_off < 0.3
-    for _ in range(100):  # and now a_x reads 0: the wheels contradict it
-        ic.update(
-            [0.0, 0.0],
-            0.0,
-            0.0,
-            0.0,
-            9.81,
-            (U, 0.0),
-            wheel_speeds(u, 0.0, 0.0, delta),
-            [RW] * 4,
-            XW,
-            YW,
-            [1.0] * 4,
-            [0.0] * 4,
-            [0.0] * 4,
-            FZ,
-            True,
-            0.0,
-            CYCLE_S,
-        )
-        u -= 3.0 * CYCLE_S
+    feed(ic, 1.0, u, 0.0, 0.0, -3.0, 0.0, du=-3.0, gnss_frozen=(U, 0.0), ax_read=0.0)  # the wheels contradict it
     assert ic.failed == ACCEL
+
+
+def test_a_frozen_gnss_velocity_is_no_measure_of_the_lateral_motion():
+    """v changing at 3 m/s^2 in a turn (a_y = dv/dt + r u): a live GNSS/INS explains it; one frozen to the bit says
+    dv/dt = 0, but after GNSS_STUCK_S it is no reference, and a sound accelerometer is not blamed."""
+    ic = ImuCheck(VEH)
+    feed(ic, 3.0, U, V, R, AX, AY)
+    feed(ic, 1.0, U, V, R, AX, AY + 3.0, dv=3.0)
+    assert ic.failed == 0 and ic.lateral_off < 0.3
+    ic = ImuCheck(VEH)
+    feed(ic, 3.0, U, V, R, AX, AY)
+    feed(ic, 1.0, U, V, R, AX, AY + 3.0, dv=3.0, gnss_frozen=(U, V))
+    assert ic.failed == 0
 
 
 def test_below_the_speed_nothing_is_judged():
