@@ -10,13 +10,13 @@ the one judged:
 
 - **The yaw rate against the wheels.** Each wheel's R omega / (1 + kappa) is its hub's speed along the wheel,
   (u - y_i r) cos delta_i + (v + x_i r) sin delta_i, kappa the slip its bus torque asks for at a slip stiffness that
-  grows with the load. An axle's two wheels give u and r (a 2 x 2 solve; r is their speed difference over the
-  track). An axle judges only while its wheels are read, not rejected, and roll gently (|F_x| under GENTLE_FX_SHARE
-  of the load: no ABS or TCS slip), and two axles only while they agree. The gyro's r fails when it is off theirs
-  by YAW_LIMIT_RAD_S, plus what a left-right rolling-radius mismatch of RADIUS_MISMATCH_REL makes of the speed
+  grows with the load. An axle's two wheels give u and r (a 2 x 2 solve; r is their speed difference over the track). An axle
+  judges only while its wheels are read, not rejected, and roll gently (|F_x| under GENTLE_FX_SHARE of the load: no
+  ABS or TCS slip), and two axles only while their low-passed r agree. The gyro's r fails when it is off theirs by
+  YAW_LIMIT_RAD_S, plus what a left-right rolling-radius mismatch of RADIUS_MISMATCH_REL makes of the speed
   difference, plus YAW_REL of r: a tire's effective rolling radius falls with its load, so in a turn the outer wheel
-  spins faster than its hub's speed says and the wheels read |r| high (the simulator's wheels roll on a fixed
-  radius). This catches a gyro frozen or reading 0 in a turn, not one reading half.
+  spins faster than its hub's speed says and the wheels read |r| high (the simulator's wheels roll on a fixed radius).
+  This catches a gyro frozen or reading 0 in a turn, not one reading half.
 - **a_y - r u against dv/dt** of the GNSS/INS v, within ACCEL_LIMIT_M_S2 plus ACCEL_REL of the acceleration. When
   it fails, a_y or r has: the one whose r (the gyro's, or (a_y - dv/dt) / u) is the farther from the wheels', or
   both when the wheels do not judge. Without the GNSS/INS, dv/dt is taken as 0 within NO_GNSS_LIMIT_M_S2 more.
@@ -59,7 +59,7 @@ YAW_LIMIT_RAD_S = 0.03  # the gyro's bias and the wheels' encoder quanta, with r
 # share of u over the track is what that makes of r (0.067 rad/s at 20 m/s on a 1.5 m track)
 RADIUS_MISMATCH_REL = 0.005
 # the effective rolling radius falls with the load: by a third of the tire's deflection on the simulator's wheels
-# (200 kN/m), the worst of the 50 kept scenarios reaches 0.66 of the limit, 0.40 without (at 36 m/s and 5 m/s^2 the
+# (200 kN/m), the worst of the 50 kept scenarios reaches 0.75 of the limit, 0.41 without (at 36 m/s and 5 m/s^2 the
 # wheels then read r at 2.5 times the gyro's). A third is pessimistic for a radial tire: MF-Tyre's R_e = R_0 -
 # rho_Fz0 (D atan(B rho / rho_Fz0) + F rho / rho_Fz0) with MFeval's MF 6.2 example tire (BREFF 6.217, DREFF 0.238,
 # FREFF 0.081) falls by 0.12 of the deflection at the nominal load
@@ -129,8 +129,10 @@ class ImuCheck:
     def reset(self) -> None:
         """Forget the filters' states (the latches and their counts stay)."""
         self._gyro = _Lp(YAW_TAU_S)  # r, rad/s
-        self._wheel_r = _Lp(YAW_TAU_S)  # the wheels' r, rad/s
-        self._wheel_u = _Lp(ACCEL_TAU_S)  # the wheels' u, m/s
+        # each axle's (front, rear) r (rad/s) and u (m/s) from its wheels: the encoder's quantum is 0.09 m/s of a
+        # wheel's speed in one 10 ms sample, so the axles are compared, and judge, low-passed
+        self._axle_r = (_Lp(YAW_TAU_S), _Lp(YAW_TAU_S))
+        self._axle_u = (_Lp(ACCEL_TAU_S), _Lp(ACCEL_TAU_S))
         self._lat = _Lp(ACCEL_TAU_S)  # a_y - r u, m/s^2
         self._ay = _Lp(ACCEL_TAU_S)  # a_y, m/s^2
         self._ru = _Lp(ACCEL_TAU_S)  # r u, m/s^2
@@ -237,19 +239,19 @@ class ImuCheck:
                 gnss = None
         v = gnss[1] if gnss is not None else v_model
         # the wheels' u and r, axle by axle
-        axles = []
+        axles: list[tuple[float, float] | None] = [None, None]
         if omega is not None:
-            for i in (0, 2) if front_ok else (2,):
-                got = self._axle(i, omega, radius_m, x_m, y_m, cosd, sind, fx_n, fz_n, v)
-                if got is not None:
-                    axles.append(got)
-        u_ref = gnss[0] if gnss is not None else (sum(a[0] for a in axles) / len(axles) if axles else math.nan)
+            for j, i in enumerate((0, 2)):
+                if i == 2 or front_ok:
+                    axles[j] = self._axle(i, omega, radius_m, x_m, y_m, cosd, sind, fx_n, fz_n, v)
+        got = [a for a in axles if a is not None]
+        u_ref = gnss[0] if gnss is not None else (sum(a[0] for a in got) / len(got) if got else math.nan)
         au = abs(u_ref)
         if not au >= MIN_SPEED_M_S:
             for f in (
                 self._gyro,
-                self._wheel_r,
-                self._wheel_u,
+                *self._axle_r,
+                *self._axle_u,
                 self._lat,
                 self._ay,
                 self._ru,
@@ -261,28 +263,29 @@ class ImuCheck:
             self.wheel_r = math.nan
             return
         yaw_margin = YAW_LIMIT_RAD_S + RADIUS_MISMATCH_REL * au / self.track_m
-        wheel = None
-        if len(axles) == 2:
-            (_, rf), (_, rr) = axles
-            if abs(rf - rr) < yaw_margin + YAW_REL * 0.5 * abs(rf + rr):
-                wheel = (0.5 * (axles[0][0] + axles[1][0]), 0.5 * (rf + rr))
-        elif axles:
-            wheel = axles[0]
+        rs, dus = [], []  # each axle's r and du/dt, once its filters are warm
+        for a, fr, fu in zip(axles, self._axle_r, self._axle_u, strict=True):
+            if a is None:
+                fr.stop()
+                fu.stop()
+                continue
+            fu.step(a[0], dt)
+            fr.step(a[1], dt)
+            if fr.warm(dt):
+                rs.append(fr.y)
+            if fu.warm(dt):
+                dus.append(fu.dy)
+        # the wheels' r and du/dt: the axles' mean, while they agree
+        agree = len(rs) < 2 or abs(rs[0] - rs[1]) < yaw_margin + YAW_REL * 0.5 * abs(rs[0] + rs[1])
+        r_wheels = sum(rs) / len(rs) if rs and agree else None
+        du_wheels = sum(dus) / len(dus) if dus and agree else None
         r_lp = self._gyro.step(r_gyro, dt)
-        if wheel is None:
-            self._wheel_r.stop()
-            self._wheel_u.stop()
-            self.wheel_r = math.nan
-        else:
-            self._wheel_u.step(wheel[0], dt)
-            rw = self._wheel_r.step(wheel[1], dt)
-            if self._wheel_r.warm(dt) and self._gyro.warm(dt):
-                self.wheel_r = rw
-                self.yaw_off = abs(r_lp - rw)
-                self.yaw_limit = yaw_margin + YAW_REL * abs(rw)
-                self.yaw_check.update(self.yaw_off, self.yaw_limit, dt)
-            else:
-                self.wheel_r = math.nan
+        self.wheel_r = math.nan
+        if r_wheels is not None and self._gyro.warm(dt):
+            self.wheel_r = rw = r_wheels
+            self.yaw_off = abs(r_lp - rw)
+            self.yaw_limit = yaw_margin + YAW_REL * abs(rw)
+            self.yaw_check.update(self.yaw_off, self.yaw_limit, dt)
         # lateral: a_y - r u against dv/dt
         lat = self._lat.step(ay - r_gyro * u_ref, dt)
         ay_lp = self._ay.step(ay, dt)
@@ -309,8 +312,8 @@ class ImuCheck:
                 refs.append(self._u.dy)
         else:
             self._u.stop()
-        if wheel is not None and self._wheel_u.warm(dt):
-            refs.append(self._wheel_u.dy)
+        if du_wheels is not None:
+            refs.append(du_wheels)
         if refs and self._lon.warm(dt):
             udot = min(refs, key=lambda d: abs(lon - d))
             self.longitudinal_off = abs(lon - udot)
