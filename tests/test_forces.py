@@ -418,11 +418,16 @@ def test_a_gnss_velocity_the_wheels_contradict_is_ignored_and_said(fault, caplog
     err = np.abs(np.array(u) - u_true)
     assert not any(failed[:500]) and obs.planar.gnss_check.episodes == 1 and failed[-1] == int(Input.GNSS_VELOCITY)
     # the wheels' u: within 0.2 m/s from a second after the rejection (believed, u followed the reading: up to
-    # 20 m/s off); a frozen reading is rejected once it has drifted 1.4 m/s off, as the car brakes
+    # 20 m/s off); a frozen reading is rejected once it has read the same to the bit for 0.3 s while the wheels'
+    # speed moved 0.3 m/s (the residual alone waited for 1.4 m/s of drift, as the car braked)
     first = failed.index(int(Input.GNSS_VELOCITY))
     assert err[first + 100 :].max() < 0.2
+    if fault == "frozen":
+        assert err[first] < 0.5 and obs.planar.gnss_frozen
     said = [r.getMessage() for r in caplog.records]
     assert sum("GNSS/INS velocity rejected" in m for m in said) == 1
+    rejected = next(m for m in said if "GNSS/INS velocity rejected" in m)
+    assert ("to the bit" in rejected) == (fault == "frozen")
 
 
 def test_without_the_suspension_the_loads_come_from_the_quasi_static_load_transfer(caplog):

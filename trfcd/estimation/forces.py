@@ -562,8 +562,14 @@ class ForceObserver:
             self._track(
                 _VELOCITY_BIT,
                 gc,
-                f"GNSS/INS velocity rejected: its u of {float(vel[0]):.2f} m/s is {pf.gnss_residual_m_s:.2f} m/s off "
-                "the wheels' speed; it is ignored while they disagree, as while its message is out",
+                (
+                    f"GNSS/INS velocity rejected: it reads {float(vel[0]):.2f} / {float(vel[1]):.2f} m/s to the bit "
+                    "while the wheels' speed moves (frozen)"
+                    if pf.gnss_frozen
+                    else f"GNSS/INS velocity rejected: its u of {float(vel[0]):.2f} m/s is "
+                    f"{pf.gnss_residual_m_s:.2f} m/s off the wheels' speed"
+                )
+                + "; it is ignored while they disagree, as while its message is out",
                 "GNSS/INS velocity agrees with the wheels again",
             )
         if not math.isfinite(float(vf.x.sum() + vf.P.sum() + pf.x.sum() + pf.P.sum())):

@@ -191,6 +191,12 @@ GNSS_CHECK_M_S = 0.7
 GNSS_CHECK_REL = 0.03
 GNSS_CHECK_SIGMA = 5.0
 GNSS_CLEAR_S = 1.0
+# A GNSS/INS velocity that reads the same to the bit for GNSS_STUCK_S while the wheels' speed (low-passed over
+# GNSS_CHECK_TAU_S) has moved by GNSS_FROZEN_MOVE_M_S since it last changed is frozen: a live unit's noise moves it
+# every sample, and a noise-free one moves with the car. The residual check alone needs the speed to move by
+# GNSS_CHECK_M_S and more (1.4 m/s in the braking turn of benchmarks/failed_signals.py).
+GNSS_STUCK_S = 0.3
+GNSS_FROZEN_MOVE_M_S = 0.3
 # Initial covariance (1 sigma).
 P0_SIGMA = np.array([0.2, 0.2, 0.01] + [0.3] * 4 + [200.0] * 4 + [500.0] * 4 + [0.2] * 2)
 
@@ -323,6 +329,11 @@ class PlanarEKF:
         self.cos_delta, self.sin_delta = [1.0] * 4, [0.0] * 4  # of the last step's road-wheel angles
         self.gnss_residual_m_s = 0.0  # the GNSS/INS u less the wheels', low-passed (m/s)
         self.gnss_check = SignalCheck(GNSS_CLEAR_S)  # failed: the GNSS/INS velocity is ignored (_check_gnss)
+        self.gnss_frozen = False  # the GNSS/INS reads the same to the bit while the wheels' speed moves
+        self._gnss_last: tuple[float, float] | None = None
+        self._gnss_same_s = 0.0  # how long the GNSS/INS velocity has read the same (s)
+        self._u_wheels_lp = 0.0  # the wheels' u, low-passed over GNSS_CHECK_TAU_S (m/s)
+        self._u_wheels_at_change = 0.0  # ... when the GNSS/INS velocity last changed
         drive = vehicle.drivetrain.driven
         self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
         self._driven_idx = [i for i in range(4) if self._driven_l[i]]
@@ -398,6 +409,7 @@ class PlanarEKF:
         return tan_a, kappa, vxg
 
     def reset(self) -> None:
+        self._gnss_last = None
         self.x[:] = 0.0
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = False
@@ -467,10 +479,10 @@ class PlanarEKF:
         limit = TORQUE_CHECK_N + TORQUE_CHECK_REL * sum(abs(t) for t in torque) / rw
         self.torque_check.update(abs(self.torque_residual_n), limit, dt)
 
-    def _check_gnss(self, u_gnss, omega, cosd, sind, torque, skip: list[int], dt: float) -> None:
-        """Whether the GNSS/INS velocity is failed (gnss_check): its u, low-passed, off the wheels' by more than
-        GNSS_CHECK_M_S + GNSS_CHECK_REL |u| + GNSS_CHECK_SIGMA of the wheels' sigma; sound again once under half that
-        for GNSS_CLEAR_S.
+    def _check_gnss(self, gnss_uv, omega, cosd, sind, torque, skip: list[int], dt: float) -> None:
+        """Whether the GNSS/INS velocity (u, v: gnss_uv) is failed (gnss_check): its u, low-passed, off the wheels'
+        by more than GNSS_CHECK_M_S + GNSS_CHECK_REL |u| + GNSS_CHECK_SIGMA of the wheels' sigma, or frozen while the
+        wheels' speed moves (GNSS_STUCK_S); sound again once under half that for GNSS_CLEAR_S.
         Each wheel's R omega gives u through its hub's kinematics, with `_wheel_speed_sigma` (wide for a driven or braked
         wheel) widened by its excess over 3 sigma from the wheels' median, so that the wheels judge
         the GNSS/INS among themselves; `skip` are the wheels whose readings were rejected."""
@@ -495,10 +507,25 @@ class PlanarEKF:
             w = 1.0 / (sig * sig)
             sw += w
             zw += w * ui
-        d = u_gnss - zw / sw
-        self.gnss_residual_m_s += (1.0 - math.exp(-dt / GNSS_CHECK_TAU_S)) * (d - self.gnss_residual_m_s)
+        u_gnss = gnss_uv[0]
+        u_wheels = zw / sw
+        k = 1.0 - math.exp(-dt / GNSS_CHECK_TAU_S)
+        self.gnss_residual_m_s += k * (u_gnss - u_wheels - self.gnss_residual_m_s)
+        if self._gnss_last is None:  # the first check since a (re)start: the filter starts at the wheels' speed
+            self._u_wheels_lp = u_wheels
+        else:
+            self._u_wheels_lp += k * (u_wheels - self._u_wheels_lp)
+        if gnss_uv == self._gnss_last:
+            self._gnss_same_s += dt
+        else:
+            self._gnss_last, self._gnss_same_s, self._u_wheels_at_change = gnss_uv, 0.0, self._u_wheels_lp
         limit = GNSS_CHECK_M_S + GNSS_CHECK_REL * abs(u_gnss) + GNSS_CHECK_SIGMA / math.sqrt(sw)
-        self.gnss_check.update(abs(self.gnss_residual_m_s), limit, dt)
+        off = abs(self.gnss_residual_m_s)
+        self.gnss_frozen = (
+            self._gnss_same_s >= GNSS_STUCK_S
+            and abs(self._u_wheels_lp - self._u_wheels_at_change) > GNSS_FROZEN_MOVE_M_S
+        )
+        self.gnss_check.update(max(off, 2.0 * limit) if self.gnss_frozen else off, limit, dt)
 
     def set_rolling_radius_scales(self, scales: list[float] | None) -> None:
         """The wheels' rolling radii over the data sheet's, as straight running read them against the GNSS/INS
@@ -795,7 +822,7 @@ class PlanarEKF:
                 R[3 + i, 3 + i] = SIGMA_ROLLING_OMEGA_RAD_S**2
                 self.wheel_rejections[i] += 1
         if gnss_on_bus and not stale & _WHEEL_SPEED_BIT:
-            self._check_gnss(float(vel[0]), omega, cosd, sind, t_l, rejected or _NO_WHEELS, dt)
+            self._check_gnss((float(vel[0]), float(vel[1])), omega, cosd, sind, t_l, rejected or _NO_WHEELS, dt)
         if stale & (_WHEEL_SPEED_BIT | _VELOCITY_BIT):
             if R is self.R:
                 R = R.copy()
