@@ -48,10 +48,11 @@ def feed(
     du: float = 0.0,
     dv: float = 0.0,
     gnss_frozen: tuple[float, float] | None = None,
+    bias: tuple[float, float] = (0.0, 0.0),
 ) -> float:
     """Drive the check for `seconds` of a turn at u, v, r with specific forces ax, ay (the accelerometer may read
     other values: *_read); u and v change at du and dv (m/s^2); the GNSS/INS reads (u, v) with a live one's noise, or
-    `gnss_frozen` to the bit. Returns the final u."""
+    `gnss_frozen` to the bit; `bias` is the observer's specific-force offsets (b_x, b_y). Returns the final u."""
     delta = [0.03, 0.031, 0.0, 0.0]
     cd, sd = [math.cos(d) for d in delta], [math.sin(d) for d in delta]
     for k in range(round(seconds / CYCLE_S)):
@@ -74,6 +75,7 @@ def feed(
             FZ,
             True,
             v,
+            bias,
             CYCLE_S,
         )
         u += du * CYCLE_S
@@ -163,6 +165,17 @@ def test_a_frozen_gnss_velocity_is_no_measure_of_the_lateral_motion():
     feed(ic, 3.0, U, V, R, AX, AY)
     feed(ic, 1.0, U, V, R, AX, AY + 3.0, dv=3.0, gnss_frozen=(U, V))
     assert ic.failed == 0
+
+
+def test_a_banked_road_the_observer_has_taken_up_is_not_a_failure():
+    """Running straight on a 15 % crossfall reads 1.5 m/s^2 of lateral specific force the kinematics do not give:
+    over the limit, unless the observer's b_y (which takes up a bank over seconds) is taken out."""
+    ic = ImuCheck(VEH)
+    feed(ic, 4.0, U, 0.0, 0.0, 0.0, 0.0, ay_read=1.5, bias=(0.0, 1.5))
+    assert ic.failed == 0 and ic.lateral_off < 0.05
+    ic = ImuCheck(VEH)
+    feed(ic, 4.0, U, 0.0, 0.0, 0.0, 0.0, ay_read=1.5)
+    assert ic.failed == ACCEL
 
 
 def test_below_the_speed_nothing_is_judged():

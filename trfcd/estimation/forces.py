@@ -36,7 +36,7 @@ import math
 import numpy as np
 
 from trfcd.estimation.imu import ImuCheck
-from trfcd.estimation.planar import BY, FX, FY, PlanarEKF, SignalCheck
+from trfcd.estimation.planar import BX, BY, FX, FY, PlanarEKF, SignalCheck
 from trfcd.estimation.rolling import FreeRolling
 from trfcd.estimation.steering import JUMP_RAD, SteeringCheck
 from trfcd.estimation.types import WHEELS, Input, Sample
@@ -215,6 +215,7 @@ class ForceObserver:
             self._fz_last.tolist(),
             not (sc.rejected[0] or sc.rejected[1]),
             float(pf.x[1]),
+            (float(pf.x[BX]), float(pf.x[BY])),
             dt_s,
         )
         now = ic.failed

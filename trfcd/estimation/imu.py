@@ -23,7 +23,10 @@ the one judged:
 - **a_x + r v against du/dt**, of the GNSS/INS u and of the wheels' (gently rolling) u: a_x fails only against
   every reference there is, within ACCEL_LIMIT_M_S2 plus ACCEL_REL.
 
-The yaw rates are low-passed over YAW_TAU_S, the specific forces and the velocities alike over ACCEL_TAU_S (the
+The specific forces are taken less the force observer's offsets b_x, b_y (a road's grade and bank, the
+accelerometer's bias), low-passed over BIAS_TAU_S while every residual is under half its limit, so the limits
+need only cover how fast a bank changes. The yaw rates are low-passed over YAW_TAU_S, the specific forces and the
+velocities alike over ACCEL_TAU_S (the
 derivative of a low-passed signal is the low-passed derivative), and judged above MIN_SPEED_M_S once their filters
 have run for WARM_TAUS time constants. A GNSS/INS velocity that reads the same to the bit for GNSS_STUCK_S is frozen
 and no reference. A failed check is sound again once its residual has stayed under half its limit for CLEAR_S. The
@@ -64,12 +67,16 @@ RADIUS_MISMATCH_REL = 0.005
 # rho_Fz0 (D atan(B rho / rho_Fz0) + F rho / rho_Fz0) with MFeval's MF 6.2 example tire (BREFF 6.217, DREFF 0.238,
 # FREFF 0.081) falls by 0.12 of the deflection at the nominal load
 YAW_REL = 0.5
-# a road's bank or grade of 10 %, the roll and pitch the vertical stage misses, the sensors' biases, and the GNSS/INS
-# velocity's noise through the derivative (the low-pass above)
+# a road's bank or grade changing faster than BIAS_TAU_S follows, the roll and pitch the vertical stage misses, and
+# the GNSS/INS velocity's noise through the derivative (the low-pass above)
 ACCEL_LIMIT_M_S2 = 1.0
 ACCEL_REL = 0.15  # of the larger acceleration of the two compared: a scale factor error is not a failure
 NO_GNSS_LIMIT_M_S2 = 2.0  # dv/dt unknown without the GNSS/INS: a sine's v changes at up to 1.6 m/s^2
 CLEAR_S = 1.0
+# the force observer's specific-force offsets b_x, b_y (a road's grade and bank, the accelerometer's bias) are taken
+# out, low-passed over this (s) while every residual is under half its limit (a failing accelerometer moves them
+# within cycles): a 6 % bank and grade held through the 50 kept scenarios read 0.86 / 0.68 of the limits without
+BIAS_TAU_S = 5.0
 # a GNSS/INS velocity that reads the same to the bit for this long is frozen (a live one's noise moves it every
 # sample; a 5 Hz receiver's repeats last 0.2 s): the checks take the motion's change from the wheels alone, or go
 # without the GNSS/INS's v. A veto, never a verdict: a noise-free simulation's steady state reads the same too. The
@@ -124,6 +131,8 @@ class ImuCheck:
         self.yaw_check = SignalCheck(CLEAR_S)
         self.lateral_check = SignalCheck(CLEAR_S)
         self.longitudinal_check = SignalCheck(CLEAR_S)
+        # b_x, b_y low-passed over BIAS_TAU_S (m/s^2): the road's, kept across a restart of the filters
+        self._bias: list[float] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -147,6 +156,7 @@ class ImuCheck:
         self.lateral_off = self.lateral_limit = 0.0
         self.longitudinal_off = self.longitudinal_limit = 0.0
         self.wheel_r = math.nan  # the wheels' r, low-passed (rad/s; nan: they do not judge)
+        self._quiet = True  # every residual under half its limit last cycle (the offsets follow)
 
     @property
     def failed(self) -> int:
@@ -219,6 +229,7 @@ class ImuCheck:
         fz_n: list[float],
         front_ok: bool,
         v_model: float,
+        bias: tuple[float, float],
         dt: float,
     ) -> None:
         """One cycle of dt s. accel: the specific force (f_x, f_y) at the CG, body axes, m/s^2; r_gyro rad/s;
@@ -227,9 +238,23 @@ class ImuCheck:
         axle with a rejected wheel is passed as nan); radius_m their rolling radii; x_m, y_m the wheels' positions
         from the CG (m); cosd, sind of the road-wheel angles in use; fx_n each wheel's F_x (N: its bus torque over R, which a failing IMU
         does not move) and fz_n its load;
-        front_ok: the front angles are the sensors' (not stand-ins); v_model: v to use without the GNSS/INS."""
-        ax = accel[0] - g * math.sin(theta)
-        ay = (accel[1] + g * math.sin(phi) * math.cos(theta)) / math.cos(phi)
+        front_ok: the front angles are the sensors' (not stand-ins); v_model: v to use without the GNSS/INS; bias:
+        the observer's specific-force offsets (b_x, b_y), m/s^2."""
+        if self._bias is None:
+            self._bias = list(bias)
+        elif self._quiet:
+            kb = dt / BIAS_TAU_S
+            self._bias[0] += kb * (bias[0] - self._bias[0])
+            self._bias[1] += kb * (bias[1] - self._bias[1])
+        ax = accel[0] - self._bias[0] - g * math.sin(theta)
+        ay = (accel[1] - self._bias[1] + g * math.sin(phi) * math.cos(theta)) / math.cos(phi)
+        # the offsets follow while every residual was under half its limit last cycle (one not judged yet: 0 / 0)
+        self._quiet = (
+            self.yaw_off <= 0.5 * self.yaw_limit
+            and self.lateral_off <= 0.5 * self.lateral_limit
+            and self.longitudinal_off <= 0.5 * self.longitudinal_limit
+            and not self.failed
+        )
         if gnss is not None:  # a GNSS/INS velocity that does not move is no measure of the motion's change
             if gnss == self._gnss_last:
                 self._gnss_same_s += dt
