@@ -76,6 +76,7 @@ def feed(
             True,
             v,
             bias,
+            k * CYCLE_S if gnss_frozen else 0.0,  # how long it has read the same (PlanarEKF.track_gnss)
             CYCLE_S,
         )
         u += du * CYCLE_S

@@ -166,11 +166,6 @@ class ForceObserver:
         self.failed_inputs = 0
 
     @property
-    def steering_held(self) -> bool:
-        """Both front angles rejected: the estimate must hold (a required input failed)."""
-        return self.steering.held
-
-    @property
     def required_held(self) -> bool:
         """A required input rejected (both front angles, or the IMU): the estimate must hold."""
         return self.steering.held or bool(self.failed_inputs & _IMU_BITS)
@@ -216,6 +211,7 @@ class ForceObserver:
             not (sc.rejected[0] or sc.rejected[1]),
             float(pf.x[1]),
             (float(pf.x[BX]), float(pf.x[BY])),
+            pf.gnss_same_s,
             dt_s,
         )
         now = ic.failed
@@ -489,6 +485,7 @@ class ForceObserver:
         if not (math.isfinite(float(np.concatenate(used).sum())) and dt_s > 0.0):
             return self._invalid("non-finite input")
         vf, pf = self.vertical, self.planar
+        pf.track_gnss(None if int(sample.stale) & _VELOCITY_BIT else (float(vel[0]), float(vel[1])), dt_s)
         if pf.initialised:
             self._check_imu(sample, dt_s)
             if self.failed_inputs & _IMU_BITS:  # the filters do not step on an IMU the motion contradicts

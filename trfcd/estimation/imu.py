@@ -28,8 +28,9 @@ accelerometer's bias), low-passed over BIAS_TAU_S while every residual is under 
 need only cover how fast a bank changes. The yaw rates are low-passed over YAW_TAU_S, the specific forces and the
 velocities alike over ACCEL_TAU_S (the
 derivative of a low-passed signal is the low-passed derivative), and judged above MIN_SPEED_M_S once their filters
-have run for WARM_TAUS time constants. A GNSS/INS velocity that reads the same to the bit for GNSS_STUCK_S is frozen
-and no reference. A failed check is sound again once its residual has stayed under half its limit for CLEAR_S. The
+have run for WARM_TAUS time constants. A GNSS/INS velocity that reads the same to the bit for GNSS_STUCK_S
+(trfcd.estimation.planar) is frozen and no reference: a veto, never a verdict, since a noise-free simulation's steady
+state reads the same too. A failed check is sound again once its residual has stayed under half its limit for CLEAR_S. The
 verdict (`failed`, the Input bits IMU_GYRO and IMU_ACCEL) makes the estimator hold, as for a stale IMU; the force
 observer does not step on an IMU the motion contradicts, and starts over from the measurements when it is sound
 (trfcd.estimation.forces). docs/evaluation.md, "Shipped at stop 31", has the measurements.
@@ -43,7 +44,7 @@ from __future__ import annotations
 
 import math
 
-from trfcd.estimation.planar import SignalCheck
+from trfcd.estimation.planar import GNSS_STUCK_S, SignalCheck
 from trfcd.estimation.types import Input
 from trfcd.params import VehicleParams, static_wheel_loads_n
 
@@ -77,14 +78,23 @@ CLEAR_S = 1.0
 # out, low-passed over this (s) while every residual is under half its limit (a failing accelerometer moves them
 # within cycles): a 6 % bank and grade held through the 50 kept scenarios read 0.86 / 0.68 of the limits without
 BIAS_TAU_S = 5.0
-# a GNSS/INS velocity that reads the same to the bit for this long is frozen (a live one's noise moves it every
-# sample; a 5 Hz receiver's repeats last 0.2 s): the checks take the motion's change from the wheels alone, or go
-# without the GNSS/INS's v. A veto, never a verdict: a noise-free simulation's steady state reads the same too. The
-# GNSS/INS's own check (trfcd.estimation.planar) rejects it once the speed moves.
-GNSS_STUCK_S = 0.3
 
 _GYRO = int(Input.IMU_GYRO)
 _ACCEL = int(Input.IMU_ACCEL)
+_Row = tuple[float, float, float]
+
+
+def _axle(left: _Row | None, right: _Row | None, min_det: float) -> tuple[float, float] | None:
+    """(u, r) of an axle (m/s, rad/s) from its two wheels' rows (c, x s - y c, R omega / (1 + kappa) - v s), each
+    wheel's R omega / (1 + kappa) = u c + r (x s - y c) + v s; None without both, or with a solve worse than
+    min_det."""
+    if left is None or right is None:
+        return None
+    (a1, b1, z1), (a2, b2, z2) = left, right
+    det = a1 * b2 - a2 * b1
+    if abs(det) < min_det:
+        return None
+    return (z1 * b2 - z2 * b1) / det, (a1 * z2 - a2 * z1) / det
 
 
 class _Lp:
@@ -142,14 +152,11 @@ class ImuCheck:
         # wheel's speed in one 10 ms sample, so the axles are compared, and judge, low-passed
         self._axle_r = (_Lp(YAW_TAU_S), _Lp(YAW_TAU_S))
         self._axle_u = (_Lp(ACCEL_TAU_S), _Lp(ACCEL_TAU_S))
-        self._lat = _Lp(ACCEL_TAU_S)  # a_y - r u, m/s^2
         self._ay = _Lp(ACCEL_TAU_S)  # a_y, m/s^2
         self._ru = _Lp(ACCEL_TAU_S)  # r u, m/s^2
         self._lon = _Lp(ACCEL_TAU_S)  # a_x + r v, m/s^2
         self._v = _Lp(ACCEL_TAU_S)  # the GNSS/INS v, m/s
         self._u = _Lp(ACCEL_TAU_S)  # the GNSS/INS u, m/s
-        self._gnss_last: tuple[float, float] | None = None
-        self._gnss_same_s = 0.0  # how long the GNSS/INS velocity has read the same (s)
         self.blame_lateral = 0  # the Input bits the lateral check blames while failed
         # the last judged residuals and limits, for the log: yaw (rad/s), lateral and longitudinal (m/s^2)
         self.yaw_off = self.yaw_limit = 0.0
@@ -182,35 +189,6 @@ class ImuCheck:
         if self.lateral_check.failed and not self.blame_lateral & ~bits:
             self.lateral_check.retract()
 
-    def _axle(
-        self,
-        i: int,
-        omega: list[float],
-        radius_m: list[float],
-        x_m: list[float],
-        y_m: list[float],
-        cosd: list[float],
-        sind: list[float],
-        fx_n: list[float],
-        fz_n: list[float],
-        v: float,
-    ) -> tuple[float, float] | None:
-        """(u, r) of the axle of wheels i, i + 1 (m/s, rad/s) from their speeds, or None when they do not roll
-        gently. Each wheel: R omega / (1 + kappa) = u c + r (x s - y c) + v s."""
-        rows = []
-        for j in (i, i + 1):
-            fz = fz_n[j]
-            if not math.isfinite(omega[j]) or fz <= 0.0 or abs(fx_n[j]) > GENTLE_FX_SHARE * fz:
-                return None
-            kappa = min(max(fx_n[j] / (self.c_sigma_per_n * fz), -KAPPA_MAX), KAPPA_MAX)
-            c, s = cosd[j], sind[j]
-            rows.append((c, x_m[j] * s - y_m[j] * c, radius_m[j] * omega[j] / (1.0 + kappa) - v * s))
-        (a1, b1, z1), (a2, b2, z2) = rows
-        det = a1 * b2 - a2 * b1
-        if abs(det) < 0.1 * self.track_m:
-            return None
-        return (z1 * b2 - z2 * b1) / det, (a1 * z2 - a2 * z1) / det
-
     def update(
         self,
         accel: list[float],
@@ -230,6 +208,7 @@ class ImuCheck:
         front_ok: bool,
         v_model: float,
         bias: tuple[float, float],
+        gnss_same_s: float,
         dt: float,
     ) -> None:
         """One cycle of dt s. accel: the specific force (f_x, f_y) at the CG, body axes, m/s^2; r_gyro rad/s;
@@ -239,7 +218,8 @@ class ImuCheck:
         from the CG (m); cosd, sind of the road-wheel angles in use; fx_n each wheel's F_x (N: its bus torque over R, which a failing IMU
         does not move) and fz_n its load;
         front_ok: the front angles are the sensors' (not stand-ins); v_model: v to use without the GNSS/INS; bias:
-        the observer's specific-force offsets (b_x, b_y), m/s^2."""
+        the observer's specific-force offsets (b_x, b_y), m/s^2; gnss_same_s: how long the GNSS/INS velocity has
+        read the same to the bit (s, PlanarEKF.track_gnss)."""
         if self._bias is None:
             self._bias = list(bias)
         elif self._quiet:
@@ -255,20 +235,20 @@ class ImuCheck:
             and self.longitudinal_off <= 0.5 * self.longitudinal_limit
             and not self.failed
         )
-        if gnss is not None:  # a GNSS/INS velocity that does not move is no measure of the motion's change
-            if gnss == self._gnss_last:
-                self._gnss_same_s += dt
-            else:
-                self._gnss_last, self._gnss_same_s = gnss, 0.0
-            if self._gnss_same_s >= GNSS_STUCK_S:
-                gnss = None
+        if gnss_same_s >= GNSS_STUCK_S:  # a GNSS/INS velocity that does not move is no measure of its change
+            gnss = None
         v = gnss[1] if gnss is not None else v_model
-        # the wheels' u and r, axle by axle
-        axles: list[tuple[float, float] | None] = [None, None]
+        # each wheel's row of its hub's kinematics, while it rolls gently (the fronts' only with their own angles)
+        rows: list[_Row | None] = [None] * 4
         if omega is not None:
-            for j, i in enumerate((0, 2)):
-                if i == 2 or front_ok:
-                    axles[j] = self._axle(i, omega, radius_m, x_m, y_m, cosd, sind, fx_n, fz_n, v)
+            for j in range(0 if front_ok else 2, 4):
+                fz, fx = fz_n[j], fx_n[j]
+                if math.isfinite(omega[j]) and fz > 0.0 and abs(fx) <= GENTLE_FX_SHARE * fz:
+                    kappa = min(max(fx / (self.c_sigma_per_n * fz), -KAPPA_MAX), KAPPA_MAX)
+                    c, sn = cosd[j], sind[j]
+                    rows[j] = (c, x_m[j] * sn - y_m[j] * c, radius_m[j] * omega[j] / (1.0 + kappa) - v * sn)
+        min_det = 0.1 * self.track_m
+        axles = [_axle(rows[0], rows[1], min_det), _axle(rows[2], rows[3], min_det)]
         got = [a for a in axles if a is not None]
         u_ref = gnss[0] if gnss is not None else (sum(a[0] for a in got) / len(got) if got else math.nan)
         au = abs(u_ref)
@@ -277,7 +257,6 @@ class ImuCheck:
                 self._gyro,
                 *self._axle_r,
                 *self._axle_u,
-                self._lat,
                 self._ay,
                 self._ru,
                 self._lon,
@@ -312,16 +291,16 @@ class ImuCheck:
             self.yaw_limit = yaw_margin + YAW_REL * abs(rw)
             self.yaw_check.update(self.yaw_off, self.yaw_limit, dt)
         # lateral: a_y - r u against dv/dt
-        lat = self._lat.step(ay - r_gyro * u_ref, dt)
         ay_lp = self._ay.step(ay, dt)
         ru = self._ru.step(r_gyro * u_ref, dt)
+        lat = ay_lp - ru  # a_y - r u, low-passed (the filter is linear)
         if gnss is not None:
             self._v.step(gnss[1], dt)
             vdot, extra, warm = self._v.dy, 0.0, self._v.warm(dt)
         else:
             self._v.stop()
             vdot, extra, warm = 0.0, NO_GNSS_LIMIT_M_S2, True
-        if warm and self._lat.warm(dt):
+        if warm and self._ay.warm(dt):
             self.lateral_off = abs(lat - vdot)
             self.lateral_limit = ACCEL_LIMIT_M_S2 + extra + ACCEL_REL * max(abs(ay_lp), abs(ru + vdot))
             was = self.lateral_check.failed

@@ -191,9 +191,10 @@ GNSS_CHECK_M_S = 0.7
 GNSS_CHECK_REL = 0.03
 GNSS_CHECK_SIGMA = 5.0
 GNSS_CLEAR_S = 1.0
-# A GNSS/INS velocity that reads the same to the bit for GNSS_STUCK_S while the wheels' speed (low-passed over
-# GNSS_CHECK_TAU_S) has moved by GNSS_FROZEN_MOVE_M_S since it last changed is frozen: a live unit's noise moves it
-# every sample, and a noise-free one moves with the car. The residual check alone needs the speed to move by
+# A GNSS/INS velocity that reads the same to the bit for GNSS_STUCK_S (track_gnss; a live unit's noise moves it every
+# sample, a 5 Hz receiver's repeats last 0.2 s) while the wheels' speed (low-passed over GNSS_CHECK_TAU_S) has moved by
+# GNSS_FROZEN_MOVE_M_S since it last changed is frozen: a noise-free one moves with the car. The IMU check
+# (trfcd.estimation.imu) takes no reference from one that has read the same for GNSS_STUCK_S. The residual check alone needs the speed to move by
 # GNSS_CHECK_M_S and more (1.4 m/s in the braking turn of benchmarks/failed_signals.py).
 GNSS_STUCK_S = 0.3
 GNSS_FROZEN_MOVE_M_S = 0.3
@@ -331,9 +332,9 @@ class PlanarEKF:
         self.gnss_check = SignalCheck(GNSS_CLEAR_S)  # failed: the GNSS/INS velocity is ignored (_check_gnss)
         self.gnss_frozen = False  # the GNSS/INS reads the same to the bit while the wheels' speed moves
         self._gnss_last: tuple[float, float] | None = None
-        self._gnss_same_s = 0.0  # how long the GNSS/INS velocity has read the same (s)
-        self._u_wheels_lp = 0.0  # the wheels' u, low-passed over GNSS_CHECK_TAU_S (m/s)
-        self._u_wheels_at_change = 0.0  # ... when the GNSS/INS velocity last changed
+        self.gnss_same_s = 0.0  # how long the GNSS/INS velocity has read the same to the bit (s; track_gnss)
+        self._u_wheels_lp = math.nan  # the wheels' u, low-passed over GNSS_CHECK_TAU_S (m/s; nan: to start)
+        self._u_wheels_at_change = math.nan  # ... when the GNSS/INS velocity last changed (nan: since a (re)start)
         drive = vehicle.drivetrain.driven
         self._driven_l = [drive in ("front", "all")] * 2 + [drive in ("rear", "all")] * 2
         self._driven_idx = [i for i in range(4) if self._driven_l[i]]
@@ -409,7 +410,8 @@ class PlanarEKF:
         return tan_a, kappa, vxg
 
     def reset(self) -> None:
-        self._gnss_last = None
+        self._u_wheels_lp = self._u_wheels_at_change = math.nan
+        self._gnss_last, self.gnss_same_s = None, 0.0
         self.x[:] = 0.0
         self.P = np.diag(P0_SIGMA**2)
         self.initialised = False
@@ -479,10 +481,16 @@ class PlanarEKF:
         limit = TORQUE_CHECK_N + TORQUE_CHECK_REL * sum(abs(t) for t in torque) / rw
         self.torque_check.update(abs(self.torque_residual_n), limit, dt)
 
-    def _check_gnss(self, gnss_uv, omega, cosd, sind, torque, skip: list[int], dt: float) -> None:
-        """Whether the GNSS/INS velocity (u, v: gnss_uv) is failed (gnss_check): its u, low-passed, off the wheels'
-        by more than GNSS_CHECK_M_S + GNSS_CHECK_REL |u| + GNSS_CHECK_SIGMA of the wheels' sigma, or frozen while the
-        wheels' speed moves (GNSS_STUCK_S); sound again once under half that for GNSS_CLEAR_S.
+    def track_gnss(self, gnss_uv: tuple[float, float] | None, dt: float) -> None:
+        """Once per cycle, before the checks that read it: how long the bus's GNSS/INS velocity (u, v in m/s; None:
+        not on the bus) has read the same to the bit (gnss_same_s, s)."""
+        self.gnss_same_s = self.gnss_same_s + dt if gnss_uv is not None and gnss_uv == self._gnss_last else 0.0
+        self._gnss_last = gnss_uv
+
+    def _check_gnss(self, u_gnss, omega, cosd, sind, torque, skip: list[int], dt: float) -> None:
+        """Whether the GNSS/INS velocity is failed (gnss_check): its u, low-passed, off the wheels' by more than
+        GNSS_CHECK_M_S + GNSS_CHECK_REL |u| + GNSS_CHECK_SIGMA of the wheels' sigma, or frozen while the wheels' speed
+        moves (GNSS_STUCK_S, track_gnss); sound again once under half that for GNSS_CLEAR_S.
         Each wheel's R omega gives u through its hub's kinematics, with `_wheel_speed_sigma` (wide for a driven or braked
         wheel) widened by its excess over 3 sigma from the wheels' median, so that the wheels judge
         the GNSS/INS among themselves; `skip` are the wheels whose readings were rejected."""
@@ -507,22 +515,19 @@ class PlanarEKF:
             w = 1.0 / (sig * sig)
             sw += w
             zw += w * ui
-        u_gnss = gnss_uv[0]
         u_wheels = zw / sw
         k = 1.0 - math.exp(-dt / GNSS_CHECK_TAU_S)
         self.gnss_residual_m_s += k * (u_gnss - u_wheels - self.gnss_residual_m_s)
-        if self._gnss_last is None:  # the first check since a (re)start: the filter starts at the wheels' speed
+        if math.isnan(self._u_wheels_lp):  # the first check since a (re)start: the filter starts at the wheels' speed
             self._u_wheels_lp = u_wheels
         else:
             self._u_wheels_lp += k * (u_wheels - self._u_wheels_lp)
-        if gnss_uv == self._gnss_last:
-            self._gnss_same_s += dt
-        else:
-            self._gnss_last, self._gnss_same_s, self._u_wheels_at_change = gnss_uv, 0.0, self._u_wheels_lp
+        if self.gnss_same_s == 0.0 or math.isnan(self._u_wheels_at_change):  # it changed, or the first check
+            self._u_wheels_at_change = self._u_wheels_lp
         limit = GNSS_CHECK_M_S + GNSS_CHECK_REL * abs(u_gnss) + GNSS_CHECK_SIGMA / math.sqrt(sw)
         off = abs(self.gnss_residual_m_s)
         self.gnss_frozen = (
-            self._gnss_same_s >= GNSS_STUCK_S
+            self.gnss_same_s >= GNSS_STUCK_S
             and abs(self._u_wheels_lp - self._u_wheels_at_change) > GNSS_FROZEN_MOVE_M_S
         )
         self.gnss_check.update(max(off, 2.0 * limit) if self.gnss_frozen else off, limit, dt)
@@ -822,7 +827,7 @@ class PlanarEKF:
                 R[3 + i, 3 + i] = SIGMA_ROLLING_OMEGA_RAD_S**2
                 self.wheel_rejections[i] += 1
         if gnss_on_bus and not stale & _WHEEL_SPEED_BIT:
-            self._check_gnss((float(vel[0]), float(vel[1])), omega, cosd, sind, t_l, rejected or _NO_WHEELS, dt)
+            self._check_gnss(float(vel[0]), omega, cosd, sind, t_l, rejected or _NO_WHEELS, dt)
         if stale & (_WHEEL_SPEED_BIT | _VELOCITY_BIT):
             if R is self.R:
                 R = R.copy()
